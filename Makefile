@@ -1,0 +1,32 @@
+# `make demo` and `make test` work on a fresh clone: they create .venv when missing, install, then run.
+PYTHON ?= python3.11
+VENV := .venv
+BIN := $(VENV)/bin
+STAMP := $(VENV)/.installed
+
+.PHONY: setup demo test test-fast benchmarks clean
+
+setup: $(STAMP)
+
+$(STAMP): pyproject.toml
+	test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
+	$(BIN)/pip install -q --upgrade pip
+	$(BIN)/pip install -q -e '.[test,export]'
+	touch $(STAMP)
+
+demo: setup
+	$(BIN)/egopose demo --out runs/demo
+
+test: setup
+	$(BIN)/python -m pytest -q -x --durations=15
+
+test-fast: setup
+	$(BIN)/python -m pytest -q -m "not slow"
+
+benchmarks: setup
+	$(BIN)/python benchmarks/data_pipeline.py
+	$(BIN)/python benchmarks/renderer.py
+	$(BIN)/python benchmarks/inference.py
+
+clean:
+	rm -rf runs .pytest_cache

@@ -1,0 +1,305 @@
+"""Camera models: Kannala-Brandt and equidistant fisheye, pinhole with Human3.6M distortion.
+
+OpenCV camera frame (x right, y down, z forward), metres, pixel centres at integer coordinates.
+`project` works on numpy arrays and torch tensors alike (same formula, array namespace picked from the
+input). Every geometric image operation returns the new camera; the matching 2x3 affine for
+`cv2.warpAffine` comes from the same method's `*_affine` twin, so images, 2D labels and intrinsics
+cannot drift apart.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from dataclasses import dataclass, field
+from typing import Any, ClassVar
+
+import numpy as np
+
+
+def _xp(a):
+    """numpy or torch, whichever `a` belongs to."""
+    if type(a).__module__.startswith("torch"):
+        import torch
+
+        return torch
+    return np
+
+
+@dataclass(frozen=True)
+class Camera:
+    """Common intrinsics: focal lengths and principal point in pixels, image size in pixels."""
+
+    fx: float
+    fy: float
+    cx: float
+    cy: float
+    width: int
+    height: int
+    model: ClassVar[str] = ""
+
+    # -- projection ------------------------------------------------------------------------------
+    def project(self, points):
+        """(..., 3) camera-frame points -> (..., 2) pixels. numpy or torch."""
+        raise NotImplementedError
+
+    def unproject(self, uv: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(..., 2) pixels -> (..., 3) unit rays and (...,) bool validity."""
+        raise NotImplementedError
+
+    def in_image(self, uv: np.ndarray) -> np.ndarray:
+        """(..., 2) pixels -> (...,) bool, inside [-0.5, size - 0.5)."""
+        uv = np.asarray(uv)
+        return ((uv[..., 0] >= -0.5) & (uv[..., 0] < self.width - 0.5)
+                & (uv[..., 1] >= -0.5) & (uv[..., 1] < self.height - 0.5))
+
+    # -- intrinsics under image operations --------------------------------------------------------
+    def crop(self, x0: int, y0: int, width: int, height: int) -> "Camera":
+        """Camera of image[y0:y0+height, x0:x0+width]."""
+        return dataclasses.replace(self, cx=self.cx - x0, cy=self.cy - y0, width=width, height=height)
+
+    def resize(self, width: int, height: int) -> "Camera":
+        """Camera of cv2.resize(image, (width, height)) (pixel-centre aligned)."""
+        sx, sy = width / self.width, height / self.height
+        return dataclasses.replace(self, fx=self.fx * sx, fy=self.fy * sy, cx=(self.cx + 0.5) * sx - 0.5,
+                                   cy=(self.cy + 0.5) * sy - 0.5, width=width, height=height)
+
+    def resize_affine(self, width: int, height: int) -> np.ndarray:
+        sx, sy = width / self.width, height / self.height
+        return np.array([[sx, 0, 0.5 * sx - 0.5], [0, sy, 0.5 * sy - 0.5]])
+
+    def zoom(self, scale: float) -> "Camera":
+        """Zoom by `scale` about the principal point: focal lengths times scale, 3D labels unchanged."""
+        return dataclasses.replace(self, fx=self.fx * scale, fy=self.fy * scale)
+
+    def zoom_affine(self, scale: float) -> np.ndarray:
+        return np.array([[scale, 0, (1 - scale) * self.cx], [0, scale, (1 - scale) * self.cy]])
+
+    def flip(self) -> "Camera":
+        """Horizontal mirror (u -> W - 1 - u). The 3D labels mirror x -> -x and swap left/right."""
+        return dataclasses.replace(self, cx=self.width - 1 - self.cx)
+
+    def flip_affine(self) -> np.ndarray:
+        return np.array([[-1.0, 0, self.width - 1], [0, 1, 0]])
+
+    def rotate(self, angle: float) -> tuple["Camera", np.ndarray]:
+        """Rotate the image by `angle` radians counter-clockwise on screen about the principal point.
+
+        Returns the new camera (intrinsics unchanged) and the (3, 3) rotation to apply to camera-frame
+        3D points (Rz(-angle), image y points down). Exact for a radially symmetric lens (fx == fy).
+        """
+        if not math.isclose(self.fx, self.fy, rel_tol=1e-2):
+            raise ValueError(f"rotation about the principal point needs fx ~ fy, got {self.fx}, {self.fy}")
+        c, s = math.cos(angle), math.sin(angle)
+        return self, np.array([[c, s, 0.0], [-s, c, 0.0], [0.0, 0.0, 1.0]])
+
+    def rotate_affine(self, angle: float) -> np.ndarray:
+        c, s = math.cos(angle), math.sin(angle)
+        return np.array([[c, s, (1 - c) * self.cx - s * self.cy], [-s, c, s * self.cx + (1 - c) * self.cy]])
+
+    # -- serialisation ----------------------------------------------------------------------------
+    def to_dict(self) -> dict[str, Any]:
+        """{"model", "params": {...}, "width", "height"}: the Sample schema's `camera` field."""
+        params = {f.name: getattr(self, f.name) for f in dataclasses.fields(self) if f.name not in ("width", "height")}
+        params = {k: (list(map(float, v)) if isinstance(v, tuple) else float(v)) for k, v in params.items()}
+        return {"model": self.model, "params": params, "width": int(self.width), "height": int(self.height)}
+
+
+def _poly_theta(theta, k):
+    t2 = theta * theta
+    return theta * (1 + t2 * (k[0] + t2 * (k[1] + t2 * (k[2] + t2 * k[3]))))
+
+
+@dataclass(frozen=True)
+class KannalaBrandt(Camera):
+    """OpenCV fisheye: r = f * theta (1 + k1 theta^2 + k2 theta^4 + k3 theta^6 + k4 theta^8).
+
+    theta = atan2(hypot(x, y), z): valid past 90 degrees off-axis (unlike cv2.fisheye.projectPoints).
+    """
+
+    k: tuple[float, float, float, float] = (0.0, 0.0, 0.0, 0.0)
+    model: ClassVar[str] = "kannala_brandt"
+
+    def __post_init__(self):
+        object.__setattr__(self, "k", tuple(float(v) for v in self.k))
+        if len(self.k) != 4:
+            raise ValueError(f"Kannala-Brandt needs 4 coefficients, got {len(self.k)}")
+
+    def project(self, points):
+        xp = _xp(points)
+        x, y, z = points[..., 0], points[..., 1], points[..., 2]
+        rho = xp.hypot(x, y)
+        theta = xp.arctan2(rho, z)
+        theta_d = _poly_theta(theta, self.k)
+        # theta_d / rho -> 1 / z on the optical axis
+        safe_rho = xp.where(rho > 1e-12, rho, xp.ones_like(rho))
+        scale = xp.where(rho > 1e-12, theta_d / safe_rho, 1.0 / xp.where(z > 0, z, xp.full_like(z, float("nan"))))
+        return xp.stack([self.cx + self.fx * scale * x, self.cy + self.fy * scale * y], -1)
+
+    @property
+    def theta_max(self) -> float:
+        """Largest off-axis angle (radians, <= pi) up to which r(theta) keeps increasing."""
+        theta = np.linspace(0, math.pi, 20001)
+        grows = np.diff(_poly_theta(theta, self.k)) > 0
+        return float(math.pi if grows.all() else theta[np.argmin(grows)])
+
+    def unproject(self, uv):
+        uv = np.asarray(uv, np.float64)
+        mx, my = (uv[..., 0] - self.cx) / self.fx, (uv[..., 1] - self.cy) / self.fy
+        theta_d = np.hypot(mx, my)
+        theta_max = self.theta_max
+        k1, k2, k3, k4 = self.k
+        theta = np.minimum(theta_d, theta_max)
+        for _ in range(30):  # Newton on theta_d(theta) = theta_d
+            t2 = theta * theta
+            f = _poly_theta(theta, self.k) - theta_d
+            df = 1 + t2 * (3 * k1 + t2 * (5 * k2 + t2 * (7 * k3 + t2 * 9 * k4)))
+            theta = np.clip(theta - f / np.where(np.abs(df) > 1e-12, df, 1e-12), 0, theta_max)
+        valid = np.abs(_poly_theta(theta, self.k) - theta_d) < 1e-9 * np.maximum(1, theta_d)
+        ratio = np.where(theta_d > 1e-12, np.sin(theta) / np.where(theta_d > 1e-12, theta_d, 1), 1.0)
+        rays = np.stack([mx * ratio, my * ratio, np.cos(theta)], -1)
+        return rays, valid
+
+
+@dataclass(frozen=True)
+class Equidistant(KannalaBrandt):
+    """Ideal fisheye r = f * theta (Kannala-Brandt with zero coefficients)."""
+
+    model: ClassVar[str] = "equidistant"
+
+    def __post_init__(self):
+        super().__post_init__()
+        if any(self.k):
+            raise ValueError("an equidistant lens has no distortion coefficients")
+
+
+@dataclass(frozen=True)
+class Pinhole(Camera):
+    """Pinhole with Human3.6M distortion: 3 radial (k) and 2 tangential (p) coefficients.
+
+    x = X/Z, y = Y/Z, r2 = x^2 + y^2, radial = 1 + k0 r2 + k1 r2^2 + k2 r2^3, tan = p1 x + p0 y,
+    u = fx (x (radial + tan) + p1 r2) + cx, v = fy (y (radial + tan) + p0 r2) + cy.
+    Points with Z <= 0 project to NaN.
+    """
+
+    k: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    p: tuple[float, float] = (0.0, 0.0)
+    model: ClassVar[str] = "pinhole"
+
+    def __post_init__(self):
+        object.__setattr__(self, "k", tuple(float(v) for v in self.k))
+        object.__setattr__(self, "p", tuple(float(v) for v in self.p))
+        if len(self.k) != 3 or len(self.p) != 2:
+            raise ValueError("pinhole distortion needs k of length 3 and p of length 2")
+
+    def _distort(self, x, y):
+        r2 = x * x + y * y
+        radial = 1 + r2 * (self.k[0] + r2 * (self.k[1] + r2 * self.k[2]))
+        tan = self.p[1] * x + self.p[0] * y
+        return x * (radial + tan) + self.p[1] * r2, y * (radial + tan) + self.p[0] * r2
+
+    def project(self, points):
+        xp = _xp(points)
+        z = points[..., 2]
+        z = xp.where(z > 0, z, xp.full_like(z, float("nan")))
+        xd, yd = self._distort(points[..., 0] / z, points[..., 1] / z)
+        return xp.stack([self.fx * xd + self.cx, self.fy * yd + self.cy], -1)
+
+    def unproject(self, uv):
+        uv = np.asarray(uv, np.float64)
+        xd, yd = (uv[..., 0] - self.cx) / self.fx, (uv[..., 1] - self.cy) / self.fy
+        x, y = xd.copy(), yd.copy()
+        for _ in range(50):  # fixed point on the distortion
+            r2 = x * x + y * y
+            radial = 1 + r2 * (self.k[0] + r2 * (self.k[1] + r2 * self.k[2]))
+            tan = self.p[1] * x + self.p[0] * y
+            x, y = (xd - self.p[1] * r2) / (radial + tan), (yd - self.p[0] * r2) / (radial + tan)
+        ex, ey = self._distort(x, y)
+        valid = np.hypot(ex - xd, ey - yd) < 1e-9
+        rays = np.stack([x, y, np.ones_like(x)], -1)
+        return rays / np.linalg.norm(rays, axis=-1, keepdims=True), valid
+
+    def flip(self) -> "Pinhole":
+        return dataclasses.replace(self, cx=self.width - 1 - self.cx, p=(self.p[0], -self.p[1]))
+
+    def rotate(self, angle: float):
+        if any(self.p):
+            raise ValueError("a lens with tangential distortion is not symmetric under rotation")
+        return super().rotate(angle)
+
+
+CAMERA_MODELS: dict[str, type[Camera]] = {c.model: c for c in (KannalaBrandt, Equidistant, Pinhole)}
+
+
+def camera_from_dict(d: dict[str, Any]) -> Camera:
+    """Inverse of `Camera.to_dict`; raises ValueError naming what is wrong."""
+    try:
+        cls = CAMERA_MODELS[d["model"]]
+        params = {k: (tuple(v) if isinstance(v, list) else v) for k, v in d["params"].items()}
+        return cls(**params, width=int(d["width"]), height=int(d["height"]))
+    except KeyError as e:
+        raise ValueError(f"camera dict lacks {e} (models: {sorted(CAMERA_MODELS)})") from None
+    except TypeError as e:
+        raise ValueError(f"bad camera parameters: {e}") from None
+
+
+# -- presets ---------------------------------------------------------------------------------------
+XR_EGOPOSE_RAW = KannalaBrandt(
+    fx=352.59619801644876, fy=352.70276325061578, cx=654.6810228318458, cy=400.952228031277,
+    k=(-0.05631891929412012, -0.0038333424842925286, -0.00024681888617308917, -0.00012153386798050158),
+    width=1280, height=800,
+)
+
+
+def centered_crop_box(camera: Camera, size: int) -> tuple[int, int]:
+    """Top-left (x0, y0) of a size x size crop centred on the principal point, kept inside the image."""
+    x0 = int(np.clip(round(camera.cx - size / 2), 0, camera.width - size))
+    y0 = int(np.clip(round(camera.cy - size / 2), 0, camera.height - size))
+    return x0, y0
+
+
+def xr_egopose_camera(crop: int | None = 800, size: int | None = 368) -> Camera:
+    """The xR-EgoPose lens, optionally as the recipe stores it: centred crop, then resize to `size`."""
+    cam: Camera = XR_EGOPOSE_RAW
+    if crop:
+        cam = cam.crop(*centered_crop_box(cam, crop), crop, crop)
+    if size:
+        cam = cam.resize(size, size)
+    return cam
+
+
+def synthetic_equidistant_camera(size: int = 1024, fov_deg: float = 190.0) -> Equidistant:
+    """An ideal size x size fisheye whose image circle spans `fov_deg` (f = size/2 / half-FOV)."""
+    f = (size / 2) / math.radians(fov_deg / 2)
+    return Equidistant(fx=f, fy=f, cx=(size - 1) / 2, cy=(size - 1) / 2, width=size, height=size)
+
+
+CAMERA_PRESETS = {"xr_egopose_raw": lambda: XR_EGOPOSE_RAW, "xr_egopose": xr_egopose_camera,
+                  "equidistant_1024": synthetic_equidistant_camera}
+
+
+# -- extrinsics ------------------------------------------------------------------------------------
+def euler_sxyz(rx: float, ry: float, rz: float) -> np.ndarray:
+    """(3, 3) rotation for static-axes xyz Euler angles in radians: Rz @ Ry @ Rx."""
+    cx, sx, cy, sy, cz, sz = math.cos(rx), math.sin(rx), math.cos(ry), math.sin(ry), math.cos(rz), math.sin(rz)
+    rot_x = np.array([[1, 0, 0], [0, cx, -sx], [0, sx, cx]])
+    rot_y = np.array([[cy, 0, sy], [0, 1, 0], [-sy, 0, cy]])
+    rot_z = np.array([[cz, -sz, 0], [sz, cz, 0], [0, 0, 1]])
+    return rot_z @ rot_y @ rot_x
+
+
+def xr_egopose_world_to_camera(trans, rot_deg) -> np.ndarray:
+    """(4, 4) world -> OpenCV camera for an xR-EgoPose JSON `camera` block.
+
+    M = diag(1, -1, -1, 1)^T . inv(T(trans) . R_sxyz(rot)); output in the unit of `trans` (cm in the
+    dataset).
+    """
+    pose = np.eye(4)
+    pose[:3, :3] = euler_sxyz(*np.radians(np.asarray(rot_deg, np.float64)))
+    pose[:3, 3] = np.asarray(trans, np.float64)
+    return np.diag([1.0, -1.0, -1.0, 1.0]).T @ np.linalg.inv(pose)
+
+
+def transform_points(matrix: np.ndarray, points: np.ndarray) -> np.ndarray:
+    """Apply a (4, 4) rigid transform to (..., 3) points."""
+    return points @ matrix[:3, :3].T + matrix[:3, 3]

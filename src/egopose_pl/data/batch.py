@@ -1,0 +1,36 @@
+"""The batch every stage consumes: a dict of fixed-shape tensors (collated with default_collate).
+
+B = batch size, K = 15 heatmap joints, J = 16 pose joints, H x W model input, h x w heatmap grid.
+A missing label is a zero tensor plus an explicit mask, never inferred from zeros.
+"""
+
+from __future__ import annotations
+
+from typing import TypedDict
+
+import torch
+
+# Camera parameters in one fixed-width vector so fisheye and pinhole samples collate together.
+CAMERA_MODEL_IDS = {"kannala_brandt": 0, "equidistant": 1, "pinhole": 2}
+# kannala_brandt / equidistant: fx fy cx cy k1 k2 k3 k4; pinhole: fx fy cx cy k0 k1 k2 p0 p1 (last slot).
+CAMERA_PARAMS = 9
+
+
+class Batch(TypedDict, total=False):
+    image: torch.Tensor          # (B, 3, H, W) float32, normalised (IMAGENET mean/std); absent in pose-only mode
+    heatmaps: torch.Tensor       # (B, K, h, w) float32 ground-truth Gaussian targets
+    input_heatmaps: torch.Tensor # (B, K, h, w) pose-only mode: detector-like corrupted heatmaps (lifter input)
+    joint_weight: torch.Tensor   # (B, K) float32: 1 where the joint is labelled and inside the crop
+    kp2d: torch.Tensor           # (B, K, 3) float32: x, y in model-input pixels, visibility 0/1/2
+    pose3d: torch.Tensor         # (B, J, 3) float32 metres, camera frame, Neck-relative; zeros when absent
+    pose3d_mask: torch.Tensor    # (B, J) float32: 1 where that joint's 3D is known and used
+    root3d: torch.Tensor         # (B, 3) float32 metres: absolute camera-frame Neck (zeros when absent)
+    has_3d: torch.Tensor         # (B,) bool: sample has 3D and its source uses it (lambda_p on/off)
+    camera_model: torch.Tensor   # (B,) int64, CAMERA_MODEL_IDS
+    camera: torch.Tensor         # (B, CAMERA_PARAMS) float32, model-input pixels (after augmentation)
+    action: torch.Tensor         # (B,) int64 action category id, -1 when none
+    source: torch.Tensor         # (B,) int64 index of the sample's source in the datamodule's list
+    key: list[str]               # sample keys
+
+IMAGENET_MEAN = (0.485, 0.456, 0.406)
+IMAGENET_STD = (0.229, 0.224, 0.225)

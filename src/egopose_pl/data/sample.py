@@ -1,0 +1,196 @@
+"""The Sample schema: one webdataset sample per frame, the same keys for every source.
+
+Members of a sample `<key>` (keys contain no dots):
+  <key>.jpg | <key>.png   RGB image as stored (absent in pose-only samples)
+  <key>.kp2d.npy          float32 (15, 3): x, y in stored-image pixels, visibility 0 unlabelled,
+                          1 labelled but occluded, 2 visible (heatmap joint order, skeleton.HEATMAP_JOINTS)
+  <key>.pose3d.npy        float32 (16, 3), metres, camera frame, absolute (skeleton.JOINTS); absent
+                          when the source has no 3D
+  <key>.pose3d_mask.npy   bool (16,): which joints of pose3d are known (absent = all known)
+  <key>.json              source, split, subject, sequence, frame, action, action_category, camera
+                          ({model, params, width, height} of the stored image) and source-specific extras
+Arrays are plain .npy (never pickled); images decode with OpenCV.
+"""
+
+from __future__ import annotations
+
+import io
+import json
+from dataclasses import dataclass, field
+from typing import Any, Mapping
+
+import cv2
+import numpy as np
+
+from ..camera import Camera, camera_from_dict
+from ..skeleton import NUM_HEATMAP_JOINTS, NUM_JOINTS
+
+KP2D_SHAPE = (NUM_HEATMAP_JOINTS, 3)
+POSE3D_SHAPE = (NUM_JOINTS, 3)
+IMAGE_EXTS = ("jpg", "png")
+MEMBER_EXTS = IMAGE_EXTS + ("kp2d.npy", "pose3d.npy", "pose3d_mask.npy", "json")
+META_FIELDS = ("source", "split", "subject", "sequence", "frame", "action", "action_category", "camera")
+JPEG_QUALITY = 95
+
+
+class SampleError(ValueError):
+    """A bad sample; the message names the shard, the key and the reason."""
+
+    def __init__(self, shard: str, key: str, reason: str):
+        super().__init__(f"{shard}: sample {key!r}: {reason}")
+        self.shard, self.key, self.reason = shard, key, reason
+
+
+@dataclass
+class Sample:
+    """One frame. Shapes: kp2d (15, 3), pose3d (16, 3) metres or None, image (H, W, 3) uint8 RGB or None."""
+
+    key: str
+    kp2d: np.ndarray
+    meta: dict[str, Any]
+    image: np.ndarray | None = None
+    pose3d: np.ndarray | None = None
+    pose3d_mask: np.ndarray | None = None
+    image_format: str = "jpg"
+    extra: dict[str, Any] = field(default_factory=dict)  # decoded-only info (e.g. shard url)
+
+    @property
+    def camera(self) -> Camera:
+        return camera_from_dict(self.meta["camera"])
+
+    @property
+    def has_3d(self) -> bool:
+        return self.pose3d is not None
+
+
+def _npy_bytes(array: np.ndarray) -> bytes:
+    buf = io.BytesIO()
+    np.save(buf, array, allow_pickle=False)
+    return buf.getvalue()
+
+
+def _npy_load(data: bytes) -> np.ndarray:
+    return np.load(io.BytesIO(data), allow_pickle=False)
+
+
+def validate(sample: Sample, shard: str = "<memory>") -> None:
+    """Raise SampleError unless the sample follows the schema (shapes, dtypes, finite values, camera)."""
+
+    def fail(reason: str):
+        raise SampleError(shard, sample.key, reason)
+
+    if not sample.key or "." in sample.key or "/" in sample.key:
+        fail("key must be non-empty and contain no '.' or '/'")
+    missing = [f for f in META_FIELDS if f not in sample.meta]
+    if missing:
+        fail(f"json lacks {missing}")
+    try:
+        camera = camera_from_dict(sample.meta["camera"])
+    except (ValueError, TypeError) as e:
+        fail(f"json 'camera': {e}")
+    kp = sample.kp2d
+    if not isinstance(kp, np.ndarray) or kp.shape != KP2D_SHAPE or kp.dtype != np.float32:
+        fail(f"kp2d.npy must be float32 {KP2D_SHAPE}, got {getattr(kp, 'dtype', type(kp))} {getattr(kp, 'shape', '')}")
+    if not np.isfinite(kp).all():
+        fail("kp2d.npy has non-finite values")
+    if not np.isin(kp[:, 2], (0, 1, 2)).all():
+        fail(f"kp2d.npy visibility must be 0, 1 or 2, got {sorted(set(kp[:, 2].tolist()))}")
+    if sample.pose3d is not None:
+        p = sample.pose3d
+        if not isinstance(p, np.ndarray) or p.shape != POSE3D_SHAPE or p.dtype != np.float32:
+            fail(f"pose3d.npy must be float32 {POSE3D_SHAPE}, got {getattr(p, 'dtype', type(p))} {getattr(p, 'shape', '')}")
+        if not np.isfinite(p).all():
+            fail("pose3d.npy has non-finite values")
+    if sample.pose3d_mask is not None:
+        m = sample.pose3d_mask
+        if sample.pose3d is None:
+            fail("pose3d_mask.npy without pose3d.npy")
+        if m.shape != (NUM_JOINTS,) or m.dtype != np.bool_:
+            fail(f"pose3d_mask.npy must be bool ({NUM_JOINTS},), got {m.dtype} {m.shape}")
+    if sample.image is not None:
+        img = sample.image
+        if img.ndim != 3 or img.shape[2] != 3 or img.dtype != np.uint8:
+            fail(f"image must be uint8 (H, W, 3), got {img.dtype} {img.shape}")
+        if (img.shape[1], img.shape[0]) != (camera.width, camera.height):
+            fail(f"image is {img.shape[1]}x{img.shape[0]} but the camera says {camera.width}x{camera.height}")
+        if sample.image_format not in IMAGE_EXTS:
+            fail(f"image format must be one of {IMAGE_EXTS}")
+
+
+def encode(sample: Sample) -> dict[str, Any]:
+    """Sample -> webdataset dict {"__key__": key, ext: bytes}. Validates first."""
+    validate(sample)
+    out: dict[str, Any] = {"__key__": sample.key, "kp2d.npy": _npy_bytes(sample.kp2d),
+                           "json": json.dumps(sample.meta, sort_keys=True).encode()}
+    if sample.image is not None:
+        ext = sample.image_format
+        params = [cv2.IMWRITE_JPEG_QUALITY, JPEG_QUALITY] if ext == "jpg" else []
+        ok, buf = cv2.imencode("." + ext, cv2.cvtColor(sample.image, cv2.COLOR_RGB2BGR), params)
+        if not ok:
+            raise SampleError("<memory>", sample.key, f"could not encode image as {ext}")
+        out[ext] = buf.tobytes()
+    if sample.pose3d is not None:
+        out["pose3d.npy"] = _npy_bytes(sample.pose3d)
+    if sample.pose3d_mask is not None:
+        out["pose3d_mask.npy"] = _npy_bytes(sample.pose3d_mask)
+    return out
+
+
+def decode_image(data: bytes) -> np.ndarray | None:
+    """JPEG/PNG bytes -> (H, W, 3) uint8 RGB, or None when undecodable."""
+    img = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR)
+    return None if img is None else cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
+
+
+def decode(raw: Mapping[str, Any], shard: str | None = None, decode_images: bool = True) -> Sample:
+    """webdataset dict (bytes per member) -> validated Sample; SampleError names shard, key and reason.
+
+    decode_images=False skips image decoding (pose-only use); the image bytes are still required to
+    be absent or present consistently with nothing else.
+    """
+    key = str(raw.get("__key__", "?"))
+    shard = shard or str(raw.get("__url__", "<memory>"))
+
+    def fail(reason: str):
+        raise SampleError(shard, key, reason)
+
+    members = {k for k in raw if not k.startswith("__")}
+    unknown = members - set(MEMBER_EXTS)
+    if unknown:
+        fail(f"unexpected members {sorted(unknown)} (a key with a dot, or a foreign file)")
+    for required in ("json", "kp2d.npy"):
+        if required not in members:
+            fail(f"missing {required}")
+    images = [e for e in IMAGE_EXTS if e in members]
+    if len(images) > 1:
+        fail("more than one image member")
+    try:
+        meta = json.loads(raw["json"])
+    except (UnicodeDecodeError, json.JSONDecodeError) as e:
+        fail(f"json does not parse: {e}")
+    if not isinstance(meta, dict):
+        fail("json is not an object")
+    arrays = {}
+    for name in ("kp2d.npy", "pose3d.npy", "pose3d_mask.npy"):
+        if name in members:
+            try:
+                arrays[name] = _npy_load(raw[name])
+            except (ValueError, OSError, EOFError) as e:
+                fail(f"{name} does not load: {e}")
+    image = None
+    if images and decode_images:
+        image = decode_image(raw[images[0]])
+        if image is None:
+            fail(f"{images[0]} does not decode")
+    sample = Sample(key=key, kp2d=arrays["kp2d.npy"], meta=meta, image=image,
+                    pose3d=arrays.get("pose3d.npy"), pose3d_mask=arrays.get("pose3d_mask.npy"),
+                    image_format=images[0] if images else "jpg", extra={"shard": shard, "has_image": bool(images)})
+    validate(sample, shard)
+    return sample
+
+
+def make_meta(source: str, split: str, camera: Camera, subject: str = "", sequence: str = "", frame: int = 0,
+              action: str | None = None, action_category: int | None = None, **extra: Any) -> dict[str, Any]:
+    """The json member, with every required field present."""
+    return {"source": source, "split": split, "subject": subject, "sequence": sequence, "frame": int(frame),
+            "action": action, "action_category": action_category, "camera": camera.to_dict(), **extra}

@@ -1,0 +1,287 @@
+"""Writing, indexing and checking shards.
+
+Writing is atomic per shard (`.tar.tmp` renamed when complete) and resumable per chunk: a recipe splits
+its work into chunks, each chunk writes `<split>-<chunk>-NNNNNN.tar` and, once all its shards are
+complete, a marker `.done/<chunk>.json`. A rerun keeps finished chunks and redoes the rest.
+`index.json` (samples per shard) and `summary.json` (written per split, skipped per reason) sit beside
+the shards.
+"""
+
+from __future__ import annotations
+
+import glob
+import io
+import json
+import multiprocessing
+import os
+import tarfile
+from collections import Counter
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Callable, Iterable, Iterator, Sequence
+
+import braceexpand
+from tqdm import tqdm
+
+from ..actions import category_name
+from .sample import Sample, SampleError, decode, encode
+
+INDEX_FILE = "index.json"
+SUMMARY_FILE = "summary.json"
+DONE_DIR = ".done"
+
+
+class ShardWriter:
+    """Writes samples into `<directory>/<prefix>-NNNNNN.tar`, a new shard every max_count samples or
+    max_size bytes. Each shard appears under its final name only once complete."""
+
+    def __init__(self, directory: str | os.PathLike, prefix: str, max_count: int = 1000, max_size: float = 256e6):
+        self.directory, self.prefix = Path(directory), prefix
+        self.max_count, self.max_size = max_count, max_size
+        self.directory.mkdir(parents=True, exist_ok=True)
+        self.counts: dict[str, int] = {}
+        self._tar: tarfile.TarFile | None = None
+        self._tmp: Path | None = None
+        self._count = self._size = 0
+
+    def _open(self):
+        name = f"{self.prefix}-{len(self.counts):06d}.tar"
+        self._final = self.directory / name
+        self._tmp = self.directory / (name + ".tmp")
+        self._tar = tarfile.open(self._tmp, "w")
+        self._count = self._size = 0
+
+    def _finish(self):
+        if self._tar is None:
+            return
+        self._tar.close()
+        os.replace(self._tmp, self._final)
+        self.counts[self._final.name] = self._count
+        self._tar = None
+
+    def write(self, sample: Sample) -> None:
+        members = encode(sample)
+        nbytes = sum(len(v) for k, v in members.items() if k != "__key__")
+        if self._tar is not None and (self._count >= self.max_count or self._size + nbytes > self.max_size):
+            self._finish()
+        if self._tar is None:
+            self._open()
+        for ext, data in members.items():
+            if ext == "__key__":
+                continue
+            info = tarfile.TarInfo(f"{sample.key}.{ext}")
+            info.size, info.mode, info.mtime = len(data), 0o644, 0
+            self._tar.addfile(info, io.BytesIO(data))
+        self._count += 1
+        self._size += nbytes
+
+    def close(self) -> dict[str, int]:
+        """Finish the open shard; returns {shard name: samples}."""
+        self._finish()
+        return dict(self.counts)
+
+    def abort(self) -> None:
+        if self._tar is not None:
+            self._tar.close()
+            self._tmp.unlink(missing_ok=True)
+            self._tar = None
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, exc_type, *_):
+        self.abort() if exc_type else self.close()
+
+
+# -- recipes: chunked, parallel, resumable ---------------------------------------------------------
+@dataclass(frozen=True)
+class Skip:
+    """Yielded by a recipe instead of a Sample for input it skips; counted by reason."""
+
+    reason: str
+    detail: str = ""
+
+
+@dataclass(frozen=True)
+class Chunk:
+    """A unit of recipe work: all its samples go to one split. `name` has no '-' or '.'."""
+
+    split: str
+    name: str
+    payload: Any = None
+
+
+@dataclass
+class RecipeSummary:
+    written: Counter = field(default_factory=Counter)  # split -> samples
+    skipped: Counter = field(default_factory=Counter)  # reason -> samples
+    skipped_examples: list = field(default_factory=list)
+    shards: dict = field(default_factory=dict)  # shard name -> samples
+    resumed_chunks: int = 0
+
+    def to_dict(self) -> dict[str, Any]:
+        return {"written": dict(self.written), "skipped": dict(self.skipped), "samples": sum(self.written.values()),
+                "shards": len(self.shards), "resumed_chunks": self.resumed_chunks,
+                "skipped_examples": self.skipped_examples[:50]}
+
+
+def _run_chunk(args) -> dict[str, Any]:
+    out_dir, chunk, produce, max_count, max_size = args
+    out_dir = Path(out_dir)
+    marker = out_dir / DONE_DIR / f"{chunk.name}.json"
+    if marker.exists():
+        return {**json.loads(marker.read_text()), "resumed": True}
+    prefix = f"{chunk.split}-{chunk.name}"
+    for stale in out_dir.glob(f"{prefix}-*.tar*"):
+        stale.unlink()
+    skipped: Counter = Counter()
+    examples = []
+    with ShardWriter(out_dir, prefix, max_count, max_size) as writer:
+        for item in produce(chunk):
+            if isinstance(item, Skip):
+                skipped[item.reason] += 1
+                if len(examples) < 50:
+                    examples.append(f"{item.reason}: {item.detail}")
+            else:
+                writer.write(item)
+    result = {"split": chunk.split, "shards": writer.counts, "skipped": dict(skipped), "skipped_examples": examples}
+    marker.parent.mkdir(exist_ok=True)
+    tmp = marker.with_suffix(".tmp")
+    tmp.write_text(json.dumps(result))
+    os.replace(tmp, marker)
+    return {**result, "resumed": False}
+
+
+def run_recipe(out_dir: str | os.PathLike, chunks: Sequence[Chunk], produce: Callable[[Chunk], Iterable[Sample | Skip]],
+               workers: int = 1, max_count: int = 1000, max_size: float = 256e6, desc: str = "recipe") -> RecipeSummary:
+    """Run `produce` over the chunks (in `workers` processes), write shards, index.json and summary.json.
+
+    `produce` must be picklable (a module-level function or a functools.partial of one).
+    """
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    names = [c.name for c in chunks]
+    if len(set(names)) != len(names) or any("-" in n or "." in n for n in names):
+        raise ValueError("chunk names must be unique and contain no '-' or '.'")
+    summary = RecipeSummary()
+    jobs = [(str(out_dir), c, produce, max_count, max_size) for c in chunks]
+    bar = tqdm(total=len(jobs), desc=desc, unit="chunk")
+    pool = multiprocessing.get_context("fork").Pool(workers) if workers > 1 else None
+    try:
+        results = pool.imap_unordered(_run_chunk, jobs) if pool else map(_run_chunk, jobs)
+        for result in results:
+            n = sum(result["shards"].values())
+            summary.written[result["split"]] += n
+            summary.skipped.update(result["skipped"])
+            summary.skipped_examples.extend(result["skipped_examples"])
+            summary.shards.update(result["shards"])
+            summary.resumed_chunks += result["resumed"]
+            bar.update(1)
+            bar.set_postfix(samples=sum(summary.written.values()), skipped=sum(summary.skipped.values()))
+    finally:
+        bar.close()
+        if pool:
+            pool.close()
+            pool.join()
+    for split in {c.split for c in chunks}:
+        summary.written.setdefault(split, 0)
+    (out_dir / INDEX_FILE).write_text(json.dumps({"shards": dict(sorted(summary.shards.items()))}, indent=1))
+    (out_dir / SUMMARY_FILE).write_text(json.dumps(summary.to_dict(), indent=1))
+    return summary
+
+
+def print_summary(summary: RecipeSummary, out_dir) -> None:
+    d = summary.to_dict()
+    print(f"wrote {d['samples']} samples in {d['shards']} shards to {out_dir} "
+          f"({d['resumed_chunks']} chunks kept from an earlier run)")
+    for split, n in sorted(d["written"].items()):
+        print(f"  {split:>6}: {n}")
+    for reason, n in sorted(d["skipped"].items()):
+        print(f"  skipped {n}: {reason}")
+
+
+# -- reading and checking --------------------------------------------------------------------------
+def expand_paths(paths: Iterable[str], suffix: str = ".tar") -> list[str]:
+    """Files, directories (all *.tar below, sorted), brace patterns ({000..009}), globs and '::' joins."""
+    out: list[str] = []
+    for path in paths:
+        for part in str(path).split("::"):
+            for p in braceexpand.braceexpand(part):
+                if os.path.isdir(p):
+                    out.extend(sorted(str(f) for f in Path(p).rglob(f"*{suffix}")))
+                elif any(c in p for c in "*?["):
+                    matches = sorted(glob.glob(p))
+                    if not matches:
+                        raise FileNotFoundError(f"no shards match {p!r}")
+                    out.extend(matches)
+                else:
+                    if not os.path.exists(p):
+                        raise FileNotFoundError(f"shard not found: {p}")
+                    out.append(p)
+    return out
+
+
+def iter_raw_samples(path: str) -> Iterator[dict[str, Any]]:
+    """Raw samples (member bytes grouped by key) of one tar, in order. A damaged tar raises SampleError
+    naming the shard and the last key read."""
+    current: dict[str, Any] = {}
+    try:
+        with tarfile.open(path, "r|") as tar:
+            for member in tar:
+                if not member.isfile():
+                    continue
+                name = os.path.basename(member.name)
+                key, _, ext = name.partition(".")
+                if current and current["__key__"] != key:
+                    yield current
+                    current = {}
+                current.setdefault("__key__", key)
+                current["__url__"] = path
+                current[ext] = tar.extractfile(member).read()
+    except (tarfile.TarError, EOFError, OSError) as e:
+        raise SampleError(path, current.get("__key__", "<start>"), f"damaged tar: {e}") from None
+    if current:
+        yield current
+
+
+@dataclass
+class CheckReport:
+    samples: int = 0
+    by_source: Counter = field(default_factory=Counter)
+    by_split: Counter = field(default_factory=Counter)
+    by_category: Counter = field(default_factory=Counter)
+    errors: list = field(default_factory=list)  # {"shard", "key", "reason"}
+
+    def to_dict(self) -> dict[str, Any]:
+        return {"samples": self.samples, "by_source": dict(self.by_source), "by_split": dict(self.by_split),
+                "by_category": dict(self.by_category), "errors": self.errors}
+
+
+def check_shards(paths: Sequence[str], progress: bool = True) -> CheckReport:
+    """Decode and validate every sample; count good samples per source / split / action category,
+    and list bad ones. Also flags shards whose sample count disagrees with their index.json."""
+    report = CheckReport()
+    shards = expand_paths(paths)
+    for shard in tqdm(shards, desc="check", unit="shard", disable=not progress):
+        seen = 0
+        try:
+            for raw in iter_raw_samples(shard):
+                seen += 1
+                try:
+                    sample = decode(raw, shard)
+                except SampleError as e:
+                    report.errors.append({"shard": e.shard, "key": e.key, "reason": e.reason})
+                    continue
+                report.samples += 1
+                report.by_source[sample.meta["source"]] += 1
+                report.by_split[sample.meta["split"]] += 1
+                report.by_category[category_name(sample.meta.get("action_category")) or "none"] += 1
+        except SampleError as e:
+            report.errors.append({"shard": e.shard, "key": e.key, "reason": e.reason})
+        index = Path(shard).parent / INDEX_FILE
+        if index.exists():
+            expected = json.loads(index.read_text()).get("shards", {}).get(Path(shard).name)
+            if expected is not None and expected != seen:
+                report.errors.append({"shard": shard, "key": "<index>",
+                                      "reason": f"index.json says {expected} samples, found {seen}"})
+    return report
