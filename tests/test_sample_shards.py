@@ -1,0 +1,199 @@
+import json
+import os
+import subprocess
+import sys
+import tarfile
+
+import numpy as np
+import pytest
+
+from egopose_pl.camera import xr_egopose_camera
+from egopose_pl.data import sample as S
+from egopose_pl.data.shards import Chunk, ShardWriter, Skip, check_shards, expand_paths, iter_raw_samples, run_recipe
+
+
+def make_sample(key="s0", seed=0, with_3d=True, with_image=True, split="train", source="unit"):
+    rng = np.random.default_rng(seed)
+    cam = xr_egopose_camera(800, 64) if with_image else xr_egopose_camera()
+    pose = (rng.normal(0, 0.3, (16, 3)) + [0, 0, 1.0]).astype(np.float32)
+    kp = np.zeros((15, 3), np.float32)
+    kp[:, :2] = cam.project(pose[1:].astype(np.float64))
+    kp[:, 2] = 2
+    image = rng.integers(0, 255, (64, 64, 3), dtype=np.uint8) if with_image else None
+    meta = S.make_meta(source, split, cam, subject="subj", sequence="seq", frame=seed, action="walking",
+                       action_category=8)
+    return S.Sample(key=key, kp2d=kp, meta=meta, image=image, pose3d=pose if with_3d else None, image_format="png")
+
+
+def test_round_trip_is_exact():
+    s = make_sample()
+    back = S.decode(S.encode(s))
+    assert back.key == s.key and back.meta == json.loads(json.dumps(s.meta))
+    assert np.array_equal(back.kp2d, s.kp2d) and np.array_equal(back.pose3d, s.pose3d)
+    assert np.array_equal(back.image, s.image)  # png is lossless
+    pose_only = S.decode(S.encode(make_sample(with_image=False, with_3d=False)))
+    assert pose_only.image is None and pose_only.pose3d is None
+
+
+@pytest.mark.parametrize("mutate,message", [
+    (lambda s: setattr(s, "key", "a.b"), "contain no '.'"),
+    (lambda s: setattr(s, "kp2d", s.kp2d[:14]), "kp2d.npy must be float32"),
+    (lambda s: setattr(s, "kp2d", s.kp2d.astype(np.float64)), "kp2d.npy must be float32"),
+    (lambda s: s.kp2d.__setitem__((3, 0), np.nan), "kp2d.npy has non-finite"),
+    (lambda s: s.kp2d.__setitem__((3, 2), 5), "visibility must be 0, 1 or 2"),
+    (lambda s: setattr(s, "pose3d", s.pose3d[:, :2].copy()), "pose3d.npy must be float32"),
+    (lambda s: s.pose3d.__setitem__((0, 0), np.inf), "pose3d.npy has non-finite"),
+    (lambda s: s.meta.pop("camera"), "json lacks \\['camera'\\]"),
+    (lambda s: s.meta.__setitem__("camera", {"model": "nope"}), "json 'camera'"),
+    (lambda s: setattr(s, "image", s.image[:, :32]), "but the camera says"),
+    (lambda s: setattr(s, "pose3d_mask", np.ones(16, bool)[:5]), "pose3d_mask.npy must be bool"),
+])
+def test_validation_errors_name_the_reason(mutate, message):
+    s = make_sample()
+    mutate(s)
+    with pytest.raises(S.SampleError, match=message):
+        S.validate(s, "shard.tar")
+
+
+def test_decode_errors_name_shard_key_and_member():
+    raw = S.encode(make_sample(key="frame7"))
+    bad = dict(raw, png=b"not an image")
+    with pytest.raises(S.SampleError, match=r"x.tar: sample 'frame7': png does not decode"):
+        S.decode(bad, "x.tar")
+    with pytest.raises(S.SampleError, match="missing kp2d.npy"):
+        S.decode({k: v for k, v in raw.items() if k != "kp2d.npy"}, "x.tar")
+    with pytest.raises(S.SampleError, match="does not load"):
+        S.decode(dict(raw, **{"pose3d.npy": b"\x93NUMPY garbage"}), "x.tar")
+    with pytest.raises(S.SampleError, match="unexpected members"):
+        S.decode(dict(raw, **{"1.kp2d.npy": raw["kp2d.npy"]}), "x.tar")
+    with pytest.raises(S.SampleError, match="json does not parse"):
+        S.decode(dict(raw, json=b"{"), "x.tar")
+
+
+def test_pickled_arrays_are_refused():
+    import io
+
+    buf = io.BytesIO()
+    np.save(buf, np.array([{"a": 1}], dtype=object), allow_pickle=True)
+    raw = dict(S.encode(make_sample()), **{"kp2d.npy": buf.getvalue()})
+    with pytest.raises(S.SampleError, match="kp2d.npy does not load"):
+        S.decode(raw, "x.tar")
+
+
+def test_writer_shards_by_count_and_size_atomically(tmp_path):
+    with ShardWriter(tmp_path, "train", max_count=3) as w:
+        for i in range(7):
+            w.write(make_sample(f"k{i}", i))
+    assert w.counts == {"train-000000.tar": 3, "train-000001.tar": 3, "train-000002.tar": 1}
+    assert not list(tmp_path.glob("*.tmp"))
+    keys = [raw["__key__"] for p in sorted(tmp_path.glob("*.tar")) for raw in iter_raw_samples(str(p))]
+    assert keys == [f"k{i}" for i in range(7)]
+    with ShardWriter(tmp_path / "big", "x", max_count=100, max_size=30_000) as w:
+        for i in range(5):
+            w.write(make_sample(f"k{i}", i))
+    assert len(w.counts) > 1 and sum(w.counts.values()) == 5
+
+
+def test_writer_killed_midway_leaves_no_complete_looking_shard(tmp_path):
+    with pytest.raises(RuntimeError):
+        with ShardWriter(tmp_path, "train", max_count=100) as w:
+            w.write(make_sample("a"))
+            raise RuntimeError("killed")
+    assert not list(tmp_path.iterdir())
+
+
+def produce(chunk):
+    for i in range(chunk.payload):
+        if i == 1:
+            yield Skip("odd frame", f"{chunk.name}/{i}")
+        else:
+            yield make_sample(f"{chunk.name}_{i}", i, split=chunk.split)
+
+
+def test_run_recipe_resumes_and_summarises(tmp_path):
+    chunks = [Chunk("train", "a", 4), Chunk("train", "b", 3), Chunk("val", "c", 2)]
+    s1 = run_recipe(tmp_path, chunks, produce, workers=2, max_count=2)
+    assert s1.written == {"train": 5, "val": 1} and s1.skipped == {"odd frame": 3}
+    index = json.loads((tmp_path / "index.json").read_text())["shards"]
+    assert sum(index.values()) == 6
+    # simulate a kill during chunk b: its marker and a shard are gone, a partial tmp lies around
+    (tmp_path / ".done" / "b.json").unlink()
+    (tmp_path / "train-b-000000.tar").unlink()
+    (tmp_path / "train-b-000001.tar.tmp").write_bytes(b"partial")
+    s2 = run_recipe(tmp_path, chunks, produce, workers=1, max_count=2)
+    assert s2.resumed_chunks == 2 and s2.written == s1.written
+    assert not list(tmp_path.glob("*.tmp"))
+    report = check_shards([str(tmp_path)], progress=False)
+    assert report.samples == 6 and report.errors == []
+    summary = json.loads((tmp_path / "summary.json").read_text())
+    assert summary["written"] == {"train": 5, "val": 1}
+
+
+def test_expand_paths(tmp_path):
+    for i in range(3):
+        (tmp_path / f"x-{i:06d}.tar").write_bytes(b"")
+    pattern = str(tmp_path / "x-{000000..000002}.tar")
+    assert len(expand_paths([pattern])) == 3
+    assert len(expand_paths([str(tmp_path)])) == 3
+    assert len(expand_paths([str(tmp_path / "x-*.tar")])) == 3
+    with pytest.raises(FileNotFoundError, match="x-000009.tar"):
+        expand_paths([str(tmp_path / "x-000009.tar")])
+
+
+@pytest.fixture
+def damaged_shards(tmp_path):
+    """good.tar (3 samples), truncated.tar, bad.tar with a corrupt image, a NaN pose and a missing key."""
+    with ShardWriter(tmp_path, "good", max_count=10) as w:
+        for i in range(3):
+            w.write(make_sample(f"g{i}", i))
+    good = tmp_path / "good-000000.tar"
+    data = good.read_bytes()
+    (tmp_path / "truncated.tar").write_bytes(data[: len(data) // 2 + 100])
+    members = []
+    for key, mutate in (("corrupt", lambda r: r.update(png=b"\xff\xd8 broken")),
+                        ("nanpose", None), ("nokp", lambda r: r.pop("kp2d.npy")), ("fine", lambda r: None)):
+        s = make_sample(key)
+        if mutate is None:
+            raw = S.encode(s)
+            p = s.pose3d.copy()
+            p[3, 1] = np.nan
+            raw["pose3d.npy"] = S._npy_bytes(p)
+        else:
+            raw = S.encode(s)
+            mutate(raw)
+        members.append(raw)
+    with tarfile.open(tmp_path / "bad.tar", "w") as tar:
+        import io
+
+        for raw in members:
+            for ext, blob in raw.items():
+                if ext == "__key__":
+                    continue
+                info = tarfile.TarInfo(f"{raw['__key__']}.{ext}")
+                info.size = len(blob)
+                tar.addfile(info, io.BytesIO(blob))
+    return tmp_path
+
+
+def test_check_reports_each_damage(damaged_shards):
+    report = check_shards([str(damaged_shards / n) for n in ("good-000000.tar", "truncated.tar", "bad.tar")],
+                          progress=False)
+    reasons = {(os.path.basename(e["shard"]), e["key"]): e["reason"] for e in report.errors}
+    assert "png does not decode" in reasons[("bad.tar", "corrupt")]
+    assert "pose3d.npy has non-finite" in reasons[("bad.tar", "nanpose")]
+    assert "missing kp2d.npy" in reasons[("bad.tar", "nokp")]
+    assert any(shard == "truncated.tar" and "damaged tar" in r for (shard, _), r in reasons.items())
+    assert report.by_source["unit"] == report.samples
+    assert report.samples >= 3 + 1  # good shard + "fine" (+ any complete samples before the truncation)
+
+
+def test_data_check_cli_json_and_exit_status(damaged_shards):
+    exe = [sys.executable, "-m", "egopose_pl", "data", "check"]
+    ok = subprocess.run(exe + [str(damaged_shards / "good-000000.tar"), "--json"], capture_output=True, text=True)
+    assert ok.returncode == 0, ok.stderr
+    out = json.loads(ok.stdout.strip().splitlines()[-1])
+    assert out["samples"] == 3 and out["by_source"] == {"unit": 3} and out["errors"] == []
+    bad = subprocess.run(exe + [str(damaged_shards / "bad.tar")], capture_output=True, text=True)
+    assert bad.returncode == 1 and "BAD" in bad.stdout and "nanpose" in bad.stdout
+    missing = subprocess.run(exe + [str(damaged_shards / "nope.tar")], capture_output=True, text=True)
+    assert missing.returncode == 2 and "nope.tar" in missing.stderr
