@@ -1,0 +1,3 @@
+from egopose_pl.recipes.coco import main
+
+raise SystemExit(main())

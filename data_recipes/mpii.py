@@ -1,0 +1,3 @@
+from egopose_pl.recipes.mpii import main
+
+raise SystemExit(main())

@@ -1,0 +1,134 @@
+"""COCO person-keypoints recipe: annotations JSON + images -> one 2D-only Sample per person.
+
+`python data_recipes/coco.py --annotations person_keypoints_val2017.json --images val2017/ --out DIR`
+
+- square crop centred on the bbox centre, side = --bbox-scale (1.25) x max(bbox w, h), resized to
+  --size (368); black padding where the box leaves the image;
+- 17 COCO keypoints -> the 15 heatmap joints by name (skeleton.COCO_MAP): Neck = midpoint of the
+  shoulders, labelled only when both are, with the lower of their two visibilities; toes absent (0);
+  v=1 (occluded) and v=2 (visible) both kept as labelled; v=0 -> (0, 0, 0). A labelled keypoint that
+  falls outside the crop keeps its v (heatmap targets give it no weight);
+- camera: the nominal front-facing pinhole of common.front_facing_camera (f = size, centred); no 3D;
+- counted skips: iscrowd, no labelled keypoint, wrong keypoint count, non-finite values, bad
+  visibility flag, empty bbox, missing / unreadable image, image size disagreeing with the JSON,
+  annotation of an unknown image id. An unreadable annotations file is an error naming it.
+"""
+
+from __future__ import annotations
+
+import json
+from functools import partial
+from pathlib import Path
+from typing import Iterator
+
+import numpy as np
+
+from ..data.sample import Sample, make_meta
+from ..data.shards import Chunk, Skip, run_recipe
+from ..skeleton import COCO_JOINTS, COCO_MAP, map_keypoints
+from .common import apply_affine, check_options, chunked, crop_and_resize, finish, front_facing_camera, read_image, \
+    recipe_parser, sample_key, square_box
+
+SOURCE = "coco"
+
+
+def load_annotations(path: Path) -> tuple[list[tuple[dict | None, list[dict]]], tuple[str, ...]]:
+    """-> [(image entry or None for unknown ids, its annotations)] sorted by image id, keypoint names."""
+    try:
+        data = json.loads(Path(path).read_text())
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as e:
+        raise ValueError(f"{path}: cannot read the annotations: {e}") from None
+    if not isinstance(data, dict) or not isinstance(data.get("images"), list) or not isinstance(data.get("annotations"), list):
+        raise ValueError(f"{path}: not a COCO keypoints file (needs 'images' and 'annotations' lists)")
+    names = COCO_JOINTS
+    for cat in data.get("categories", []):
+        if cat.get("name") == "person" and cat.get("keypoints"):
+            names = tuple(cat["keypoints"])
+    images = {img["id"]: img for img in data["images"]}
+    by_image: dict = {}
+    for ann in data["annotations"]:
+        by_image.setdefault(ann.get("image_id"), []).append(ann)
+    entries = [(images.get(i), anns) for i, anns in by_image.items()]
+    entries.sort(key=lambda e: (e[0] is None, str(e[1][0].get("image_id"))))
+    return entries, names
+
+
+def _check(ann: dict, names: tuple[str, ...], where: str) -> Skip | np.ndarray:
+    """An annotation -> (N, 3) keypoints, or the Skip it earns."""
+    if ann.get("iscrowd", 0):
+        return Skip("iscrowd", where)
+    kp = ann.get("keypoints")
+    if not isinstance(kp, list) or len(kp) != 3 * len(names):
+        return Skip("wrong keypoint count", f"{where}: {len(kp) if isinstance(kp, list) else kp!r} values, "
+                                            f"expected {3 * len(names)}")
+    try:
+        kp = np.asarray(kp, np.float64).reshape(len(names), 3)
+        bbox = np.asarray(ann.get("bbox"), np.float64)
+    except (ValueError, TypeError):
+        return Skip("malformed keypoints or bbox", where)
+    if bbox.shape != (4,):
+        return Skip("malformed keypoints or bbox", where)
+    if not (np.isfinite(kp).all() and np.isfinite(bbox).all()):
+        return Skip("non-finite values", where)
+    if not np.isin(kp[:, 2], (0, 1, 2)).all():
+        return Skip("bad visibility flag", where)
+    if not (kp[:, 2] > 0).any() or ann.get("num_keypoints", 1) == 0:
+        return Skip("no labelled keypoints", where)
+    if bbox[2] <= 0 or bbox[3] <= 0:
+        return Skip("empty bbox", where)
+    return kp
+
+
+def produce(chunk: Chunk, images_dir: str, names: tuple[str, ...], size: int, bbox_scale: float,
+            image_format: str) -> Iterator[Sample | Skip]:
+    for info, anns in chunk.payload:
+        if info is None:
+            for ann in anns:
+                yield Skip("annotation of an unknown image id", f"annotation {ann.get('id')}: image_id {ann.get('image_id')}")
+            continue
+        path = Path(images_dir) / info["file_name"]
+        checked = [(ann, _check(ann, names, f"{path.name} annotation {ann.get('id')}")) for ann in anns]
+        good = [(ann, kp) for ann, kp in checked if not isinstance(kp, Skip)]
+        yield from (kp for _, kp in checked if isinstance(kp, Skip))
+        if not good:
+            continue
+        image = read_image(path)
+        problem = None
+        if image is None:
+            problem = Skip("missing image" if not path.exists() else "unreadable image", str(path))
+        elif (info.get("width"), info.get("height")) not in ((None, None), (image.shape[1], image.shape[0])):
+            problem = Skip("image size disagrees with the annotations",
+                           f"{path}: {image.shape[1]}x{image.shape[0]}, JSON says {info.get('width')}x{info.get('height')}")
+        if problem:
+            yield from (problem for _ in good)
+            continue
+        camera = front_facing_camera(size)
+        for ann, kp in good:
+            x, y, w, h = ann["bbox"]
+            x0, y0, side = square_box((x + w / 2, y + h / 2), max(w, h) * bbox_scale)
+            crop, affine = crop_and_resize(image, x0, y0, side, size)
+            kp15 = map_keypoints(kp, names, COCO_MAP)
+            labelled = kp15[:, 2] > 0
+            kp15[:, :2] = np.where(labelled[:, None], apply_affine(affine, kp15[:, :2]), 0.0)
+            meta = make_meta(SOURCE, chunk.split, camera, subject=str(info["id"]), sequence="", frame=int(info["id"]),
+                             image_file=info["file_name"], annotation_id=ann.get("id"),
+                             bbox=[float(v) for v in ann["bbox"]], crop_box=[x0, y0, side])
+            yield Sample(key=sample_key(SOURCE, info["id"], ann.get("id")), kp2d=kp15.astype(np.float32), meta=meta,
+                         image=crop, image_format=image_format)
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = recipe_parser("coco.py", "COCO person keypoints -> 2D-only person-crop shards.")
+    p.add_argument("--annotations", required=True, type=Path, help="person_keypoints_*.json")
+    p.add_argument("--images", required=True, type=Path, help="folder holding the images of file_name")
+    p.add_argument("--split", default=None, help="split name (default: 'train' when the file name says train, else 'val')")
+    p.add_argument("--bbox-scale", type=float, default=1.25, help="crop side / max(bbox w, h)")
+    args = p.parse_args(argv)
+    split = args.split or ("train" if "train" in args.annotations.name else "val")
+    entries, names = load_annotations(args.annotations)
+    chunks = [Chunk(split, f"{split}{i:05d}", part) for i, part in enumerate(chunked(entries, args.chunk_size))]
+    produce_fn = partial(produce, images_dir=str(args.images), names=names, size=args.size,
+                         bbox_scale=args.bbox_scale, image_format=args.image_format)
+    check_options(args.out, "coco", args)
+    summary = run_recipe(args.out, chunks, produce_fn, workers=args.workers, max_count=args.max_count, desc="coco")
+    return finish(summary, args.out)
