@@ -1,0 +1,192 @@
+"""Recipe: synthetic egocentric shards (procedural or imported motion, head-mounted fisheye renders).
+
+    python data_recipes/synthetic.py --out DIR --subjects N --frames-per-subject N [--seed S]
+        [--pose-only] [--motion FILE ...] [--workers N] [--image-size 368] [--lens xr_egopose|equidistant]
+
+One chunk per subject; subjects are split train / val / test (~70 / 15 / 15, at least one subject per
+split from 3 subjects on). Every sample follows data/sample.py: kp2d in stored-image pixels with
+visibility (0 outside the image or image circle, 1 self-occluded, 2 visible), pose3d absolute
+camera-frame metres, the stored camera (for the default lens the xR-EgoPose Kannala-Brandt lens cropped
+800x800 on the principal point and resized to --image-size; the renderer draws directly through that
+camera), action = an official clip name (procedural) or the motion file's action (NPZ) or none (BVH).
+Imported motion without head orientation (BVH, NPZ without head_rot) gets its head frame from the joints
+(body.head_frame_from_joints) pitched down by a per-subject 10-30 degrees (the wearer looks down a little,
+like the procedural families' 5-35 degrees).
+--pose-only writes no images; visibility uses the same sphere-chain depth test as with images.
+Deterministic given --seed.
+"""
+
+from __future__ import annotations
+
+import argparse
+import functools
+import sys
+from pathlib import Path
+from typing import Iterator, Sequence
+
+import numpy as np
+
+from ..actions import action_category
+from ..data.sample import Sample, make_meta
+from ..data.shards import Chunk, RecipeSummary, Skip, print_summary, run_recipe
+from ..data.synthetic.body import FAMILIES, Motion, procedural_motion, random_body, rot_x, rot_y
+from ..data.synthetic.motion_io import MotionError, load_motion
+from ..data.synthetic.render import (OCCLUSION_SPHERES, Renderer, joint_visibility, part_spheres, random_appearance,
+                                     random_room)
+from ..data.synthetic.rig import LENSES, camera_poses, lens_camera, random_mount, world_to_camera
+from ..skeleton import HEATMAP_TO_POSE, JOINTS
+from .common import check_options
+
+SOURCE = "synthetic"
+SEQUENCE_FRAMES = 90  # procedural sequence length (3 s at 30 fps)
+FOOT_JOINTS = [JOINTS.index(n) for n in ("LeftFoot", "RightFoot", "LeftToeBase", "RightToeBase")]
+
+
+def split_subjects(n: int) -> list[str]:
+    """Split of each of n subjects: ~70 / 15 / 15 train / val / test, >= 1 each when n >= 3."""
+    if n < 3:
+        return ["train", "val"][:n] if n == 2 else ["train"] * n
+    n_test = max(1, round(0.15 * n))
+    n_val = max(1, round(0.15 * n))
+    return ["train"] * (n - n_val - n_test) + ["val"] * n_val + ["test"] * n_test
+
+
+@functools.lru_cache(maxsize=4)
+def _renderer(lens: str, image_size: int) -> Renderer:
+    return Renderer(lens_camera(lens, image_size))
+
+
+@functools.lru_cache(maxsize=64)
+def _load(path: str) -> Motion:
+    return load_motion(path)
+
+
+def _place(motion: Motion, rng: np.random.Generator) -> Motion:
+    """Imported motion turned to a random heading about its mean floor position, moved to a random floor
+    point, and lifted so the feet rest on the floor (5th percentile of the lowest foot joint at 3 cm)."""
+    j = motion.joints
+    centre = j[:, 0].mean(0) * [1, 0, 1]
+    R = rot_y(rng.uniform(-np.pi, np.pi))
+    shift = np.array([rng.uniform(-1, 1), 0.0, rng.uniform(-1, 1)])
+    out = (j - centre) @ R.T + shift
+    out[..., 1] += 0.03 - np.percentile(out[:, FOOT_JOINTS, 1].min(1), 5)
+    head = None if motion.head_rot is None else R @ motion.head_rot
+    return Motion(out, motion.fps, motion.action, head, motion.name)
+
+
+def _sequences(p: dict, body, rng) -> Iterator[tuple[str, Motion]]:
+    """(family or file name, Motion) pieces totalling p["frames"] frames."""
+    n = p["frames"]
+    if not p["motion"]:
+        families = list(FAMILIES)
+        k = 0
+        while n > 0:
+            fam = families[(p["index"] + k) % len(families)]
+            length = min(n, SEQUENCE_FRAMES)
+            yield fam, procedural_motion(body, fam, length, rng)
+            n -= length
+            k += 1
+        return
+    files = [p["motion"][i] for i in rng.permutation(len(p["motion"]))]
+    for f_i, path in enumerate(files):
+        if n <= 0:
+            break
+        m = _load(path)
+        start = int(rng.integers(max(1, m.joints.shape[0] - n + 1))) if f_i == 0 else 0  # a full window fits
+        take = min(n, m.joints.shape[0] - start)
+        piece = Motion(m.joints[start:start + take], m.fps, m.action,
+                       None if m.head_rot is None else m.head_rot[start:start + take], m.name)
+        n -= take
+        yield m.name, _place(piece, rng)
+
+
+def produce(chunk: Chunk) -> Iterator[Sample | Skip]:
+    """All samples of one subject (chunk.payload: index, seed, frames, pose_only, motion, lens, image_size)."""
+    p = chunk.payload
+    rng = np.random.default_rng([p["seed"], p["index"]])
+    subject = f"synth_{p['index']:04d}"
+    camera = lens_camera(p["lens"], p["image_size"])
+    renderer = None if p["pose_only"] else _renderer(p["lens"], p["image_size"])
+    body = random_body(rng)
+    appearance = random_appearance(rng, (camera.height, camera.width))
+    mount = random_mount(rng)
+    gaze = rot_x(np.radians(rng.uniform(10, 30)))  # head pitch for motion without head orientation
+    for seq, (name, motion) in enumerate(_sequences(p, body, rng)):
+        joints = motion.joints
+        head = motion.head_rot if motion.head_rot is not None else motion.head_frames() @ gaze
+        C, R = camera_poses(joints[:, JOINTS.index("Head")], head, mount)
+        pose3d = world_to_camera(joints, C, R).astype(np.float32)
+        kp_cam = pose3d[:, HEATMAP_TO_POSE].astype(np.float64)
+        uv = camera.project(kp_cam)
+        dense, d_rad, d_own = part_spheres(joints, body, OCCLUSION_SPHERES)
+        vis = joint_visibility(kp_cam, world_to_camera(dense, C, R), d_rad, d_own, camera, uv)
+        finite = np.isfinite(uv).all(-1)
+        kp2d = np.concatenate([np.where(finite[..., None], uv, 0.0), np.where(finite, vis, 0)[..., None]], -1)
+        kp2d = kp2d.astype(np.float32)
+        if renderer is not None:
+            spheres, rad, own = part_spheres(joints, body)
+            spheres = world_to_camera(spheres, C, R)
+            root = joints[:, 0, [0, 2]]
+            extent = float(np.ptp(root, axis=0).max())
+            room = random_room(rng, root.mean(0), extent)
+            light = float(rng.uniform(0.75, 1.15))
+        sequence = f"{subject}_{seq:03d}"
+        for t in range(joints.shape[0]):
+            image = None
+            if renderer is not None:
+                image, _ = renderer.render(room, C[t], R[t], spheres[t], rad, own, appearance,
+                                           light * float(rng.uniform(0.97, 1.03)))
+            meta = make_meta(SOURCE, chunk.split, camera, subject=subject, sequence=sequence, frame=t,
+                             action=motion.action, action_category=action_category(motion.action),
+                             motion=name, lens=p["lens"], body_height=round(body.height, 3), build=body.build)
+            yield Sample(key=f"{sequence}_{t:05d}", kp2d=kp2d[t], meta=meta, image=image, pose3d=pose3d[t])
+
+
+def generate(out, subjects: int, frames_per_subject: int, seed: int = 0, pose_only: bool = False,
+             motion: Sequence[str] = (), workers: int = 1, image_size: int = 368,
+             lens: str = "xr_egopose") -> RecipeSummary:
+    """Write the shards (see the module docstring) and return the run's summary.
+
+    Motion files are loaded once here first, so a bad file fails before any work (MotionError). Rerunning
+    into the same `out` resumes (finished subjects are kept) only with the same options (else ValueError).
+    """
+    if subjects < 1 or frames_per_subject < 1:
+        raise ValueError("subjects and frames_per_subject must be >= 1")
+    if lens not in LENSES:
+        raise ValueError(f"unknown lens {lens!r} (choose from {LENSES})")
+    paths = [str(Path(m).resolve()) for m in motion]
+    for path in paths:
+        _load(path)
+    check_options(Path(out), "synthetic", argparse.Namespace(
+        subjects=subjects, frames_per_subject=frames_per_subject, seed=seed, pose_only=pose_only, motion=paths,
+        image_size=image_size, lens=lens))  # a resumed run must not mix chunks made with other options
+    splits = split_subjects(subjects)
+    chunks = [Chunk(splits[i], f"s{i:04d}", {"index": i, "seed": seed, "frames": frames_per_subject,
+                                               "pose_only": pose_only, "motion": paths, "lens": lens,
+                                               "image_size": image_size})
+              for i in range(subjects)]
+    return run_recipe(out, chunks, produce, workers=workers, max_count=2000 if pose_only else 500,
+                      desc="synthetic")
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="data_recipes/synthetic.py", description=__doc__.split("\n\n")[0])
+    parser.add_argument("--out", required=True, help="output directory (resumable)")
+    parser.add_argument("--subjects", type=int, required=True)
+    parser.add_argument("--frames-per-subject", type=int, required=True)
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--pose-only", action="store_true", help="2D + 3D + camera only, no images")
+    parser.add_argument("--motion", nargs="+", action="extend", default=[], metavar="FILE",
+                        help="BVH / NPZ files to take the frames from instead of procedural motion")
+    parser.add_argument("--workers", type=int, default=1)
+    parser.add_argument("--image-size", type=int, default=368)
+    parser.add_argument("--lens", choices=LENSES, default="xr_egopose")
+    args = parser.parse_args(argv)
+    try:
+        summary = generate(args.out, args.subjects, args.frames_per_subject, args.seed, args.pose_only,
+                           args.motion, args.workers, args.image_size, args.lens)
+    except (MotionError, ValueError, FileNotFoundError) as e:
+        print(f"synthetic: {e}", file=sys.stderr)
+        return 2
+    print_summary(summary, args.out)
+    return 0
