@@ -1,0 +1,231 @@
+"""Callbacks that own side effects: results files after testing, heatmap and 3D-pose figures.
+
+Figures are PNG files under `<log dir>/figures/...` (readable with any logger, the CSV logger
+included) and, when a logger is a TensorBoardLogger, TensorBoard images. Only global rank 0 draws.
+Stages follow the forward contract: `forward(batch)` returns a dict with "heatmaps" (B, 15, h, w),
+"pose3d" (B, 16, 3) metres Neck-relative, "reconstructed_heatmaps" (B, 15, h, w) (each when produced),
+and set `last_test_results` in `on_test_epoch_end`.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+import lightning.pytorch as pl
+import numpy as np
+import torch
+from lightning.pytorch.callbacks import BasePredictionWriter
+from lightning.pytorch.loggers import TensorBoardLogger
+from lightning.pytorch.utilities import rank_zero_warn
+
+from . import viz
+from .data.heatmaps import decode, heatmap_to_image
+from .report import write_report
+from .skeleton import HEATMAP_JOINTS, JOINTS
+
+
+def log_dir(trainer: pl.Trainer) -> Path:
+    """The run's log directory (the logger's version folder), else default_root_dir."""
+    return Path(trainer.log_dir or trainer.default_root_dir)
+
+
+def log_image(trainer: pl.Trainer, tag: str, image: np.ndarray, step: int) -> Path:
+    """Write `image` (H, W, 3) uint8 RGB to <log dir>/figures/<tag>_step<step>.png and to every
+    TensorBoard logger. Returns the PNG path."""
+    path = log_dir(trainer) / "figures" / f"{tag}_step{step:07d}.png"
+    viz.save_png(path, image)
+    for logger in trainer.loggers:
+        if isinstance(logger, TensorBoardLogger):
+            logger.experiment.add_image(tag, image, step, dataformats="HWC")
+    return path
+
+
+def _first(batch: dict, n: int) -> dict:
+    """The first n samples of a batch, detached, on the CPU (non-tensor entries sliced when lists)."""
+    out = {}
+    for k, v in batch.items():
+        if isinstance(v, torch.Tensor):
+            out[k] = v[:n].detach().cpu()
+        elif isinstance(v, (list, tuple)):
+            out[k] = list(v[:n])
+    return out
+
+
+@torch.no_grad()
+def _forward_eval(pl_module: pl.LightningModule, batch: dict) -> dict:
+    """forward(batch) in eval mode (BatchNorm statistics untouched), mode restored afterwards."""
+    was_training = pl_module.training
+    pl_module.eval()
+    try:
+        moved = {k: (v.to(pl_module.device) if isinstance(v, torch.Tensor) else v) for k, v in batch.items()}
+        out = pl_module(moved)
+    finally:
+        pl_module.train(was_training)
+    return {k: v.detach().float().cpu() for k, v in out.items() if isinstance(v, torch.Tensor)}
+
+
+class _FigureLogger(pl.Callback):
+    """Shared schedule: every `every_n_steps` training steps (0: never) and at each validation end,
+    on the first `num_samples` samples of the current (training) / first (validation) batch."""
+
+    tag = "figure"
+
+    def __init__(self, every_n_steps: int = 500, num_samples: int = 2):
+        if every_n_steps < 0 or num_samples < 1:
+            raise ValueError("every_n_steps must be >= 0 and num_samples >= 1")
+        self.every_n_steps, self.num_samples = every_n_steps, num_samples
+        self._val_batch: dict | None = None
+        self.written: list[Path] = []
+
+    def figure(self, batch: dict, out: dict) -> list[np.ndarray]:
+        """One RGB image per sample; [] when the batch / output lacks what this figure needs."""
+        raise NotImplementedError
+
+    def _log(self, trainer, pl_module, batch, split: str) -> None:
+        out = _forward_eval(pl_module, batch)
+        for i, image in enumerate(self.figure(batch, out)):
+            self.written.append(log_image(trainer, f"{self.tag}/{split}_{i}", image, trainer.global_step))
+
+    def on_train_batch_end(self, trainer, pl_module, outputs, batch, batch_idx) -> None:
+        step = trainer.global_step
+        if self.every_n_steps and trainer.is_global_zero and step % self.every_n_steps == 0:
+            self._log(trainer, pl_module, _first(batch, self.num_samples), "train")
+
+    def on_validation_batch_end(self, trainer, pl_module, outputs, batch, batch_idx, dataloader_idx=0) -> None:
+        if batch_idx == 0 and dataloader_idx == 0 and trainer.is_global_zero and not trainer.sanity_checking:
+            self._val_batch = _first(batch, self.num_samples)
+
+    def on_validation_epoch_end(self, trainer, pl_module) -> None:
+        if self._val_batch is not None and trainer.is_global_zero:
+            self._log(trainer, pl_module, self._val_batch, "val")
+        self._val_batch = None
+
+
+class HeatmapReconstructionLogger(_FigureLogger):
+    """Per sample, side by side: the input image (when the batch has one) with GT (green) and predicted
+    (red) 2D skeletons (decoded from the stage-1 heatmaps), the GT heatmaps, the stage-1 heatmaps (a
+    LiftingStage: its input, out["input_heatmaps"]) and the heatmaps the second branch reconstructed
+    from the latent code (out["reconstructed_heatmaps"])."""
+
+    tag = "heatmaps"
+
+    def __init__(self, every_n_steps: int = 500, num_samples: int = 2, cell: int = 48):
+        super().__init__(every_n_steps, num_samples)
+        self.cell = cell
+
+    def figure(self, batch: dict, out: dict) -> list[np.ndarray]:
+        stage1 = next((m for m in (out.get("heatmaps"), out.get("input_heatmaps"), batch.get("input_heatmaps"))
+                       if m is not None), None)
+        recon = out.get("reconstructed_heatmaps")
+        if stage1 is None and recon is None:
+            return []
+        height = 3 * self.cell
+        images = []
+        for i in range(len(stage1 if stage1 is not None else recon)):
+            panels = []
+            if "image" in batch:
+                img = viz.to_uint8_image(batch["image"][i])
+                if "kp2d" in batch:
+                    img = viz.draw_skeleton_2d(img, batch["kp2d"][i].numpy(), viz.GT_COLOR)
+                if stage1 is not None:
+                    hm = stage1[i]
+                    xy, _ = decode(hm.numpy())
+                    img = viz.draw_skeleton_2d(img, heatmap_to_image(xy, img.shape[1], hm.shape[-1]), viz.PRED_COLOR)
+                panels.append(viz.label(viz.fit_height(img, height), "input: GT green, pred red"))
+            for name, maps in (("GT heatmaps", batch.get("heatmaps")),
+                               ("stage-1 heatmaps" if "heatmaps" in out else "lifter input", stage1),
+                               ("reconstructed", recon)):
+                if maps is not None:
+                    panels.append(viz.label(viz.heatmap_grid(maps[i], cell=self.cell), name))
+            images.append(viz.hconcat(panels))
+        return images
+
+
+class PoseFigureLogger(_FigureLogger):
+    """Per sample: GT (green, where the sample has 3D) and predicted (red) 3D skeletons, orthographic
+    front / side / top views of the camera frame (Neck-relative, metres)."""
+
+    tag = "pose3d"
+
+    def __init__(self, every_n_steps: int = 500, num_samples: int = 2, size: int = 192):
+        super().__init__(every_n_steps, num_samples)
+        self.size = size
+
+    def figure(self, batch: dict, out: dict) -> list[np.ndarray]:
+        pred = out.get("pose3d")
+        if pred is None:
+            return []
+        images = []
+        for i in range(len(pred)):
+            gt = None
+            if "pose3d" in batch and ("has_3d" not in batch or bool(batch["has_3d"][i])):
+                gt = batch["pose3d"][i].numpy().copy()
+                if "pose3d_mask" in batch:
+                    gt[batch["pose3d_mask"][i].numpy() <= 0] = np.nan
+            images.append(viz.pose3d_image([gt, pred[i].numpy()], size=self.size)
+                          if gt is not None else viz.pose3d_image([pred[i].numpy()], colors=(viz.PRED_COLOR,),
+                                                                 size=self.size))
+        return images
+
+
+class ResultsReport(pl.Callback):
+    """After `trainer.test`: write results.json / .md / .csv from `pl_module.last_test_results` into
+    the log directory (or `out_dir`)."""
+
+    def __init__(self, out_dir: str | None = None, title: str | None = None):
+        self.out_dir, self.title = out_dir, title
+        self.paths: dict[str, Path] = {}
+
+    def on_test_end(self, trainer, pl_module) -> None:
+        results: Any = getattr(pl_module, "last_test_results", None)
+        if not trainer.is_global_zero:
+            return
+        try:
+            self.paths = write_report(results or {}, self.out_dir or log_dir(trainer),
+                                      title=self.title or type(pl_module).__name__)
+        except ValueError as e:
+            rank_zero_warn(f"ResultsReport: {type(pl_module).__name__}.last_test_results unusable ({e}); "
+                           "no results files written")
+
+
+class PosePredictionWriter(BasePredictionWriter):
+    """`egopose predict`: collect the stage's predict_step outputs and write, per rank,
+    `<out_dir or log dir>/predictions.npz` (`predictions_rank<r>.npz` with several ranks): keys (N,),
+    pose3d (N, 16, 3) m Neck-relative camera frame (3D stages), kp2d (N, 15, 3) x, y in model-input px and
+    the heatmap peak (heatmap stages), joints / heatmap_joints names."""
+
+    def __init__(self, out_dir: str | None = None):
+        super().__init__(write_interval="batch")
+        self.out_dir = out_dir
+        self.path: Path | None = None
+        self._parts: dict[str, list] = {}
+
+    def on_predict_epoch_start(self, trainer, pl_module) -> None:
+        self._parts = {"keys": [], "pose3d": [], "kp2d": []}
+
+    def write_on_batch_end(self, trainer, pl_module, prediction, batch_indices, batch, batch_idx, dataloader_idx):
+        n = None
+        if "pose3d" in prediction:
+            pose = prediction["pose3d"].float().cpu().numpy()
+            self._parts["pose3d"].append(pose)
+            n = len(pose)
+        heatmaps = prediction.get("heatmaps", prediction.get("input_heatmaps"))
+        if heatmaps is not None:
+            xy, peak = decode(heatmaps.float().cpu())
+            size = getattr(pl_module, "image_size", None) or pl_module.hparams["image_size"]
+            xy = heatmap_to_image(xy, size, heatmaps.shape[-1])
+            self._parts["kp2d"].append(torch.cat([xy, peak[..., None]], -1).numpy())
+            n = len(xy)
+        keys = prediction.get("key")
+        if keys is None and isinstance(batch, dict):
+            keys = batch.get("key")
+        self._parts["keys"].extend(list(keys) if keys is not None else [f"{batch_idx}_{i}" for i in range(n or 0)])
+
+    def on_predict_epoch_end(self, trainer, pl_module) -> None:
+        name = "predictions.npz" if trainer.world_size == 1 else f"predictions_rank{trainer.global_rank}.npz"
+        self.path = Path(self.out_dir or log_dir(trainer)) / name
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        arrays = {k: np.concatenate(v) for k, v in self._parts.items() if k != "keys" and v}
+        np.savez(self.path, keys=np.array(self._parts["keys"], dtype=str), joints=np.array(JOINTS),
+                 heatmap_joints=np.array(HEATMAP_JOINTS), **arrays)

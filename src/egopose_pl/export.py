@@ -1,0 +1,127 @@
+"""Inference-only model (image -> Neck-relative 3D pose; heatmap decoder removed) and its export.
+
+`egopose export CKPT --format pt2|onnx --out FILE` takes an EndToEnd checkpoint, or a LiftingStage
+checkpoint trained on stage-1 predictions (input="stage1"), or a LiftingStage checkpoint plus
+`--heatmap-checkpoint` (a HeatmapStage checkpoint). The exported graph maps a (B, 3, S, S) float32 image,
+normalised with IMAGENET_MEAN / IMAGENET_STD, to a (B, 16, 3) pose in metres (camera frame, Neck-relative);
+the batch dimension is dynamic. `--check` reloads the file (torch.export.load / onnxruntime) and compares
+it with eager PyTorch on a random image (max abs difference printed; exit 1 above --tolerance).
+"""
+
+from __future__ import annotations
+
+import argparse
+import copy
+import json
+import sys
+from pathlib import Path
+
+import torch
+from torch import nn
+
+
+class InferenceModel(nn.Module):
+    """(B, 3, S, S) normalised image -> (B, 16, 3) pose (m). Holds the heatmap net, the lifter's encoder
+    and pose decoder only (the heatmap decoder is dropped: it does not affect the pose)."""
+
+    def __init__(self, heatmap_net: nn.Module, lifter: nn.Module, image_size: int):
+        super().__init__()
+        self.heatmap_net = heatmap_net
+        self.lifter = copy.deepcopy(lifter)
+        if getattr(self.lifter, "heatmap_decoder", None) is not None:
+            self.lifter.heatmap_decoder = None
+        self.image_size = image_size
+        self.eval()
+
+    def forward(self, image: torch.Tensor) -> torch.Tensor:
+        pose, _ = self.lifter(self.heatmap_net(image), reconstruct=False)
+        return pose
+
+
+def inference_model(checkpoint: str | Path, heatmap_checkpoint: str | Path | None = None) -> InferenceModel:
+    """Build the InferenceModel from stage checkpoints (see module docstring); eval mode, on CPU."""
+    from .checkpoints import load_stage
+    from .stages import EndToEnd, HeatmapStage, LiftingStage
+
+    if heatmap_checkpoint is not None:
+        lifting = load_stage(checkpoint, LiftingStage, overrides={"input": "pose_only", "heatmap_checkpoint": None})
+        stage1 = load_stage(heatmap_checkpoint, HeatmapStage)
+        if stage1.heatmap_size != lifting.hparams["heatmap_size"]:
+            raise ValueError(f"{heatmap_checkpoint} gives {stage1.heatmap_size}px heatmaps, {checkpoint} expects "
+                             f"{lifting.hparams['heatmap_size']}px")
+        return InferenceModel(stage1.net, lifting.lifter, stage1.image_size)
+    stage = load_stage(checkpoint, (EndToEnd, LiftingStage))
+    if isinstance(stage, EndToEnd):
+        return InferenceModel(stage.heatmap_net, stage.lifter, stage.image_size)
+    if stage.frozen_heatmap_net is None:
+        raise ValueError(f"{checkpoint}: a pose-only LiftingStage has no image network; pass "
+                         "--heatmap-checkpoint with a HeatmapStage checkpoint")
+    return InferenceModel(stage.frozen_heatmap_net, stage.lifter, stage.hparams["image_size"])
+
+
+def example_input(image_size: int, batch: int = 2, seed: int = 0) -> torch.Tensor:
+    return torch.randn(batch, 3, image_size, image_size, generator=torch.Generator().manual_seed(seed))
+
+
+def _batch_dim():
+    return torch.export.Dim("batch", min=1, max=4096)
+
+
+def export_pt2(model: nn.Module, path: str | Path, image_size: int) -> Path:
+    """torch.export the model (dynamic batch) and save the ExportedProgram to `path` (.pt2)."""
+    program = torch.export.export(model.eval(), (example_input(image_size),),
+                                  dynamic_shapes={"image": {0: _batch_dim()}})
+    torch.export.save(program, str(path))
+    return Path(path)
+
+
+def export_onnx(model: nn.Module, path: str | Path, image_size: int) -> Path:
+    """torch.onnx.export (dynamo exporter, dynamic batch) to `path`; input "image", output "pose3d"."""
+    torch.onnx.export(model.eval(), (example_input(image_size),), str(path), input_names=["image"],
+                      output_names=["pose3d"], dynamic_shapes={"image": {0: _batch_dim()}}, dynamo=True,
+                      verbose=False)
+    return Path(path)
+
+
+def run_exported(path: str | Path, image: torch.Tensor) -> torch.Tensor:
+    """Run an exported file (.pt2 via torch.export.load, .onnx via onnxruntime on CPU) on `image`."""
+    path = Path(path)
+    if path.suffix == ".onnx":
+        import onnxruntime as ort
+
+        session = ort.InferenceSession(str(path), providers=["CPUExecutionProvider"])
+        return torch.from_numpy(session.run(None, {session.get_inputs()[0].name: image.numpy()})[0])
+    return torch.export.load(str(path)).module()(image)
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="egopose export", description=__doc__.split("\n\n")[0])
+    parser.add_argument("checkpoint", help="EndToEnd or LiftingStage checkpoint (.ckpt)")
+    parser.add_argument("--format", choices=("pt2", "onnx"), required=True)
+    parser.add_argument("--out", required=True, help="output file (.pt2 / .onnx)")
+    parser.add_argument("--heatmap-checkpoint", help="HeatmapStage checkpoint to put in front of a LiftingStage")
+    parser.add_argument("--check", action="store_true", help="reload the file and compare with eager PyTorch")
+    parser.add_argument("--tolerance", type=float, default=1e-4, help="max abs difference for --check (m)")
+    args = parser.parse_args(argv)
+    try:
+        model = inference_model(args.checkpoint, args.heatmap_checkpoint)
+    except (FileNotFoundError, ValueError) as e:
+        print(f"egopose export: {e}", file=sys.stderr)
+        return 2
+    out = Path(args.out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    (export_pt2 if args.format == "pt2" else export_onnx)(model, out, model.image_size)
+    report = {"out": str(out), "format": args.format, "image_size": model.image_size}
+    if args.check:
+        image = example_input(model.image_size, batch=3, seed=1)
+        with torch.no_grad():
+            diff = (run_exported(out, image) - model(image)).abs().max().item()
+        report["max_abs_diff"] = diff
+        print(json.dumps(report))
+        return 0 if diff <= args.tolerance else 1
+    print(json.dumps(report))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

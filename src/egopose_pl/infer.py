@@ -1,0 +1,308 @@
+"""`egopose infer INPUT... --checkpoint CKPT [--camera PRESET|FILE] [--out DIR] [--overlay]`.
+
+Images, folders of images or videos (OpenCV) -> per-frame 3D poses: Neck-relative, metres, in the
+camera frame of the input (OpenCV axes: x right, y down, z forward), 16 joints in skeleton.JOINTS order.
+
+Model: `--checkpoint` an EndToEnd checkpoint (or a LiftingStage trained on stage-1 heatmaps, which holds
+its heatmap net), or `--heatmap-checkpoint` (HeatmapStage) with `--lifter-checkpoint` (LiftingStage).
+Camera: a preset name (camera.CAMERA_PRESETS) or a JSON file in `Camera.to_dict` form; every frame must
+have the camera's size. Each frame is cropped to the largest square centred on the principal point and
+resized to the model's input size, the camera following (as the xR-EgoPose recipe prepares its data).
+
+Writes into DIR: poses.npz (pose3d (N, 16, 3) float32 m; kp2d (N, 15, 3) x, y in input-frame pixels and
+the heatmap peak; names (N,); joints (16,); heatmap_joints (15,)), poses.json (the same per frame, plus
+both cameras), and with --overlay figures/<name>.png for images and <video>_overlay.mp4 for videos
+(input with the predicted 2D skeleton, beside front / side / top views of the 3D pose).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Iterator
+
+import cv2
+import numpy as np
+import torch
+
+from .camera import CAMERA_PRESETS, Camera, camera_from_dict, centered_crop_box
+from .data.batch import IMAGENET_MEAN, IMAGENET_STD
+from .skeleton import HEATMAP_JOINTS, JOINTS
+
+IMAGE_SUFFIXES = {".jpg", ".jpeg", ".png", ".bmp", ".tif", ".tiff", ".webp"}
+VIDEO_SUFFIXES = {".mp4", ".avi", ".mov", ".mkv", ".webm", ".m4v"}
+
+
+class InferError(ValueError):
+    """Bad input for `egopose infer`; the message names the file and the problem."""
+
+
+# -- model -------------------------------------------------------------------------------------------
+class Predictor:
+    """(B, 3, S, S) normalised images -> {"heatmaps": (B, 15, h, h), "pose3d": (B, 16, 3) m}."""
+
+    def __init__(self, checkpoint: str | None = None, heatmap_checkpoint: str | None = None,
+                 lifter_checkpoint: str | None = None, device: str = "cpu"):
+        from .checkpoints import load_stage
+        from .stages import EndToEnd, HeatmapStage, LiftingStage
+
+        self.device = torch.device(device)
+        if checkpoint is not None:
+            if heatmap_checkpoint or lifter_checkpoint:
+                raise InferError("give --checkpoint, or --heatmap-checkpoint with --lifter-checkpoint, not both")
+            model = load_stage(checkpoint, (EndToEnd, LiftingStage), map_location=self.device)
+            if isinstance(model, LiftingStage) and model.input_mode != "stage1":
+                raise InferError(f"{checkpoint}: a LiftingStage trained on rendered heatmaps (input='pose_only') "
+                                 "cannot read images; add --heatmap-checkpoint and pass it as --lifter-checkpoint")
+            self.model, self.heatmap_net, self.lifter = model, None, None
+            self.image_size = int(model.hparams["image_size"])
+            self.heatmap_size = int(getattr(model, "heatmap_size", None) or model.hparams["heatmap_size"])
+            self.names = {"checkpoint": str(checkpoint)}
+        else:
+            if not (heatmap_checkpoint and lifter_checkpoint):
+                raise InferError("give --checkpoint (EndToEnd), or both --heatmap-checkpoint and --lifter-checkpoint")
+            hm_stage = load_stage(heatmap_checkpoint, HeatmapStage, map_location=self.device)
+            lifting = load_stage(lifter_checkpoint, LiftingStage, map_location=self.device,
+                                 overrides={"input": "pose_only", "heatmap_checkpoint": None})
+            if hm_stage.heatmap_size != lifting.hparams["heatmap_size"]:
+                raise InferError(f"{heatmap_checkpoint} makes {hm_stage.heatmap_size}px heatmaps but "
+                                 f"{lifter_checkpoint} reads {lifting.hparams['heatmap_size']}px ones")
+            self.model, self.heatmap_net, self.lifter = None, hm_stage.net, lifting.lifter
+            self.image_size, self.heatmap_size = hm_stage.image_size, hm_stage.heatmap_size
+            self.names = {"heatmap_checkpoint": str(heatmap_checkpoint), "lifter_checkpoint": str(lifter_checkpoint)}
+
+    @torch.no_grad()
+    def __call__(self, images: torch.Tensor) -> dict[str, torch.Tensor]:
+        images = images.to(self.device)
+        if self.model is not None:
+            out = self.model({"image": images}, reconstruct=False)
+            heatmaps = out.get("heatmaps", out.get("input_heatmaps"))
+            pose = out["pose3d"]
+        else:
+            heatmaps = self.heatmap_net(images)
+            pose, _ = self.lifter(heatmaps, reconstruct=False)
+        return {"heatmaps": heatmaps.float().cpu(), "pose3d": pose.float().cpu()}
+
+
+# -- inputs ------------------------------------------------------------------------------------------
+@dataclass
+class Frame:
+    name: str       # unique output name: image stem, or <video stem>_<frame index>
+    source: str     # the file it came from
+    index: int      # frame index in a video, 0 for an image
+    image: np.ndarray  # (H, W, 3) uint8 RGB
+
+
+def load_camera(spec: str) -> tuple[Camera, str]:
+    """A preset name or a JSON file (Camera.to_dict form) -> (camera, description)."""
+    if spec in CAMERA_PRESETS:
+        return CAMERA_PRESETS[spec](), f"preset {spec!r}"
+    path = Path(spec)
+    if not path.is_file():
+        raise InferError(f"--camera {spec!r}: neither a preset ({', '.join(sorted(CAMERA_PRESETS))}) nor a file")
+    try:
+        return camera_from_dict(json.loads(path.read_text())), f"file {path}"
+    except (json.JSONDecodeError, ValueError, TypeError) as e:
+        raise InferError(f"{path}: not a camera JSON (Camera.to_dict form): {e}") from None
+
+
+def input_files(inputs: list[str]) -> list[Path]:
+    """Image and video files of the inputs (folders: their image and video files, sorted)."""
+    files: list[Path] = []
+    for item in inputs:
+        path = Path(item)
+        if path.is_dir():
+            found = sorted(p for p in path.iterdir() if p.suffix.lower() in IMAGE_SUFFIXES | VIDEO_SUFFIXES)
+            if not found:
+                raise InferError(f"{path}: folder holds no images or videos ({', '.join(sorted(IMAGE_SUFFIXES))})")
+            files.extend(found)
+        elif path.is_file():
+            files.append(path)
+        else:
+            raise InferError(f"{path}: no such file or folder")
+    return files
+
+
+def read_frames(path: Path) -> Iterator[Frame]:
+    """The frames of one image or video file, RGB; InferError when OpenCV cannot read it."""
+    if path.suffix.lower() in VIDEO_SUFFIXES:
+        cap = cv2.VideoCapture(str(path))
+        if not cap.isOpened():
+            raise InferError(f"{path}: cannot open as a video")
+        try:
+            n = 0
+            while True:
+                ok, bgr = cap.read()
+                if not ok:
+                    break
+                yield Frame(f"{path.stem}_{n:06d}", str(path), n, cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB))
+                n += 1
+            if n == 0:
+                raise InferError(f"{path}: video has no readable frames")
+        finally:
+            cap.release()
+        return
+    bgr = cv2.imread(str(path), cv2.IMREAD_COLOR)
+    if bgr is None:
+        raise InferError(f"{path}: cannot read as an image")
+    yield Frame(path.stem, str(path), 0, cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB))
+
+
+def video_fps(path: Path, default: float = 30.0) -> float:
+    """The frame rate OpenCV reports for a video, else `default`."""
+    cap = cv2.VideoCapture(str(path))
+    try:
+        fps = cap.get(cv2.CAP_PROP_FPS) if cap.isOpened() else 0.0
+    finally:
+        cap.release()
+    return float(fps) if fps and 0 < fps < 1000 else default
+
+
+class Preprocess:
+    """Camera-consistent centred square crop + resize to the model input; the inverse for 2D points."""
+
+    def __init__(self, camera: Camera, size: int):
+        self.camera, self.size = camera, size
+        self.side = min(camera.width, camera.height)
+        self.x0, self.y0 = centered_crop_box(camera, self.side)
+        self.model_camera = camera.crop(self.x0, self.y0, self.side, self.side).resize(size, size)
+
+    def check(self, frame: Frame, camera_desc: str) -> None:
+        h, w = frame.image.shape[:2]
+        if (w, h) != (self.camera.width, self.camera.height):
+            video = Path(frame.source).suffix.lower() in VIDEO_SUFFIXES
+            where = f"{frame.source} frame {frame.index}" if video else frame.source
+            raise InferError(f"{where}: image is {w}x{h} but the camera ({camera_desc}) is "
+                             f"{self.camera.width}x{self.camera.height}; pass the camera of these images (--camera)")
+
+    def image(self, rgb: np.ndarray) -> torch.Tensor:
+        """(H, W, 3) uint8 -> (3, S, S) float normalised like the training data."""
+        crop = rgb[self.y0:self.y0 + self.side, self.x0:self.x0 + self.side]
+        interp = cv2.INTER_AREA if self.side > self.size else cv2.INTER_LINEAR
+        resized = cv2.resize(crop, (self.size, self.size), interpolation=interp)
+        t = torch.from_numpy(np.ascontiguousarray(resized)).permute(2, 0, 1).float() / 255
+        return (t - torch.tensor(IMAGENET_MEAN)[:, None, None]) / torch.tensor(IMAGENET_STD)[:, None, None]
+
+    def to_input_pixels(self, xy: np.ndarray) -> np.ndarray:
+        """(..., 2) model-input pixels -> pixels of the original frame (pixel-centre aligned, as cv2.resize)."""
+        scale = self.side / self.size
+        return (xy + 0.5) * scale - 0.5 + np.array([self.x0, self.y0])
+
+
+# -- figures -----------------------------------------------------------------------------------------
+def overlay_image(rgb: np.ndarray, kp2d: np.ndarray, pose3d: np.ndarray, height: int = 360) -> np.ndarray:
+    """The frame with the predicted 2D skeleton beside the 3D views, `height` pixels tall."""
+    from . import viz
+
+    drawn = viz.draw_skeleton_2d(rgb, kp2d[:, :2], viz.PRED_COLOR, thickness=max(2, rgb.shape[0] // 200))
+    left = viz.fit_height(drawn, height)
+    views = viz.pose3d_image([pose3d], colors=(viz.PRED_COLOR,), size=height // 2, cols=2)
+    return viz.hconcat([left, views])
+
+
+def infer(inputs: list[str], out_dir: str | Path, predictor: Predictor, camera: Camera, camera_desc: str = "",
+          overlay: bool = False, batch_size: int = 8, fps: float | None = None) -> dict[str, Path]:
+    """Run `predictor` on every frame of `inputs`; write poses.npz / poses.json (+ overlays). Returns paths."""
+    from .data.heatmaps import decode, heatmap_to_image
+    from . import viz
+
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    files = input_files(inputs)
+    prep = Preprocess(camera, predictor.image_size)
+    names, sources, indices, poses, kps = [], [], [], [], []
+    written: dict[str, Path] = {}
+    writers: dict[str, cv2.VideoWriter] = {}
+
+    def flush(batch: list[Frame]) -> None:
+        out = predictor(torch.stack([prep.image(f.image) for f in batch]))
+        xy, peak = decode(out["heatmaps"].numpy())
+        xy = prep.to_input_pixels(heatmap_to_image(xy, predictor.image_size, out["heatmaps"].shape[-1]))
+        kp = np.concatenate([xy, peak[..., None]], -1).astype(np.float32)
+        for f, pose, k in zip(batch, out["pose3d"].numpy(), kp):
+            names.append(f.name), sources.append(f.source), indices.append(f.index)
+            poses.append(pose.astype(np.float32)), kps.append(k)
+            if overlay:
+                img = overlay_image(f.image, k, pose)
+                if Path(f.source).suffix.lower() in VIDEO_SUFFIXES:
+                    if f.source not in writers:
+                        path = out_dir / f"{Path(f.source).stem}_overlay.mp4"
+                        rate = fps or video_fps(Path(f.source))
+                        writers[f.source] = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*"mp4v"), rate,
+                                                            (img.shape[1], img.shape[0]))
+                        if not writers[f.source].isOpened():
+                            raise InferError(f"{path}: OpenCV cannot write mp4 video here")
+                        written[f"overlay:{f.source}"] = path
+                    writers[f.source].write(cv2.cvtColor(img, cv2.COLOR_RGB2BGR))
+                else:
+                    path = out_dir / "figures" / f"{f.name}.png"
+                    viz.save_png(path, img)
+                    written[f"figure:{f.name}"] = path
+        batch.clear()
+
+    try:
+        pending: list[Frame] = []
+        seen: set[str] = set()
+        for path in files:
+            for frame in read_frames(path):
+                prep.check(frame, camera_desc or "given")
+                if frame.name in seen:  # same stem in two folders: keep names unique
+                    frame.name = f"{frame.name}_{len(seen)}"
+                seen.add(frame.name)
+                pending.append(frame)
+                if len(pending) >= batch_size:
+                    flush(pending)
+        if pending:
+            flush(pending)
+    finally:
+        for w in writers.values():
+            w.release()
+
+    npz = out_dir / "poses.npz"
+    np.savez(npz, pose3d=np.stack(poses), kp2d=np.stack(kps), names=np.array(names), sources=np.array(sources),
+             frame_index=np.array(indices, np.int64), joints=np.array(JOINTS), heatmap_joints=np.array(HEATMAP_JOINTS))
+    doc = {
+        "units": "metres", "frame": "input camera (OpenCV: x right, y down, z forward), Neck-relative",
+        "joints": list(JOINTS), "heatmap_joints": list(HEATMAP_JOINTS), **predictor.names,
+        "camera": camera.to_dict(), "model_camera": prep.model_camera.to_dict(),
+        "crop": {"x0": prep.x0, "y0": prep.y0, "side": prep.side, "resize": predictor.image_size},
+        "frames": [{"name": n, "source": s, "frame_index": i, "pose3d": p.round(6).tolist(),
+                    "kp2d": k.round(3).tolist()} for n, s, i, p, k in zip(names, sources, indices, poses, kps)],
+    }
+    js = out_dir / "poses.json"
+    js.write_text(json.dumps(doc, indent=1) + "\n")
+    return {"npz": npz, "json": js, **written}
+
+
+def main(argv: list[str]) -> int:
+    parser = argparse.ArgumentParser(prog="egopose infer", description=(
+        "Images, folders of images or videos -> per-frame Neck-relative 3D poses (metres, camera frame) in "
+        "poses.json and poses.npz; --overlay adds figures / overlay videos."),
+                                     epilog="camera presets: " + ", ".join(sorted(CAMERA_PRESETS)))
+    parser.add_argument("inputs", nargs="+", help="image files, folders of images, or videos")
+    parser.add_argument("--checkpoint", help="EndToEnd (or stage1-input LiftingStage) checkpoint")
+    parser.add_argument("--heatmap-checkpoint", help="HeatmapStage checkpoint (with --lifter-checkpoint)")
+    parser.add_argument("--lifter-checkpoint", help="LiftingStage checkpoint (with --heatmap-checkpoint)")
+    parser.add_argument("--camera", default="xr_egopose_raw",
+                        help="preset name or camera JSON file (default: xr_egopose_raw, 1280x800 frames)")
+    parser.add_argument("--out", default="infer_out", help="output folder (default: infer_out)")
+    parser.add_argument("--overlay", action="store_true", help="also write overlay figures / videos")
+    parser.add_argument("--batch-size", type=int, default=8)
+    parser.add_argument("--fps", type=float, default=None,
+                        help="frame rate of overlay videos (default: the input video's, else 30)")
+    parser.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
+    args = parser.parse_args(argv)
+    try:
+        camera, desc = load_camera(args.camera)
+        predictor = Predictor(args.checkpoint, args.heatmap_checkpoint, args.lifter_checkpoint, args.device)
+        paths = infer(args.inputs, args.out, predictor, camera, desc, args.overlay, args.batch_size, args.fps)
+    except (InferError, FileNotFoundError, ValueError) as e:
+        print(f"egopose infer: {e}", file=sys.stderr)
+        return 2
+    n = len(json.loads(paths["json"].read_text())["frames"])
+    print(f"{n} frames -> {paths['npz']}, {paths['json']}"
+          + (f", {len(paths) - 2} overlay files" if len(paths) > 2 else ""))
+    return 0

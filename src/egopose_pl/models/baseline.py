@@ -1,0 +1,50 @@
+"""The paper's comparison lifter (Martinez et al. 2017): 2D joint coordinates -> residual MLP -> 3D pose."""
+
+from __future__ import annotations
+
+import torch
+from torch import nn
+
+from ..data.heatmaps import decode
+from ..skeleton import NUM_HEATMAP_JOINTS, NUM_JOINTS
+from .heatmap_net import xavier_init
+
+
+class _Block(nn.Module):
+    """Two (Linear -> BN -> ReLU -> Dropout) layers with a residual connection."""
+
+    def __init__(self, width: int, dropout: float):
+        super().__init__()
+        self.layers = nn.Sequential(
+            nn.Linear(width, width), nn.BatchNorm1d(width), nn.ReLU(inplace=True), nn.Dropout(dropout),
+            nn.Linear(width, width), nn.BatchNorm1d(width), nn.ReLU(inplace=True), nn.Dropout(dropout))
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return x + self.layers(x)
+
+
+class CoordinateLifter(nn.Module):
+    """(B, K, h, h) heatmaps -> sub-pixel argmax coordinates in [-1, 1] -> (B, J, 3) pose (metres).
+
+    The argmax is not differentiable: trained end to end, no gradient reaches the heatmap net from 3D.
+    Same call signature as DualBranchLifter; it never reconstructs heatmaps.
+    """
+
+    def __init__(self, heatmap_size: int = 47, width: int = 1024, blocks: int = 2, dropout: float = 0.5,
+                 num_heatmap_joints: int = NUM_HEATMAP_JOINTS, num_joints: int = NUM_JOINTS):
+        super().__init__()
+        self.heatmap_size, self.num_joints = heatmap_size, num_joints
+        self.heatmap_decoder = None
+        self.net = nn.Sequential(
+            nn.Linear(num_heatmap_joints * 2, width), nn.BatchNorm1d(width), nn.ReLU(inplace=True),
+            nn.Dropout(dropout), *[_Block(width, dropout) for _ in range(blocks)],
+            nn.Linear(width, num_joints * 3))
+        xavier_init(self)
+
+    def coordinates(self, heatmaps: torch.Tensor) -> torch.Tensor:
+        """(B, K, h, h) -> (B, 2K) joint coordinates normalised to [-1, 1] over the grid."""
+        coords, _ = decode(heatmaps.detach())
+        return (coords / (self.heatmap_size - 1) * 2 - 1).flatten(1)
+
+    def forward(self, heatmaps: torch.Tensor, reconstruct: bool = True) -> tuple[torch.Tensor, None]:
+        return self.net(self.coordinates(heatmaps)).view(-1, self.num_joints, 3), None

@@ -1,0 +1,186 @@
+"""`egopose evaluate` and `egopose infer` on tiny real stage checkpoints saved through a real Trainer."""
+
+import json
+from pathlib import Path
+
+import cv2
+import lightning.pytorch as pl
+import numpy as np
+import pytest
+import torch
+
+from conftest import write_fisheye_shards
+from stage_batches import loader, make_batch
+
+from egopose_pl import evaluate, infer
+from egopose_pl.camera import synthetic_equidistant_camera
+from egopose_pl.checkpoints import load_stage
+from egopose_pl.data.datamodule import EgoPoseDataModule, SourceConfig
+from egopose_pl.metrics import mpjpe
+from egopose_pl.skeleton import JOINTS
+from egopose_pl.stages import EndToEnd, HeatmapStage, LiftingStage
+
+S = 64  # tiny input: 7x7 heatmaps
+
+
+def _save(model, path, batch):
+    trainer = pl.Trainer(max_steps=1, logger=False, enable_checkpointing=False, enable_progress_bar=False,
+                         enable_model_summary=False, accelerator="cpu", default_root_dir=path.parent)
+    trainer.fit(model, loader([batch]))
+    trainer.save_checkpoint(path, weights_only=True)
+    return path
+
+
+@pytest.fixture(scope="module")
+def work(tmp_path_factory):
+    torch.manual_seed(0)
+    d = tmp_path_factory.mktemp("evinf")
+    shards, keys = write_fisheye_shards(d / "shards", n_shards=2, per_shard=3, size=S)
+    batch = make_batch(2, image_size=S)
+    ck = {
+        "lift": _save(LiftingStage(heatmap_size=7, image_size=S, hidden=32), d / "lift.ckpt", batch),
+        "e2e": _save(EndToEnd(backbone_depth=18, image_size=S, head_channels=16, hidden=32), d / "e2e.ckpt", batch),
+        "hm": _save(HeatmapStage(backbone_depth=18, image_size=S, head_channels=16), d / "hm.ckpt", batch),
+    }
+    camera = synthetic_equidistant_camera(S, 190.0)
+    (d / "camera.json").write_text(json.dumps(camera.to_dict()))
+    images = d / "images"
+    images.mkdir()
+    g = np.random.default_rng(0)
+    for i in range(3):
+        cv2.imwrite(str(images / f"f{i}.png"), g.integers(0, 255, (S, S, 3), dtype=np.uint8))
+    return {"dir": d, "shards": d / "shards", "keys": keys, "ckpt": ck, "camera": d / "camera.json", "images": images}
+
+
+def test_evaluate_lifting_matches_direct_computation(work, capsys):
+    out = work["dir"] / "eval_lift"
+    assert evaluate.main([str(work["ckpt"]["lift"]), str(work["shards"]), "--out", str(out), "--batch-size", "4"]) == 0
+    assert "6 samples" in capsys.readouterr().out
+    data = json.loads((out / "results.json").read_text())
+    assert data["samples"] == 6 and data["stage"] == "LiftingStage" and data["test_loss"] > 0
+    assert data["per_action"]["Talking"] == pytest.approx(data["mpjpe_mm"]) and data["per_action"]["Gaming"] is None
+    assert set(data["per_joint"]) == set(JOINTS) and data["pa_mpjpe_mm"] < data["mpjpe_mm"]
+    assert (out / "results.md").exists() and (out / "results.csv").exists()
+    # the same numbers by hand: the stage on the datamodule's pose-only batches, functional MPJPE
+    model = load_stage(work["ckpt"]["lift"])
+    dm = EgoPoseDataModule(test_sources=[SourceConfig("x", [str(work["shards"])], augmentation="none")],
+                           batch_size=6, num_workers=0, image_size=S, heatmap_size=7, pose_only=True)
+    batch = next(iter(dm.test_dataloader()))
+    with torch.no_grad():
+        pred = model(batch)["pose3d"]
+    assert data["mpjpe_mm"] == pytest.approx(1000 * float(mpjpe(pred, batch["pose3d"], batch["pose3d_mask"])), rel=1e-5)
+
+
+def test_evaluate_heatmap_stage_writes_pck(work):
+    out = work["dir"] / "eval_hm"
+    assert evaluate.main([str(work["ckpt"]["hm"]), str(work["shards"] / "s-000000.tar"), "--out", str(out)]) == 0
+    data = json.loads((out / "results.json").read_text())
+    assert "mpjpe_mm" not in data and 0.0 <= data["pck"] <= 1.0 and data["samples"] == 3
+    assert "PCK" in (out / "results.md").read_text()
+
+
+def test_evaluate_default_out_and_official(work):
+    assert evaluate.main([str(work["ckpt"]["e2e"]), str(work["shards"]), "--official"]) == 0
+    data = json.loads((work["dir"] / "eval_e2e" / "results.json").read_text())
+    assert data["official_counting"] is True and data["samples"] == 6 and "pck" in data
+
+
+def test_evaluate_errors(work, tmp_path, capsys):
+    assert evaluate.main([str(tmp_path / "missing.ckpt"), str(work["shards"])]) == 2
+    assert "checkpoint not found" in capsys.readouterr().err
+    junk = tmp_path / "junk.ckpt"
+    junk.write_bytes(b"not a checkpoint")
+    assert evaluate.main([str(junk), str(work["shards"])]) == 2
+    assert "junk.ckpt" in capsys.readouterr().err
+    assert evaluate.main([str(work["ckpt"]["lift"]), str(tmp_path / "nope.tar")]) == 2
+    assert "shard not found" in capsys.readouterr().err
+    assert evaluate.main([str(work["ckpt"]["hm"]), str(work["shards"]), "--official"]) == 2
+    assert "no 3D metrics" in capsys.readouterr().err
+
+
+def test_infer_images_end_to_end(work, tmp_path):
+    out = tmp_path / "inf"
+    rc = infer.main([str(work["images"]), "--checkpoint", str(work["ckpt"]["e2e"]), "--camera", str(work["camera"]),
+                     "--out", str(out), "--overlay", "--batch-size", "2"])
+    assert rc == 0
+    npz = np.load(out / "poses.npz", allow_pickle=False)
+    assert npz["pose3d"].shape == (3, 16, 3) and npz["kp2d"].shape == (3, 15, 3)
+    assert list(npz["names"]) == ["f0", "f1", "f2"] and list(npz["joints"]) == list(JOINTS)
+    doc = json.loads((out / "poses.json").read_text())
+    assert doc["units"] == "metres" and len(doc["frames"]) == 3 and doc["model_camera"]["width"] == S
+    np.testing.assert_allclose(np.array(doc["frames"][1]["pose3d"]), npz["pose3d"][1], atol=1e-5)
+    assert sorted(p.name for p in (out / "figures").iterdir()) == ["f0.png", "f1.png", "f2.png"]
+    # the same pose from the model directly (same size: no crop, no resize; RGB, ImageNet normalisation)
+    model = load_stage(work["ckpt"]["e2e"])
+    rgb = cv2.cvtColor(cv2.imread(str(work["images"] / "f1.png")), cv2.COLOR_BGR2RGB)
+    x = (torch.from_numpy(rgb).permute(2, 0, 1).float() / 255 - torch.tensor([0.485, 0.456, 0.406])[:, None, None]) \
+        / torch.tensor([0.229, 0.224, 0.225])[:, None, None]
+    with torch.no_grad():
+        direct = model({"image": x[None]})["pose3d"][0].numpy()
+    np.testing.assert_allclose(npz["pose3d"][1], direct, atol=1e-5)
+
+
+def test_infer_video_with_heatmap_and_lifter_pair(work, tmp_path):
+    video = tmp_path / "clip.mp4"
+    writer = cv2.VideoWriter(str(video), cv2.VideoWriter_fourcc(*"mp4v"), 10, (S, S))
+    assert writer.isOpened()
+    for i in range(4):
+        writer.write(np.full((S, S, 3), 40 * i, np.uint8))
+    writer.release()
+    out = tmp_path / "vid"
+    rc = infer.main([str(video), "--heatmap-checkpoint", str(work["ckpt"]["hm"]), "--lifter-checkpoint",
+                     str(work["ckpt"]["lift"]), "--camera", str(work["camera"]), "--out", str(out), "--overlay"])
+    assert rc == 0
+    npz = np.load(out / "poses.npz", allow_pickle=False)
+    assert list(npz["names"]) == [f"clip_{i:06d}" for i in range(4)] and list(npz["frame_index"]) == [0, 1, 2, 3]
+    cap = cv2.VideoCapture(str(out / "clip_overlay.mp4"))
+    frames = 0
+    while cap.read()[0]:
+        frames += 1
+    assert frames == 4
+
+
+def test_infer_crop_and_resize_follow_the_camera(work):
+    cam = synthetic_equidistant_camera(S, 190.0)
+    wide = type(cam)(fx=cam.fx * 2, fy=cam.fy * 2, cx=100.0, cy=cam.cy * 2 + 0.5, width=256, height=128)
+    prep = infer.Preprocess(wide, S)
+    assert (prep.x0, prep.y0, prep.side) == (36, 0, 128)
+    point = np.array([[0.3, -0.2, 1.0]])
+    # a 3D point projects to the same place through the model camera and through crop + resize
+    np.testing.assert_allclose(prep.to_input_pixels(prep.model_camera.project(point)), wide.project(point), atol=1e-9)
+
+
+def test_infer_errors(work, tmp_path, capsys):
+    e2e = str(work["ckpt"]["e2e"])
+    bad = tmp_path / "bad.png"
+    bad.write_bytes(b"no image")
+    assert infer.main([str(bad), "--checkpoint", e2e, "--camera", str(work["camera"]), "--out", str(tmp_path / "o")]) == 2
+    assert "bad.png: cannot read as an image" in capsys.readouterr().err
+    img = str(work["images"] / "f0.png")
+    assert infer.main([img, "--checkpoint", e2e, "--camera", "xr_egopose_raw", "--out", str(tmp_path / "o")]) == 2
+    assert "f0.png: image is 64x64 but the camera (preset 'xr_egopose_raw') is 1280x800" in capsys.readouterr().err
+    assert infer.main([img, "--checkpoint", str(work["ckpt"]["lift"]), "--camera", str(work["camera"])]) == 2
+    assert "cannot read images" in capsys.readouterr().err
+    assert infer.main([img, "--checkpoint", str(work["ckpt"]["hm"]), "--camera", str(work["camera"])]) == 2
+    assert "expected EndToEnd or LiftingStage" in capsys.readouterr().err
+    assert infer.main([img, "--checkpoint", e2e, "--camera", "no_such_preset"]) == 2
+    assert "neither a preset" in capsys.readouterr().err
+    assert infer.main([str(tmp_path / "missing.jpg"), "--checkpoint", e2e, "--camera", str(work["camera"])]) == 2
+    assert "no such file" in capsys.readouterr().err
+    assert infer.main([img, "--lifter-checkpoint", str(work["ckpt"]["lift"])]) == 2
+    assert "both --heatmap-checkpoint and --lifter-checkpoint" in capsys.readouterr().err
+
+
+def test_infer_raw_xr_egopose_frame_default_camera(work, tmp_path):
+    """A 1280x800 frame with the default camera: centred 800 crop at x0 = 255, resized to the model input;
+    2D joints come back in frame pixels inside the crop."""
+    frame = tmp_path / "raw.jpg"
+    cv2.imwrite(str(frame), np.random.default_rng(1).integers(0, 255, (800, 1280, 3), dtype=np.uint8))
+    out = tmp_path / "raw"
+    assert infer.main([str(frame), "--checkpoint", str(work["ckpt"]["e2e"]), "--out", str(out), "--overlay"]) == 0
+    doc = json.loads((out / "poses.json").read_text())
+    assert doc["crop"] == {"x0": 255, "y0": 0, "side": 800, "resize": S}
+    assert doc["camera"]["width"] == 1280 and doc["model_camera"]["width"] == S
+    kp = np.array(doc["frames"][0]["kp2d"])
+    assert (kp[:, 0] >= 255 - 0.5).all() and (kp[:, 0] <= 255 + 800).all() and (kp[:, 1] <= 800).all()
+    assert cv2.imread(str(out / "figures" / "raw.png")).shape[0] == 360

@@ -1,0 +1,73 @@
+"""Inference-only export (torch.export .pt2 and ONNX via onnxruntime) equals eager within 1e-4."""
+
+import json
+
+import lightning.pytorch as pl
+import pytest
+import torch
+
+from egopose_pl import export
+from egopose_pl.export import InferenceModel, example_input, export_onnx, export_pt2, inference_model, run_exported
+from egopose_pl.stages import EndToEnd, HeatmapStage, LiftingStage
+
+from stage_batches import loader, make_batch, one_thread  # noqa: F401 (autouse fixture)
+
+S = 64
+
+
+def _save(model, path):
+    t = pl.Trainer(accelerator="cpu", max_steps=1, logger=False, enable_checkpointing=False,
+                   enable_progress_bar=False, enable_model_summary=False, default_root_dir=path.parent)
+    t.fit(model, loader([make_batch(4, S)]))
+    t.save_checkpoint(path, weights_only=True)
+    return path
+
+
+@pytest.fixture(scope="module")
+def e2e_ckpt(tmp_path_factory):
+    torch.manual_seed(0)
+    path = tmp_path_factory.mktemp("export") / "e2e.ckpt"
+    return _save(EndToEnd(backbone_depth=18, image_size=S, head_channels=32, hidden=64), path)
+
+
+def test_inference_model_drops_heatmap_decoder_and_matches_stage(e2e_ckpt):
+    from egopose_pl.checkpoints import load_stage
+
+    stage = load_stage(e2e_ckpt, EndToEnd)
+    model = inference_model(e2e_ckpt)
+    assert model.lifter.heatmap_decoder is None and stage.lifter.heatmap_decoder is not None
+    n_dec = sum(p.numel() for p in stage.lifter.heatmap_decoder.parameters())
+    assert sum(p.numel() for p in model.parameters()) == sum(p.numel() for p in stage.parameters()) - n_dec
+    image = example_input(S, 3)
+    with torch.no_grad():
+        torch.testing.assert_close(model(image), stage({"image": image})["pose3d"])
+
+
+@pytest.mark.parametrize("fmt", ["pt2", pytest.param("onnx", marks=pytest.mark.slow)])
+def test_export_equals_eager(e2e_ckpt, tmp_path, fmt):
+    model = inference_model(e2e_ckpt)
+    path = (export_pt2 if fmt == "pt2" else export_onnx)(model, tmp_path / f"m.{fmt}", S)
+    for batch in (1, 5):  # dynamic batch dimension
+        image = example_input(S, batch, seed=batch)
+        with torch.no_grad():
+            ref, got = model(image), run_exported(path, image)
+        assert got.shape == (batch, 16, 3)
+        assert (got - ref).abs().max().item() < 1e-4
+
+
+def test_cli_export_with_check(e2e_ckpt, tmp_path, capsys):
+    out = tmp_path / "sub" / "model.pt2"
+    assert export.main([str(e2e_ckpt), "--format", "pt2", "--out", str(out), "--check"]) == 0
+    report = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    assert out.is_file() and report["max_abs_diff"] < 1e-4 and report["image_size"] == S
+
+
+def test_cli_export_from_lifting_plus_heatmap_checkpoint(tmp_path):
+    hm = _save(HeatmapStage(backbone_depth=18, image_size=S, head_channels=32), tmp_path / "hm.ckpt")
+    lift = _save(LiftingStage(heatmap_size=7, image_size=S, hidden=64), tmp_path / "lift.ckpt")
+    assert export.main([str(lift), "--format", "pt2", "--out", str(tmp_path / "a.pt2")]) == 2  # no image net
+    assert export.main([str(hm), "--format", "pt2", "--out", str(tmp_path / "a.pt2")]) == 2  # no 3D
+    model = inference_model(lift, heatmap_checkpoint=hm)
+    assert isinstance(model, InferenceModel)
+    assert export.main([str(lift), "--heatmap-checkpoint", str(hm), "--format", "pt2",
+                        "--out", str(tmp_path / "b.pt2"), "--check"]) == 0

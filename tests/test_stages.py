@@ -1,0 +1,180 @@
+"""The three LightningModules: loss goes down, a real Trainer fits / validates / tests / predicts, checkpoints
+round-trip through load_stage (weights_only), resume works, and EndToEnd starts as the two stages."""
+
+import lightning.pytorch as pl
+from lightning.pytorch.callbacks import ModelCheckpoint
+import pytest
+import torch
+
+from egopose_pl.checkpoints import STAGE_KEY, load_checkpoint, load_stage
+from egopose_pl.stages import EndToEnd, HeatmapStage, LiftingStage
+
+from stage_batches import loader, make_batch, one_thread  # noqa: F401 (autouse fixture)
+
+S = 64  # image px -> 7 x 7 heatmaps
+H = 7
+
+
+def small(cls, **kw):
+    if cls is HeatmapStage:
+        return HeatmapStage(backbone_depth=18, image_size=S, head_channels=32, **kw)
+    if cls is LiftingStage:
+        return LiftingStage(heatmap_size=H, image_size=S, hidden=64, **kw)
+    return EndToEnd(backbone_depth=18, image_size=S, head_channels=32, hidden=64, **kw)
+
+
+def trainer(tmp_path, steps=2, **kw):
+    kw.setdefault("enable_checkpointing", False)
+    return pl.Trainer(accelerator="cpu", devices=1, max_steps=steps, logger=False, enable_progress_bar=False,
+                      enable_model_summary=False, num_sanity_val_steps=0, default_root_dir=tmp_path, **kw)
+
+
+def fixed_loss(model, batch):
+    torch.manual_seed(0)  # same dropout masks before and after training
+    with torch.no_grad():
+        return model.loss(batch, model(batch))[0].item()
+
+
+@pytest.mark.parametrize("cls,kw", [(HeatmapStage, {}), (LiftingStage, {}), (LiftingStage, {"lifter": "single"}),
+                                    (LiftingStage, {"lifter": "coordinate"}), (EndToEnd, {})])
+def test_a_few_steps_lower_the_loss(cls, kw):
+    torch.manual_seed(0)
+    model = small(cls, **kw).train()
+    batch = make_batch(8, S, n_3d=6)
+    opt = model.configure_optimizers()
+    before = fixed_loss(model, batch)
+    for _ in range(15):
+        opt.zero_grad()
+        loss, _ = model.loss(batch, model(batch))
+        loss.backward()
+        opt.step()
+    assert fixed_loss(model, batch) < 0.9 * before
+
+
+def test_forward_contract():
+    batch = make_batch(2, S)
+    out = small(EndToEnd).eval()(batch)
+    assert out["heatmaps"].shape == (2, 15, H, H) and out["pose3d"].shape == (2, 16, 3)
+    assert out["reconstructed_heatmaps"].shape == (2, 15, H, H)
+    out = small(LiftingStage, lifter="single").eval()(batch)
+    assert out["pose3d"].shape == (2, 16, 3) and "reconstructed_heatmaps" not in out
+    assert set(small(HeatmapStage)(batch)) == {"heatmaps"}
+    with pytest.raises(KeyError, match="input_heatmaps"):
+        small(LiftingStage)({"image": batch["image"]})
+
+
+def _fit_and_save(model, tmp_path, name, steps=2, full=False):
+    """Trainer.fit for `steps` steps (validation after every 2), then save_checkpoint (model weights, loops,
+    hyper-parameters; with full=True also optimiser, scheduler and callback states)."""
+    data = [make_batch(4, S, n_3d=3, seed=i) for i in range(3)]
+    t = trainer(tmp_path, steps, limit_train_batches=2, limit_val_batches=2)
+    t.fit(model, loader(data), loader(data[:2]))
+    path = tmp_path / f"{name}.ckpt"
+    t.save_checkpoint(path, weights_only=not full)
+    return t, path, data
+
+
+@pytest.mark.parametrize("cls", [HeatmapStage, LiftingStage, EndToEnd])
+def test_trainer_fit_checkpoint_roundtrip(tmp_path, cls):
+    model = small(cls, scheduler="step")
+    t, path, data = _fit_and_save(model, tmp_path, cls.__name__)
+    metric = "val/pck" if cls is HeatmapStage else "val/mpjpe_mm"
+    assert metric in t.callback_metrics and torch.isfinite(t.callback_metrics[metric])
+    ckpt = load_checkpoint(path)  # weights_only=True
+    assert ckpt[STAGE_KEY] == cls.__name__
+    loaded = load_stage(path, cls)
+    assert type(loaded) is cls and not loaded.training
+    model.eval()
+    with torch.no_grad():
+        a, b = model(data[0]), loaded(data[0])
+    assert a.keys() == b.keys()
+    for k in a:
+        torch.testing.assert_close(a[k], b[k])
+    # test loop: scalars logged with units, breakdown kept for the report callback
+    results = t.test(loaded, loader(data[:1]), verbose=False)[0]
+    if cls is HeatmapStage:
+        assert 0 <= results["test/pck"] <= 1 and set(loaded.last_test_results) == {"pck"}
+    else:
+        assert results["test/mpjpe_mm"] > 0 and "test/pa_mpjpe_mm" in results
+        assert len(loaded.last_test_results["pose"]["per_joint_mm"]) == 16
+        assert loaded.last_test_results["pose"]["samples"] == 3
+    preds = t.predict(loaded, loader(data[:1]))
+    assert preds[0]["key"] == data[0]["key"] and "reconstructed_heatmaps" not in preds[0]
+
+
+def test_wrong_or_foreign_checkpoint_is_a_clear_error(tmp_path):
+    _, path, _ = _fit_and_save(small(HeatmapStage), tmp_path, "hm", steps=1)
+    with pytest.raises(ValueError, match=r"hm\.ckpt.*HeatmapStage.*expected LiftingStage"):
+        load_stage(path, LiftingStage)
+    foreign = tmp_path / "foreign.ckpt"
+    torch.save({"state_dict": {}, "epoch": 0}, foreign)
+    with pytest.raises(ValueError, match="foreign.ckpt: not an egopose stage checkpoint"):
+        load_stage(foreign)
+    with pytest.raises(FileNotFoundError, match="nothere.ckpt"):
+        load_stage(tmp_path / "nothere.ckpt")
+    pickled = tmp_path / "pickled.ckpt"
+    torch.save({"state_dict": {}, "obj": torch.nn.Linear(1, 1)}, pickled)
+    with pytest.raises(ValueError, match="pickled.ckpt: cannot read as a weights-only"):
+        load_checkpoint(pickled)
+
+
+def test_resume_with_ckpt_path_weights_only(tmp_path):
+    """Lightning's own --ckpt_path resume of a full checkpoint (optimiser, scheduler, ModelCheckpoint state)
+    with torch.load(weights_only=True)."""
+    data = [make_batch(4, S, n_3d=3, seed=i) for i in range(2)]
+    best = ModelCheckpoint(dirpath=tmp_path / "ck", monitor="val/mpjpe_mm", mode="min", save_last=True,
+                           filename="best", auto_insert_metric_name=False)
+    t = trainer(tmp_path, 2, callbacks=[best], enable_checkpointing=True, limit_val_batches=1)
+    t.fit(small(LiftingStage, scheduler="step"), loader(data), loader(data[:1]))
+    path = tmp_path / "ck" / "last.ckpt"
+    ckpt = load_checkpoint(path)
+    assert {"optimizer_states", "lr_schedulers", "callbacks"} <= set(ckpt) and ckpt[STAGE_KEY] == "LiftingStage"
+    resumed = small(LiftingStage, scheduler="step")
+    t = trainer(tmp_path, 4, limit_val_batches=1)
+    t.fit(resumed, loader(data), loader(data[:1]), ckpt_path=path, weights_only=True)
+    assert t.global_step == 4 and t.current_epoch == 2
+    assert resumed.lr_schedulers().last_epoch == 2
+
+
+def test_lifting_on_frozen_stage1(tmp_path):
+    _, hm_path, data = _fit_and_save(small(HeatmapStage), tmp_path, "hm", steps=1)
+    model = small(LiftingStage, input="stage1", heatmap_checkpoint=str(hm_path))
+    frozen_before = {k: v.clone() for k, v in model.frozen_heatmap_net.state_dict().items()}
+    t, path, _ = _fit_and_save(model, tmp_path, "lift1", steps=2)
+    model.train()
+    assert model.training and not model.frozen_heatmap_net.training
+    for k, v in model.frozen_heatmap_net.state_dict().items():
+        torch.testing.assert_close(v, frozen_before[k])  # weights and BN statistics untouched
+    assert all(not p.requires_grad for p in model.frozen_heatmap_net.parameters())
+    stage1 = load_stage(hm_path, HeatmapStage)
+    with torch.no_grad():
+        torch.testing.assert_close(model.eval()(data[0])["input_heatmaps"], stage1(data[0])["heatmaps"])
+    loaded = load_stage(path, LiftingStage)
+    with torch.no_grad():
+        torch.testing.assert_close(loaded(data[0])["pose3d"], model(data[0])["pose3d"])
+    with pytest.raises(ValueError, match="needs heatmap_checkpoint"):
+        small(LiftingStage, input="stage1")
+
+
+def test_end_to_end_starts_as_the_two_stages(tmp_path):
+    _, hm_path, data = _fit_and_save(small(HeatmapStage), tmp_path, "hm")
+    _, lift_path, _ = _fit_and_save(small(LiftingStage), tmp_path, "lift")
+    e2e = small(EndToEnd, heatmap_checkpoint=str(hm_path), lifter_checkpoint=str(lift_path)).eval()
+    stage1, stage2 = load_stage(hm_path, HeatmapStage), load_stage(lift_path, LiftingStage)
+    batch = data[1]
+    with torch.no_grad():
+        out = e2e(batch)
+        heatmaps = stage1(batch)["heatmaps"]
+        lifted = stage2({"input_heatmaps": heatmaps})
+    torch.testing.assert_close(out["heatmaps"], heatmaps)
+    torch.testing.assert_close(out["pose3d"], lifted["pose3d"])
+    torch.testing.assert_close(out["reconstructed_heatmaps"], lifted["reconstructed_heatmaps"])
+    # fine-tune, save, rebuild without the stage files
+    _, e2e_path, _ = _fit_and_save(e2e, tmp_path, "e2e", steps=1)
+    hm_path.unlink(), lift_path.unlink()
+    rebuilt = load_stage(e2e_path, EndToEnd)
+    with torch.no_grad():
+        torch.testing.assert_close(rebuilt(batch)["pose3d"], e2e.eval()(batch)["pose3d"])
+    with pytest.raises(ValueError, match="architecture differs.*lifter"):
+        _, single_path, _ = _fit_and_save(small(LiftingStage, lifter="single"), tmp_path, "single", steps=1)
+        small(EndToEnd, lifter_checkpoint=str(single_path))
