@@ -11,6 +11,7 @@ from pathlib import Path
 from typing import Any
 
 import torch
+from lightning.pytorch.core.mixins.hparams_mixin import _given_hyperparameters
 
 STAGE_KEY = "egopose_stage"
 
@@ -69,10 +70,17 @@ def load_stage(path: str | Path, expected: type | tuple[type, ...] | None = None
         wanted = expected if isinstance(expected, tuple) else (expected,)
         if not issubclass(cls, wanted):
             raise ValueError(f"{path}: checkpoint of {name}, expected {' or '.join(c.__name__ for c in wanted)}")
-    hparams = dict(ckpt.get("hyper_parameters", {}))
+    # LightningCLI adds `_class_path` / `_instantiator` to saved hparams; they are not init arguments
+    hparams = {k: v for k, v in ckpt.get("hyper_parameters", {}).items() if not k.startswith("_")}
     hparams.update({k: None for k in getattr(cls, "FROM_STATE_DICT", ())})
     hparams.update(overrides or {})
-    model = cls(**hparams)
+    # Under LightningCLI every LightningModule built while the CLI instantiates the outer model would
+    # take the outer model's hyper-parameters (a context variable); build this one outside it.
+    token = _given_hyperparameters.set(None)
+    try:
+        model = cls(**hparams)
+    finally:
+        _given_hyperparameters.reset(token)
     model.on_load_checkpoint(ckpt)
     state = ckpt["state_dict"]
     if overrides:

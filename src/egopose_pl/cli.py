@@ -1,6 +1,6 @@
 """`egopose` command line.
 
-Tool commands (argparse): `data check`, `evaluate`, `export`, `infer`, `demo`. Everything else
+Tool commands (argparse): `data check`, `evaluate`, `export`, `infer`, `demo`, `experiment`. Everything else
 (`fit`, `validate`, `test`, `predict`) goes to LightningCLI.
 """
 
@@ -56,7 +56,8 @@ TOOL_COMMANDS = {
     "export": _lazy("egopose_pl.export:main"),
     "evaluate": _lazy("egopose_pl.evaluate:main"),
     "infer": _lazy("egopose_pl.infer:main"),
-    "demo": _lazy("egopose_pl.demo:main"),
+    "demo": _lazy("egopose_pl.experiments:demo_main"),
+    "experiment": _lazy("egopose_pl.experiments:experiment_main"),
 }
 
 

@@ -4,9 +4,8 @@ Grid convention (pixel-centre aligned, like cv2.resize): heatmap cell j covers i
 (j + 0.5) * stride - 0.5, stride = image_size / heatmap_size (a float: 368 / 47 = 7.83).
 Targets are unnormalised Gaussians (peak 1) around float centres; a joint that is unlabelled or whose
 centre falls outside the grid gets an all-zero map and weight 0. Decoding takes the argmax and refines it
-with a parabola through the log of the 3 neighbours on each axis (exact for a Gaussian); on the
-border cells, with the Gaussian through the one inner neighbour and the other axis' width (the four
-corner cells keep the integer argmax).
+with a parabola through the log of 3 consecutive cells on each axis (exact for a Gaussian); on the
+first / last cell of an axis (corners included) the 3-cell window is shifted inwards.
 """
 
 from __future__ import annotations
@@ -32,30 +31,38 @@ def heatmap_to_image(xy, image_size: int, heatmap_size: int):
 def encode(kp2d, image_size: int, heatmap_size: int, sigma=DEFAULT_SIGMA):
     """kp2d (..., K, 3) [x, y, v] in image pixels -> heatmaps (..., K, h, h) and weights (..., K).
 
-    numpy in, numpy out; torch in, torch out. `sigma` is a float or a (..., K) array (heatmap pixels).
+    numpy in, numpy out (computed in numpy: cheap in data workers); torch in, torch out (on kp2d's
+    device). `sigma` is a float or a (..., K) array (heatmap pixels).
     """
-    is_np = isinstance(kp2d, np.ndarray)
-    kp = torch.as_tensor(kp2d, dtype=torch.float32)
+    if isinstance(kp2d, np.ndarray):
+        kp = kp2d.astype(np.float32, copy=False)
+        sig = np.broadcast_to(np.asarray(sigma, np.float32), kp.shape[:-1])[..., None]
+        grid = np.arange(heatmap_size, dtype=np.float32)
+        exp, as_float = np.exp, (lambda m: m.astype(np.float32))
+    else:
+        kp = torch.as_tensor(kp2d, dtype=torch.float32)
+        sig = torch.as_tensor(sigma, dtype=torch.float32, device=kp.device).expand(kp.shape[:-1])[..., None]
+        grid = torch.arange(heatmap_size, dtype=torch.float32, device=kp.device)
+        exp, as_float = torch.exp, (lambda m: m.to(torch.float32))
     centre = image_to_heatmap(kp[..., :2], image_size, heatmap_size)
     inside = ((centre >= -0.5) & (centre < heatmap_size - 0.5)).all(-1)
-    weight = ((kp[..., 2] > 0) & inside).to(torch.float32)
-    grid = torch.arange(heatmap_size, dtype=torch.float32, device=kp.device)
-    sig = torch.as_tensor(sigma, dtype=torch.float32, device=kp.device)
-    sig = sig.expand(kp.shape[:-1])[..., None]
-    gx = torch.exp(-((grid - centre[..., 0:1]) ** 2) / (2 * sig**2))  # (..., K, w)
-    gy = torch.exp(-((grid - centre[..., 1:2]) ** 2) / (2 * sig**2))  # (..., K, h)
+    weight = as_float((kp[..., 2] > 0) & inside)
+    gx = exp(-((grid - centre[..., 0:1]) ** 2) / (2 * sig**2))  # (..., K, w)
+    gy = exp(-((grid - centre[..., 1:2]) ** 2) / (2 * sig**2))  # (..., K, h)
     heatmaps = gy[..., :, None] * gx[..., None, :] * weight[..., None, None]
-    return (heatmaps.numpy(), weight.numpy()) if is_np else (heatmaps, weight)
+    return heatmaps, weight
 
 
 def decode(heatmaps):
     """heatmaps (..., K, h, w) -> coordinates (..., K, 2) in heatmap pixels and peak values (..., K).
 
-    numpy in, numpy out; torch in, torch out (not differentiable through the argmax).
+    numpy in, numpy out; torch in, torch out (not differentiable through the argmax). Needs h, w >= 3.
     """
     is_np = isinstance(heatmaps, np.ndarray)
     hm = torch.as_tensor(heatmaps, dtype=torch.float32)
     h, w = hm.shape[-2:]
+    if h < 3 or w < 3:
+        raise ValueError(f"heatmaps must be at least 3x3, got {h}x{w}")
     flat = hm.flatten(-2)
     peak, idx = flat.max(-1)
     y, x = idx // w, idx % w
@@ -64,30 +71,17 @@ def decode(heatmaps):
     def at(yy, xx):
         return log.gather(-1, (yy * w + xx)[..., None]).squeeze(-1)
 
-    def axis(pos, size, before, after):
-        """Sub-pixel offset along one axis and the log-curvature (-1 / sigma^2) seen there."""
-        a, b, c = at(*before), centre, at(*after)
+    def refine(pos, size, sample):
+        """Vertex of the parabola through the log at 3 consecutive cells around `pos` along one axis
+        (the window shifted inwards on the first / last cell), as an offset from `pos` in [-1, 1]."""
+        mid = pos.clamp(1, size - 2)
+        a, b, c = sample(mid - 1), sample(mid), sample(mid + 1)
         denom = a - 2 * b + c
-        ok = (pos > 0) & (pos < size - 1) & (denom < -1e-6)
-        d = 0.5 * (a - c) / torch.where(ok, denom, torch.full_like(denom, -1.0))
-        return torch.where(ok, d, torch.zeros_like(d)), torch.where(ok, denom, torch.full_like(denom, float("nan")))
+        ok = denom < -1e-6
+        vertex = mid + 0.5 * (a - c) / torch.where(ok, denom, torch.full_like(denom, -1.0))
+        return torch.where(ok, vertex - pos, torch.zeros_like(denom)).clamp(-1, 1)
 
-    def border(pos, size, offset, before, after, curvature):
-        """At the first / last cell, fit the Gaussian through one neighbour using the other axis' sigma."""
-        sigma2 = -1.0 / curvature
-        first = sigma2 * (at(*after) - centre) + 0.5
-        last = sigma2 * (centre - at(*before)) - 0.5
-        d = torch.where(pos == 0, first, torch.where(pos == size - 1, last, offset))
-        use = torch.isfinite(d) & ((pos == 0) | (pos == size - 1))
-        return torch.where(use, d, offset)
-
-    xl, xr = (x - 1).clamp(0, w - 1), (x + 1).clamp(0, w - 1)
-    yu, yd = (y - 1).clamp(0, h - 1), (y + 1).clamp(0, h - 1)
-    centre = at(y, x)
-    dx, cx = axis(x, w, (y, xl), (y, xr))
-    dy, cy = axis(y, h, (yu, x), (yd, x))
-    dx = border(x, w, dx, (y, xl), (y, xr), cy)
-    dy = border(y, h, dy, (yu, x), (yd, x), cx)
-    dx, dy = dx.clamp(-1, 1), dy.clamp(-1, 1)
+    dx = refine(x, w, lambda xx: at(y, xx))
+    dy = refine(y, h, lambda yy: at(yy, x))
     coords = torch.stack([x + dx, y + dy], -1).to(torch.float32)
     return (coords.numpy(), peak.numpy()) if is_np else (coords, peak)

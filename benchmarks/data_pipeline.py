@@ -1,0 +1,161 @@
+"""Throughput and memory of the egocentric training data path (not a test).
+
+Generates its own shards (random-but-valid fisheye Samples: the xR-EgoPose lens on a 368 crop, 3D
+joints in front of it, kp2d their projection, a real JPEG image with a black outside-the-circle area),
+then measures in ONE process (what one DataLoader worker does, 1 thread):
+  samples_per_s         MixedTrainStream: tar read + shuffle buffer + decode + fisheye and photometric
+                        augmentation (defaults) + heatmap targets + normalised tensors
+  decode_samples_per_s  bare JPEG decode (cv2.imdecode + BGR->RGB) of the same shards' images
+  ratio                 samples_per_s / decode_samples_per_s (target >= 0.5)
+  peak_rss_mb           peak resident memory of a fresh process streaming the same number of batches
+                        from 10 shards and from 100 shards (same samples, x10 shard count): flat is good
+Last line: one JSON object.
+
+    python benchmarks/data_pipeline.py [--samples 600] [--per-shard 40]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import resource
+import shutil
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import cv2
+import numpy as np
+import torch
+
+from egopose_pl.camera import xr_egopose_camera
+from egopose_pl.data.datamodule import EgoPoseDataModule, SourceConfig
+from egopose_pl.data.sample import Sample, decode_image, make_meta
+from egopose_pl.data.shards import ShardWriter, iter_raw_samples
+from egopose_pl.skeleton import HEATMAP_TO_POSE
+
+SIZE = 368
+
+
+def fake_image(rng: np.random.Generator, camera) -> np.ndarray:
+    """A 368x368 RGB frame with some structure (blobs, limbs, texture) inside the image circle."""
+    img = np.full((SIZE, SIZE, 3), rng.integers(40, 120, 3), np.uint8)
+    for _ in range(12):
+        centre = tuple(int(v) for v in rng.integers(0, SIZE, 2))
+        axes = tuple(int(v) for v in rng.integers(10, 90, 2))
+        cv2.ellipse(img, centre, axes, float(rng.uniform(0, 180)), 0, 360, tuple(int(c) for c in rng.integers(0, 255, 3)), -1)
+    for _ in range(10):
+        p, q = rng.integers(0, SIZE, (2, 2))
+        cv2.line(img, tuple(int(v) for v in p), tuple(int(v) for v in q), tuple(int(c) for c in rng.integers(0, 255, 3)),
+                 int(rng.integers(3, 15)))
+    img = cv2.add(img, rng.integers(0, 12, img.shape, dtype=np.uint8))
+    yy, xx = np.mgrid[:SIZE, :SIZE]
+    img[np.hypot(xx - camera.cx, yy - camera.cy) > 0.55 * SIZE] = 0
+    return img
+
+
+def generate(directory: Path, n_shards: int, per_shard: int, seed: int = 0) -> list[str]:
+    rng = np.random.default_rng(seed)
+    cam = xr_egopose_camera(800, SIZE)
+    with ShardWriter(directory, "bench", max_count=per_shard) as writer:
+        for n in range(n_shards * per_shard):
+            theta = rng.uniform(0, math.radians(70), 16)
+            phi = rng.uniform(0, 2 * math.pi, 16)
+            d = rng.uniform(0.15, 1.6, 16)
+            pose = (np.stack([np.sin(theta) * np.cos(phi), np.sin(theta) * np.sin(phi), np.cos(theta)], -1)
+                    * d[:, None]).astype(np.float32)
+            kp = np.concatenate([cam.project(pose[HEATMAP_TO_POSE].astype(np.float64)), np.full((15, 1), 2.0)], -1)
+            writer.write(Sample(key=f"bench{n:06d}", kp2d=kp.astype(np.float32), image=fake_image(rng, cam),
+                                pose3d=pose, meta=make_meta("bench", "train", cam, frame=n, action="Talking",
+                                                            action_category=3)))
+    return sorted(str(p) for p in directory.glob("bench-*.tar"))
+
+
+def make_datamodule(shards: list[str], batch_size: int = 16) -> EgoPoseDataModule:
+    return EgoPoseDataModule(train_sources=[SourceConfig("bench", shards)], batch_size=batch_size, num_workers=0,
+                             image_size=SIZE, heatmap_size=47, batches_per_epoch=10**9, shuffle_buffer=200)
+
+
+def pipeline_rate(shards: list[str], samples: int, warmup: int = 50) -> float:
+    stream = iter(make_datamodule(shards).train_dataset(rank=0))
+    for _ in range(warmup):
+        next(stream)
+    t = time.perf_counter()
+    for _ in range(samples):
+        next(stream)
+    return samples / (time.perf_counter() - t)
+
+
+def decode_rate(shards: list[str], samples: int) -> float:
+    jpegs = []
+    while len(jpegs) < samples:
+        for shard in shards:
+            jpegs.extend(raw["jpg"] for raw in iter_raw_samples(shard))
+    jpegs = jpegs[:samples]
+    t = time.perf_counter()
+    for data in jpegs:
+        decode_image(data)
+    return samples / (time.perf_counter() - t)
+
+
+def probe(directory: str, batches: int) -> None:
+    """Child process: stream `batches` training batches from every shard in `directory`, print peak RSS."""
+    torch.set_num_threads(1)
+    cv2.setNumThreads(1)
+    shards = sorted(str(p) for p in Path(directory).glob("*.tar"))
+    loader = make_datamodule(shards, batch_size=16).train_dataloader()
+    loader.batches = batches
+    for _ in loader:
+        pass
+    print(json.dumps({"shards": len(shards), "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024}))
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--samples", type=int, default=600, help="samples timed per measurement")
+    ap.add_argument("--per-shard", type=int, default=40)
+    ap.add_argument("--shards", type=int, default=10, help="shards of the small set (the large one has x10)")
+    ap.add_argument("--probe", help=argparse.SUPPRESS)
+    ap.add_argument("--probe-batches", type=int, default=40, help=argparse.SUPPRESS)
+    args = ap.parse_args(argv)
+    if args.probe:
+        probe(args.probe, args.probe_batches)
+        return 0
+    torch.set_num_threads(1)
+    cv2.setNumThreads(1)
+    work = Path(tempfile.mkdtemp(prefix="egopose_bench_"))
+    try:
+        t = time.perf_counter()
+        small = generate(work / "small", args.shards, args.per_shard)
+        large_dir = work / "large"
+        large_dir.mkdir()
+        for copy in range(10):  # the same samples under 10x as many shard files
+            for shard in small:
+                shutil.copy(shard, large_dir / f"c{copy}-{Path(shard).name}")
+        print(f"generated {len(small)} shards x {args.per_shard} samples in {time.perf_counter() - t:.1f} s; "
+              f"{sum(Path(s).stat().st_size for s in small) / len(small) / args.per_shard / 1e3:.1f} kB/sample")
+        rate = pipeline_rate(small, args.samples)
+        dec = decode_rate(small, args.samples)
+        print(f"training path: {rate:.1f} samples/s; bare JPEG decode: {dec:.1f} samples/s; ratio {rate / dec:.2f}")
+        memory = {}
+        for name in ("small", "large"):
+            out = subprocess.run([sys.executable, __file__, "--probe", str(work / name),
+                                  "--probe-batches", str(args.probe_batches)],
+                                 check=True, capture_output=True, text=True).stdout.strip().splitlines()[-1]
+            probe_result = json.loads(out)
+            memory[str(probe_result["shards"])] = round(probe_result["peak_rss_mb"], 1)
+            print(f"peak RSS streaming {args.probe_batches} batches from {probe_result['shards']} shards: "
+                  f"{probe_result['peak_rss_mb']:.1f} MB")
+    finally:
+        shutil.rmtree(work, ignore_errors=True)
+    print(json.dumps({"samples_per_s": round(rate, 1), "decode_samples_per_s": round(dec, 1),
+                      "ratio": round(rate / dec, 3), "peak_rss_mb": memory, "image_size": SIZE,
+                      "samples": args.samples, "threads": 1}))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,31 @@
+# End to end, paper settings: HeatmapNet + dual-branch lifter from the two stage checkpoints, fine-tuned
+# jointly on mixed batches (2D loss where 2D labels exist, 3D terms only where has_3d).
+#   egopose fit --config conf/end_to_end.yaml --config conf/data/xr_egopose_mix.yaml \
+#     --model.init_args.heatmap_checkpoint runs/heatmap/checkpoints/best.ckpt \
+#     --model.init_args.lifter_checkpoint runs/lifting/checkpoints/best.ckpt
+seed_everything: 0
+trainer:
+  default_root_dir: runs/end_to_end
+  max_epochs: 1
+  precision: 16-mixed
+  log_every_n_steps: 50
+  callbacks:
+    - class_path: egopose_pl.callbacks.HeatmapReconstructionLogger
+      init_args: {every_n_steps: 2000, num_samples: 2}
+    - class_path: egopose_pl.callbacks.PoseFigureLogger
+      init_args: {every_n_steps: 2000, num_samples: 2}
+model:
+  class_path: egopose_pl.stages.EndToEnd
+  init_args:
+    heatmap_checkpoint: runs/heatmap/checkpoints/best.ckpt
+    lifter_checkpoint: runs/lifting/checkpoints/best.ckpt
+    backbone_depth: 101
+    image_size: ${data.image_size}
+    lifter: dual
+    lr: 1.0e-4
+data:
+  image_size: 368
+  heatmap_size: 47
+  batch_size: 16
+  num_workers: 8
+  batches_per_epoch: 20000

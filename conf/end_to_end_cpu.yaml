@@ -1,0 +1,32 @@
+# CPU-sized end to end: ResNet-18 at 256 px + the dual lifter, from the two CPU stage checkpoints.
+#   egopose fit --config conf/end_to_end_cpu.yaml --config conf/data/synthetic.yaml
+seed_everything: 0
+checkpoint_every_n_steps: 50
+trainer:
+  default_root_dir: runs/end_to_end_cpu
+  accelerator: cpu
+  devices: 1
+  max_epochs: 1
+  log_every_n_steps: 10
+  num_sanity_val_steps: 0
+  callbacks:
+    - class_path: egopose_pl.callbacks.HeatmapReconstructionLogger
+      init_args: {every_n_steps: 0, num_samples: 2}
+    - class_path: egopose_pl.callbacks.PoseFigureLogger
+      init_args: {every_n_steps: 0, num_samples: 2}
+model:
+  class_path: egopose_pl.stages.EndToEnd
+  init_args:
+    heatmap_checkpoint: runs/heatmap_cpu/checkpoints/best.ckpt
+    lifter_checkpoint: runs/lifting_cpu/checkpoints/best.ckpt
+    backbone_depth: 18
+    image_size: ${data.image_size}
+    lifter: dual
+    lr: 1.0e-4
+data:
+  image_size: 256
+  heatmap_size: 31
+  batch_size: 8
+  num_workers: 1
+  batches_per_epoch: 40
+  shuffle_buffer: 200

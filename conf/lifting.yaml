@@ -1,0 +1,33 @@
+# Stage 2 alone, paper settings: dual-branch auto-encoder lifting 47x47 heatmaps to 16x3, trained on
+# heatmaps rendered from 2D labels with detector-like corruption (pose-only: no images are decoded).
+# Stack a data config:  egopose fit --config conf/lifting.yaml --config conf/data/xr_egopose.yaml
+seed_everything: 0
+trainer:
+  default_root_dir: runs/lifting
+  max_epochs: 3
+  log_every_n_steps: 50
+  callbacks:
+    - class_path: egopose_pl.callbacks.HeatmapReconstructionLogger
+      init_args: {every_n_steps: 2000, num_samples: 2}
+    - class_path: egopose_pl.callbacks.PoseFigureLogger
+      init_args: {every_n_steps: 2000, num_samples: 2}
+model:
+  class_path: egopose_pl.stages.LiftingStage
+  init_args:
+    lifter: dual            # dual | single (paper's ablation) | coordinate (Martinez-style baseline)
+    latent_dim: 20
+    image_size: ${data.image_size}
+    heatmap_size: ${data.heatmap_size}
+    input: pose_only
+    lambda_hm: 1.0e-3
+    lambda_p: 1.0e-1
+    lambda_theta: -1.0e-2
+    lambda_L: 0.5
+    lr: 1.0e-3
+data:
+  pose_only: true
+  image_size: 368
+  heatmap_size: 47
+  batch_size: 16
+  num_workers: 4
+  batches_per_epoch: 20000

@@ -1,0 +1,86 @@
+"""`egopose fit | validate | test | predict`: LightningCLI wired to the stages and the datamodule.
+
+- Configs are YAML files in conf/ parsed in `omegaconf+` mode: `${...}` interpolation sees later config
+  files and command-line overrides.
+- Every run writes into `trainer.default_root_dir` (default `runs/<job>`): config.yaml (resolved;
+  overwritten on a SLURM requeue), TensorBoard events, metrics.csv, checkpoints/{best,last}.ckpt,
+  figures and the test report.
+- Checkpoints are read with `weights_only=True`; `--ckpt_path last` resumes model, optimiser,
+  scheduler, loop counters and the data stream of the same run. Stage weights for another stage come
+  in through init arguments (e.g. EndToEnd.heatmap_checkpoint), never through --ckpt_path.
+"""
+
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+
+import torch
+from lightning.pytorch import LightningModule, Trainer
+from lightning.pytorch.callbacks import ModelCheckpoint
+from lightning.pytorch.cli import LightningCLI
+from lightning.pytorch.loggers import CSVLogger, TensorBoardLogger
+
+from .data.datamodule import EgoPoseDataModule
+
+
+class BestCheckpoint(ModelCheckpoint):
+    """`best.ckpt` by the stage's validation metric (`pl_module.monitor`: (name, "min" | "max"))."""
+
+    def __init__(self, dirpath: str | None = None):
+        super().__init__(dirpath=dirpath, filename="best", monitor="val/loss", mode="min", save_top_k=1,
+                         auto_insert_metric_name=False, enable_version_counter=False)
+
+    def setup(self, trainer: Trainer, pl_module: LightningModule, stage: str) -> None:
+        monitor, mode = getattr(pl_module, "monitor", ("val/loss", "min"))
+        self.monitor, self.mode = monitor, mode
+        self.kth_value = torch.tensor(float("inf") if mode == "min" else float("-inf"))
+        super().setup(trainer, pl_module, stage)
+
+
+class PeriodicCheckpoint(ModelCheckpoint):
+    """`last.ckpt` every `every_n_train_steps` steps and at the end of each epoch (for --ckpt_path last)."""
+
+    def __init__(self, every_n_train_steps: int = 500, dirpath: str | None = None):
+        super().__init__(dirpath=dirpath, every_n_train_steps=every_n_train_steps, save_top_k=0, save_last=True,
+                         enable_version_counter=False)
+
+    def on_train_epoch_end(self, trainer: Trainer, pl_module: LightningModule) -> None:
+        self._save_last_checkpoint(trainer, self._monitor_candidates(trainer))
+
+
+class EgoPoseCLI(LightningCLI):
+    def add_arguments_to_parser(self, parser) -> None:
+        parser.add_argument("--checkpoint_every_n_steps", type=int, default=500,
+                            help="steps between two saves of checkpoints/last.ckpt")
+        parser.add_argument("--shards_root", type=str, default="data",
+                            help="folder holding one shard folder per source; conf/data/*.yaml use ${shards_root}")
+
+    def _instantiate_trainer(self, config: dict, callbacks: list) -> Trainer:
+        root = Path(config.get("default_root_dir") or "runs/default")
+        config["default_root_dir"] = str(root)
+        if config.get("logger") in (None, True):
+            # fixed log dir (no version_N): a resumed or requeued run keeps writing into the same place
+            config["logger"] = [TensorBoardLogger(root, name="", version=""), CSVLogger(root, name="", version="")]
+        every = self.config[self.subcommand]["checkpoint_every_n_steps"] if self.subcommand else 500
+        callbacks = [*callbacks, BestCheckpoint(), PeriodicCheckpoint(every)]
+        return super()._instantiate_trainer(config, callbacks)
+
+
+def run_lightning_cli(argv: list[str]) -> EgoPoseCLI:
+    """Run the CLI on `argv` (e.g. ["fit", "--config", "conf/lifting_cpu.yaml"])."""
+    from jsonargparse import set_parsing_settings
+
+    set_parsing_settings(omegaconf_absolute_to_relative_paths=True)
+    from .callbacks import ResultsReport
+
+    return EgoPoseCLI(
+        LightningModule,
+        EgoPoseDataModule,
+        subclass_mode_model=True,
+        parser_kwargs={"parser_mode": "omegaconf+", "default_env": False},
+        save_config_kwargs={"overwrite": True},
+        trainer_defaults={"default_root_dir": "runs/default", "callbacks": [ResultsReport()]},
+        args=argv,
+        auto_configure_optimizers=False,
+    )

@@ -1,0 +1,172 @@
+"""Augmentation keeps image, 2D, 3D and camera consistent (data/augment.py)."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from egopose_pl.camera import Pinhole, synthetic_equidistant_camera, xr_egopose_camera
+from egopose_pl.data.augment import (IDENTITY_LEVELS, FisheyeAugment, Geometry, Photometric, PhotometricAugment,
+                                     TopdownAugment, fisheye_geometry, normalise_image, topdown_geometry)
+from egopose_pl.skeleton import HEATMAP_FLIP_PERM, HEATMAP_JOINTS, HEATMAP_TO_POSE, JOINTS
+
+ALWAYS = FisheyeAugment(rotate_prob=1.0, max_rotate_deg=45.0, flip_prob=0.5, zoom_prob=1.0, zoom_range=(0.9, 1.1))
+
+
+def random_pose(rng, max_deg=65.0):
+    """(16, 3) camera-frame points inside a cone of max_deg off the optical axis, 0.2-1.5 m away."""
+    theta = rng.uniform(0, math.radians(max_deg), 16)
+    phi = rng.uniform(0, 2 * math.pi, 16)
+    d = rng.uniform(0.2, 1.5, 16)
+    return np.stack([np.sin(theta) * np.cos(phi), np.sin(theta) * np.sin(phi), np.cos(theta)], -1) * d[:, None]
+
+
+def labels_for(camera, pose):
+    uv = camera.project(pose[HEATMAP_TO_POSE])
+    return np.concatenate([uv, np.full((15, 1), 2.0)], -1).astype(np.float32)
+
+
+@pytest.mark.parametrize("camera", [xr_egopose_camera(800, 368), synthetic_equidistant_camera(256)],
+                         ids=["kannala_brandt_368", "equidistant_256"])
+def test_fisheye_augmented_3d_projects_to_augmented_2d(camera):
+    rng = np.random.default_rng(0)
+    flips = 0
+    for trial in range(60):
+        pose = random_pose(rng)
+        geo = Geometry(camera, labels_for(camera, pose), pose.astype(np.float32))
+        fisheye_geometry(geo, ALWAYS, rng)
+        flips += geo.flipped
+        kp, pose_aug, _ = geo.labels()
+        reprojected = geo.camera.project(pose_aug.astype(np.float64)[HEATMAP_TO_POSE])
+        err = np.abs(reprojected - kp[:, :2]).max()
+        assert err < 0.5, f"trial {trial}: {err:.3f} px"
+        assert geo.camera.cx == pytest.approx(camera.cx if not geo.flipped else camera.width - 1 - camera.cx)
+    assert 10 < flips < 50  # both branches exercised
+
+
+def test_resize_then_fisheye_stays_consistent():
+    rng = np.random.default_rng(1)
+    camera = synthetic_equidistant_camera(200)
+    for _ in range(10):
+        pose = random_pose(rng)
+        geo = Geometry(camera, labels_for(camera, pose), pose.astype(np.float32))
+        geo.resize(96, 96)
+        fisheye_geometry(geo, ALWAYS, rng)
+        kp, pose_aug, _ = geo.labels()
+        assert (geo.camera.width, geo.camera.height) == (96, 96)
+        assert np.abs(geo.camera.project(pose_aug.astype(np.float64)[HEATMAP_TO_POSE]) - kp[:, :2]).max() < 0.5
+
+
+def test_flip_swaps_left_and_right_labels():
+    camera = xr_egopose_camera(800, 368)
+    pose = random_pose(np.random.default_rng(2))
+    kp = labels_for(camera, pose)
+    geo = Geometry(camera, kp, pose.astype(np.float32), np.arange(16) % 3 > 0)
+    geo.flip()
+    kp_f, pose_f, mask_f = geo.labels()
+    lh, rh = HEATMAP_JOINTS.index("LeftHand"), HEATMAP_JOINTS.index("RightHand")
+    assert kp_f[lh, 0] == pytest.approx(camera.width - 1 - kp[rh, 0], abs=1e-3)
+    assert kp_f[lh, 1] == pytest.approx(kp[rh, 1], abs=1e-3)
+    j_lh, j_rh = JOINTS.index("LeftHand"), JOINTS.index("RightHand")
+    np.testing.assert_allclose(pose_f[j_lh], pose[j_rh] * [-1, 1, 1], atol=1e-6)
+    assert mask_f[j_lh] == (j_rh % 3 > 0) and mask_f[j_rh] == (j_lh % 3 > 0)
+
+
+def _dot_position(image):
+    """Intensity-weighted centre of the bright pixels."""
+    w = image[..., 0].astype(np.float64)
+    w = np.where(w > 0.3 * w.max(), w, 0)
+    yy, xx = np.mgrid[: image.shape[0], : image.shape[1]]
+    return np.array([(w * xx).sum(), (w * yy).sum()]) / w.sum()
+
+
+@pytest.mark.parametrize("profile", ["fisheye", "topdown"])
+def test_image_content_moves_with_the_labels(profile):
+    rng = np.random.default_rng(3)
+    camera = xr_egopose_camera(800, 160)
+    joint = HEATMAP_JOINTS.index("LeftHand")
+    checked = 0
+    for _ in range(12):
+        pose = random_pose(rng, 55.0)
+        kp = labels_for(camera, pose)
+        u, v = kp[joint, :2]
+        if not (12 < u < 148 and 12 < v < 148):
+            continue
+        image = np.zeros((160, 160, 3), np.uint8)
+        yy, xx = np.mgrid[:160, :160]
+        image[np.hypot(xx - u, yy - v) <= 2.5] = 255
+        geo = Geometry(camera, kp, pose.astype(np.float32))
+        if profile == "fisheye":
+            fisheye_geometry(geo, ALWAYS, rng)
+        else:
+            topdown_geometry(geo, TopdownAugment(1.0, (0.8, 1.2), 1.0, 30.0, 0.5), rng)
+        kp_aug, _, _ = geo.labels()
+        target = kp_aug[HEATMAP_FLIP_PERM[joint] if geo.flipped else joint, :2]
+        if not (5 < target[0] < 155 and 5 < target[1] < 155):
+            continue
+        warped = geo.warp(image)
+        assert warped.shape == (160, 160, 3)
+        np.testing.assert_allclose(_dot_position(warped), target, atol=0.5)
+        checked += 1
+    assert checked >= 5
+
+
+def test_topdown_keeps_a_pinhole_camera_consistent():
+    rng = np.random.default_rng(4)
+    camera = Pinhole(fx=150.0, fy=150.0, cx=70.0, cy=60.0, width=128, height=128, k=(-0.1, 0.01, 0.0))
+    cfg = TopdownAugment(1.0, (0.75, 1.25), 1.0, 30.0, 0.5)
+    for _ in range(30):
+        pose = rng.uniform([-0.4, -0.4, 1.5], [0.4, 0.4, 3.0], (16, 3))
+        geo = Geometry(camera, labels_for(camera, pose), pose.astype(np.float32))
+        topdown_geometry(geo, cfg, rng)
+        kp, pose_aug, _ = geo.labels()
+        assert np.abs(geo.camera.project(pose_aug.astype(np.float64)[HEATMAP_TO_POSE]) - kp[:, :2]).max() < 0.05
+        centre = geo.affine[:2, :2] @ [63.5, 63.5] + geo.affine[:2, 2]
+        np.testing.assert_allclose(centre, [63.5, 63.5], atol=1e-6)  # about the image centre
+
+
+def test_unlabelled_joints_stay_unlabelled():
+    camera = xr_egopose_camera(800, 368)
+    pose = random_pose(np.random.default_rng(5))
+    kp = labels_for(camera, pose)
+    kp[3] = 0
+    geo = Geometry(camera, kp, pose.astype(np.float32))
+    geo.rotate(0.3)
+    geo.zoom(1.05)
+    out, _, _ = geo.labels()
+    assert out[3].tolist() == [0, 0, 0] and (out[np.arange(15) != 3, 2] == 2).all()
+
+
+def test_photometric_keeps_the_black_image_circle():
+    size = 96
+    yy, xx = np.mgrid[:size, :size]
+    inside = np.hypot(xx - 47.5, yy - 47.5) < 40
+    image = np.zeros((size, size, 3), np.uint8)
+    image[inside] = (120, 90, 60)
+    cfg = PhotometricAugment(color_prob=1.0, hsv_prob=1.0, noise_prob=1.0, noise_std=(0.05, 0.05), blur_prob=0.0,
+                             jpeg_prob=1.0)
+    out, levels = Photometric(cfg, seed=0)(image, np.random.default_rng(0), keep_black=True)
+    assert (out[~inside] == 0).all()
+    assert np.abs(out[inside].astype(int) - image[inside]).mean() > 1.0
+    assert levels.shape == (3, 256) and (levels[:, 0] == 0).all() and not np.allclose(levels, IDENTITY_LEVELS)
+    free, _ = Photometric(cfg, seed=0)(image, np.random.default_rng(0), keep_black=False)
+    assert (free[~inside] > 0).any()  # the noise does reach the outside without the mask
+    again, levels2 = Photometric(cfg, seed=0)(image, np.random.default_rng(0), keep_black=True)
+    np.testing.assert_array_equal(again, out)  # seeded
+    np.testing.assert_array_equal(levels2, levels)
+
+
+def test_normalise_image_applies_levels_and_imagenet_statistics():
+    rng = np.random.default_rng(0)
+    image = rng.integers(0, 256, (8, 10, 3), dtype=np.uint8)
+    mean, std = (0.485, 0.456, 0.406), (0.229, 0.224, 0.225)
+    out = normalise_image(image, mean, std)
+    expected = (image.transpose(2, 0, 1) / 255.0 - np.array(mean)[:, None, None]) / np.array(std)[:, None, None]
+    assert out.shape == (3, 8, 10) and out.dtype == np.float32
+    np.testing.assert_allclose(out, expected, atol=1e-5)
+    half = IDENTITY_LEVELS * 0.5
+    np.testing.assert_allclose(normalise_image(image, mean, std, half),
+                               (image.transpose(2, 0, 1) / 510.0 - np.array(mean)[:, None, None])
+                               / np.array(std)[:, None, None], atol=1e-5)

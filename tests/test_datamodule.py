@@ -1,0 +1,256 @@
+"""EgoPoseDataModule: YAML construction, mixing, seeding, exact eval splits, bad samples, batch contract."""
+
+from __future__ import annotations
+
+import io
+import tarfile
+from collections import Counter
+
+import numpy as np
+import pytest
+import torch
+
+from egopose_pl.camera import camera_from_dict
+from egopose_pl.data.batch import CAMERA_MODEL_IDS
+from egopose_pl.data.corruption import CorruptionConfig, corrupt_heatmaps, pixel_density
+from egopose_pl.data.datamodule import EgoPoseDataModule, SourceConfig, dist_info
+from egopose_pl.data.sample import Sample, SampleError, encode, make_meta
+from egopose_pl.skeleton import HEATMAP_JOINTS, HEATMAP_TO_POSE, JOINTS, ROOT_IDX
+
+SMALL = dict(batch_size=4, num_workers=0, image_size=64, heatmap_size=7, batches_per_epoch=3, shuffle_buffer=4)
+
+
+def keys_of(loader):
+    return [k for batch in loader for k in batch["key"]]
+
+
+def test_builds_from_yaml_with_jsonargparse(tmp_path):
+    from jsonargparse import ArgumentParser
+
+    parser = ArgumentParser()
+    parser.add_class_arguments(EgoPoseDataModule, "data")
+    cfg = parser.parse_string(f"""
+data:
+  train_sources:
+    - {{name: ego, shards: ["{tmp_path}/ego-{{000000..000003}}.tar"], weight: 0.7}}
+    - {{name: coco, shards: ["{tmp_path}/coco"], weight: 0.3, augmentation: topdown, use_3d: false}}
+  val_sources: [{{name: ego, shards: ["{tmp_path}/val/*.tar"]}}]
+  batch_size: 8
+  pose_only: true
+  augment: {{fisheye: {{rotate_prob: 0.9, zoom_range: [0.95, 1.05]}}, photometric: {{noise_prob: 0.0}}}}
+  corruption: {{miss_prob: 0.1}}
+""")
+    dm = parser.instantiate(cfg).data
+    assert isinstance(dm, EgoPoseDataModule)
+    assert [s.name for s in dm.train_sources] == ["ego", "coco"] and dm.train_sources[1].use_3d is False
+    assert dm.train_sources[1].augmentation == "topdown" and dm.train_sources[0].weight == 0.7
+    assert dm.augment.fisheye.rotate_prob == 0.9 and tuple(dm.augment.fisheye.zoom_range) == (0.95, 1.05)
+    assert dm.augment.photometric.noise_prob == 0.0 and dm.corruption.miss_prob == 0.1
+    assert dm.source_names == ["ego", "coco"] and dm.batch_size == 8 and dm.pose_only
+
+
+def test_train_batches_follow_the_batch_contract(make_fisheye_shards):
+    paths, keys = make_fisheye_shards("ego", n_shards=2, per_shard=6, size=96)
+    dm = EgoPoseDataModule(train_sources=[SourceConfig("ego", paths)], **SMALL)
+    loader = dm.train_dataloader()
+    batches = list(loader)
+    assert len(loader) == 3 and len(batches) == 3  # fixed batches per epoch
+    b = batches[0]
+    assert b["image"].shape == (4, 3, 64, 64) and b["image"].dtype == torch.float32
+    assert -3 < b["image"].mean() < 3 and b["image"].std() > 0.1  # normalised, not 0..255
+    assert b["heatmaps"].shape == (4, 15, 7, 7) and b["joint_weight"].shape == (4, 15)
+    assert b["kp2d"].shape == (4, 15, 3) and b["pose3d"].shape == (4, 16, 3)
+    assert (b["pose3d"][:, ROOT_IDX] == 0).all() and b["has_3d"].all() and (b["pose3d_mask"] == 1).all()
+    assert b["camera_model"].tolist() == [CAMERA_MODEL_IDS["equidistant"]] * 4
+    assert b["action"].tolist() == [3] * 4 and b["source"].tolist() == [0] * 4
+    assert set(b["key"]) <= set(keys)
+    # a stored 96 px image resized to 64: the camera vector is the model-input camera and the 3D
+    # projects onto kp2d through it (fisheye augmentation on)
+    for i in range(4):
+        fx, fy, cx, cy = b["camera"][i, :4].tolist()
+        cam = camera_from_dict({"model": "equidistant", "params": {"fx": fx, "fy": fy, "cx": cx, "cy": cy},
+                                "width": 64, "height": 64})
+        pose = (b["pose3d"][i] + b["root3d"][i]).double().numpy()
+        uv = cam.project(pose[HEATMAP_TO_POSE])
+        assert np.abs(uv - b["kp2d"][i, :, :2].numpy()).max() < 0.5
+    assert dm.state_dict() == {"batches_drawn": 3}
+
+
+def test_training_seeds_per_rank_and_epoch_repeat_and_resume(make_fisheye_shards):
+    paths, _ = make_fisheye_shards("ego", n_shards=3, per_shard=8, size=48)
+    kw = dict(SMALL, image_size=48, pose_only=True)
+
+    def run(passes=2, state=None):
+        dm = EgoPoseDataModule(train_sources=[SourceConfig("ego", paths)], seed=7, **kw)
+        if state:
+            dm.load_state_dict(state)
+        loader = dm.train_dataloader()
+        out = [keys_of(loader) for _ in range(passes)]
+        return dm, out
+
+    dm, (epoch0, epoch1) = run()
+    _, (again0, again1) = run()
+    assert epoch0 == again0 and epoch1 == again1  # reruns repeat
+    assert epoch0 != epoch1  # epochs differ
+    _, (resumed,) = run(passes=1, state={"batches_drawn": 3})
+    assert resumed == epoch1  # a resumed run continues the stream where the checkpoint left it
+    assert dm.state_dict() == {"batches_drawn": 6}
+
+
+def test_ranks_draw_different_streams(make_fisheye_shards, monkeypatch):
+    paths, _ = make_fisheye_shards("ego", n_shards=3, per_shard=8, size=48)
+    seen = []
+    for rank in (0, 1):
+        monkeypatch.setenv("RANK", str(rank))
+        monkeypatch.setenv("WORLD_SIZE", "2")
+        dm = EgoPoseDataModule(train_sources=[SourceConfig("ego", paths)], seed=7, **dict(SMALL, image_size=48))
+        seen.append(keys_of(dm.train_dataloader()))
+    assert seen[0] != seen[1]
+
+
+def test_weighted_mixing_and_topdown_source(make_fisheye_shards):
+    ego, _ = make_fisheye_shards("ego", n_shards=2, per_shard=8, size=48, source="ego")
+    coco, _ = make_fisheye_shards("coco", n_shards=2, per_shard=8, size=48, pose3d=False, prefix="c")
+    dm = EgoPoseDataModule(train_sources=[SourceConfig("ego", ego, 0.75),
+                                          SourceConfig("coco", coco, 0.25, "topdown", use_3d=False)],
+                           **dict(SMALL, image_size=48, pose_only=True, batch_size=50, batches_per_epoch=8))
+    n = Counter()
+    for batch in dm.train_dataloader():
+        n.update(batch["source"].tolist())
+        coco_rows = batch["source"] == 1
+        assert not batch["has_3d"][coco_rows].any() and (batch["pose3d"][coco_rows] == 0).all()
+        assert batch["has_3d"][~coco_rows].all()
+    assert n[0] + n[1] == 400 and 0.68 < n[0] / 400 < 0.82
+
+
+@pytest.mark.parametrize("n_shards,per_shard", [(8, 3), (2, 7)], ids=["by_shard", "by_sample"])
+def test_eval_split_over_2_ranks_x_2_workers_is_exact(make_fisheye_shards, monkeypatch, n_shards, per_shard):
+    paths, keys = make_fisheye_shards("val", n_shards=n_shards, per_shard=per_shard, size=32)
+    per_rank = []
+    for rank in (0, 1):
+        monkeypatch.setenv("RANK", str(rank))
+        monkeypatch.setenv("WORLD_SIZE", "2")
+        assert dist_info() == (rank, 2)
+        dm = EgoPoseDataModule(val_sources=[SourceConfig("ego", [str(paths[0].rsplit("/", 1)[0])])],
+                               **dict(SMALL, num_workers=2, image_size=32, heatmap_size=3, batch_size=2))
+        per_rank.append(keys_of(dm.val_dataloader()))
+    seen = per_rank[0] + per_rank[1]
+    assert sorted(seen) == sorted(keys) and len(seen) == len(set(seen))  # each sample exactly once
+    assert all(len(r) > 0 for r in per_rank)
+    # the same split again gives the same order (deterministic)
+    dm = EgoPoseDataModule(val_sources=[SourceConfig("ego", paths)], **dict(SMALL, num_workers=2, image_size=32,
+                                                                           heatmap_size=3, batch_size=2))
+    assert keys_of(dm.test_dataloader()) == per_rank[1]  # RANK=1 still set
+
+
+def test_eval_single_process_reads_everything_in_order(make_fisheye_shards):
+    paths, keys = make_fisheye_shards("val", n_shards=3, per_shard=5, size=32)
+    dm = EgoPoseDataModule(val_sources=[SourceConfig("ego", paths)], **dict(SMALL, image_size=32, heatmap_size=3))
+    batches = list(dm.val_dataloader())
+    assert keys_of(batches) == keys
+    assert all(not torch.is_tensor(b.get("image")) or b["image"].shape[-1] == 32 for b in batches)
+
+
+def _bad_shard(path, good: Sample):
+    """A tar with a good sample, a sample whose kp2d has the wrong shape, and another good one."""
+    with tarfile.open(path, "w") as tar:
+        for key, kp in (("good1", good.kp2d), ("bad", good.kp2d[:14]), ("good2", good.kp2d)):
+            members = encode(Sample(key=key, kp2d=good.kp2d, meta=good.meta, image=good.image, pose3d=good.pose3d))
+            buf = io.BytesIO()
+            np.save(buf, kp, allow_pickle=False)
+            members["kp2d.npy"] = buf.getvalue()
+            for ext, data in members.items():
+                if ext != "__key__":
+                    info = tarfile.TarInfo(f"{key}.{ext}")
+                    info.size = len(data)
+                    tar.addfile(info, io.BytesIO(data))
+
+
+def test_bad_samples_are_skipped_in_training_and_raise_in_validation(make_fisheye_shards, tmp_path):
+    from egopose_pl.data.sample import decode
+    from egopose_pl.data.shards import iter_raw_samples
+
+    paths, _ = make_fisheye_shards("ego", n_shards=1, per_shard=1, size=32)
+    good = decode(next(iter_raw_samples(paths[0])))
+    bad = tmp_path / "bad-000000.tar"
+    _bad_shard(bad, good)
+    dm = EgoPoseDataModule(train_sources=[SourceConfig("ego", [str(bad)])], val_sources=[SourceConfig("ego", [str(bad)])],
+                           **dict(SMALL, image_size=32, heatmap_size=3, shuffle_buffer=1))
+    with pytest.warns(RuntimeWarning, match=r"bad-000000\.tar: sample 'bad'"):
+        keys = keys_of(dm.train_dataloader())
+    assert len(keys) == 12 and set(keys) == {"good1", "good2"}
+    assert dm.skipped["ego"] >= 3
+    with pytest.raises(SampleError, match=r"bad-000000\.tar: sample 'bad': kp2d\.npy must be"):
+        keys_of(dm.val_dataloader())
+    before = dm.skipped["ego"]
+    dm.num_workers = 2  # worker processes add to the same counter
+    keys_of(dm.train_dataloader())
+    assert dm.skipped["ego"] > before
+    with pytest.raises(RuntimeError, match=r"bad-000000\.tar: sample 'bad'"):  # re-raised from a worker
+        keys_of(dm.val_dataloader())
+
+
+def test_pose_only_batches_and_detector_like_corruption(make_fisheye_shards):
+    paths, _ = make_fisheye_shards("ego", n_shards=1, per_shard=6, size=64, image=False)
+    dm = EgoPoseDataModule(train_sources=[SourceConfig("ego", paths)], val_sources=[SourceConfig("ego", paths)],
+                           **dict(SMALL, pose_only=True, image_size=64, heatmap_size=15))
+    b = next(iter(dm.train_dataloader()))
+    assert "image" not in b and b["input_heatmaps"].shape == (4, 15, 15, 15)
+    v1, v2 = list(dm.val_dataloader()), list(dm.val_dataloader())
+    torch.testing.assert_close(v1[0]["input_heatmaps"], v2[0]["input_heatmaps"])  # deterministic outside training
+    with pytest.raises(SampleError, match="no image"):
+        list(EgoPoseDataModule(val_sources=[SourceConfig("ego", paths)], **SMALL).val_dataloader())
+
+
+def test_corruption_sigma_grows_where_pixels_per_cm_are_few():
+    from egopose_pl.camera import xr_egopose_camera
+
+    cam = xr_egopose_camera(800, 368)
+    near, far = np.array([[0.0, 0.05, 0.15]]), np.array([[0.0, 0.6, 1.4]])
+    assert pixel_density(cam, near)[0] > 4 * pixel_density(cam, far)[0]
+    rng = np.random.default_rng(0)
+    pose = np.stack([rng.uniform(-0.3, 0.3, 16), rng.uniform(0.1, 0.4, 16), rng.uniform(0.4, 0.8, 16)], -1)
+    pose[JOINTS.index("LeftFoot")] = far[0]
+    pose[ROOT_IDX] = near[0]
+    kp = np.concatenate([cam.project(pose[HEATMAP_TO_POSE]), np.full((15, 1), 2.0)], -1).astype(np.float32)
+    clean = CorruptionConfig(jitter_prob=0, miss_prob=0, swap_prob=0)
+    maps = corrupt_heatmaps(kp, cam, pose, 368, 47, 1.5, clean, np.random.default_rng(0))
+    foot, neck = HEATMAP_JOINTS.index("LeftFoot"), HEATMAP_JOINTS.index("Neck")
+    assert (maps[foot] > 0.5).sum() > 2 * (maps[neck] > 0.5).sum()
+    missed = corrupt_heatmaps(kp, cam, pose, 368, 47, 1.5, CorruptionConfig(miss_prob=1.0), np.random.default_rng(0))
+    assert (missed == 0).all()
+    swapped = corrupt_heatmaps(kp, cam, pose, 368, 47, 1.5, CorruptionConfig(jitter_prob=0, miss_prob=0, swap_prob=1.0),
+                               np.random.default_rng(0))
+    moved = [j for j in range(15) if not np.allclose(swapped[j], maps[j])]
+    assert len(moved) == 2 and HEATMAP_JOINTS[moved[0]].replace("Left", "Right") == HEATMAP_JOINTS[moved[1]]
+
+
+def test_lightning_fit_uses_fixed_epochs_and_checkpoints_the_stream_position(make_fisheye_shards, tmp_path):
+    import lightning as L
+
+    paths, _ = make_fisheye_shards("ego", n_shards=2, per_shard=4, size=32)
+
+    class Tiny(L.LightningModule):
+        def __init__(self):
+            super().__init__()
+            self.layer = torch.nn.Linear(15 * 3 * 3, 1)
+            self.val_keys = []
+
+        def training_step(self, batch, _):
+            return self.layer(batch["input_heatmaps"].flatten(1)).pow(2).mean()
+
+        def validation_step(self, batch, _):
+            self.val_keys += batch["key"]
+
+        def configure_optimizers(self):
+            return torch.optim.SGD(self.parameters(), lr=0.01)
+
+    dm = EgoPoseDataModule(train_sources=[SourceConfig("ego", paths)], val_sources=[SourceConfig("ego", paths)],
+                           **dict(SMALL, image_size=32, heatmap_size=3, pose_only=True))
+    model = Tiny()
+    trainer = L.Trainer(max_epochs=2, accelerator="cpu", devices=1, logger=False, enable_progress_bar=False,
+                        enable_model_summary=False, num_sanity_val_steps=0, default_root_dir=tmp_path)
+    trainer.fit(model, dm)
+    assert trainer.global_step == 6 and len(model.val_keys) == 2 * 8
+    ckpt = torch.load(next((tmp_path / "checkpoints").glob("*.ckpt")), weights_only=True)
+    assert ckpt["EgoPoseDataModule"] == {"batches_drawn": 6}
