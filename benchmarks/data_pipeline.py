@@ -6,12 +6,12 @@ then measures in ONE process (what one DataLoader worker does, 1 thread):
   samples_per_s         MixedTrainStream: tar read + shuffle buffer + decode + fisheye and photometric
                         augmentation (defaults) + heatmap targets + normalised tensors
   decode_samples_per_s  bare JPEG decode (cv2.imdecode + BGR->RGB) of the same shards' images
-  ratio                 samples_per_s / decode_samples_per_s (target >= 0.5)
+  ratio                 samples_per_s / decode_samples_per_s (target >= 0.5); also without photometric
   peak_rss_mb           peak resident memory of a fresh process streaming the same number of batches
                         from 10 shards and from 100 shards (same samples, x10 shard count): flat is good
 Last line: one JSON object.
 
-    python benchmarks/data_pipeline.py [--samples 600] [--per-shard 40]
+    python benchmarks/data_pipeline.py [--samples 600] [--per-shard 40] [--repeats 3]
 """
 
 from __future__ import annotations
@@ -32,6 +32,7 @@ import numpy as np
 import torch
 
 from egopose_pl.camera import xr_egopose_camera
+from egopose_pl.data.augment import AugmentConfig, PhotometricAugment
 from egopose_pl.data.datamodule import EgoPoseDataModule, SourceConfig
 from egopose_pl.data.sample import Sample, decode_image, make_meta
 from egopose_pl.data.shards import ShardWriter, iter_raw_samples
@@ -74,13 +75,18 @@ def generate(directory: Path, n_shards: int, per_shard: int, seed: int = 0) -> l
     return sorted(str(p) for p in directory.glob("bench-*.tar"))
 
 
-def make_datamodule(shards: list[str], batch_size: int = 16) -> EgoPoseDataModule:
+NO_PHOTOMETRIC = AugmentConfig(photometric=PhotometricAugment(color_prob=0, hsv_prob=0, noise_prob=0, blur_prob=0,
+                                                              jpeg_prob=0))
+
+
+def make_datamodule(shards: list[str], batch_size: int = 16, augment: AugmentConfig | None = None) -> EgoPoseDataModule:
     return EgoPoseDataModule(train_sources=[SourceConfig("bench", shards)], batch_size=batch_size, num_workers=0,
-                             image_size=SIZE, heatmap_size=47, batches_per_epoch=10**9, shuffle_buffer=200)
+                             image_size=SIZE, heatmap_size=47, batches_per_epoch=10**9, shuffle_buffer=200,
+                             augment=augment or AugmentConfig())
 
 
-def pipeline_rate(shards: list[str], samples: int, warmup: int = 50) -> float:
-    stream = iter(make_datamodule(shards).train_dataset(rank=0))
+def pipeline_rate(shards: list[str], samples: int, warmup: int = 50, augment: AugmentConfig | None = None) -> float:
+    stream = iter(make_datamodule(shards, augment=augment).train_dataset(rank=0))
     for _ in range(warmup):
         next(stream)
     t = time.perf_counter()
@@ -117,6 +123,7 @@ def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--samples", type=int, default=600, help="samples timed per measurement")
     ap.add_argument("--per-shard", type=int, default=40)
+    ap.add_argument("--repeats", type=int, default=3, help="interleaved repeats; the best of each is kept")
     ap.add_argument("--shards", type=int, default=10, help="shards of the small set (the large one has x10)")
     ap.add_argument("--probe", help=argparse.SUPPRESS)
     ap.add_argument("--probe-batches", type=int, default=40, help=argparse.SUPPRESS)
@@ -137,9 +144,14 @@ def main(argv: list[str] | None = None) -> int:
                 shutil.copy(shard, large_dir / f"c{copy}-{Path(shard).name}")
         print(f"generated {len(small)} shards x {args.per_shard} samples in {time.perf_counter() - t:.1f} s; "
               f"{sum(Path(s).stat().st_size for s in small) / len(small) / args.per_shard / 1e3:.1f} kB/sample")
-        rate = pipeline_rate(small, args.samples)
-        dec = decode_rate(small, args.samples)
-        print(f"training path: {rate:.1f} samples/s; bare JPEG decode: {dec:.1f} samples/s; ratio {rate / dec:.2f}")
+        rates, decs, plains = [], [], []
+        for _ in range(args.repeats):  # interleaved, best of each: robust to other load on the machine
+            rates.append(pipeline_rate(small, args.samples))
+            decs.append(decode_rate(small, args.samples))
+            plains.append(pipeline_rate(small, args.samples, augment=NO_PHOTOMETRIC))
+        rate, dec, plain = max(rates), max(decs), max(plains)
+        print(f"training path: {rate:.1f} samples/s ({plain:.1f} without photometric); "
+              f"bare JPEG decode: {dec:.1f} samples/s; ratio {rate / dec:.2f} ({plain / dec:.2f})")
         memory = {}
         for name in ("small", "large"):
             out = subprocess.run([sys.executable, __file__, "--probe", str(work / name),
@@ -152,8 +164,9 @@ def main(argv: list[str] | None = None) -> int:
     finally:
         shutil.rmtree(work, ignore_errors=True)
     print(json.dumps({"samples_per_s": round(rate, 1), "decode_samples_per_s": round(dec, 1),
-                      "ratio": round(rate / dec, 3), "peak_rss_mb": memory, "image_size": SIZE,
-                      "samples": args.samples, "threads": 1}))
+                      "ratio": round(rate / dec, 3), "samples_per_s_no_photometric": round(plain, 1),
+                      "ratio_no_photometric": round(plain / dec, 3), "peak_rss_mb": memory, "image_size": SIZE,
+                      "samples": args.samples, "repeats": args.repeats, "threads": 1}))
     return 0
 
 

@@ -145,10 +145,12 @@ def test_photometric_keeps_the_black_image_circle():
     inside = np.hypot(xx - 47.5, yy - 47.5) < 40
     image = np.zeros((size, size, 3), np.uint8)
     image[inside] = (120, 90, 60)
+    image[40:44, 40:44] = (0, 0, 200)  # dark in two channels only: not part of the black area
     cfg = PhotometricAugment(color_prob=1.0, hsv_prob=1.0, noise_prob=1.0, noise_std=(0.05, 0.05), blur_prob=0.0,
                              jpeg_prob=1.0)
     out, levels = Photometric(cfg, seed=0)(image, np.random.default_rng(0), keep_black=True)
     assert (out[~inside] == 0).all()
+    assert (out[40:44, 40:44, 0] > 0).any()
     assert np.abs(out[inside].astype(int) - image[inside]).mean() > 1.0
     assert levels.shape == (3, 256) and (levels[:, 0] == 0).all() and not np.allclose(levels, IDENTITY_LEVELS)
     free, _ = Photometric(cfg, seed=0)(image, np.random.default_rng(0), keep_black=False)
@@ -170,3 +172,18 @@ def test_normalise_image_applies_levels_and_imagenet_statistics():
     np.testing.assert_allclose(normalise_image(image, mean, std, half),
                                (image.transpose(2, 0, 1) / 510.0 - np.array(mean)[:, None, None])
                                / np.array(std)[:, None, None], atol=1e-5)
+
+
+def test_a_lens_with_tangential_distortion_is_not_rotated_but_still_scaled_and_flipped():
+    rng = np.random.default_rng(6)
+    camera = Pinhole(fx=150.0, fy=150.0, cx=64.0, cy=64.0, width=128, height=128, k=(-0.1, 0.0, 0.0), p=(1e-3, -2e-3))
+    scaled = 0
+    for _ in range(20):
+        pose = rng.uniform([-0.4, -0.4, 1.5], [0.4, 0.4, 3.0], (16, 3))
+        geo = Geometry(camera, labels_for(camera, pose), pose.astype(np.float32))
+        topdown_geometry(geo, TopdownAugment(1.0, (0.8, 1.2), 1.0, 30.0, 0.5), rng)
+        assert abs(geo.affine[0, 1]) < 1e-12  # no rotation
+        scaled += geo.camera.fx != camera.fx
+        kp, pose_aug, _ = geo.labels()
+        assert np.abs(geo.camera.project(pose_aug.astype(np.float64)[HEATMAP_TO_POSE]) - kp[:, :2]).max() < 0.05
+    assert scaled > 10

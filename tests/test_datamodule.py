@@ -14,7 +14,7 @@ from egopose_pl.camera import camera_from_dict
 from egopose_pl.data.batch import CAMERA_MODEL_IDS
 from egopose_pl.data.corruption import CorruptionConfig, corrupt_heatmaps, pixel_density
 from egopose_pl.data.datamodule import EgoPoseDataModule, SourceConfig, dist_info
-from egopose_pl.data.sample import Sample, SampleError, encode, make_meta
+from egopose_pl.data.sample import Sample, SampleError, encode
 from egopose_pl.skeleton import HEATMAP_JOINTS, HEATMAP_TO_POSE, JOINTS, ROOT_IDX
 
 SMALL = dict(batch_size=4, num_workers=0, image_size=64, heatmap_size=7, batches_per_epoch=3, shuffle_buffer=4)

@@ -12,6 +12,8 @@ Profiles (reference/geometry-and-augmentation.md):
 - topdown (front-facing 2D crops): scale and rotation about the image centre, flip. The camera follows
   exactly (zoom + rotation about the principal point + a shift of the principal point), so a pinhole
   source with 3D stays consistent too.
+- A lens that cannot be rotated consistently (fx != fy, or tangential distortion such as Human3.6M's)
+  gets no rotation; the other parts still apply.
 - photometric: albumentations colour / noise / blur / JPEG, with the black image-circle of a fisheye
   image re-applied afterwards (pixels that were black stay black).
 """
@@ -165,11 +167,20 @@ def _chance(rng: np.random.Generator, p: float) -> bool:
     return p > 0 and rng.random() < p
 
 
+def can_rotate(camera: Camera) -> bool:
+    """Whether the lens is radially symmetric enough (fx ~ fy, no tangential distortion) to rotate."""
+    try:
+        camera.rotate(0.0)
+    except ValueError:
+        return False
+    return True
+
+
 def fisheye_geometry(geo: Geometry, cfg: FisheyeAugment, rng: np.random.Generator) -> None:
     """Zoom, rotation and flip about the principal point, each with its probability."""
     if _chance(rng, cfg.zoom_prob):
         geo.zoom(float(rng.uniform(*cfg.zoom_range)))
-    if _chance(rng, cfg.rotate_prob):
+    if _chance(rng, cfg.rotate_prob) and can_rotate(geo.camera):
         geo.rotate(math.radians(float(rng.uniform(-cfg.max_rotate_deg, cfg.max_rotate_deg))))
     if _chance(rng, cfg.flip_prob):
         geo.flip()
@@ -179,7 +190,7 @@ def topdown_geometry(geo: Geometry, cfg: TopdownAugment, rng: np.random.Generato
     """Scale and rotation about the image centre, then flip, each with its probability."""
     scale = float(rng.uniform(*cfg.scale_range)) if _chance(rng, cfg.scale_prob) else 1.0
     angle = math.radians(float(rng.uniform(-cfg.max_rotate_deg, cfg.max_rotate_deg))) \
-        if _chance(rng, cfg.rotate_prob) else 0.0
+        if _chance(rng, cfg.rotate_prob) and can_rotate(geo.camera) else 0.0
     if scale != 1.0 or angle != 0.0:
         cam = geo.camera
         geo.about_point(((cam.width - 1) / 2, (cam.height - 1) / 2), scale, angle)
@@ -227,12 +238,12 @@ class Photometric:
         chosen = [compose for p, compose in self.parts if _chance(rng, p)]
         if not chosen:
             return image, levels
-        black = cv2.inRange(image, (0, 0, 0), (3, 3, 3)) > 0 if keep_black and self.cfg.keep_black_mask else None
+        keep = cv2.bitwise_not(cv2.inRange(image, (0, 0, 0), (3, 3, 3))) \
+            if keep_black and self.cfg.keep_black_mask else None
         for compose in chosen:
             image = compose(image=image)["image"]
-        if black is not None and black.any():
-            image = image.copy()
-            image[black] = 0
+        if keep is not None:  # 0 where every channel was <= 3: those pixels go back to black
+            image = cv2.bitwise_and(image, image, mask=keep)
         return image, levels
 
 

@@ -24,15 +24,13 @@ Pose-only mode decodes no images; `input_heatmaps` are detector-like maps from t
 
 from __future__ import annotations
 
-import math
 import multiprocessing
 import os
 import warnings
 import zlib
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import Any, Iterator, Literal
 
-import cv2
 import lightning as L
 import numpy as np
 import torch
@@ -73,10 +71,6 @@ def dist_info() -> tuple[int, int]:
 def _worker() -> tuple[int, int]:
     info = get_worker_info()
     return (0, 1) if info is None else (info.id, info.num_workers)
-
-
-def _worker_init(_: int) -> None:
-    cv2.setNumThreads(1)  # the DataLoader workers are the parallelism
 
 
 def camera_vector(camera: Camera) -> tuple[int, np.ndarray]:
@@ -331,8 +325,7 @@ class EgoPoseDataModule(L.LightningDataModule):
 
     def _loader_kwargs(self, batch_size: int) -> dict[str, Any]:
         return dict(batch_size=batch_size, num_workers=self.num_workers, collate_fn=collate,
-                    pin_memory=self.pin_memory, persistent_workers=False,
-                    worker_init_fn=_worker_init if self.num_workers > 0 else None)
+                    pin_memory=self.pin_memory, persistent_workers=False)
 
     @property
     def skipped(self) -> dict[str, int]:
