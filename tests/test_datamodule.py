@@ -12,7 +12,8 @@ import torch
 
 from egopose_pl.camera import camera_from_dict
 from egopose_pl.data.batch import CAMERA_MODEL_IDS
-from egopose_pl.data.corruption import CorruptionConfig, corrupt_heatmaps, pixel_density
+from egopose_pl.camera import pixel_density
+from egopose_pl.data.corruption import CorruptionConfig, corrupt_heatmaps
 from egopose_pl.data.datamodule import EgoPoseDataModule, SourceConfig, dist_info
 from egopose_pl.data.sample import Sample, SampleError, encode
 from egopose_pl.skeleton import HEATMAP_JOINTS, HEATMAP_TO_POSE, JOINTS, ROOT_IDX

@@ -9,7 +9,8 @@ from egopose_pl.data.synthetic.body import DOFS, forward_kinematics, procedural_
 from egopose_pl.data.synthetic.render import (JOINT_PARTS, OCCLUSION_SPHERES, PART_NAMES, PARTS, Appearance,
                                               Renderer, _anchor, _radii, joint_visibility, part_spheres,
                                               random_appearance, random_room)
-from egopose_pl.data.synthetic.rig import (camera_poses, density_table, lens_camera, pixel_density, random_mount,
+from egopose_pl.camera import pixel_density
+from egopose_pl.data.synthetic.rig import (camera_poses, density_table, lens_camera, random_mount,
                                            world_to_camera)
 from egopose_pl.skeleton import HEATMAP_JOINTS, HEATMAP_TO_POSE, LOWER_BODY, UPPER_BODY
 
@@ -127,19 +128,19 @@ def test_left_hand_appears_where_the_camera_puts_it():
     assert label[y, int(round(2 * camera.cx - u))] != PART_NAMES.index("handLeft") + 1
 
 
-def test_pixel_density_formula_matches_finite_differences():
+def test_pixel_density_matches_the_reference_formulas():
+    """radial = (dr/dtheta) / d, tangential = (r / sin theta) / d, r = f theta_d(theta)."""
     camera = lens_camera("xr_egopose", SIZE)
-    p = np.array([0.2, 0.3, 0.5])
+    p = np.array([[0.2, 0.3, 0.5], [0.1, -0.4, -0.05]])  # 40 and 97 degrees off-axis
     radial, tangential = pixel_density(camera, p)
-    d, eps = np.linalg.norm(p), 1e-5
-    # move 1 cm sideways (tangential) and 1 cm off-axis in the radial plane
-    rho_dir = np.array([p[0], p[1], 0]) / np.hypot(p[0], p[1])
-    ortho = np.array([-rho_dir[1], rho_dir[0], 0])
-    uv0 = camera.project(p)
-    t_num = np.linalg.norm(camera.project(p + eps * ortho) - uv0) / (eps * 100)
-    theta_dir = np.cross(ortho, p / d)  # perpendicular to the ray, in the radial plane
-    r_num = np.linalg.norm(camera.project(p + eps * theta_dir) - uv0) / (eps * 100)
-    assert radial == pytest.approx(r_num, rel=2e-2) and tangential == pytest.approx(t_num, rel=2e-2)
+    d = np.linalg.norm(p, axis=-1)
+    theta = np.arctan2(np.hypot(p[:, 0], p[:, 1]), p[:, 2])
+    k1, k2, k3, k4 = camera.k
+    t2 = theta**2
+    r = camera.fx * theta * (1 + k1 * t2 + k2 * t2**2 + k3 * t2**3 + k4 * t2**4)
+    dr = camera.fx * (1 + 3 * k1 * t2 + 5 * k2 * t2**2 + 7 * k3 * t2**3 + 9 * k4 * t2**4)
+    np.testing.assert_allclose(radial, dr / d / 100, rtol=2e-3)
+    np.testing.assert_allclose(tangential, r / np.sin(theta) / d / 100, rtol=2e-3)
 
 
 def test_lower_body_gets_fewer_pixels_per_cm(scene):

@@ -303,3 +303,24 @@ def xr_egopose_world_to_camera(trans, rot_deg) -> np.ndarray:
 def transform_points(matrix: np.ndarray, points: np.ndarray) -> np.ndarray:
     """Apply a (4, 4) rigid transform to (..., 3) points."""
     return points @ matrix[:3, :3].T + matrix[:3, 3]
+
+
+def pixel_density(camera: Camera, points, step: float = 1e-4) -> tuple[np.ndarray, np.ndarray]:
+    """(..., 3) camera-frame points (metres) -> radial and tangential pixels per centimetre, (...,) each.
+
+    Radial: along the direction of growing off-axis angle, (dr/dtheta) / d for a fisheye; tangential:
+    around the optical axis, (r / sin theta) / d. Central differences of `project`, so any model works.
+    NaN where the point does not project.
+    """
+    p = np.asarray(points, np.float64)
+    ray = p / np.maximum(np.linalg.norm(p, axis=-1, keepdims=True), 1e-12)
+    around = np.cross(np.array([0.0, 0.0, 1.0]), ray)
+    norm = np.linalg.norm(around, axis=-1, keepdims=True)
+    around = np.where(norm > 1e-9, around / np.maximum(norm, 1e-12), np.array([0.0, 1.0, 0.0]))
+    outward = np.cross(around, ray)
+
+    def moved(direction):
+        uv = camera.project(np.stack([p + step * direction, p - step * direction]))
+        return np.linalg.norm(uv[0] - uv[1], axis=-1) / (2 * step * 100.0)
+
+    return moved(outward), moved(around)

@@ -22,7 +22,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ..camera import Camera
+from ..camera import Camera, pixel_density
 from ..skeleton import HEATMAP_FLIP_PERM, HEATMAP_TO_POSE
 from . import heatmaps as hm
 
@@ -40,25 +40,12 @@ class CorruptionConfig:
     swap_prob: float = 0.05  # chance per sample of swapping one left/right pair
 
 
-def pixel_density(camera: Camera, points: np.ndarray, step: float = 0.01) -> np.ndarray:
-    """(N, 3) camera-frame metres -> (N,) pixels per centimetre at each point (NaN where the point does
-    not project)."""
-    p = np.asarray(points, np.float64)
-    ray = p / np.maximum(np.linalg.norm(p, axis=-1, keepdims=True), 1e-9)
-    helper = np.where(np.abs(ray[:, :1]) < 0.9, [[1.0, 0, 0]], [[0, 1.0, 0]])
-    e1 = np.cross(ray, helper)
-    e1 /= np.maximum(np.linalg.norm(e1, axis=-1, keepdims=True), 1e-12)
-    e2 = np.cross(ray, e1)
-    uv = camera.project(np.stack([p, p + step * e1, p + step * e2], 0))  # (3, N, 2)
-    moved = np.linalg.norm(uv[1:] - uv[0], axis=-1).mean(0)
-    return moved / (step * 100.0)
-
-
 def sigma_scale(camera: Camera, pose3d: np.ndarray | None, image_size: int, cfg: CorruptionConfig) -> np.ndarray:
     """(K,) factor >= 1 on the heatmap sigma of each heatmap joint from its pixel density."""
     if pose3d is None:
         return np.ones(len(HEATMAP_TO_POSE))
-    density = pixel_density(camera, pose3d[HEATMAP_TO_POSE])
+    radial, tangential = pixel_density(camera, pose3d[HEATMAP_TO_POSE])
+    density = np.sqrt(radial * tangential)  # px per cm, geometric mean of the two directions
     ref = cfg.ref_px_per_cm * image_size / REF_IMAGE_SIZE
     scale = np.where(np.isfinite(density) & (density > 0), ref / np.where(density > 0, density, 1.0), 1.0)
     return np.clip(scale, 1.0, cfg.max_sigma_scale)

@@ -13,7 +13,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ...camera import KannalaBrandt, synthetic_equidistant_camera, xr_egopose_camera
+from ...camera import KannalaBrandt, pixel_density, synthetic_equidistant_camera, xr_egopose_camera
 from .body import rot_y, rot_z
 
 LENSES = ("xr_egopose", "equidistant")
@@ -69,21 +69,6 @@ def camera_poses(head_pos: np.ndarray, head_rot: np.ndarray, mount: Mount) -> tu
 def world_to_camera(points: np.ndarray, centre: np.ndarray, rot: np.ndarray) -> np.ndarray:
     """(T, N, 3) world points, (T, 3) centres, (T, 3, 3) camera-to-world -> (T, N, 3) camera frame."""
     return np.einsum("tji,tnj->tni", rot, points - centre[:, None, :])
-
-
-def pixel_density(camera: KannalaBrandt, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Pixels per centimetre at camera-frame points (..., 3) (metres): radial (dr/dtheta) / d and
-    tangential (r / sin theta) / d, d = distance to the camera, r(theta) = f * theta_d(theta)."""
-    points = np.asarray(points, np.float64)
-    d = np.linalg.norm(points, axis=-1)
-    theta = np.arctan2(np.hypot(points[..., 0], points[..., 1]), points[..., 2])
-    k1, k2, k3, k4 = camera.k
-    f = 0.5 * (camera.fx + camera.fy)
-    t2 = theta * theta
-    r = f * theta * (1 + t2 * (k1 + t2 * (k2 + t2 * (k3 + t2 * k4))))
-    dr = f * (1 + t2 * (3 * k1 + t2 * (5 * k2 + t2 * (7 * k3 + t2 * 9 * k4))))
-    tangential = np.where(theta > 1e-6, r / np.maximum(np.sin(theta), 1e-12), dr)
-    return dr / (100 * d), tangential / (100 * d)
 
 
 def density_table(camera: KannalaBrandt, pose3d: np.ndarray) -> dict[str, tuple[float, float]]:
