@@ -4,7 +4,9 @@ Generates its own shards (random-but-valid fisheye Samples: the xR-EgoPose lens 
 joints in front of it, kp2d their projection, a real JPEG image with a black outside-the-circle area),
 then measures in ONE process (what one DataLoader worker does, 1 thread):
   samples_per_s         MixedTrainStream: tar read + shuffle buffer + decode + fisheye and photometric
-                        augmentation (defaults) + heatmap targets + normalised tensors
+                        augmentation (defaults) + heatmap targets + tensors (the image as the loaders
+                        deliver it: (3, H, W) uint8; the IMAGENET normalisation runs on the device in
+                        the stages' on_after_batch_transfer, data/batch.py, and is not timed here)
   decode_samples_per_s  bare JPEG decode (cv2.imdecode + BGR->RGB) of the same shards' images
   ratio                 samples_per_s / decode_samples_per_s (target >= 0.5); also without photometric
   peak_rss_mb           peak resident memory of a fresh process streaming the same number of batches

@@ -6,10 +6,12 @@ import math
 
 import numpy as np
 import pytest
+import torch
 
 from egopose_pl.camera import Pinhole, synthetic_equidistant_camera, xr_egopose_camera
 from egopose_pl.data.augment import (IDENTITY_LEVELS, FisheyeAugment, Geometry, Photometric, PhotometricAugment,
-                                     TopdownAugment, fisheye_geometry, normalise_image, topdown_geometry)
+                                     TopdownAugment, chw_image, fisheye_geometry, topdown_geometry)
+from egopose_pl.data.batch import normalise_images
 from egopose_pl.skeleton import HEATMAP_FLIP_PERM, HEATMAP_JOINTS, HEATMAP_TO_POSE, JOINTS
 
 ALWAYS = FisheyeAugment(rotate_prob=1.0, max_rotate_deg=45.0, flip_prob=0.5, zoom_prob=1.0, zoom_range=(0.9, 1.1))
@@ -149,10 +151,13 @@ def test_photometric_keeps_the_black_image_circle():
     cfg = PhotometricAugment(color_prob=1.0, hsv_prob=1.0, noise_prob=1.0, noise_std=(0.05, 0.05), blur_prob=0.0,
                              jpeg_prob=1.0)
     out, levels = Photometric(cfg, seed=0)(image, np.random.default_rng(0), keep_black=True)
+    assert out.shape == image.shape and out.dtype == np.uint8
     assert (out[~inside] == 0).all()
     assert (out[40:44, 40:44, 0] > 0).any()
     assert np.abs(out[inside].astype(int) - image[inside]).mean() > 1.0
-    assert levels.shape == (3, 256) and (levels[:, 0] == 0).all() and not np.allclose(levels, IDENTITY_LEVELS)
+    assert levels.shape == (3, 256) and levels.dtype == np.uint8 and (levels[:, 0] == 0).all()
+    assert not np.array_equal(levels, IDENTITY_LEVELS)
+    assert (chw_image(out, levels)[:, ~inside] == 0).all()  # the colour table keeps black black
     free, _ = Photometric(cfg, seed=0)(image, np.random.default_rng(0), keep_black=False)
     assert (free[~inside] > 0).any()  # the noise does reach the outside without the mask
     again, levels2 = Photometric(cfg, seed=0)(image, np.random.default_rng(0), keep_black=True)
@@ -160,18 +165,24 @@ def test_photometric_keeps_the_black_image_circle():
     np.testing.assert_array_equal(levels2, levels)
 
 
-def test_normalise_image_applies_levels_and_imagenet_statistics():
+def test_chw_image_applies_levels_and_the_device_normalisation_uses_imagenet_statistics():
     rng = np.random.default_rng(0)
     image = rng.integers(0, 256, (8, 10, 3), dtype=np.uint8)
+    out = chw_image(image)
+    assert out.shape == (3, 8, 10) and out.dtype == np.uint8
+    np.testing.assert_array_equal(out, image.transpose(2, 0, 1))
+    half = (IDENTITY_LEVELS // 2).astype(np.uint8)
+    half[2] = 255 - IDENTITY_LEVELS[2]  # a different table per channel
+    expected = np.stack([image[..., 0] // 2, image[..., 1] // 2, 255 - image[..., 2]])
+    np.testing.assert_array_equal(chw_image(image, half), expected)
     mean, std = (0.485, 0.456, 0.406), (0.229, 0.224, 0.225)
-    out = normalise_image(image, mean, std)
-    expected = (image.transpose(2, 0, 1) / 255.0 - np.array(mean)[:, None, None]) / np.array(std)[:, None, None]
-    assert out.shape == (3, 8, 10) and out.dtype == np.float32
-    np.testing.assert_allclose(out, expected, atol=1e-5)
-    half = IDENTITY_LEVELS * 0.5
-    np.testing.assert_allclose(normalise_image(image, mean, std, half),
-                               (image.transpose(2, 0, 1) / 510.0 - np.array(mean)[:, None, None])
+    normalised = normalise_images(torch.from_numpy(out)[None])
+    assert normalised.dtype == torch.float32 and normalised.shape == (1, 3, 8, 10)
+    np.testing.assert_allclose(normalised[0].numpy(), (image.transpose(2, 0, 1) / 255.0 - np.array(mean)[:, None, None])
                                / np.array(std)[:, None, None], atol=1e-5)
+    assert normalise_images(normalised) is normalised  # float: already normalised
+    with pytest.raises(ValueError, match="uint8"):
+        normalise_images(torch.zeros(1, 4, 8, 8, dtype=torch.uint8))
 
 
 def test_a_lens_with_tangential_distortion_is_not_rotated_but_still_scaled_and_flipped():

@@ -150,6 +150,8 @@ def test_results_report_warns_without_results(tmp_path):
 def test_viz_primitives():
     img = viz.to_uint8_image(torch.zeros(3, 8, 8))
     assert img.dtype == np.uint8 and img.shape == (8, 8, 3) and abs(int(img[0, 0, 0]) - 124) <= 1  # mean red
+    loader_image = torch.arange(3 * 4 * 5, dtype=torch.uint8).reshape(3, 4, 5)  # as the loaders deliver it
+    np.testing.assert_array_equal(viz.to_uint8_image(loader_image), loader_image.permute(1, 2, 0).numpy())
     kp = np.array([[2, 2, 2], [6, 6, 0]] + [[np.nan, np.nan, 2]] * 13, np.float64)
     drawn = viz.draw_skeleton_2d(np.zeros((8, 8, 3), np.uint8), kp, (255, 0, 0), thickness=1)
     assert drawn[2, 2, 0] == 255 and drawn[6, 6].sum() == 0  # invisible joint skipped

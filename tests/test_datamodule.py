@@ -57,8 +57,8 @@ def test_train_batches_follow_the_batch_contract(make_fisheye_shards):
     batches = list(loader)
     assert len(loader) == 3 and len(batches) == 3  # fixed batches per epoch
     b = batches[0]
-    assert b["image"].shape == (4, 3, 64, 64) and b["image"].dtype == torch.float32
-    assert -3 < b["image"].mean() < 3 and b["image"].std() > 0.1  # normalised, not 0..255
+    assert b["image"].shape == (4, 3, 64, 64) and b["image"].dtype == torch.uint8  # normalised on the device
+    assert b["image"].float().std() > 5  # real image content, not a constant
     assert b["heatmaps"].shape == (4, 15, 7, 7) and b["joint_weight"].shape == (4, 15)
     assert b["kp2d"].shape == (4, 15, 3) and b["pose3d"].shape == (4, 16, 3)
     assert (b["pose3d"][:, ROOT_IDX] == 0).all() and b["has_3d"].all() and (b["pose3d_mask"] == 1).all()

@@ -78,7 +78,7 @@ def test_data_tour_runs(tmp_path):  # ~7 s on 2 cores
     assert _number(text, r"heatmap round-trip error: max ([\d.]+) px") < 0.5
     # the lens gives the neck more pixels per cm than the feet
     assert _number(text, r"density Neck ([\d.]+) px/cm") > _number(text, r"LeftFoot ([\d.]+) px/cm")
-    assert re.search(r"image\s+\(4, 3, 128, 128\) torch.float32", text), "no batch of 4 images"
+    assert re.search(r"image\s+\(4, 3, 128, 128\) torch.uint8", text), "no batch of 4 uint8 images"
     assert _images(nb) >= 7
     assert sorted(p.name for p in (tmp_path / "synthetic").glob("*.tar")) == [
         "test-s0002-000000.tar", "train-s0000-000000.tar", "val-s0001-000000.tar"]

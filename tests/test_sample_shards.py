@@ -1,3 +1,4 @@
+import io
 import json
 import os
 import subprocess
@@ -197,3 +198,47 @@ def test_data_check_cli_json_and_exit_status(damaged_shards):
     assert bad.returncode == 1 and "BAD" in bad.stdout and "nanpose" in bad.stdout
     missing = subprocess.run(exe + [str(damaged_shards / "nope.tar")], capture_output=True, text=True)
     assert missing.returncode == 2 and "nope.tar" in missing.stderr
+
+
+@pytest.mark.parametrize("fmt", [tarfile.USTAR_FORMAT, tarfile.GNU_FORMAT, tarfile.PAX_FORMAT])
+def test_tar_reader_matches_tarfile_for_every_header_format(tmp_path, fmt):
+    """iter_raw_samples' own tar reader: long names (GNU 'L' / pax 'path' / ustar prefix), pax headers,
+    directories and empty members, as tarfile reads them; a truncation anywhere is a damaged tar."""
+    path = tmp_path / "x.tar"
+    deep = "d" * 90 + "/" + "e" * 60  # > 100 chars: ustar prefix, GNU long name or pax path
+    members = [(f"{deep}/k0.json", b"{}"), (f"{deep}/k0.kp2d.npy", bytes(range(256)) * 3),
+               ("k1.json", b""), ("k1.jpg", b"\xff" * 512), ("k2." + "j" * 120 if fmt != tarfile.USTAR_FORMAT
+                                                            else "k2.json", b"x" * 1000)]
+    with tarfile.open(path, "w", format=fmt) as tar:
+        tar.addfile(_dir_info("adir"))
+        for name, data in members:
+            info = tarfile.TarInfo(name)
+            info.size = len(data)
+            if fmt == tarfile.PAX_FORMAT:
+                info.pax_headers = {"comment": "é ünïcode"}
+            tar.addfile(info, io.BytesIO(data))
+    expected = {}
+    with tarfile.open(path, "r|") as tar:
+        for m in tar:
+            if m.isfile():
+                key, _, ext = os.path.basename(m.name).partition(".")
+                expected.setdefault(key, {"__key__": key, "__url__": str(path)})[ext] = tar.extractfile(m).read()
+    got = list(iter_raw_samples(str(path)))
+    assert got == list(expected.values()) and len(got) == 3
+    data = path.read_bytes()
+    last = -(-len(data.rstrip(b"\0")) // 512) * 512  # end of the last member's padded data
+    for cut in (last, 512 * 3, 700):  # no end block, at a header boundary, inside a member
+        (tmp_path / "cut.tar").write_bytes(data[:cut])
+        with pytest.raises(S.SampleError, match="damaged tar"):
+            list(iter_raw_samples(str(tmp_path / "cut.tar")))
+    broken = bytearray(data)
+    broken[10] ^= 0xFF  # first header's name: checksum no longer matches
+    (tmp_path / "bad.tar").write_bytes(bytes(broken))
+    with pytest.raises(S.SampleError, match="checksum"):
+        list(iter_raw_samples(str(tmp_path / "bad.tar")))
+
+
+def _dir_info(name: str) -> tarfile.TarInfo:
+    info = tarfile.TarInfo(name)
+    info.type = tarfile.DIRTYPE
+    return info

@@ -178,3 +178,21 @@ def test_end_to_end_starts_as_the_two_stages(tmp_path):
     with pytest.raises(ValueError, match="architecture differs.*lifter"):
         _, single_path, _ = _fit_and_save(small(LiftingStage, lifter="single"), tmp_path, "single", steps=1)
         small(EndToEnd, lifter_checkpoint=str(single_path))
+
+
+def test_uint8_loader_images_are_normalised_on_the_device_before_the_steps(tmp_path):
+    from egopose_pl.data.batch import normalise_images
+
+    raw = torch.randint(0, 256, (2, 3, S, S), dtype=torch.uint8, generator=torch.Generator().manual_seed(0))
+    as_loaded = {**make_batch(2, image_size=S), "image": raw}
+    normalised = {**as_loaded, "image": normalise_images(raw)}
+    model = small(HeatmapStage)
+    moved = model.on_after_batch_transfer(as_loaded, 0)
+    assert moved["image"].dtype == torch.float32 and torch.equal(moved["image"], normalised["image"])
+    assert as_loaded["image"].dtype == torch.uint8  # the loader's dict is not modified
+    assert model.on_after_batch_transfer(normalised, 0)["image"] is normalised["image"]  # float: as is
+    losses = []
+    for batch in (as_loaded, normalised):  # a real Trainer applies the hook: same loss either way
+        trainer(tmp_path).validate(model, loader([batch]), verbose=False)
+        losses.append(model.trainer.callback_metrics["val/loss"].item())
+    assert losses[0] == pytest.approx(losses[1], rel=1e-5)

@@ -16,7 +16,7 @@ import lightning.pytorch as pl
 import numpy as np
 import torch
 from lightning.pytorch.callbacks import BasePredictionWriter
-from lightning.pytorch.loggers import TensorBoardLogger
+from lightning.pytorch.loggers import CSVLogger, TensorBoardLogger
 from lightning.pytorch.utilities import rank_zero_warn
 
 from . import viz
@@ -26,8 +26,15 @@ from .skeleton import HEATMAP_JOINTS, JOINTS
 
 
 def log_dir(trainer: pl.Trainer) -> Path:
-    """The run's log directory (the logger's version folder), else default_root_dir."""
-    return Path(trainer.log_dir or trainer.default_root_dir)
+    """The run's log directory (the first logger's version folder), else default_root_dir.
+
+    Not `trainer.log_dir`: that broadcasts from rank 0, a collective that deadlocks DDP when only rank 0
+    calls it (the figure and report callbacks write on rank 0 only)."""
+    logger = trainer.loggers[0] if trainer.loggers else None
+    if logger is None:
+        return Path(trainer.default_root_dir)
+    path = logger.log_dir if isinstance(logger, (TensorBoardLogger, CSVLogger)) else logger.save_dir
+    return Path(path or trainer.default_root_dir)
 
 
 def log_image(trainer: pl.Trainer, tag: str, image: np.ndarray, step: int) -> Path:

@@ -3,8 +3,9 @@
 - Configs are YAML files in conf/ parsed in `omegaconf+` mode: `${...}` interpolation sees later config
   files and command-line overrides.
 - Every run writes into `trainer.default_root_dir` (default `runs/<job>`): config.yaml (resolved;
-  overwritten on a SLURM requeue), TensorBoard events, metrics.csv, checkpoints/{best,last}.ckpt,
-  figures and the test report.
+  overwritten on a SLURM requeue), TensorBoard events, metrics.csv (appended to by a resumed run or a
+  later validate / test in the same directory), checkpoints/{best,last}.ckpt, figures and the test report.
+- A missing shard pattern or checkpoint file ends the command with one line on stderr and exit code 2.
 - Checkpoints are read with `weights_only=True`; `--ckpt_path last` resumes model, optimiser,
   scheduler, loop counters and the data stream of the same run. Stage weights for another stage come
   in through init arguments (e.g. EndToEnd.heatmap_checkpoint), never through --ckpt_path.
@@ -12,14 +13,17 @@
 
 from __future__ import annotations
 
+import csv
 import sys
 from pathlib import Path
 
 import torch
+from lightning.fabric.loggers.logger import rank_zero_experiment
 from lightning.pytorch import LightningModule, Trainer
 from lightning.pytorch.callbacks import ModelCheckpoint
 from lightning.pytorch.cli import LightningCLI
 from lightning.pytorch.loggers import CSVLogger, TensorBoardLogger
+from lightning.pytorch.loggers.csv_logs import ExperimentWriter
 
 from .data.datamodule import EgoPoseDataModule
 
@@ -49,6 +53,31 @@ class PeriodicCheckpoint(ModelCheckpoint):
         self._save_last_checkpoint(trainer, self._monitor_candidates(trainer))
 
 
+class _AppendingWriter(ExperimentWriter):
+    """CSV writer that keeps an existing metrics.csv (a resumed / requeued run or a later validate/test
+    appends to it) instead of deleting it; the header grows when new metric names appear."""
+
+    def _check_log_dir_exists(self) -> None:
+        if self._fs.isfile(self.metrics_file_path):
+            with self._fs.open(self.metrics_file_path, "r", newline="") as f:
+                self.metrics_keys = list(csv.DictReader(f).fieldnames or [])
+
+
+class RunCSVLogger(CSVLogger):
+    """CSVLogger writing `<root>/metrics.csv` and appending to it across runs in the same directory."""
+
+    def __init__(self, root: str | Path):
+        super().__init__(root, name="", version="")
+
+    @property
+    @rank_zero_experiment
+    def experiment(self) -> ExperimentWriter:
+        if self._experiment is None:
+            self._fs.makedirs(self.root_dir, exist_ok=True)
+            self._experiment = _AppendingWriter(log_dir=self.log_dir)
+        return self._experiment
+
+
 class EgoPoseCLI(LightningCLI):
     def add_arguments_to_parser(self, parser) -> None:
         parser.add_argument("--checkpoint_every_n_steps", type=int, default=500,
@@ -61,7 +90,7 @@ class EgoPoseCLI(LightningCLI):
         config["default_root_dir"] = str(root)
         if config.get("logger") in (None, True):
             # fixed log dir (no version_N): a resumed or requeued run keeps writing into the same place
-            config["logger"] = [TensorBoardLogger(root, name="", version=""), CSVLogger(root, name="", version="")]
+            config["logger"] = [TensorBoardLogger(root, name="", version=""), RunCSVLogger(root)]
         every = self.config[self.subcommand]["checkpoint_every_n_steps"] if self.subcommand else 500
         callbacks = [*callbacks, BestCheckpoint(), PeriodicCheckpoint(every)]
         return super()._instantiate_trainer(config, callbacks)
@@ -72,15 +101,24 @@ def run_lightning_cli(argv: list[str]) -> EgoPoseCLI:
     from jsonargparse import set_parsing_settings
 
     set_parsing_settings(omegaconf_absolute_to_relative_paths=True)
+
+    try:
+        return _make_cli(argv)
+    except FileNotFoundError as e:  # a missing shard pattern or checkpoint: one line, no traceback
+        print(f"egopose: error: {e}", file=sys.stderr)
+        sys.exit(2)
+
+
+def _make_cli(argv: list[str]) -> EgoPoseCLI:
     from .callbacks import ResultsReport
 
     return EgoPoseCLI(
         LightningModule,
         EgoPoseDataModule,
         subclass_mode_model=True,
-        parser_kwargs={"parser_mode": "omegaconf+", "default_env": False},
+        parser_kwargs={"parser_mode": "omegaconf+", "default_env": False, "prog": "egopose"},
         save_config_kwargs={"overwrite": True},
         trainer_defaults={"default_root_dir": "runs/default", "callbacks": [ResultsReport()]},
-        args=argv,
+        args=None if argv == sys.argv[1:] else argv,  # None: LightningCLI reads sys.argv without a warning
         auto_configure_optimizers=False,
     )

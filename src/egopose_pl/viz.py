@@ -19,11 +19,11 @@ PRED_COLOR = (230, 40, 40)
 
 
 def to_uint8_image(image) -> np.ndarray:
-    """A model-input image (3, H, W) float normalised with IMAGENET mean/std (torch or numpy), or an
-    (H, W, 3) uint8 image -> (H, W, 3) uint8 RGB."""
+    """A model-input image (3, H, W) float normalised with IMAGENET mean/std (torch or numpy), a (3, H, W)
+    uint8 loader image, or an (H, W, 3) uint8 image -> (H, W, 3) uint8 RGB."""
     a = image.detach().cpu().numpy() if hasattr(image, "detach") else np.asarray(image)
-    if a.dtype == np.uint8:
-        return np.ascontiguousarray(a)
+    if a.dtype == np.uint8:  # (H, W, 3), or (3, H, W) as the loaders deliver batch["image"]
+        return np.ascontiguousarray(a.transpose(1, 2, 0) if a.ndim == 3 and a.shape[0] == 3 != a.shape[2] else a)
     if a.ndim != 3 or a.shape[0] != 3:
         raise ValueError(f"expected a (3, H, W) normalised image, got shape {a.shape}")
     rgb = a.transpose(1, 2, 0) * np.asarray(IMAGENET_STD) + np.asarray(IMAGENET_MEAN)

@@ -14,8 +14,9 @@ Profiles (reference/geometry-and-augmentation.md):
   source with 3D stays consistent too.
 - A lens that cannot be rotated consistently (fx != fy, or tangential distortion such as Human3.6M's)
   gets no rotation; the other parts still apply.
-- photometric: albumentations colour / noise / blur / JPEG, with the black image-circle of a fisheye
-  image re-applied afterwards (pixels that were black stay black).
+- photometric (OpenCV): colour (gain, per-channel gain, gamma as a lookup table), hue / saturation,
+  noise, blur, JPEG, with the black image-circle of a fisheye image re-applied afterwards (pixels that
+  were black stay black). The image stays uint8; normalisation happens on the device.
 """
 
 from __future__ import annotations
@@ -56,10 +57,10 @@ class TopdownAugment:
 class PhotometricAugment:
     """Colour, noise, blur and JPEG; each with its own probability (0 turns it off).
 
-    The colour part (brightness gain, per-channel gain, gamma) is a per-channel lookup table fused
-    with the normalisation (no extra pass over the image) and maps black to black. The rest is
-    albumentations (HueSaturationValue, GaussNoise, GaussianBlur, ImageCompression), after which the
-    black area of a fisheye frame is re-applied.
+    The colour part (brightness gain, per-channel gain, gamma) is a per-channel uint8 lookup table
+    applied while the image is laid out channel-first (no extra pass) and maps black to black. The rest
+    (OpenCV: hue/saturation shift, Gaussian noise, Gaussian blur, JPEG re-compression, the safe set of
+    reference/geometry-and-augmentation.md) is followed by re-applying the black area of a fisheye frame.
     """
 
     color_prob: float = 0.8
@@ -67,7 +68,7 @@ class PhotometricAugment:
     channel_gain: float = 0.05  # extra per-channel gain in [1 - c, 1 + c]
     gamma: tuple[float, float] = (0.8, 1.25)
     hsv_prob: float = 0.1
-    hue_shift: float = 5.0  # albumentations units (OpenCV hue, degrees / 2)
+    hue_shift: float = 5.0  # OpenCV hue units (degrees / 2)
     saturation_shift: float = 20.0
     noise_prob: float = 0.1
     noise_std: tuple[float, float] = (0.01, 0.03)  # fraction of 255
@@ -198,61 +199,88 @@ def topdown_geometry(geo: Geometry, cfg: TopdownAugment, rng: np.random.Generato
         geo.flip()
 
 
-IDENTITY_LEVELS = np.tile(np.arange(256, dtype=np.float32), (3, 1))
+IDENTITY_LEVELS = np.tile(np.arange(256, dtype=np.uint8), (3, 1))
 
 
 class Photometric:
-    """Photometric augmentation drawn from a numpy Generator; albumentations parts seeded by `seed`.
+    """Photometric augmentation in OpenCV: which parts happen and the colour table come from the
+    Generator given to each call; the parts' own parameters from a Generator seeded by `seed`.
 
-    __call__(image, rng) -> (image, levels): the image after the albumentations parts and the (3, 256)
-    float32 colour table (output level 0..255 of each input value per RGB channel) that the
-    normalisation applies (`normalise_image`).
+    __call__(image, rng) -> (image, levels): the image after hue/saturation, noise, blur and JPEG, and
+    the (3, 256) uint8 colour table (output level of each input value per RGB channel) that
+    `chw_image` applies while laying the image out channel-first (no extra pass over the image).
     """
 
     def __init__(self, cfg: PhotometricAugment, seed: int | None = None):
-        import albumentations as A
-
         self.cfg = cfg
-        parts = [(cfg.hsv_prob, A.HueSaturationValue(hue_shift_limit=cfg.hue_shift, sat_shift_limit=cfg.saturation_shift,
-                                                     val_shift_limit=0, p=1.0)),
-                 (cfg.noise_prob, A.GaussNoise(std_range=tuple(cfg.noise_std), noise_scale_factor=0.5, p=1.0)),
-                 (cfg.blur_prob, A.GaussianBlur(blur_limit=(3, 5), sigma_limit=(0.3, 1.2), p=1.0)),
-                 (cfg.jpeg_prob, A.ImageCompression(quality_range=tuple(cfg.jpeg_quality), p=1.0))]
-        base = 0 if seed is None else seed
-        self.parts = [(p, A.Compose([t], seed=None if seed is None else base + i)) for i, (p, t) in enumerate(parts) if p > 0]
+        self.params = np.random.default_rng(seed)
+        self.parts = [(p, f) for p, f in ((cfg.hsv_prob, self._hsv), (cfg.noise_prob, self._noise),
+                                          (cfg.blur_prob, self._blur), (cfg.jpeg_prob, self._jpeg)) if p > 0]
 
     def levels(self, rng: np.random.Generator) -> np.ndarray:
-        """(3, 256) float32 colour table: gain_c * 255 * (v / 255) ** gamma, clipped to [0, 255]."""
+        """(3, 256) uint8 colour table: gain_c * 255 * (v / 255) ** gamma, rounded, clipped to [0, 255]."""
         cfg = self.cfg
         if not _chance(rng, cfg.color_prob):
             return IDENTITY_LEVELS
         gain = rng.uniform(1 - cfg.brightness, 1 + cfg.brightness) * rng.uniform(1 - cfg.channel_gain, 1 + cfg.channel_gain, 3)
         gamma = rng.uniform(*cfg.gamma)
         curve = 255.0 * (np.arange(256) / 255.0) ** gamma
-        return np.clip(gain[:, None] * curve[None], 0, 255).astype(np.float32)
+        return np.clip(gain[:, None] * curve[None] + 0.5, 0, 255).astype(np.uint8)
+
+    # -- the parts: (H, W, 3) uint8 RGB -> (H, W, 3) uint8 RGB -----------------------------------
+    def _hsv(self, image: np.ndarray) -> np.ndarray:
+        """Hue shift (OpenCV hue units, degrees / 2, cyclic) and saturation shift, value unchanged."""
+        cfg, r = self.cfg, self.params
+        dh = r.uniform(-cfg.hue_shift, cfg.hue_shift)
+        ds = r.uniform(-cfg.saturation_shift, cfg.saturation_shift)
+        v = np.arange(256, dtype=np.float64)
+        table = np.stack([np.mod(np.rint(v + dh), 180), np.clip(np.rint(v + ds), 0, 255), v], -1)
+        hsv = cv2.cvtColor(image, cv2.COLOR_RGB2HSV)
+        return cv2.cvtColor(cv2.LUT(hsv, table.astype(np.uint8).reshape(256, 1, 3)), cv2.COLOR_HSV2RGB)
+
+    def _noise(self, image: np.ndarray) -> np.ndarray:
+        """Additive Gaussian noise, std a fraction of 255, drawn at half resolution and upsampled."""
+        h, w = image.shape[:2]
+        std = 255.0 * self.params.uniform(*self.cfg.noise_std)
+        noise = self.params.standard_normal(((h + 1) // 2, (w + 1) // 2, 3), dtype=np.float32)
+        noise *= std
+        noise = cv2.resize(noise, (w, h), interpolation=cv2.INTER_LINEAR)
+        return cv2.add(image, noise, dtype=cv2.CV_8U)
+
+    def _blur(self, image: np.ndarray) -> np.ndarray:
+        """Gaussian blur, kernel 3 or 5, sigma 0.3..1.2 px."""
+        k = int(self.params.choice((3, 5)))
+        return cv2.GaussianBlur(image, (k, k), float(self.params.uniform(0.3, 1.2)))
+
+    def _jpeg(self, image: np.ndarray) -> np.ndarray:
+        """JPEG re-compression (encode + decode) at a quality drawn from jpeg_quality."""
+        lo, hi = self.cfg.jpeg_quality
+        ok, buf = cv2.imencode(".jpg", cv2.cvtColor(image, cv2.COLOR_RGB2BGR),
+                               [cv2.IMWRITE_JPEG_QUALITY, int(self.params.integers(lo, hi + 1))])
+        return cv2.cvtColor(cv2.imdecode(buf, cv2.IMREAD_COLOR), cv2.COLOR_BGR2RGB) if ok else image
 
     def __call__(self, image: np.ndarray, rng: np.random.Generator, keep_black: bool = False):
-        """(H, W, 3) uint8 -> ((H, W, 3) uint8, (3, 256) levels). keep_black: pixels black before (the
-        area outside a fisheye image circle, warp borders) are black after."""
+        """(H, W, 3) uint8 -> ((H, W, 3) uint8, (3, 256) uint8 levels). keep_black: pixels black before
+        (the area outside a fisheye image circle, warp borders) are black after."""
         levels = self.levels(rng)
-        chosen = [compose for p, compose in self.parts if _chance(rng, p)]
+        chosen = [part for p, part in self.parts if _chance(rng, p)]
         if not chosen:
             return image, levels
         keep = cv2.bitwise_not(cv2.inRange(image, (0, 0, 0), (3, 3, 3))) \
             if keep_black and self.cfg.keep_black_mask else None
-        for compose in chosen:
-            image = compose(image=image)["image"]
+        for part in chosen:
+            image = part(image)
         if keep is not None:  # 0 where every channel was <= 3: those pixels go back to black
             image = cv2.bitwise_and(image, image, mask=keep)
         return image, levels
 
 
-def normalise_image(image: np.ndarray, mean, std, levels: np.ndarray = IDENTITY_LEVELS) -> np.ndarray:
-    """(H, W, 3) uint8 RGB -> (3, H, W) float32 (levels[c][v] / 255 - mean_c) / std_c via one lookup
-    table per channel (mean, std: per-channel, 0..1 scale)."""
-    table = (levels / 255.0 - np.asarray(mean, np.float32)[:, None]) / np.asarray(std, np.float32)[:, None]
-    table = table.astype(np.float32)
-    out = np.empty((3,) + image.shape[:2], np.float32)
-    for c, plane in enumerate(cv2.split(image)):
-        out[c] = cv2.LUT(plane, table[c])
+def chw_image(image: np.ndarray, levels: np.ndarray = IDENTITY_LEVELS) -> np.ndarray:
+    """(H, W, 3) uint8 RGB -> (3, H, W) uint8 with the per-channel colour table `levels` (3, 256) uint8
+    applied on the way. The model-input normalisation (IMAGENET mean/std, float) happens on the device
+    (data/batch.py normalise_images, called by the stages' on_after_batch_transfer)."""
+    out = np.ascontiguousarray(image.transpose(2, 0, 1))
+    if levels is not IDENTITY_LEVELS:
+        for c in range(3):
+            cv2.LUT(out[c], levels[c], dst=out[c])
     return out

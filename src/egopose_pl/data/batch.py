@@ -2,6 +2,7 @@
 
 B = batch size, K = 15 heatmap joints, J = 16 pose joints, H x W model input, h x w heatmap grid.
 A missing label is a zero tensor plus an explicit mask, never inferred from zeros.
+The image leaves the data workers as uint8 and is normalised on the device (see `image` below).
 """
 
 from __future__ import annotations
@@ -17,7 +18,11 @@ CAMERA_PARAMS = 9
 
 
 class Batch(TypedDict, total=False):
-    image: torch.Tensor          # (B, 3, H, W) float32, normalised (IMAGENET mean/std); absent in pose-only mode
+    image: torch.Tensor          # (B, 3, H, W) uint8 RGB from the loaders (4x less to collate / move); the
+                                 # stages' on_after_batch_transfer turn it, on the device, into float32
+                                 # normalised with IMAGENET mean/std (normalise_images) before any step or
+                                 # callback sees it; a float image is taken as already normalised (infer,
+                                 # export). Absent in pose-only mode
     heatmaps: torch.Tensor       # (B, K, h, w) float32 ground-truth Gaussian targets
     input_heatmaps: torch.Tensor # (B, K, h, w) pose-only mode: detector-like corrupted heatmaps (lifter input)
     joint_weight: torch.Tensor   # (B, K) float32: 1 where the joint is labelled and inside the crop
@@ -34,3 +39,15 @@ class Batch(TypedDict, total=False):
 
 IMAGENET_MEAN = (0.485, 0.456, 0.406)
 IMAGENET_STD = (0.229, 0.224, 0.225)
+
+
+def normalise_images(image: torch.Tensor) -> torch.Tensor:
+    """(..., 3, H, W) uint8 RGB -> float32 (v / 255 - mean_c) / std_c with IMAGENET_MEAN / IMAGENET_STD,
+    on image's device. A floating-point image is returned unchanged (already normalised)."""
+    if image.is_floating_point():
+        return image
+    if image.dtype != torch.uint8 or image.ndim < 3 or image.shape[-3] != 3:
+        raise ValueError(f"expected a (..., 3, H, W) uint8 image, got {image.dtype} {tuple(image.shape)}")
+    mean = torch.tensor(IMAGENET_MEAN, dtype=torch.float32, device=image.device)[:, None, None]
+    std = torch.tensor(IMAGENET_STD, dtype=torch.float32, device=image.device)[:, None, None]
+    return (image.to(torch.float32) / 255.0 - mean) / std

@@ -40,9 +40,9 @@ from torch.utils.data import DataLoader, IterableDataset, default_collate, get_w
 from ..camera import Camera, KannalaBrandt, Pinhole
 from ..skeleton import NUM_JOINTS, ROOT_IDX
 from . import heatmaps as hm
-from .augment import (IDENTITY_LEVELS, AugmentConfig, Geometry, Photometric, fisheye_geometry, normalise_image,
+from .augment import (IDENTITY_LEVELS, AugmentConfig, Geometry, Photometric, chw_image, fisheye_geometry,
                       topdown_geometry)
-from .batch import CAMERA_MODEL_IDS, CAMERA_PARAMS, IMAGENET_MEAN, IMAGENET_STD
+from .batch import CAMERA_MODEL_IDS, CAMERA_PARAMS
 from .corruption import CorruptionConfig, corrupt_heatmaps
 from .sample import Sample, SampleError, decode
 from .shards import expand_paths, iter_raw_samples
@@ -59,6 +59,17 @@ class SourceConfig:
     weight: float = 1.0
     augmentation: Literal["fisheye", "topdown", "none"] = "fisheye"
     use_3d: bool = True
+
+
+def source_urls(cfg: SourceConfig) -> list[str]:
+    """The shard files of a source; FileNotFoundError naming the source and the pattern that matched nothing."""
+    try:
+        urls = expand_paths(cfg.shards)
+    except FileNotFoundError as e:
+        raise FileNotFoundError(f"source {cfg.name!r}: {e}") from None
+    if not urls:
+        raise FileNotFoundError(f"source {cfg.name!r}: no shards in {cfg.shards}")
+    return urls
 
 
 def dist_info() -> tuple[int, int]:
@@ -124,7 +135,7 @@ class SampleTransform:
             image, levels = geo.warp(sample.image), IDENTITY_LEVELS
             if photometric is not None and self.train and source.augmentation != "none":
                 image, levels = photometric(image, rng, keep_black=source.augmentation == "fisheye")
-            out["image"] = torch.from_numpy(normalise_image(image, IMAGENET_MEAN, IMAGENET_STD, levels))
+            out["image"] = torch.from_numpy(chw_image(image, levels))  # uint8: normalised on the device
         known = np.ones(NUM_JOINTS, bool) if mask is None else mask.astype(bool)
         has_3d = bool(pose3d is not None and source.use_3d and known[ROOT_IDX])
         if has_3d:
@@ -338,10 +349,7 @@ class EgoPoseDataModule(L.LightningDataModule):
         if not self.train_sources:
             raise ValueError("EgoPoseDataModule: no train_sources configured")
         rank = dist_info()[0] if rank is None else rank
-        sources = [(self.source_names.index(c.name), c, expand_paths(c.shards)) for c in self.train_sources]
-        for _, cfg, urls in sources:
-            if not urls:
-                raise FileNotFoundError(f"source {cfg.name!r}: no shards in {cfg.shards}")
+        sources = [(self.source_names.index(c.name), c, source_urls(c)) for c in self.train_sources]
         if self._skipped is None:
             self._skipped = multiprocessing.Array("q", len(sources))
         return MixedTrainStream(sources, self.transform(train=True), self.seed, rank, self.shuffle_buffer,
@@ -351,7 +359,7 @@ class EgoPoseDataModule(L.LightningDataModule):
                      world_size: int | None = None) -> OrderedSamples:
         r, w = dist_info()
         rank, world_size = (r if rank is None else rank), (w if world_size is None else world_size)
-        shards = [(self.source_names.index(c.name), c, url) for c in sources for url in expand_paths(c.shards)]
+        shards = [(self.source_names.index(c.name), c, url) for c in sources for url in source_urls(c)]
         return OrderedSamples(shards, self.transform(train=False), rank, world_size)
 
     # -- Lightning hooks -------------------------------------------------------------------------

@@ -69,8 +69,29 @@ def _npy_bytes(array: np.ndarray) -> bytes:
     return buf.getvalue()
 
 
+_NPY_HEADERS: dict[bytes, tuple[np.dtype, tuple[int, ...], bool, int]] = {}  # header bytes -> parsed
+
+
 def _npy_load(data: bytes) -> np.ndarray:
-    return np.load(io.BytesIO(data), allow_pickle=False)
+    """.npy bytes -> array, never unpickling (np.load(..., allow_pickle=False), whose errors a new
+    header gets). Headers repeat across samples: a header seen before skips numpy's parser and the data
+    is read with np.frombuffer (copied: writable); a size mismatch raises ValueError."""
+    if len(data) < 10 or data[:6] != b"\x93NUMPY":
+        return np.load(io.BytesIO(data), allow_pickle=False)  # numpy's own error for non-npy bytes
+    end = 10 + int.from_bytes(data[8:10], "little") if data[6] == 1 else 12 + int.from_bytes(data[8:12], "little")
+    parsed = _NPY_HEADERS.get(data[:end])
+    if parsed is None:  # numpy parses (and checks) this header once; the data starts right after it
+        array = np.load(io.BytesIO(data), allow_pickle=False)
+        if len(_NPY_HEADERS) < 256:
+            _NPY_HEADERS[data[:end]] = (array.dtype, array.shape,
+                                        array.flags.f_contiguous and not array.flags.c_contiguous, end)
+        return array
+    dtype, shape, fortran, offset = parsed
+    count = int(np.prod(shape, dtype=np.int64))
+    if len(data) - offset != count * dtype.itemsize:
+        raise ValueError(f"npy data is {len(data) - offset} bytes, header says {shape} {dtype}")
+    array = np.frombuffer(data, dtype, count, offset)
+    return array.reshape(shape[::-1]).T.copy() if fortran else array.reshape(shape).copy()
 
 
 def validate(sample: Sample, shard: str = "<memory>") -> None:

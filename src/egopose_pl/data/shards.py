@@ -221,24 +221,84 @@ def expand_paths(paths: Iterable[str], suffix: str = ".tar") -> list[str]:
     return out
 
 
+_ZERO_BLOCK = bytes(512)
+_REGULAR_TYPES = (b"0", b"\0", b"7")
+
+
+def _tar_number(field: bytes) -> int:
+    """A tar header number: octal text, or GNU base-256 (first byte 0x80 / 0xff)."""
+    if field[0] in (0o200, 0o377):
+        value = int.from_bytes(field[1:], "big")
+        return value - (1 << (8 * len(field) - 8)) if field[0] == 0o377 else value
+    text = field.split(b"\0", 1)[0].strip()
+    try:
+        return int(text or b"0", 8)
+    except ValueError:
+        raise tarfile.ReadError(f"invalid header number {field!r}") from None
+
+
+def _pax_records(data: bytes) -> dict[str, str]:
+    """pax extended header records ("<len> <key>=<value>\n") -> {key: value}."""
+    out, pos = {}, 0
+    while pos < len(data) and data[pos:pos + 1] != b"\0":
+        space = data.index(b" ", pos)
+        length = int(data[pos:space])
+        key, _, value = data[space + 1:pos + length - 1].partition(b"=")
+        out[key.decode("utf-8", "surrogateescape")] = value.decode("utf-8", "surrogateescape")
+        pos += length
+    return out
+
+
+def _tar_files(f) -> Iterator[tuple[str, bytes]]:
+    """(name, bytes) of each regular file of an uncompressed tar stream, in order, with far fewer calls
+    than tarfile: ustar / GNU / pax headers (long names from GNU 'L' or pax 'path', pax 'size'), header
+    checksums checked, other member types skipped. A short read, a bad checksum or a missing
+    end-of-archive block raises tarfile.ReadError (tarfile's stream mode stops silently on some)."""
+    long_name, pax = None, {}
+    while True:
+        header = f.read(512)
+        if header == _ZERO_BLOCK:
+            return
+        if len(header) < 512:
+            raise tarfile.ReadError("unexpected end of data" if header or long_name or pax
+                                    else "unexpected end of data (no end-of-archive block)")
+        if _tar_number(header[148:156]) != sum(header[:148]) + 256 + sum(header[156:]):
+            raise tarfile.ReadError("bad checksum in a header")
+        kind = header[156:157]
+        size = int(pax["size"]) if "size" in pax else _tar_number(header[124:136])
+        data = f.read(size)
+        if len(data) < size:
+            raise tarfile.ReadError("unexpected end of data")
+        if size % 512:
+            f.seek(512 - size % 512, 1)
+        if kind == b"L":
+            long_name = data.rstrip(b"\0").decode("utf-8", "surrogateescape")
+        elif kind == b"x":
+            pax = _pax_records(data)
+        elif kind == b"g":
+            pass
+        else:
+            name = pax.get("path") or long_name or header[:100].split(b"\0", 1)[0].decode("utf-8", "surrogateescape")
+            long_name, pax = None, {}
+            if kind in _REGULAR_TYPES and not name.endswith("/"):
+                yield name, data
+
+
 def iter_raw_samples(path: str) -> Iterator[dict[str, Any]]:
     """Raw samples (member bytes grouped by key) of one tar, in order. A damaged tar raises SampleError
     naming the shard and the last key read."""
     current: dict[str, Any] = {}
     try:
-        with tarfile.open(path, "r|") as tar:
-            for member in tar:
-                if not member.isfile():
-                    continue
-                name = os.path.basename(member.name)
-                key, _, ext = name.partition(".")
+        with open(path, "rb") as f:
+            for member, data in _tar_files(f):
+                key, _, ext = os.path.basename(member).partition(".")
                 if current and current["__key__"] != key:
                     yield current
                     current = {}
-                current.setdefault("__key__", key)
-                current["__url__"] = path
-                current[ext] = tar.extractfile(member).read()
-    except (tarfile.TarError, EOFError, OSError) as e:
+                if not current:
+                    current = {"__key__": key, "__url__": path}
+                current[ext] = data
+    except (tarfile.TarError, EOFError, OSError, ValueError) as e:
         raise SampleError(path, current.get("__key__", "<start>"), f"damaged tar: {e}") from None
     if current:
         yield current

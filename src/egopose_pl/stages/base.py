@@ -17,6 +17,7 @@ import torch
 from torch import nn
 
 from ..checkpoints import STAGE_KEY
+from ..data.batch import normalise_images
 from ..data.heatmaps import decode, heatmap_to_image
 from ..metrics import PCK, PoseMetrics, to_python
 from ..models import CoordinateLifter, DualBranchLifter
@@ -58,6 +59,12 @@ class EgoPoseStage(L.LightningModule):
             sched = torch.optim.lr_scheduler.StepLR(opt, step_size=self.step_size, gamma=self.gamma)
             return {"optimizer": opt, "lr_scheduler": {"scheduler": sched, "interval": "epoch"}}
         raise ValueError(f"scheduler must be 'none' or 'step', got {self.scheduler!r}")
+
+    def on_after_batch_transfer(self, batch: Any, dataloader_idx: int) -> Any:
+        """The loaders' uint8 batch["image"] -> float32 IMAGENET-normalised, on the device (data/batch.py)."""
+        if isinstance(batch, dict) and torch.is_tensor(batch.get("image")) and batch["image"].dtype == torch.uint8:
+            batch = {**batch, "image": normalise_images(batch["image"])}
+        return batch
 
     def on_save_checkpoint(self, checkpoint: dict) -> None:
         checkpoint[STAGE_KEY] = type(self).__name__
