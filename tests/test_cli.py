@@ -1,0 +1,335 @@
+"""`egopose fit | validate | test | predict` end to end through the real CLI (subprocesses) on tiny
+synthetic shards: run directory contents, interpolation, resume (SIGTERM mid-training; exact weights at
+an epoch boundary), DDP on CPU (gloo, 2 processes), clear errors, and the SLURM script."""
+
+from __future__ import annotations
+
+import csv
+import json
+import math
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+REPO = Path(__file__).resolve().parents[1]
+CONF = REPO / "conf"
+DDP_TIMEOUT = 150  # s; a hung rank is killed (SIGKILL) and the test fails
+
+
+# -- helpers -------------------------------------------------------------------------------------------
+def egopose(*args: str, cwd: Path, timeout: float = 180, env: dict | None = None) -> subprocess.CompletedProcess:
+    """`python -m egopose_pl ARGS` in `cwd`, in its own process group: after `timeout` s the whole group
+    (DDP ranks included) is killed with SIGKILL and the returned returncode is -9 (a hang fails the test)."""
+    full_env = {**os.environ, "PYTHONWARNINGS": "ignore", "OMP_NUM_THREADS": "1", **(env or {})}
+    cmd = [sys.executable, "-m", "egopose_pl", *args]
+    proc = subprocess.Popen(cmd, cwd=cwd, env=full_env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                            start_new_session=True)
+    try:
+        out, err = proc.communicate(timeout=timeout)
+    except subprocess.TimeoutExpired:
+        os.killpg(proc.pid, signal.SIGKILL)
+        out, err = proc.communicate()
+        err += f"\n[killed after {timeout} s: hung]"
+    return subprocess.CompletedProcess(cmd, proc.returncode, out, err)
+
+
+def ok(proc: subprocess.CompletedProcess) -> subprocess.CompletedProcess:
+    assert proc.returncode == 0, f"rc={proc.returncode}\nSTDOUT:\n{proc.stdout[-3000:]}\nSTDERR:\n{proc.stderr[-5000:]}"
+    return proc
+
+
+def lifting_args(shards_root: Path, run_dir: Path, *extra: str) -> list[str]:
+    """CPU lifting config on 64 px / 7x7 heatmaps, batch 8, no workers."""
+    return ["--config", str(CONF / "lifting_cpu.yaml"), "--config", str(CONF / "data/synthetic_pose.yaml"),
+            "--shards_root", str(shards_root), "--trainer.default_root_dir", str(run_dir),
+            "--data.image_size", "64", "--data.heatmap_size", "7", "--data.batch_size", "8",
+            "--data.num_workers", "0", "--data.shuffle_buffer", "20", "--trainer.enable_progress_bar", "false",
+            "--trainer.enable_model_summary", "false", *extra]
+
+
+def read_metrics(path: Path) -> list[dict[str, str]]:
+    with open(path, newline="") as f:
+        return list(csv.DictReader(f))
+
+
+def last_value(rows: list[dict[str, str]], name: str) -> float:
+    values = [float(r[name]) for r in rows if r.get(name) not in (None, "")]
+    assert values, f"no {name} in metrics.csv"
+    return values[-1]
+
+
+def ckpt(path: Path) -> dict:
+    from egopose_pl.checkpoints import load_checkpoint
+
+    return load_checkpoint(path)
+
+
+@pytest.fixture(scope="module")
+def shards(tmp_path_factory) -> Path:
+    """Pose-only shards: 4 subjects x 41 frames (train 82, val 41, test 41 samples: an odd val count so
+    two ranks get 21 / 20 samples) and image shards: 3 subjects x 4 frames at 64 px."""
+    from egopose_pl.recipes.synthetic import generate
+
+    root = tmp_path_factory.mktemp("shards")
+    generate(root / "synthetic_pose", subjects=4, frames_per_subject=41, pose_only=True)
+    generate(root / "synthetic", subjects=3, frames_per_subject=4, image_size=64)
+    return root
+
+
+def shard_keys(pattern: str) -> list[str]:
+    from egopose_pl.data.shards import expand_paths, iter_raw_samples
+
+    return [raw["__key__"] for url in expand_paths([pattern]) for raw in iter_raw_samples(url)]
+
+
+# -- 1. fit -> test, config ---------------------------------------------------------------------------
+@pytest.mark.slow
+def test_fit_then_test_writes_run_dir(shards, tmp_path):
+    run = tmp_path / "run"
+    args = lifting_args(shards, run, "--data.batches_per_epoch", "3", "--trainer.max_epochs", "2",
+                        "--checkpoint_every_n_steps", "2")
+    ok(egopose("fit", *args, cwd=tmp_path))
+    for name in ("config.yaml", "metrics.csv", "checkpoints/best.ckpt", "checkpoints/last.ckpt"):
+        assert (run / name).is_file(), name
+    assert list((run / "figures").rglob("*.png")), "no figures"
+    assert ckpt(run / "checkpoints/last.ckpt")["global_step"] == 6
+    ok(egopose("test", *args, "--ckpt_path", str(run / "checkpoints/best.ckpt"), cwd=tmp_path))
+    results = json.loads((run / "results.json").read_text())
+    assert math.isfinite(results["mpjpe_mm"]) and results["mpjpe_mm"] > 0
+    rows = read_metrics(run / "metrics.csv")  # the test run appended; the fit rows are still there
+    assert last_value(rows, "val/mpjpe_mm") > 0 and last_value(rows, "test/mpjpe_mm") > 0
+    assert last_value(rows, "test/samples") == 41
+
+
+def test_print_config_resolves_interpolation(shards, tmp_path):
+    proc = ok(egopose("fit", *lifting_args(shards, tmp_path / "r", "--data.image_size", "96"), "--print_config",
+                      cwd=tmp_path, timeout=120))
+    import yaml
+
+    cfg = yaml.safe_load(proc.stdout)
+    assert cfg["data"]["image_size"] == 96  # the later override wins
+    assert cfg["model"]["init_args"]["image_size"] == 96 and cfg["model"]["init_args"]["heatmap_size"] == 7
+    assert cfg["data"]["train_sources"][0]["shards"] == [f"{shards}/synthetic_pose/train-*.tar"]
+    assert "${" not in proc.stdout
+
+
+@pytest.mark.slow
+def test_no_arguments_prints_usage(tmp_path):
+    proc = egopose(cwd=tmp_path, timeout=120)
+    assert proc.returncode != 0
+    assert "usage: egopose" in proc.stderr and "fit" in proc.stderr and "Traceback" not in proc.stderr
+    proc = ok(egopose("fit", "--help", cwd=tmp_path, timeout=120))
+    assert "--checkpoint_every_n_steps" in proc.stdout and "--shards_root" in proc.stdout
+
+
+# -- 2. resume -----------------------------------------------------------------------------------------
+@pytest.mark.slow
+def test_sigterm_then_resume_reaches_same_step(shards, tmp_path):
+    steps_per_epoch, epochs = 60, 2
+    common = ["--data.batches_per_epoch", str(steps_per_epoch), "--trainer.max_epochs", str(epochs),
+              "--checkpoint_every_n_steps", "2"]
+    run = tmp_path / "stopped"
+    full_env = {**os.environ, "PYTHONWARNINGS": "ignore", "OMP_NUM_THREADS": "1"}
+    proc = subprocess.Popen([sys.executable, "-m", "egopose_pl", "fit", *lifting_args(shards, run, *common)],
+                            cwd=tmp_path, env=full_env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    last = run / "checkpoints/last.ckpt"
+    try:
+        deadline = time.time() + 150
+        step = 0
+        while time.time() < deadline and proc.poll() is None:
+            if last.is_file():
+                try:
+                    step = ckpt(last)["global_step"]
+                except (ValueError, RuntimeError, EOFError):  # caught mid-write (atomic save makes this rare)
+                    step = 0
+                if step >= 3:
+                    break
+            time.sleep(0.05)
+        assert proc.poll() is None, f"finished before it could be stopped: {proc.stderr.read()[-3000:]}"
+        assert 3 <= step < steps_per_epoch * epochs, step
+        proc.send_signal(signal.SIGTERM)
+        proc.wait(timeout=60)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+    stopped_at = ckpt(last)["global_step"]
+    assert stopped_at < steps_per_epoch * epochs
+    ok(egopose("fit", *lifting_args(shards, run, *common), "--ckpt_path", "last", cwd=tmp_path))
+    resumed = ckpt(last)
+    straight = tmp_path / "straight"
+    ok(egopose("fit", *lifting_args(shards, straight, *common), cwd=tmp_path))
+    assert resumed["global_step"] == ckpt(straight / "checkpoints/last.ckpt")["global_step"] == steps_per_epoch * epochs
+    assert resumed["epoch"] == epochs - 1
+    # the resumed epoch did not run longer: the datamodule drew exactly one epoch's batches per epoch
+    dm_state = resumed["EgoPoseDataModule"]
+    assert dm_state["batches_drawn"] == steps_per_epoch * epochs
+
+
+@pytest.mark.slow
+def test_resume_at_epoch_boundary_is_exact(shards, tmp_path):
+    common = ["--data.batches_per_epoch", "3", "--checkpoint_every_n_steps", "100", "--trainer.deterministic", "true"]
+    a, b = tmp_path / "a", tmp_path / "b"
+    ok(egopose("fit", *lifting_args(shards, a, *common, "--trainer.max_epochs", "2"), cwd=tmp_path))
+    ok(egopose("fit", *lifting_args(shards, b, *common, "--trainer.max_epochs", "1"), cwd=tmp_path))
+    assert ckpt(b / "checkpoints/last.ckpt")["global_step"] == 3
+    ok(egopose("fit", *lifting_args(shards, b, *common, "--trainer.max_epochs", "2"), "--ckpt_path", "last",
+               cwd=tmp_path))
+    ca, cb = ckpt(a / "checkpoints/last.ckpt"), ckpt(b / "checkpoints/last.ckpt")
+    assert ca["global_step"] == cb["global_step"] == 6
+    assert ca["state_dict"].keys() == cb["state_dict"].keys()
+    different = [k for k in ca["state_dict"] if not torch.equal(ca["state_dict"][k], cb["state_dict"][k])]
+    assert not different, f"weights differ after resume: {different[:5]}"
+    sa, sb = ca["optimizer_states"][0]["state"], cb["optimizer_states"][0]["state"]
+    assert all(torch.equal(sa[i]["exp_avg"], sb[i]["exp_avg"]) for i in sa)
+
+
+# -- 3. DDP on CPU (gloo, 2 processes) -----------------------------------------------------------------
+def ddp_args(devices: int) -> list[str]:
+    args = ["--trainer.accelerator", "cpu", "--trainer.devices", str(devices)]
+    if devices > 1:
+        args += ["--config", str(CONF / "trainer/ddp.yaml"),
+                 "--trainer.strategy.init_args.process_group_backend", "gloo"]
+    return args
+
+
+@pytest.mark.slow
+def test_ddp_cpu_two_processes(shards, tmp_path):
+    """fit (unequal validation batches: 21 / 20 samples in batches of 10 -> 3 / 2 batches), then validate
+    and predict with 2 ranks vs 1 on the same checkpoint."""
+    val = ["--data.eval_batch_size", "10"]
+    fit_dir = tmp_path / "ddp_fit"
+    ok(egopose("fit", *lifting_args(shards, fit_dir, "--data.batches_per_epoch", "2", "--trainer.max_epochs", "1",
+                                    *val), *ddp_args(2), cwd=tmp_path, timeout=DDP_TIMEOUT))
+    best = fit_dir / "checkpoints/best.ckpt"
+    assert ckpt(best)["global_step"] == 2  # both ranks stepped together (2 steps, not drifting)
+    fit_rows = read_metrics(fit_dir / "metrics.csv")
+    assert last_value(fit_rows, "val/samples") == 41  # 21 + 20, reduced over ranks at epoch end
+
+    results = {}
+    for devices in (1, 2):
+        out = tmp_path / f"val{devices}"
+        ok(egopose("validate", *lifting_args(shards, out, *val), *ddp_args(devices), "--ckpt_path", str(best),
+                   cwd=tmp_path, timeout=DDP_TIMEOUT))
+        rows = read_metrics(out / "metrics.csv")
+        results[devices] = {k: last_value(rows, f"val/{k}") for k in ("mpjpe_mm", "samples")}
+    assert results[2]["samples"] == results[1]["samples"] == 41
+    assert results[2]["mpjpe_mm"] == pytest.approx(results[1]["mpjpe_mm"], rel=1e-5)
+
+    pred = tmp_path / "pred"
+    ok(egopose("predict", *lifting_args(shards, pred, *val), *ddp_args(2), "--ckpt_path", str(best),
+               "--trainer.callbacks+=egopose_pl.callbacks.PosePredictionWriter", cwd=tmp_path, timeout=DDP_TIMEOUT))
+    keys = []
+    for rank in (0, 1):
+        with np.load(pred / f"predictions_rank{rank}.npz", allow_pickle=False) as z:
+            assert z["pose3d"].shape == (len(z["keys"]), 16, 3) and len(z["keys"]) in (20, 21)
+            keys += list(z["keys"])
+    expected = shard_keys(f"{shards}/synthetic_pose/test-*.tar")
+    assert len(keys) == len(set(keys)) == 41 and sorted(keys) == sorted(expected)
+
+
+# -- heatmap / end to end at tiny sizes -------------------------------------------------------------------
+@pytest.mark.slow
+def test_heatmap_then_end_to_end(shards, tmp_path):
+    tiny = ["--shards_root", str(shards), "--data.image_size", "64", "--data.heatmap_size", "7",
+            "--data.batch_size", "2", "--data.num_workers", "0", "--data.batches_per_epoch", "2",
+            "--data.shuffle_buffer", "4", "--trainer.max_epochs", "1", "--trainer.enable_progress_bar", "false",
+            "--trainer.limit_val_batches", "2", "--config", str(CONF / "data/synthetic.yaml")]
+    hm = tmp_path / "hm"
+    ok(egopose("fit", "--config", str(CONF / "heatmap_cpu.yaml"), *tiny, "--trainer.default_root_dir", str(hm),
+               cwd=tmp_path))
+    assert (hm / "checkpoints/best.ckpt").is_file()
+    e2e = tmp_path / "e2e"
+    e2e_args = ["--config", str(CONF / "end_to_end_cpu.yaml"), *tiny, "--trainer.default_root_dir", str(e2e),
+                "--model.init_args.heatmap_checkpoint", str(hm / "checkpoints/best.ckpt"),
+                "--model.init_args.lifter_checkpoint", "null"]
+    ok(egopose("fit", *e2e_args, cwd=tmp_path))
+    ok(egopose("test", *e2e_args, "--ckpt_path", str(e2e / "checkpoints/best.ckpt"), cwd=tmp_path))
+    assert math.isfinite(json.loads((e2e / "results.json").read_text())["mpjpe_mm"])
+
+
+# -- 4. clear errors -----------------------------------------------------------------------------------
+def failed(proc: subprocess.CompletedProcess, *needles: str) -> str:
+    assert proc.returncode != 0, proc.stdout[-2000:]
+    for needle in needles:
+        assert needle in proc.stderr, f"{needle!r} not in:\n{proc.stderr[-4000:]}"
+    return proc.stderr
+
+
+@pytest.mark.slow
+def test_error_wrong_config_key(shards, tmp_path):
+    failed(egopose("fit", *lifting_args(shards, tmp_path / "r", "--model.init_args.no_such_arg", "1"), cwd=tmp_path),
+           "no_such_arg")
+    bad = tmp_path / "bad.yaml"
+    bad.write_text("data:\n  batch_sizee: 4\n")
+    err = failed(egopose("fit", *lifting_args(shards, tmp_path / "r", "--config", str(bad)), cwd=tmp_path),
+                 "batch_sizee")
+    assert "Traceback" not in err
+
+
+def test_error_missing_shard_pattern(shards, tmp_path):
+    err = failed(egopose("fit", *lifting_args(tmp_path / "nowhere", tmp_path / "r", "--trainer.max_steps", "1"),
+                         cwd=tmp_path), "synthetic_pose", str(tmp_path / "nowhere/synthetic_pose/train-*.tar"))
+    assert "Traceback" not in err
+
+
+def test_error_missing_ckpt_path(shards, tmp_path):
+    err = failed(egopose("validate", *lifting_args(shards, tmp_path / "r"), "--ckpt_path", str(tmp_path / "no.ckpt"),
+                         cwd=tmp_path), str(tmp_path / "no.ckpt"))
+    assert "Traceback" not in err
+
+
+@pytest.mark.slow
+def test_error_wrong_stage_checkpoint(shards, tmp_path):
+    run = tmp_path / "lift"
+    ok(egopose("fit", *lifting_args(shards, run, "--data.batches_per_epoch", "1", "--trainer.max_epochs", "1"),
+               cwd=tmp_path))
+    lifting_ckpt = run / "checkpoints/last.ckpt"
+    failed(egopose("fit", "--config", str(CONF / "end_to_end_cpu.yaml"), "--config", str(CONF / "data/synthetic.yaml"),
+                   "--shards_root", str(shards), "--data.image_size", "64", "--data.heatmap_size", "7",
+                   "--trainer.default_root_dir", str(tmp_path / "e2e"),
+                   "--model.init_args.heatmap_checkpoint", str(lifting_ckpt),
+                   "--model.init_args.lifter_checkpoint", "null", cwd=tmp_path),
+           str(lifting_ckpt), "LiftingStage", "HeatmapStage")
+
+
+# -- 5. SLURM script -----------------------------------------------------------------------------------
+SBATCH = REPO / "launch/slurm/train.sbatch"
+
+
+def test_sbatch_syntax():
+    subprocess.run(["bash", "-n", str(SBATCH)], check=True)
+
+
+def test_sbatch_command_line(tmp_path):
+    """Run the script with a fake `srun` that records its arguments and a fake egopose."""
+    bin_dir = tmp_path / "bin"
+    bin_dir.mkdir()
+    log = tmp_path / "srun.args"
+    srun = bin_dir / "srun"
+    srun.write_text(f'#!/bin/bash\nprintf "%s\\n" "$@" > {log}\n')
+    srun.chmod(0o755)
+    submit = tmp_path / "submit"
+    (submit / ".venv/bin").mkdir(parents=True)
+    env = {**os.environ, "PATH": f"{bin_dir}:{os.environ['PATH']}", "SLURM_SUBMIT_DIR": str(submit),
+           "SLURM_JOB_ID": "4242", "SLURM_NNODES": "2", "SLURM_NTASKS_PER_NODE": "4"}
+    env.pop("RUN_DIR", None)
+    subprocess.run(["bash", str(SBATCH), "conf/heatmap.yaml", "--trainer.max_epochs", "5"], env=env, check=True,
+                   cwd=tmp_path, timeout=30)
+    args = log.read_text().splitlines()
+    assert args[:3] == ["--kill-on-bad-exit=1", ".venv/bin/egopose", "fit"]
+    pairs = dict(zip(args[3::2], args[4::2]))
+    assert args.count("--config") == 2 and "conf/heatmap.yaml" in args and "conf/trainer/ddp.yaml" in args
+    assert pairs["--trainer.num_nodes"] == "2" and pairs["--trainer.devices"] == "4"
+    assert pairs["--trainer.default_root_dir"] == "runs/heatmap-4242"
+    assert args[-2:] == ["--trainer.max_epochs", "5"] and "--ckpt_path" not in args
+    assert (submit / "runs/slurm").is_dir()
+    missing = subprocess.run(["bash", str(SBATCH)], env=env, cwd=tmp_path, capture_output=True, text=True)
+    assert missing.returncode != 0 and "usage" in missing.stderr
