@@ -49,8 +49,8 @@ def fit_and_test(job: str, data: str, root: Path, shards_root: Path, *overrides:
     return json.loads((root / "results.json").read_text())
 
 
-def _progress_free(quick: bool) -> list[str]:
-    return ["--trainer.enable_progress_bar", "false"] if quick else []
+def _no_progress_bar(quiet: bool) -> list[str]:
+    return ["--trainer.enable_progress_bar", "false"] if quiet else []
 
 
 def demo(out: Path, subjects: int = 8, frames: int = 100, pose_subjects: int = 20, pose_frames: int = 1000,
@@ -62,7 +62,7 @@ def demo(out: Path, subjects: int = 8, frames: int = 100, pose_subjects: int = 2
     print(f"[demo] generating synthetic data under {shards}", flush=True)
     generate(shards / "synthetic", subjects, frames, seed=0, workers=workers)
     generate(shards / "synthetic_pose", pose_subjects, pose_frames, seed=1, pose_only=True, workers=workers)
-    extra = _progress_free(quiet)
+    extra = _no_progress_bar(quiet)
     lifting = fit_and_test("lifting_cpu.yaml", "data/synthetic_pose.yaml", out / "lifting", shards,
                            "--trainer.max_epochs", str(lifting_epochs), *extra)
     heatmap = fit_and_test("heatmap_cpu.yaml", "data/synthetic.yaml", out / "heatmap", shards,
@@ -106,7 +106,7 @@ def table2(out: Path, subjects: int = 24, frames: int = 1000, epochs: int = 6, b
                                   "--model.init_args.lifter", lifter, "--trainer.max_epochs", str(epochs),
                                   "--data.batches_per_epoch", str(batches), "--data.batch_size", "32",
                                   "--data.num_workers", "1", "--trainer.accelerator", "cpu",
-                                  "--trainer.precision", "32", *_progress_free(quiet))
+                                  "--trainer.precision", "32", *_no_progress_bar(quiet))
     table = out / "table2.md"
     table.write_text("# Table 2 on synthetic data (mm)\n\n"
                      f"`egopose experiment table2 --out {out}`: {subjects} subjects x {frames} frames, "
@@ -124,7 +124,7 @@ def mixing(out: Path, subjects: int = 24, frames: int = 1000, epochs: int = 6, b
     generate(shards / "only_2d", subjects // 2, frames, seed=4, pose_only=True, workers=workers)
     common = ["--trainer.max_epochs", str(epochs), "--data.batches_per_epoch", str(batches),
               "--data.batch_size", "32", "--data.num_workers", "1", "--trainer.accelerator", "cpu",
-              "--trainer.precision", "32", *_progress_free(quiet)]
+              "--trainer.precision", "32", *_no_progress_bar(quiet)]
     three_d = {"name": "with_3d", "shards": [str(shards / "with_3d" / "train-*.tar")], "use_3d": True}
     two_d = {"name": "only_2d", "shards": [str(shards / "only_2d" / "train-*.tar")], "use_3d": False}
     evaluation = ["--data.val_sources", json.dumps([{"name": "with_3d", "augmentation": "none",

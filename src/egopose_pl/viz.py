@@ -82,17 +82,18 @@ def heatmap_grid(heatmaps, cols: int = 5, cell: int = 64, names: Sequence[str] |
 
 
 # Orthographic views of the OpenCV camera frame (x right, y down, z forward): (horizontal, vertical) axes.
-VIEWS = {"front": (0, 1), "side": (2, 1), "top": (0, 2)}
+# panel label -> (horizontal, vertical) camera-frame axes; the camera looks down the body along z
+VIEWS = {"camera view (x, y)": (0, 1), "side (z, y)": (2, 1), "top (x, z)": (0, 2)}
 
 
 def pose3d_image(poses: Sequence, colors: Sequence = (GT_COLOR, PRED_COLOR), size: int = 224,
-                 extent_m: float = 2.4, views: Sequence[str] = ("front", "side", "top"),
+                 extent_m: float = 2.4, views: Sequence[str] = tuple(VIEWS),
                  cols: int | None = None) -> np.ndarray:
     """Orthographic drawings of 3D skeletons from fixed viewpoints, one panel per view, side by side.
 
     poses: sequence of (J, 3) camera-frame poses in metres (e.g. [gt, pred]; None entries skipped);
     every panel spans `extent_m` metres centred on the first pose's bounding-box centre, so poses are
-    comparable across panels and figures. front = camera view (x, y), side = (z, y), top = (x, z).
+    comparable across panels and figures. Views: VIEWS.
     cols: panels per row (default: all in one row).
     """
     poses = [None if p is None else np.asarray(p.detach().cpu() if hasattr(p, "detach") else p, np.float64)
