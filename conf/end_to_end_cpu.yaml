@@ -26,6 +26,7 @@ model:
 data:
   image_size: 256
   heatmap_size: 31
+  sigma: 2.0
   batch_size: 8
   num_workers: 1
   batches_per_epoch: 40

@@ -1,4 +1,4 @@
-# CPU-sized stage 1: ResNet-18 at 256 px -> 31x31 heatmaps, a few hundred steps.
+# CPU-sized stage 1: ResNet-18 at 256 px -> 31x31 heatmaps, 400 steps (~5 min on 2 cores).
 #   egopose fit --config conf/heatmap_cpu.yaml --config conf/data/synthetic.yaml
 seed_everything: 0
 checkpoint_every_n_steps: 50
@@ -6,7 +6,7 @@ trainer:
   default_root_dir: runs/heatmap_cpu
   accelerator: cpu
   devices: 1
-  max_epochs: 3
+  max_epochs: 8
   log_every_n_steps: 10
   num_sanity_val_steps: 0
   limit_val_batches: 10
@@ -22,6 +22,7 @@ model:
 data:
   image_size: 256
   heatmap_size: 31
+  sigma: 2.0               # heatmap px; the coarse 31x31 grid learns much faster than with 1.5
   batch_size: 8
   num_workers: 1
   batches_per_epoch: 50

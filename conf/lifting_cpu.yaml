@@ -27,6 +27,7 @@ data:
   pose_only: true
   image_size: 256
   heatmap_size: 31
+  sigma: 2.0
   batch_size: 32
   num_workers: 1
   batches_per_epoch: 100

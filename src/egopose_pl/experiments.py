@@ -53,8 +53,8 @@ def _no_progress_bar(quiet: bool) -> list[str]:
     return ["--trainer.enable_progress_bar", "false"] if quiet else []
 
 
-def demo(out: Path, subjects: int = 8, frames: int = 100, pose_subjects: int = 20, pose_frames: int = 1000,
-         lifting_epochs: int = 4, heatmap_epochs: int = 3, e2e_epochs: int = 1, workers: int = 2,
+def demo(out: Path, subjects: int = 10, frames: int = 100, pose_subjects: int = 20, pose_frames: int = 1000,
+         lifting_epochs: int = 4, heatmap_epochs: int = 8, e2e_epochs: int = 1, workers: int = 2,
          quiet: bool = False) -> dict[str, Path]:
     """The whole pipeline on synthetic data; returns the paths of the report and the checkpoints."""
     start = time.time()
@@ -146,12 +146,12 @@ def mixing(out: Path, subjects: int = 24, frames: int = 1000, epochs: int = 6, b
 def demo_main(argv: list[str]) -> int:
     parser = argparse.ArgumentParser(prog="egopose demo", description=__doc__.split("\n\n")[0])
     parser.add_argument("--out", default="runs/demo")
-    parser.add_argument("--subjects", type=int, default=8, help="subjects rendered with images")
+    parser.add_argument("--subjects", type=int, default=10, help="subjects rendered with images")
     parser.add_argument("--frames", type=int, default=100, help="frames per rendered subject")
     parser.add_argument("--pose-subjects", type=int, default=20, help="pose-only subjects for the lifter")
     parser.add_argument("--pose-frames", type=int, default=1000)
     parser.add_argument("--lifting-epochs", type=int, default=4)
-    parser.add_argument("--heatmap-epochs", type=int, default=3)
+    parser.add_argument("--heatmap-epochs", type=int, default=8)
     parser.add_argument("--e2e-epochs", type=int, default=1)
     parser.add_argument("--workers", type=int, default=2)
     parser.add_argument("--quiet", action="store_true", help="no progress bars")
