@@ -22,6 +22,7 @@ model:
     backbone_depth: 18
     image_size: ${data.image_size}
     lifter: dual
+    lambda_2d: 1000.0   # per-pixel heatmap MSE is ~1e-3 of the 3D terms; 1000 keeps val PCK@0.1 at 0.81 (0.50 with 1.0) after 40 steps
     lr: 1.0e-4
 data:
   image_size: 256

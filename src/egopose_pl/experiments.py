@@ -78,7 +78,7 @@ def demo(out: Path, subjects: int = 10, frames: int = 100, pose_subjects: int = 
         "# egopose demo report (synthetic data, CPU-sized models)", "",
         f"Made by `egopose demo --out {out}` in {(time.time() - start) / 60:.1f} min.", "",
         "## 3D pose error (mm, Neck-relative, test subjects)", "",
-        format_table2({"lifting stage alone (GT-derived heatmaps)": lifting,
+        format_table2({"lifting stage alone (corrupted heatmaps from 2D labels)": lifting,
                        "end to end (image -> 3D)": e2e}), "",
         f"Heatmap stage PCK@0.1: {normalize_results(heatmap).get('pck', float('nan')):.3f}; "
         f"end to end PCK@0.1: {normalize_results(e2e).get('pck', float('nan')):.3f}.", "",
