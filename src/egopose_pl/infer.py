@@ -29,7 +29,8 @@ import numpy as np
 import torch
 
 from .camera import CAMERA_PRESETS, Camera, camera_from_dict, centered_crop_box
-from .data.batch import IMAGENET_MEAN, IMAGENET_STD
+from .data.batch import normalise_images
+from .recipes.common import crop_and_resize
 from .skeleton import HEATMAP_JOINTS, JOINTS
 
 IMAGE_SUFFIXES = {".jpg", ".jpeg", ".png", ".bmp", ".tif", ".tiff", ".webp"}
@@ -180,11 +181,8 @@ class Preprocess:
 
     def image(self, rgb: np.ndarray) -> torch.Tensor:
         """(H, W, 3) uint8 -> (3, S, S) float normalised like the training data."""
-        crop = rgb[self.y0:self.y0 + self.side, self.x0:self.x0 + self.side]
-        interp = cv2.INTER_AREA if self.side > self.size else cv2.INTER_LINEAR
-        resized = cv2.resize(crop, (self.size, self.size), interpolation=interp)
-        t = torch.from_numpy(np.ascontiguousarray(resized)).permute(2, 0, 1).float() / 255
-        return (t - torch.tensor(IMAGENET_MEAN)[:, None, None]) / torch.tensor(IMAGENET_STD)[:, None, None]
+        resized, _ = crop_and_resize(rgb, self.x0, self.y0, self.side, self.size)
+        return normalise_images(torch.from_numpy(resized).permute(2, 0, 1))
 
     def to_input_pixels(self, xy: np.ndarray) -> np.ndarray:
         """(..., 2) model-input pixels -> pixels of the original frame (pixel-centre aligned, as cv2.resize)."""
