@@ -30,7 +30,7 @@ import torch
 
 from .camera import CAMERA_PRESETS, Camera, camera_from_dict, centered_crop_box
 from .data.batch import normalise_images
-from .recipes.common import crop_and_resize
+from .recipes.common import crop_and_resize, read_image
 from .skeleton import HEATMAP_JOINTS, JOINTS
 
 IMAGE_SUFFIXES = {".jpg", ".jpeg", ".png", ".bmp", ".tif", ".tiff", ".webp"}
@@ -146,10 +146,10 @@ def read_frames(path: Path) -> Iterator[Frame]:
         finally:
             cap.release()
         return
-    bgr = cv2.imread(str(path), cv2.IMREAD_COLOR)
-    if bgr is None:
+    rgb = read_image(path)
+    if rgb is None:
         raise InferError(f"{path}: cannot read as an image")
-    yield Frame(path.stem, str(path), 0, cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB))
+    yield Frame(path.stem, str(path), 0, rgb)
 
 
 def video_fps(path: Path, default: float = 30.0) -> float:

@@ -17,6 +17,7 @@ import cv2
 import numpy as np
 
 from ..camera import Camera, Pinhole
+from ..data.sample import decode_image
 from ..data.shards import RecipeSummary, print_summary
 
 DEFAULT_SIZE = 368
@@ -84,15 +85,10 @@ def read_image(path: str | Path) -> np.ndarray | None:
     """(H, W, 3) uint8 RGB of a JPEG/PNG (alpha dropped, 16-bit scaled to 8), None when the file is
     missing, unreadable or does not decode."""
     try:
-        data = np.fromfile(str(path), np.uint8)
+        data = Path(path).read_bytes()
     except OSError:
         return None
-    if data.size == 0:
-        return None
-    img = cv2.imdecode(data, cv2.IMREAD_COLOR)
-    if img is None:
-        return None
-    return cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
+    return decode_image(data) if data else None
 
 
 def square_box(center: Sequence[float], side: float) -> tuple[int, int, int]:
