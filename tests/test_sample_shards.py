@@ -242,3 +242,16 @@ def _dir_info(name: str) -> tarfile.TarInfo:
     info = tarfile.TarInfo(name)
     info.type = tarfile.DIRTYPE
     return info
+
+
+def test_check_flags_a_count_that_disagrees_with_index_json(tmp_path):
+    chunks = [Chunk("train", "a", 3)]
+    run_recipe(tmp_path, chunks, produce, max_count=10)
+    index = json.loads((tmp_path / "index.json").read_text())
+    name = next(iter(index["shards"]))
+    index["shards"][name] += 1
+    (tmp_path / "index.json").write_text(json.dumps(index))
+    report = check_shards([str(tmp_path)], progress=False)
+    assert report.samples == 2
+    assert report.errors == [{"shard": str(tmp_path / name), "key": "<index>",
+                              "reason": "index.json says 3 samples, found 2"}]

@@ -10,6 +10,7 @@ cannot drift apart.
 from __future__ import annotations
 
 import dataclasses
+import functools
 import math
 from dataclasses import dataclass, field
 from typing import Any, ClassVar
@@ -136,7 +137,7 @@ class KannalaBrandt(Camera):
         scale = xp.where(rho > 1e-12, theta_d / safe_rho, 1.0 / xp.where(z > 0, z, xp.full_like(z, float("nan"))))
         return xp.stack([self.cx + self.fx * scale * x, self.cy + self.fy * scale * y], -1)
 
-    @property
+    @functools.cached_property
     def theta_max(self) -> float:
         """Largest off-axis angle (radians, <= pi) up to which r(theta) keeps increasing."""
         theta = np.linspace(0, math.pi, 20001)

@@ -321,6 +321,7 @@ def check_shards(paths: Sequence[str], progress: bool = True) -> CheckReport:
     """Decode and validate every sample; count good samples per source / split / action category,
     and list bad ones. Also flags shards whose sample count disagrees with their index.json."""
     report = CheckReport()
+    indexes: dict[Path, dict[str, int]] = {}  # index.json of each shard folder, read once
     shards = expand_paths(paths)
     for shard in tqdm(shards, desc="check", unit="shard", disable=not progress):
         seen = 0
@@ -339,8 +340,10 @@ def check_shards(paths: Sequence[str], progress: bool = True) -> CheckReport:
         except SampleError as e:
             report.errors.append({"shard": e.shard, "key": e.key, "reason": e.reason})
         index = Path(shard).parent / INDEX_FILE
-        if index.exists():
-            expected = json.loads(index.read_text()).get("shards", {}).get(Path(shard).name)
+        if index not in indexes:
+            indexes[index] = json.loads(index.read_text()).get("shards", {}) if index.exists() else {}
+        if indexes[index]:
+            expected = indexes[index].get(Path(shard).name)
             if expected is not None and expected != seen:
                 report.errors.append({"shard": shard, "key": "<index>",
                                       "reason": f"index.json says {expected} samples, found {seen}"})
