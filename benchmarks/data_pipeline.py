@@ -4,9 +4,10 @@ Generates its own shards (random-but-valid fisheye Samples: the xR-EgoPose lens 
 joints in front of it, kp2d their projection, a real JPEG image with a black outside-the-circle area),
 then measures in ONE process (what one DataLoader worker does, 1 thread):
   samples_per_s         MixedTrainStream: tar read + shuffle buffer + decode + fisheye and photometric
-                        augmentation (defaults) + heatmap targets + tensors (the image as the loaders
-                        deliver it: (3, H, W) uint8; the IMAGENET normalisation runs on the device in
-                        the stages' on_after_batch_transfer, data/batch.py, and is not timed here)
+                        augmentation (defaults) + heatmap targets, assembled into batches of 16 as the
+                        loaders deliver them (image (B, 3, H, W) uint8 channels-last; the
+                        IMAGENET normalisation runs on the device in the stages'
+                        on_after_batch_transfer, data/batch.py, and is not timed here)
   decode_samples_per_s  bare JPEG decode (cv2.imdecode + BGR->RGB) of the same shards' images
   ratio                 samples_per_s / decode_samples_per_s (target >= 0.5); also without photometric
   peak_rss_mb           peak resident memory of a fresh process streaming the same number of batches
@@ -77,7 +78,7 @@ def generate(directory: Path, n_shards: int, per_shard: int, seed: int = 0) -> l
     return sorted(str(p) for p in directory.glob("bench-*.tar"))
 
 
-NO_PHOTOMETRIC = AugmentConfig(photometric=PhotometricAugment(color_prob=0, hsv_prob=0, noise_prob=0, blur_prob=0,
+NO_PHOTOMETRIC = AugmentConfig(photometric=PhotometricAugment(color_prob=0, tint_prob=0, noise_prob=0, blur_prob=0,
                                                               jpeg_prob=0))
 
 
@@ -87,14 +88,17 @@ def make_datamodule(shards: list[str], batch_size: int = 16, augment: AugmentCon
                              augment=augment or AugmentConfig())
 
 
-def pipeline_rate(shards: list[str], samples: int, warmup: int = 50, augment: AugmentConfig | None = None) -> float:
-    stream = iter(make_datamodule(shards, augment=augment).train_dataset(rank=0))
-    for _ in range(warmup):
+def pipeline_rate(shards: list[str], samples: int, warmup: int = 48, augment: AugmentConfig | None = None,
+                  batch_size: int = 16) -> float:
+    """Samples/s of what one DataLoader worker does: the training stream's batches."""
+    stream = iter(make_datamodule(shards, batch_size, augment).train_dataset(rank=0))
+    batches = -(-samples // batch_size)
+    for _ in range(warmup // batch_size):
         next(stream)
     t = time.perf_counter()
-    for _ in range(samples):
+    for _ in range(batches):
         next(stream)
-    return samples / (time.perf_counter() - t)
+    return batches * batch_size / (time.perf_counter() - t)
 
 
 def decode_rate(shards: list[str], samples: int) -> float:

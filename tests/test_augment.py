@@ -9,8 +9,8 @@ import pytest
 import torch
 
 from egopose_pl.camera import Pinhole, synthetic_equidistant_camera, xr_egopose_camera
-from egopose_pl.data.augment import (IDENTITY_LEVELS, FisheyeAugment, Geometry, Photometric, PhotometricAugment,
-                                     TopdownAugment, chw_image, fisheye_geometry, topdown_geometry)
+from egopose_pl.data.augment import (LUMA, FisheyeAugment, Geometry, Photometric, PhotometricAugment, TopdownAugment,
+                                     fisheye_geometry, tint_matrix, topdown_geometry)
 from egopose_pl.data.batch import normalise_images
 from egopose_pl.skeleton import HEATMAP_FLIP_PERM, HEATMAP_JOINTS, HEATMAP_TO_POSE, JOINTS
 
@@ -141,44 +141,94 @@ def test_unlabelled_joints_stay_unlabelled():
     assert out[3].tolist() == [0, 0, 0] and (out[np.arange(15) != 3, 2] == 2).all()
 
 
-def test_photometric_keeps_the_black_image_circle():
-    size = 96
+def circle_image(size=96):
     yy, xx = np.mgrid[:size, :size]
     inside = np.hypot(xx - 47.5, yy - 47.5) < 40
     image = np.zeros((size, size, 3), np.uint8)
     image[inside] = (120, 90, 60)
     image[40:44, 40:44] = (0, 0, 200)  # dark in two channels only: not part of the black area
-    cfg = PhotometricAugment(color_prob=1.0, hsv_prob=1.0, noise_prob=1.0, noise_std=(0.05, 0.05), blur_prob=0.0,
+    return image, inside
+
+
+def test_photometric_keeps_the_black_image_circle_and_is_seeded():
+    image, inside = circle_image()
+    cfg = PhotometricAugment(color_prob=1.0, tint_prob=1.0, noise_prob=1.0, noise_std=(0.05, 0.05), blur_prob=1.0,
                              jpeg_prob=1.0)
-    out, levels = Photometric(cfg, seed=0)(image, np.random.default_rng(0), keep_black=True)
+    out = Photometric(cfg, seed=0)(image.copy(), np.random.default_rng(0), keep_black=True)
     assert out.shape == image.shape and out.dtype == np.uint8
     assert (out[~inside] == 0).all()
     assert (out[40:44, 40:44, 0] > 0).any()
     assert np.abs(out[inside].astype(int) - image[inside]).mean() > 1.0
-    assert levels.shape == (3, 256) and levels.dtype == np.uint8 and (levels[:, 0] == 0).all()
-    assert not np.array_equal(levels, IDENTITY_LEVELS)
-    assert (chw_image(out, levels)[:, ~inside] == 0).all()  # the colour table keeps black black
-    free, _ = Photometric(cfg, seed=0)(image, np.random.default_rng(0), keep_black=False)
-    assert (free[~inside] > 0).any()  # the noise does reach the outside without the mask
-    again, levels2 = Photometric(cfg, seed=0)(image, np.random.default_rng(0), keep_black=True)
+    free = Photometric(cfg, seed=0)(image.copy(), np.random.default_rng(0), keep_black=False)
+    assert (free[~inside] > 0).any()  # the noise and blur do reach the outside without the mask
+    again = Photometric(cfg, seed=0)(image.copy(), np.random.default_rng(0), keep_black=True)
     np.testing.assert_array_equal(again, out)  # seeded
-    np.testing.assert_array_equal(levels2, levels)
+    other = Photometric(cfg, seed=1)(image.copy(), np.random.default_rng(0), keep_black=True)
+    assert not np.array_equal(other, out)
 
 
-def test_chw_image_applies_levels_and_the_device_normalisation_uses_imagenet_statistics():
+def test_photometric_changes_the_image_in_place_and_tone_and_tint_keep_black_black():
+    image, inside = circle_image()
+    work = image.copy()
+    cfg = PhotometricAugment(color_prob=1.0, tint_prob=1.0, noise_prob=0, blur_prob=0, jpeg_prob=0)
+    out = Photometric(cfg, seed=3)(work, np.random.default_rng(0), keep_black=False)
+    assert out is work and not np.array_equal(work, image)
+    assert (work[~inside] == 0).all()  # no mask needed: both parts map 0 to 0
+    nothing = PhotometricAugment(color_prob=0, tint_prob=0, noise_prob=0, blur_prob=0, jpeg_prob=0)
+    np.testing.assert_array_equal(Photometric(nothing, seed=0)(image.copy(), np.random.default_rng(0)), image)
+
+
+def test_tint_matrix_keeps_grey_axis_and_luma():
+    np.testing.assert_allclose(tint_matrix(np.ones(3), 0.0, 1.0), np.eye(3), atol=1e-12)
+    hue = tint_matrix(np.ones(3), math.radians(30), 1.0)
+    np.testing.assert_allclose(hue @ np.ones(3), np.ones(3), atol=1e-12)  # greys stay grey under a hue rotation
+    np.testing.assert_allclose(hue @ hue.T, np.eye(3), atol=1e-12)  # a rotation
+    np.testing.assert_allclose(tint_matrix(np.ones(3), 0.0, 0.0) @ [0.9, 0.2, 0.1], np.full(3, LUMA @ [0.9, 0.2, 0.1]))
+    sat = tint_matrix(np.ones(3), 0.0, 1.3)
+    rgb = np.array([0.2, 0.5, 0.7])
+    assert LUMA @ (sat @ rgb) == pytest.approx(LUMA @ rgb)  # saturation keeps luma
+    np.testing.assert_allclose(tint_matrix(np.array([1.1, 1.0, 0.9]), 0.0, 1.0), np.diag([1.1, 1.0, 0.9]))
+
+
+def test_noise_has_the_drawn_strength():
+    flat = np.full((128, 128, 3), 128, np.uint8)
+    cfg = PhotometricAugment(color_prob=0, tint_prob=0, noise_prob=1.0, noise_std=(0.02, 0.02), blur_prob=0, jpeg_prob=0)
+    photometric = Photometric(cfg, seed=0)
+    first = photometric(flat.copy(), np.random.default_rng(0)).astype(float) - 128
+    second = photometric(flat.copy(), np.random.default_rng(1)).astype(float) - 128
+    # half-resolution noise upsampled bilinearly: per-pixel std between 0.5 and 1 times the drawn 0.02 * 255
+    assert 0.5 * 5.1 < first.std() < 1.05 * 5.1 and abs(first.mean()) < 0.5
+    assert not np.array_equal(first, second)  # a different window of the bank each call
+
+
+def test_flip_only_and_identity_warps_equal_the_general_warp():
+    import cv2
+
     rng = np.random.default_rng(0)
-    image = rng.integers(0, 256, (8, 10, 3), dtype=np.uint8)
-    out = chw_image(image)
-    assert out.shape == (3, 8, 10) and out.dtype == np.uint8
-    np.testing.assert_array_equal(out, image.transpose(2, 0, 1))
-    half = (IDENTITY_LEVELS // 2).astype(np.uint8)
-    half[2] = 255 - IDENTITY_LEVELS[2]  # a different table per channel
-    expected = np.stack([image[..., 0] // 2, image[..., 1] // 2, 255 - image[..., 2]])
-    np.testing.assert_array_equal(chw_image(image, half), expected)
+    image = rng.integers(0, 256, (64, 64, 3), dtype=np.uint8)
+    camera = synthetic_equidistant_camera(64)
+    kp = np.zeros((15, 3), np.float32)
+    geo = Geometry(camera, kp)
+    assert geo.warp(image) is image
+    out = np.zeros_like(image)
+    assert geo.warp(image, out=out) is out and np.array_equal(out, image)
+    geo.flip()
+    general = cv2.warpAffine(image, geo.affine[:2], (64, 64), flags=cv2.INTER_LINEAR)
+    np.testing.assert_array_equal(geo.warp(image), general)
+    assert np.array_equal(geo.warp(image, out=out), general) and np.array_equal(out, general)
+    geo.rotate(0.2)
+    np.testing.assert_array_equal(geo.warp(image, out=out), cv2.warpAffine(image, geo.affine[:2], (64, 64),
+                                                                            flags=cv2.INTER_LINEAR))
+
+
+def test_device_normalisation_uses_imagenet_statistics():
+    rng = np.random.default_rng(0)
+    image = rng.integers(0, 256, (2, 8, 10, 3), dtype=np.uint8)
+    channels_last = torch.from_numpy(image).permute(0, 3, 1, 2)  # as the loaders deliver it
     mean, std = (0.485, 0.456, 0.406), (0.229, 0.224, 0.225)
-    normalised = normalise_images(torch.from_numpy(out)[None])
-    assert normalised.dtype == torch.float32 and normalised.shape == (1, 3, 8, 10)
-    np.testing.assert_allclose(normalised[0].numpy(), (image.transpose(2, 0, 1) / 255.0 - np.array(mean)[:, None, None])
+    normalised = normalise_images(channels_last)
+    assert normalised.dtype == torch.float32 and normalised.shape == (2, 3, 8, 10)
+    np.testing.assert_allclose(normalised.numpy(), (image.transpose(0, 3, 1, 2) / 255.0 - np.array(mean)[:, None, None])
                                / np.array(std)[:, None, None], atol=1e-5)
     assert normalise_images(normalised) is normalised  # float: already normalised
     with pytest.raises(ValueError, match="uint8"):

@@ -58,6 +58,7 @@ def test_train_batches_follow_the_batch_contract(make_fisheye_shards):
     assert len(loader) == 3 and len(batches) == 3  # fixed batches per epoch
     b = batches[0]
     assert b["image"].shape == (4, 3, 64, 64) and b["image"].dtype == torch.uint8  # normalised on the device
+    assert b["image"].is_contiguous(memory_format=torch.channels_last)
     assert b["image"].float().std() > 5  # real image content, not a constant
     assert b["heatmaps"].shape == (4, 15, 7, 7) and b["joint_weight"].shape == (4, 15)
     assert b["kp2d"].shape == (4, 15, 3) and b["pose3d"].shape == (4, 16, 3)
@@ -122,6 +123,39 @@ def test_weighted_mixing_and_topdown_source(make_fisheye_shards):
         assert not batch["has_3d"][coco_rows].any() and (batch["pose3d"][coco_rows] == 0).all()
         assert batch["has_3d"][~coco_rows].all()
     assert n[0] + n[1] == 400 and 0.68 < n[0] / 400 < 0.82
+
+
+def test_batch_builder_rows_equal_the_per_sample_geometry(make_fisheye_shards):
+    """Each row of a built batch is that sample's warped image, labels and targets; a partial batch
+    has only the rows added; a bad sample leaves its row free for the next one."""
+    from egopose_pl.data import heatmaps as hm
+    from egopose_pl.data.augment import Geometry
+    from egopose_pl.data.datamodule import SampleTransform
+    from egopose_pl.data.sample import decode
+    from egopose_pl.data.shards import iter_raw_samples
+
+    paths, keys = make_fisheye_shards("ego", n_shards=1, per_shard=3, size=96)
+    samples = [decode(raw) for raw in iter_raw_samples(paths[0])]
+    source = SourceConfig("ego", paths)
+    builder = SampleTransform(image_size=64, heatmap_size=15).batch(4)
+    builder.add(samples[0], source, 0, np.random.default_rng(0))
+    no_image = decode(next(iter_raw_samples(paths[0])), decode_images=False)
+    with pytest.raises(SampleError, match="no image"):
+        builder.add(no_image, source, 0, np.random.default_rng(0))
+    for sample in samples[1:]:
+        builder.add(sample, source, 0, np.random.default_rng(0))
+    b = builder.build()
+    assert len(builder) == 3 and b["key"] == keys and b["image"].shape == (3, 3, 64, 64)
+    for i, sample in enumerate(samples):
+        geo = Geometry(sample.camera, sample.kp2d, sample.pose3d)
+        geo.resize(64, 64)
+        kp, pose, _ = geo.labels()
+        np.testing.assert_array_equal(b["image"][i].permute(1, 2, 0).numpy(), geo.warp(sample.image))
+        np.testing.assert_allclose(b["kp2d"][i].numpy(), kp)
+        np.testing.assert_allclose(b["pose3d"][i].numpy(), pose - pose[ROOT_IDX], atol=1e-6)
+        maps, weight = hm.encode(kp, 64, 15)
+        np.testing.assert_allclose(b["heatmaps"][i].numpy(), maps, atol=1e-7)
+        np.testing.assert_array_equal(b["joint_weight"][i].numpy(), weight)
 
 
 @pytest.mark.parametrize("n_shards,per_shard", [(8, 3), (2, 7)], ids=["by_shard", "by_sample"])

@@ -84,3 +84,17 @@ def test_decode_border_cells():
     maps, _ = hm.encode(kp, image_size, h, 1.5)
     coords, _ = hm.decode(maps[:4])
     assert np.abs(coords - cells).max() < 0.1
+
+
+def test_encode_writes_into_out_and_batches_equal_single_samples():
+    rng = np.random.default_rng(5)
+    kp = np.concatenate([rng.uniform(-20, 380, (4, 15, 2)), rng.integers(0, 3, (4, 15, 1))], -1).astype(np.float32)
+    out = np.full((4, 15, 47, 47), np.nan, np.float32)
+    maps, weight = hm.encode(kp, 368, 47, out=out)
+    assert maps is out and not np.isnan(out).any()
+    for i in range(4):
+        single, w = hm.encode(kp[i], 368, 47)
+        np.testing.assert_array_equal(out[i], single)
+        np.testing.assert_array_equal(weight[i], w)
+    far = hm.encode(np.array([[10.0, 10.0, 2.0]], np.float32), 368, 47)[0][0]
+    assert far[0, 0] > 0.5 and far[-1, -1] == 0.0  # the tail below TAIL is exactly zero

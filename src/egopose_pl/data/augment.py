@@ -14,9 +14,10 @@ Profiles (reference/geometry-and-augmentation.md):
   source with 3D stays consistent too.
 - A lens that cannot be rotated consistently (fx != fy, or tangential distortion such as Human3.6M's)
   gets no rotation; the other parts still apply.
-- photometric (OpenCV): colour (gain, per-channel gain, gamma as a lookup table), hue / saturation,
-  noise, blur, JPEG, with the black image-circle of a fisheye image re-applied afterwards (pixels that
-  were black stay black). The image stays uint8; normalisation happens on the device.
+- photometric (OpenCV): tone (brightness and gamma as a lookup table), tint (white balance, hue,
+  saturation as a colour matrix), noise, blur, JPEG, with the black image-circle of a fisheye image
+  re-applied afterwards (pixels that were black stay black). The image stays uint8 (H, W, 3); the
+  loaders deliver it as a (3, H, W) channels-last view and normalisation happens on the device.
 """
 
 from __future__ import annotations
@@ -55,21 +56,24 @@ class TopdownAugment:
 
 @dataclass(frozen=True)
 class PhotometricAugment:
-    """Colour, noise, blur and JPEG; each with its own probability (0 turns it off).
+    """Colour, noise, blur and JPEG on the (H, W, 3) uint8 RGB image; each part with its own
+    probability (0 turns it off), in this order:
 
-    The colour part (brightness gain, per-channel gain, gamma) is a per-channel uint8 lookup table
-    applied while the image is laid out channel-first (no extra pass) and maps black to black. The rest
-    (OpenCV: hue/saturation shift, Gaussian noise, Gaussian blur, JPEG re-compression, the safe set of
-    reference/geometry-and-augmentation.md) is followed by re-applying the black area of a fisheye frame.
+    - tone (color_prob): brightness gain and gamma, one lookup table for all channels;
+    - tint (tint_prob): per-channel gain (white balance), hue rotation about the grey axis and a
+      saturation factor that keeps luma, as one 3x3 colour matrix;
+    - noise, blur, JPEG re-compression (the safe set of reference/geometry-and-augmentation.md).
+    Tone and tint map black to black; after noise, blur or JPEG the black area of a fisheye frame (outside
+    the image circle, warp borders) is re-applied.
     """
 
     color_prob: float = 0.8
     brightness: float = 0.2  # gain in [1 - b, 1 + b]
-    channel_gain: float = 0.05  # extra per-channel gain in [1 - c, 1 + c]
     gamma: tuple[float, float] = (0.8, 1.25)
-    hsv_prob: float = 0.1
-    hue_shift: float = 5.0  # OpenCV hue units (degrees / 2)
-    saturation_shift: float = 20.0
+    tint_prob: float = 0.3
+    channel_gain: float = 0.05  # per-channel gain in [1 - c, 1 + c]
+    hue_deg: float = 10.0  # rotation about the grey axis in [-h, h] degrees
+    saturation: tuple[float, float] = (0.8, 1.2)  # factor; 0 is grey, 1 unchanged
     noise_prob: float = 0.1
     noise_std: tuple[float, float] = (0.01, 0.03)  # fraction of 255
     blur_prob: float = 0.1
@@ -156,12 +160,21 @@ class Geometry:
         kp[kp[:, 2] == 0, :2] = 0.0  # unlabelled joints stay at the origin
         return kp.astype(np.float32), None if pose is None else pose.astype(np.float32), mask
 
-    def warp(self, image: np.ndarray) -> np.ndarray:
-        """The stored image through every step at once: (H, W, 3) uint8 of the current camera's size."""
-        if np.allclose(self.affine, np.eye(3)) and image.shape[:2] == (self.camera.height, self.camera.width):
-            return image
-        return cv2.warpAffine(image, self.affine[:2], (self.camera.width, self.camera.height),
-                              flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=0)
+    def warp(self, image: np.ndarray, out: np.ndarray | None = None) -> np.ndarray:
+        """The stored image through every step at once: (H, W, 3) uint8 of the current camera's size,
+        written into `out` when given. No steps: the image itself (copied into `out`); a mirror only:
+        cv2.flip (the same pixels as the warp, 30x cheaper)."""
+        h, w = self.camera.height, self.camera.width
+        if image.shape[:2] == (h, w):
+            if (np.abs(self.affine - np.eye(3)) < 1e-9).all():
+                if out is None:
+                    return image
+                out[...] = image
+                return out
+            if (np.abs(self.affine - [[-1, 0, w - 1], [0, 1, 0], [0, 0, 1]]) < 1e-9).all():
+                return cv2.flip(image, 1, dst=out)
+        return cv2.warpAffine(image, self.affine[:2], (w, h), dst=out, flags=cv2.INTER_LINEAR,
+                              borderMode=cv2.BORDER_CONSTANT, borderValue=0)
 
 
 def _chance(rng: np.random.Generator, p: float) -> bool:
@@ -199,88 +212,90 @@ def topdown_geometry(geo: Geometry, cfg: TopdownAugment, rng: np.random.Generato
         geo.flip()
 
 
-IDENTITY_LEVELS = np.tile(np.arange(256, dtype=np.uint8), (3, 1))
+LUMA = np.array([0.299, 0.587, 0.114])  # Rec. 601 weights of R, G, B
+NOISE_BANK_SCALE = 32.0  # noise bank levels per standard deviation (uint8 around 128, clipped at 4 sigma)
+
+
+def tint_matrix(gains: np.ndarray, hue_rad: float, saturation: float) -> np.ndarray:
+    """(3, 3) RGB colour matrix: diag(gains) @ saturation (about the luma grey) @ hue rotation (about the
+    grey axis (1, 1, 1)). Linear, so black stays black; gains 1, hue 0, saturation 1 give the identity."""
+    u = np.full(3, 1 / math.sqrt(3))
+    cross = np.array([[0, -u[2], u[1]], [u[2], 0, -u[0]], [-u[1], u[0], 0]])
+    hue = math.cos(hue_rad) * np.eye(3) + math.sin(hue_rad) * cross + (1 - math.cos(hue_rad)) * np.outer(u, u)
+    sat = saturation * np.eye(3) + (1 - saturation) * np.tile(LUMA, (3, 1))
+    return np.diag(gains) @ sat @ hue
 
 
 class Photometric:
-    """Photometric augmentation in OpenCV: which parts happen and the colour table come from the
-    Generator given to each call; the parts' own parameters from a Generator seeded by `seed`.
+    """Photometric augmentation in OpenCV: which parts happen comes from the Generator given to each
+    call, the parts' own parameters from a Generator seeded by `seed`.
 
-    __call__(image, rng) -> (image, levels): the image after hue/saturation, noise, blur and JPEG, and
-    the (3, 256) uint8 colour table (output level of each input value per RGB channel) that
-    `chw_image` applies while laying the image out channel-first (no extra pass over the image).
+    __call__(image (H, W, 3) uint8 RGB, rng, keep_black) changes the image in place.
     """
 
     def __init__(self, cfg: PhotometricAugment, seed: int | None = None):
         self.cfg = cfg
         self.params = np.random.default_rng(seed)
-        self.parts = [(p, f) for p, f in ((cfg.hsv_prob, self._hsv), (cfg.noise_prob, self._noise),
-                                          (cfg.blur_prob, self._blur), (cfg.jpeg_prob, self._jpeg)) if p > 0]
+        # (probability, part, whether it can lift black pixels: then the black area is re-applied)
+        self.parts = [(p, f, lifts) for p, f, lifts in (
+            (cfg.color_prob, self._tone, False), (cfg.tint_prob, self._tint, False), (cfg.noise_prob, self._noise, True),
+            (cfg.blur_prob, self._blur, True), (cfg.jpeg_prob, self._jpeg, True)) if p > 0]
+        self._noise_banks: dict[tuple[int, int], np.ndarray] = {}
 
-    def levels(self, rng: np.random.Generator) -> np.ndarray:
-        """(3, 256) uint8 colour table: gain_c * 255 * (v / 255) ** gamma, rounded, clipped to [0, 255]."""
-        cfg = self.cfg
-        if not _chance(rng, cfg.color_prob):
-            return IDENTITY_LEVELS
-        gain = rng.uniform(1 - cfg.brightness, 1 + cfg.brightness) * rng.uniform(1 - cfg.channel_gain, 1 + cfg.channel_gain, 3)
-        gamma = rng.uniform(*cfg.gamma)
-        curve = 255.0 * (np.arange(256) / 255.0) ** gamma
-        return np.clip(gain[:, None] * curve[None] + 0.5, 0, 255).astype(np.uint8)
-
-    # -- the parts: (H, W, 3) uint8 RGB -> (H, W, 3) uint8 RGB -----------------------------------
-    def _hsv(self, image: np.ndarray) -> np.ndarray:
-        """Hue shift (OpenCV hue units, degrees / 2, cyclic) and saturation shift, value unchanged."""
+    # -- the parts: change the (H, W, 3) uint8 RGB image in place -------------------------------
+    def _tone(self, image: np.ndarray) -> None:
+        """v -> gain * 255 * (v / 255) ** gamma, rounded and clipped, the same table for every channel."""
         cfg, r = self.cfg, self.params
-        dh = r.uniform(-cfg.hue_shift, cfg.hue_shift)
-        ds = r.uniform(-cfg.saturation_shift, cfg.saturation_shift)
-        v = np.arange(256, dtype=np.float64)
-        table = np.stack([np.mod(np.rint(v + dh), 180), np.clip(np.rint(v + ds), 0, 255), v], -1)
-        hsv = cv2.cvtColor(image, cv2.COLOR_RGB2HSV)
-        return cv2.cvtColor(cv2.LUT(hsv, table.astype(np.uint8).reshape(256, 1, 3)), cv2.COLOR_HSV2RGB)
+        gain, gamma = r.uniform(1 - cfg.brightness, 1 + cfg.brightness), r.uniform(*cfg.gamma)
+        table = np.clip(gain * 255.0 * (np.arange(256) / 255.0) ** gamma + 0.5, 0, 255).astype(np.uint8)
+        cv2.LUT(image, table, dst=image)
 
-    def _noise(self, image: np.ndarray) -> np.ndarray:
-        """Additive Gaussian noise, std a fraction of 255, drawn at half resolution and upsampled."""
+    def _tint(self, image: np.ndarray) -> None:
+        """Per-channel gain, hue rotation and saturation as one colour matrix (cv2.transform, saturating)."""
+        cfg, r = self.cfg, self.params
+        matrix = tint_matrix(r.uniform(1 - cfg.channel_gain, 1 + cfg.channel_gain, 3),
+                             math.radians(r.uniform(-cfg.hue_deg, cfg.hue_deg)), r.uniform(*cfg.saturation))
+        cv2.transform(image, matrix.astype(np.float32), dst=image)
+
+    def _noise_bank(self, h: int, w: int) -> np.ndarray:
+        """(2h, 2w, 3) uint8: 128 + NOISE_BANK_SCALE * Gaussian noise drawn at half resolution and
+        upsampled, made once per image size; each call adds a randomly placed (h, w) window of it."""
+        if (h, w) not in self._noise_banks:
+            noise = self.params.standard_normal((h, w, 3), dtype=np.float32)
+            noise = cv2.resize(noise, (2 * w, 2 * h), interpolation=cv2.INTER_LINEAR)
+            self._noise_banks[(h, w)] = np.clip(128 + NOISE_BANK_SCALE * noise + 0.5, 0, 255).astype(np.uint8)
+        return self._noise_banks[(h, w)]
+
+    def _noise(self, image: np.ndarray) -> None:
+        """Additive Gaussian noise, std a fraction of 255 (a window of the noise bank, scaled)."""
         h, w = image.shape[:2]
-        std = 255.0 * self.params.uniform(*self.cfg.noise_std)
-        noise = self.params.standard_normal(((h + 1) // 2, (w + 1) // 2, 3), dtype=np.float32)
-        noise *= std
-        noise = cv2.resize(noise, (w, h), interpolation=cv2.INTER_LINEAR)
-        return cv2.add(image, noise, dtype=cv2.CV_8U)
+        y, x = (int(v) for v in self.params.integers(0, (h + 1, w + 1)))
+        scale = 255.0 * self.params.uniform(*self.cfg.noise_std) / NOISE_BANK_SCALE
+        cv2.addWeighted(image, 1.0, self._noise_bank(h, w)[y:y + h, x:x + w], scale, -128.0 * scale, dst=image,
+                        dtype=cv2.CV_8U)
 
-    def _blur(self, image: np.ndarray) -> np.ndarray:
+    def _blur(self, image: np.ndarray) -> None:
         """Gaussian blur, kernel 3 or 5, sigma 0.3..1.2 px."""
         k = int(self.params.choice((3, 5)))
-        return cv2.GaussianBlur(image, (k, k), float(self.params.uniform(0.3, 1.2)))
+        cv2.GaussianBlur(image, (k, k), float(self.params.uniform(0.3, 1.2)), dst=image)
 
-    def _jpeg(self, image: np.ndarray) -> np.ndarray:
+    def _jpeg(self, image: np.ndarray) -> None:
         """JPEG re-compression (encode + decode) at a quality drawn from jpeg_quality."""
         lo, hi = self.cfg.jpeg_quality
         ok, buf = cv2.imencode(".jpg", cv2.cvtColor(image, cv2.COLOR_RGB2BGR),
                                [cv2.IMWRITE_JPEG_QUALITY, int(self.params.integers(lo, hi + 1))])
-        return cv2.cvtColor(cv2.imdecode(buf, cv2.IMREAD_COLOR), cv2.COLOR_BGR2RGB) if ok else image
+        if ok:
+            cv2.cvtColor(cv2.imdecode(buf, cv2.IMREAD_COLOR), cv2.COLOR_BGR2RGB, dst=image)
 
-    def __call__(self, image: np.ndarray, rng: np.random.Generator, keep_black: bool = False):
-        """(H, W, 3) uint8 -> ((H, W, 3) uint8, (3, 256) uint8 levels). keep_black: pixels black before
-        (the area outside a fisheye image circle, warp borders) are black after."""
-        levels = self.levels(rng)
-        chosen = [part for p, part in self.parts if _chance(rng, p)]
-        if not chosen:
-            return image, levels
-        keep = cv2.bitwise_not(cv2.inRange(image, (0, 0, 0), (3, 3, 3))) \
-            if keep_black and self.cfg.keep_black_mask else None
-        for part in chosen:
-            image = part(image)
-        if keep is not None:  # 0 where every channel was <= 3: those pixels go back to black
-            image = cv2.bitwise_and(image, image, mask=keep)
-        return image, levels
-
-
-def chw_image(image: np.ndarray, levels: np.ndarray = IDENTITY_LEVELS) -> np.ndarray:
-    """(H, W, 3) uint8 RGB -> (3, H, W) uint8 with the per-channel colour table `levels` (3, 256) uint8
-    applied on the way. The model-input normalisation (IMAGENET mean/std, float) happens on the device
-    (data/batch.py normalise_images, called by the stages' on_after_batch_transfer)."""
-    out = np.ascontiguousarray(image.transpose(2, 0, 1))
-    if levels is not IDENTITY_LEVELS:
-        for c in range(3):
-            cv2.LUT(out[c], levels[c], dst=out[c])
-    return out
+    def __call__(self, image: np.ndarray, rng: np.random.Generator, keep_black: bool = False) -> np.ndarray:
+        """Change the (H, W, 3) uint8 image in place (and return it). keep_black: pixels black before
+        (every channel <= 3: the area outside a fisheye image circle, warp borders) are black after."""
+        chosen = [(part, lifts) for p, part, lifts in self.parts if _chance(rng, p)]
+        black = None
+        if keep_black and self.cfg.keep_black_mask and any(lifts for _, lifts in chosen):
+            black = cv2.inRange(image, (0, 0, 0), (3, 3, 3))
+        for part, _ in chosen:
+            part(image)
+        if black is not None:  # 255 where every channel was <= 3: those pixels go back to 0 (saturating)
+            cv2.subtract(image, (255, 255, 255, 0), dst=image, mask=black)
+        return image

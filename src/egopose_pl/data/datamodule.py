@@ -18,12 +18,16 @@ torch.distributed when it is initialised, else the RANK / WORLD_SIZE environment
 fixed when the loader is built, so spawned workers split correctly. Ranks may get different batch
 counts (the lead's DDP setup tolerates it). A bad sample raises SampleError (shard, key, reason).
 
+Batches are assembled inside the datasets (BatchBuilder: images warped straight into the batch buffer,
+heatmap targets rendered per batch), so the DataLoaders run with batch_size=None.
+
 Pose-only mode decodes no images; `input_heatmaps` are detector-like maps from the 2D labels
 (corruption.py), deterministic per key outside training.
 """
 
 from __future__ import annotations
 
+import math
 import multiprocessing
 import os
 import warnings
@@ -35,13 +39,12 @@ import lightning as L
 import numpy as np
 import torch
 import webdataset as wds
-from torch.utils.data import DataLoader, IterableDataset, default_collate, get_worker_info
+from torch.utils.data import DataLoader, IterableDataset, get_worker_info
 
 from ..camera import Camera, KannalaBrandt, Pinhole
-from ..skeleton import NUM_JOINTS, ROOT_IDX
+from ..skeleton import NUM_HEATMAP_JOINTS, NUM_JOINTS, ROOT_IDX
 from . import heatmaps as hm
-from .augment import (IDENTITY_LEVELS, AugmentConfig, Geometry, Photometric, chw_image, fisheye_geometry,
-                      topdown_geometry)
+from .augment import AugmentConfig, Geometry, Photometric, fisheye_geometry, topdown_geometry
 from .batch import CAMERA_MODEL_IDS, CAMERA_PARAMS
 from .corruption import CorruptionConfig, corrupt_heatmaps
 from .sample import Sample, SampleError, decode
@@ -84,21 +87,32 @@ def _worker() -> tuple[int, int]:
     return (0, 1) if info is None else (info.id, info.num_workers)
 
 
-def camera_vector(camera: Camera) -> tuple[int, np.ndarray]:
-    """Camera -> (model id, (CAMERA_PARAMS,) float32) as in data/batch.py."""
-    vec = np.zeros(CAMERA_PARAMS, np.float32)
-    vec[:4] = camera.fx, camera.fy, camera.cx, camera.cy
+def camera_vector(camera: Camera, out: np.ndarray) -> int:
+    """Camera -> model id (data/batch.py CAMERA_MODEL_IDS); its parameters are written into
+    `out` (CAMERA_PARAMS,) float32."""
+    out[:] = 0.0
+    out[:4] = camera.fx, camera.fy, camera.cx, camera.cy
     if isinstance(camera, KannalaBrandt):
-        vec[4:8] = camera.k
+        out[4:8] = camera.k
     elif isinstance(camera, Pinhole):
-        vec[4:7], vec[7:9] = camera.k, camera.p
-    return CAMERA_MODEL_IDS[camera.model], vec
+        out[4:7], out[7:9] = camera.k, camera.p
+    return CAMERA_MODEL_IDS[camera.model]
 
 
-# -- per-sample transform ----------------------------------------------------------------------------
+def shared_empty(shape: tuple[int, ...], dtype: torch.dtype) -> torch.Tensor:
+    """Uninitialised tensor; inside a DataLoader worker in shared memory (as default_collate makes its
+    batches), so sending it to the main process copies nothing."""
+    if get_worker_info() is None:
+        return torch.empty(shape, dtype=dtype)
+    elem = torch.empty(0, dtype=dtype)
+    return elem.new(elem._typed_storage()._new_shared(math.prod(shape))).view(shape)
+
+
+# -- samples -> batches ------------------------------------------------------------------------------
 class SampleTransform:
-    """Sample -> dict of fixed-shape tensors (one row of a Batch). Picklable; `train` turns on the
-    augmentation of the source's profile; pose_only renders `input_heatmaps` instead of an image."""
+    """What happens to every sample: model input and heatmap sizes, pose-only or images, augmentation
+    (`train`: the profile of each sample's source) and corruption settings. Picklable (it travels to the
+    DataLoader workers); `batch(capacity)` starts a BatchBuilder that applies it."""
 
     def __init__(self, image_size: int = 368, heatmap_size: int = 47, sigma: float = hm.DEFAULT_SIGMA,
                  pose_only: bool = False, augment: AugmentConfig | None = None,
@@ -108,64 +122,114 @@ class SampleTransform:
         self.augment = augment or AugmentConfig()
         self.corruption = corruption or CorruptionConfig()
 
-    def __call__(self, sample: Sample, source: SourceConfig, source_id: int, rng: np.random.Generator,
-                 photometric: Photometric | None = None) -> dict[str, Any]:
+    def batch(self, capacity: int) -> "BatchBuilder":
+        return BatchBuilder(self, capacity)
+
+
+class BatchBuilder:
+    """Up to `capacity` samples -> one Batch (data/batch.py), written in place.
+
+    `add` puts one sample in the next row: geometry (resize to the model input, augmentation), the image
+    warped straight into its slot of the (capacity, H, W, 3) uint8 buffer and changed there by the
+    photometric augmentation, the labels into preallocated arrays. `build` renders the heatmap targets of
+    all rows at once and returns the Batch; its `image` is the (n, 3, H, W) channels-last view of the
+    buffer (torch.channels_last: what GPU convolutions prefer; pinning and .to(device) keep it). Inside a
+    DataLoader worker the image and heatmap buffers are in shared memory.
+    """
+
+    def __init__(self, transform: SampleTransform, capacity: int):
+        n, s, h, k = capacity, transform.image_size, transform.heatmap_size, NUM_HEATMAP_JOINTS
+        self.transform, self.capacity, self.count, self.keys = transform, capacity, 0, []
+        # the large buffers are tensors (shared memory in a worker), the small ones numpy until `build`
+        self.tensors: dict[str, torch.Tensor] = {"heatmaps": shared_empty((n, k, h, h), torch.float32)}
+        if transform.pose_only:
+            self.tensors["input_heatmaps"] = shared_empty((n, k, h, h), torch.float32)
+        else:
+            self.tensors["image"] = shared_empty((n, s, s, 3), torch.uint8)  # (H, W, 3) rows; permuted in build
+        self.arrays = {name: tensor.numpy() for name, tensor in self.tensors.items()}
+        self.arrays.update(
+            kp2d=np.zeros((n, k, 3), np.float32), pose3d=np.zeros((n, NUM_JOINTS, 3), np.float32),
+            pose3d_mask=np.zeros((n, NUM_JOINTS), np.float32), root3d=np.zeros((n, 3), np.float32),
+            has_3d=np.zeros(n, bool), camera_model=np.zeros(n, np.int64), camera=np.zeros((n, CAMERA_PARAMS), np.float32),
+            action=np.zeros(n, np.int64), source=np.zeros(n, np.int64))
+
+    def __len__(self) -> int:
+        return self.count
+
+    def add(self, sample: Sample, source: SourceConfig, source_id: int, rng: np.random.Generator,
+            photometric: Photometric | None = None) -> None:
+        """Fill the next row from `sample`; SampleError (shard, key, reason) leaves the row free."""
+        t, a, i = self.transform, self.arrays, self.count
+        if i >= self.capacity:
+            raise IndexError(f"batch is full ({self.capacity} samples)")
         shard = sample.extra.get("shard", "<memory>")
-        if not self.pose_only and sample.image is None:
+        if not t.pose_only and sample.image is None:
             raise SampleError(shard, sample.key, "no image (a pose-only sample; set pose_only=True)")
         geo = Geometry(sample.camera, sample.kp2d, sample.pose3d, sample.pose3d_mask)
-        size = self.image_size
+        size = t.image_size
         try:
             if (geo.camera.width, geo.camera.height) != (size, size):
                 geo.resize(size, size)
-            if self.train and source.augmentation == "fisheye":
-                fisheye_geometry(geo, self.augment.fisheye, rng)
-            elif self.train and source.augmentation == "topdown":
-                topdown_geometry(geo, self.augment.topdown, rng)
+            if t.train and source.augmentation == "fisheye":
+                fisheye_geometry(geo, t.augment.fisheye, rng)
+            elif t.train and source.augmentation == "topdown":
+                topdown_geometry(geo, t.augment.topdown, rng)
         except ValueError as e:  # e.g. a rotation asked of a lens that is not radially symmetric
             raise SampleError(shard, sample.key, f"augmentation: {e}") from None
         kp2d, pose3d, mask = geo.labels()
-        heatmaps, weight = hm.encode(kp2d, size, self.heatmap_size, self.sigma)
-        out: dict[str, Any] = {}
-        if self.pose_only:
-            crng = rng if self.train else np.random.default_rng(zlib.crc32(sample.key.encode()))
-            out["input_heatmaps"] = torch.from_numpy(corrupt_heatmaps(
-                kp2d, geo.camera, pose3d, size, self.heatmap_size, self.sigma, self.corruption, crng))
+        if t.pose_only:
+            crng = rng if t.train else np.random.default_rng(zlib.crc32(sample.key.encode()))
+            a["input_heatmaps"][i] = corrupt_heatmaps(kp2d, geo.camera, pose3d, size, t.heatmap_size, t.sigma,
+                                                      t.corruption, crng)
         else:
-            image, levels = geo.warp(sample.image), IDENTITY_LEVELS
-            if photometric is not None and self.train and source.augmentation != "none":
-                image, levels = photometric(image, rng, keep_black=source.augmentation == "fisheye")
-            out["image"] = torch.from_numpy(chw_image(image, levels))  # uint8: normalised on the device
+            slot = a["image"][i]
+            image = geo.warp(sample.image, out=slot)
+            if photometric is not None and t.train and source.augmentation != "none":
+                image = photometric(image, rng, keep_black=source.augmentation == "fisheye")
+            if image is not slot:
+                slot[...] = image
+        a["kp2d"][i] = kp2d
         known = np.ones(NUM_JOINTS, bool) if mask is None else mask.astype(bool)
         has_3d = bool(pose3d is not None and source.use_3d and known[ROOT_IDX])
         if has_3d:
-            root = pose3d[ROOT_IDX].copy()
-            rel = np.where(known[:, None], pose3d - root, 0.0).astype(np.float32)
+            root = pose3d[ROOT_IDX]
+            a["root3d"][i] = root
+            a["pose3d"][i] = np.where(known[:, None], pose3d - root, 0.0)
+            a["pose3d_mask"][i] = known
         else:
-            root, rel, known = np.zeros(3, np.float32), np.zeros((NUM_JOINTS, 3), np.float32), np.zeros(NUM_JOINTS, bool)
-        model_id, cam_vec = camera_vector(geo.camera)
+            a["root3d"][i], a["pose3d"][i], a["pose3d_mask"][i] = 0.0, 0.0, 0.0
+        a["has_3d"][i] = has_3d
+        a["camera_model"][i] = camera_vector(geo.camera, a["camera"][i])
         category = sample.meta.get("action_category")
-        out.update(
-            heatmaps=torch.from_numpy(heatmaps), joint_weight=torch.from_numpy(weight),
-            kp2d=torch.from_numpy(kp2d), pose3d=torch.from_numpy(rel),
-            pose3d_mask=torch.from_numpy(known.astype(np.float32)), root3d=torch.from_numpy(root.astype(np.float32)),
-            has_3d=torch.tensor(has_3d), camera_model=torch.tensor(model_id, dtype=torch.int64),
-            camera=torch.from_numpy(cam_vec), action=torch.tensor(-1 if category is None else int(category)),
-            source=torch.tensor(source_id, dtype=torch.int64), key=sample.key)
-        return out
+        a["action"][i] = -1 if category is None else int(category)
+        a["source"][i] = source_id
+        self.keys.append(sample.key)
+        self.count += 1
+
+    def build(self) -> dict[str, Any]:
+        """The Batch of the rows added so far (n of them; views of the buffers)."""
+        n, t, a = self.count, self.transform, self.arrays
+        _, weight = hm.encode(a["kp2d"][:n], t.image_size, t.heatmap_size, t.sigma, out=a["heatmaps"][:n])
+        batch: dict[str, Any] = {k: torch.from_numpy(v[:n]) for k, v in a.items() if k not in self.tensors}
+        batch.update({k: v[:n] for k, v in self.tensors.items()}, joint_weight=torch.from_numpy(weight),
+                     key=list(self.keys))
+        if "image" in batch:
+            batch["image"] = batch["image"].permute(0, 3, 1, 2)
+        return batch
 
 
 # -- training: weighted mix of infinite streams ------------------------------------------------------
 class MixedTrainStream(IterableDataset):
-    """Infinite stream of transformed samples drawn from `sources` by weight.
+    """Infinite stream of batches of `batch_size` transformed samples drawn from `sources` by weight.
 
     `start` (batches drawn before this pass) enters the seed with (seed, rank, worker); `skipped` is a
     shared counter per source (multiprocessing Array) or None.
     """
 
     def __init__(self, sources: list[tuple[int, SourceConfig, list[str]]], transform: SampleTransform,
-                 seed: int = 0, rank: int = 0, shuffle_buffer: int = 1000, skipped=None):
-        self.sources, self.transform, self.seed, self.rank = sources, transform, seed, rank
+                 batch_size: int, seed: int = 0, rank: int = 0, shuffle_buffer: int = 1000, skipped=None):
+        self.sources, self.transform, self.batch_size = sources, transform, batch_size
+        self.seed, self.rank = seed, rank
         self.shuffle_buffer, self.skipped, self.start = shuffle_buffer, skipped, 0
         weights = np.array([s.weight for _, s, _ in sources], np.float64)
         if len(weights) == 0 or (weights < 0).any() or weights.sum() <= 0:
@@ -215,21 +279,23 @@ class MixedTrainStream(IterableDataset):
                    for (i, (_, cfg, urls)), seq in zip(enumerate(self.sources), source_seqs)]
         bad_in_a_row = [0] * len(self.sources)
         while True:
-            i = int(mix_rng.choice(len(self.sources), p=self.probs))
-            source_id, cfg, _ = self.sources[i]
-            raw = next(streams[i])
-            try:
-                sample = decode(raw, decode_images=not self.transform.pose_only)
-                out = self.transform(sample, cfg, source_id, aug_rng, photometric)
-            except SampleError as e:
-                self._count(i, cfg.name, e)
-                bad_in_a_row[i] += 1
-                if bad_in_a_row[i] >= MAX_CONSECUTIVE_BAD:
-                    raise RuntimeError(f"source {cfg.name!r}: {MAX_CONSECUTIVE_BAD} bad samples in a row, "
-                                       f"last: {e}") from e
-                continue
-            bad_in_a_row[i] = 0
-            yield out
+            batch = self.transform.batch(self.batch_size)
+            while len(batch) < self.batch_size:
+                i = int(mix_rng.choice(len(self.sources), p=self.probs))
+                source_id, cfg, _ = self.sources[i]
+                raw = next(streams[i])
+                try:
+                    batch.add(decode(raw, decode_images=not self.transform.pose_only), cfg, source_id, aug_rng,
+                              photometric)
+                except SampleError as e:
+                    self._count(i, cfg.name, e)
+                    bad_in_a_row[i] += 1
+                    if bad_in_a_row[i] >= MAX_CONSECUTIVE_BAD:
+                        raise RuntimeError(f"source {cfg.name!r}: {MAX_CONSECUTIVE_BAD} bad samples in a row, "
+                                           f"last: {e}") from e
+                    continue
+                bad_in_a_row[i] = 0
+            yield batch.build()
 
 
 class TrainLoader:
@@ -255,13 +321,15 @@ class TrainLoader:
 
 # -- validation / test: every sample once ------------------------------------------------------------
 class OrderedSamples(IterableDataset):
-    """Every sample of the ordered shard list exactly once over (rank, world_size, DataLoader worker)."""
+    """Every sample of the ordered shard list exactly once over (rank, world_size, DataLoader worker),
+    in batches of `batch_size` (the last of each worker may be smaller)."""
 
-    def __init__(self, shards: list[tuple[int, SourceConfig, str]], transform: SampleTransform,
+    def __init__(self, shards: list[tuple[int, SourceConfig, str]], transform: SampleTransform, batch_size: int,
                  rank: int = 0, world_size: int = 1):
         if not 0 <= rank < world_size:
             raise ValueError(f"rank {rank} outside world size {world_size}")
-        self.shards, self.transform, self.rank, self.world_size = shards, transform, rank, world_size
+        self.shards, self.transform, self.batch_size = shards, transform, batch_size
+        self.rank, self.world_size = rank, world_size
 
     def __iter__(self) -> Iterator[dict[str, Any]]:
         worker, workers = _worker()
@@ -269,6 +337,7 @@ class OrderedSamples(IterableDataset):
         by_shard = len(self.shards) >= slots
         index = 0
         rng = np.random.default_rng(0)  # unused outside training (no augmentation)
+        batch = self.transform.batch(self.batch_size)
         for n, (source_id, cfg, url) in enumerate(self.shards):
             if by_shard and n % slots != slot:
                 continue
@@ -276,13 +345,12 @@ class OrderedSamples(IterableDataset):
                 mine = by_shard or index % slots == slot
                 index += 1
                 if mine:
-                    sample = decode(raw, url, decode_images=not self.transform.pose_only)
-                    yield self.transform(sample, cfg, source_id, rng)
-
-
-def collate(samples: list[dict[str, Any]]) -> dict[str, Any]:
-    """default_collate: tensors stacked, keys as a list of str."""
-    return default_collate(samples)
+                    batch.add(decode(raw, url, decode_images=not self.transform.pose_only), cfg, source_id, rng)
+                    if len(batch) == self.batch_size:
+                        yield batch.build()
+                        batch = self.transform.batch(self.batch_size)
+        if len(batch):
+            yield batch.build()
 
 
 # -- the datamodule ----------------------------------------------------------------------------------
@@ -334,9 +402,10 @@ class EgoPoseDataModule(L.LightningDataModule):
         return SampleTransform(self.image_size, self.heatmap_size, self.sigma, self.pose_only,
                                self.augment, self.corruption, train)
 
-    def _loader_kwargs(self, batch_size: int) -> dict[str, Any]:
-        return dict(batch_size=batch_size, num_workers=self.num_workers, collate_fn=collate,
-                    pin_memory=self.pin_memory, persistent_workers=False)
+    def _loader_kwargs(self) -> dict[str, Any]:
+        """The datasets yield whole batches (BatchBuilder), so the loaders do no batching."""
+        return dict(batch_size=None, num_workers=self.num_workers, pin_memory=self.pin_memory,
+                    persistent_workers=False)
 
     @property
     def skipped(self) -> dict[str, int]:
@@ -352,24 +421,24 @@ class EgoPoseDataModule(L.LightningDataModule):
         sources = [(self.source_names.index(c.name), c, source_urls(c)) for c in self.train_sources]
         if self._skipped is None:
             self._skipped = multiprocessing.Array("q", len(sources))
-        return MixedTrainStream(sources, self.transform(train=True), self.seed, rank, self.shuffle_buffer,
-                                self._skipped)
+        return MixedTrainStream(sources, self.transform(train=True), self.batch_size, self.seed, rank,
+                                self.shuffle_buffer, self._skipped)
 
     def eval_dataset(self, sources: list[SourceConfig], rank: int | None = None,
                      world_size: int | None = None) -> OrderedSamples:
         r, w = dist_info()
         rank, world_size = (r if rank is None else rank), (w if world_size is None else world_size)
         shards = [(self.source_names.index(c.name), c, url) for c in sources for url in source_urls(c)]
-        return OrderedSamples(shards, self.transform(train=False), rank, world_size)
+        return OrderedSamples(shards, self.transform(train=False), self.eval_batch_size, rank, world_size)
 
     # -- Lightning hooks -------------------------------------------------------------------------
     def train_dataloader(self) -> TrainLoader:
         self._train_loader = TrainLoader(self.train_dataset(), self.batches_per_epoch, self.state_dict()["batches_drawn"],
-                                         **self._loader_kwargs(self.batch_size))
+                                         **self._loader_kwargs())
         return self._train_loader
 
     def _eval_loader(self, sources: list[SourceConfig]) -> DataLoader:
-        return DataLoader(self.eval_dataset(sources), **self._loader_kwargs(self.eval_batch_size))
+        return DataLoader(self.eval_dataset(sources), **self._loader_kwargs())
 
     def val_dataloader(self) -> DataLoader:
         if not self.val_sources:

@@ -14,6 +14,7 @@ import numpy as np
 import torch
 
 DEFAULT_SIGMA = 1.5  # heatmap pixels: ~12 px on a 368 image
+TAIL = 1e-12  # 1D Gaussian values below this are set to 0
 
 
 def image_to_heatmap(xy, image_size: int, heatmap_size: int):
@@ -28,29 +29,35 @@ def heatmap_to_image(xy, image_size: int, heatmap_size: int):
     return (xy + 0.5) * stride - 0.5
 
 
-def encode(kp2d, image_size: int, heatmap_size: int, sigma=DEFAULT_SIGMA):
+def encode(kp2d, image_size: int, heatmap_size: int, sigma=DEFAULT_SIGMA, out=None):
     """kp2d (..., K, 3) [x, y, v] in image pixels -> heatmaps (..., K, h, h) and weights (..., K).
 
     numpy in, numpy out (computed in numpy: cheap in data workers); torch in, torch out (on kp2d's
-    device). `sigma` is a float or a (..., K) array (heatmap pixels).
+    device). `sigma` is a float or a (..., K) array (heatmap pixels). Each map is the outer product of
+    a 1D Gaussian in y (times the weight) and one in x; 1D values below TAIL (beyond 7.4 sigma) are 0,
+    which keeps the products out of denormal floats (4x slower arithmetic). `out`: a numpy float32
+    array of the heatmaps' shape to write them into (numpy input only).
     """
     if isinstance(kp2d, np.ndarray):
-        kp = kp2d.astype(np.float32, copy=False)
-        sig = np.broadcast_to(np.asarray(sigma, np.float32), kp.shape[:-1])[..., None]
+        xp, kp = np, kp2d.astype(np.float32, copy=False)
         grid = np.arange(heatmap_size, dtype=np.float32)
-        exp, as_float = np.exp, (lambda m: m.astype(np.float32))
+        sig = sigma if np.isscalar(sigma) else np.asarray(sigma, np.float32)[..., None, None]
     else:
-        kp = torch.as_tensor(kp2d, dtype=torch.float32)
-        sig = torch.as_tensor(sigma, dtype=torch.float32, device=kp.device).expand(kp.shape[:-1])[..., None]
+        xp, kp = torch, torch.as_tensor(kp2d, dtype=torch.float32)
         grid = torch.arange(heatmap_size, dtype=torch.float32, device=kp.device)
-        exp, as_float = torch.exp, (lambda m: m.to(torch.float32))
-    centre = image_to_heatmap(kp[..., :2], image_size, heatmap_size)
+        sig = sigma if isinstance(sigma, (int, float)) else \
+            torch.as_tensor(sigma, dtype=torch.float32, device=kp.device)[..., None, None]
+    centre = image_to_heatmap(kp[..., :2], image_size, heatmap_size)  # (..., K, 2)
     inside = ((centre >= -0.5) & (centre < heatmap_size - 0.5)).all(-1)
-    weight = as_float((kp[..., 2] > 0) & inside)
-    gx = exp(-((grid - centre[..., 0:1]) ** 2) / (2 * sig**2))  # (..., K, w)
-    gy = exp(-((grid - centre[..., 1:2]) ** 2) / (2 * sig**2))  # (..., K, h)
-    heatmaps = gy[..., :, None] * gx[..., None, :] * weight[..., None, None]
-    return heatmaps, weight
+    weight = ((kp[..., 2] > 0) & inside) * 1.0
+    weight = weight.astype(np.float32) if xp is np else weight.to(torch.float32)
+    d = grid - centre[..., None]  # (..., K, 2, h): distances along x, then y
+    g = xp.exp(d * d / (-2.0 * sig * sig))
+    g[g < TAIL] = 0.0
+    gy, gx = g[..., 1, :] * weight[..., None], g[..., 0, :]
+    if xp is np:
+        return np.einsum("...ki,...kj->...kij", gy, gx, out=out), weight
+    return torch.einsum("...ki,...kj->...kij", gy, gx), weight
 
 
 def decode(heatmaps):

@@ -14,6 +14,7 @@ Arrays are plain .npy (never pickled); images decode with OpenCV.
 
 from __future__ import annotations
 
+import functools
 import io
 import json
 from dataclasses import dataclass, field
@@ -54,8 +55,9 @@ class Sample:
     image_format: str = "jpg"
     extra: dict[str, Any] = field(default_factory=dict)  # decoded-only info (e.g. shard url)
 
-    @property
+    @functools.cached_property
     def camera(self) -> Camera:
+        """The stored image's camera, built from meta["camera"] on first use (ValueError if bad)."""
         return camera_from_dict(self.meta["camera"])
 
     @property
@@ -106,7 +108,7 @@ def validate(sample: Sample, shard: str = "<memory>") -> None:
     if missing:
         fail(f"json lacks {missing}")
     try:
-        camera = camera_from_dict(sample.meta["camera"])
+        camera = sample.camera
     except (ValueError, TypeError) as e:
         fail(f"json 'camera': {e}")
     kp = sample.kp2d
@@ -114,7 +116,7 @@ def validate(sample: Sample, shard: str = "<memory>") -> None:
         fail(f"kp2d.npy must be float32 {KP2D_SHAPE}, got {getattr(kp, 'dtype', type(kp))} {getattr(kp, 'shape', '')}")
     if not np.isfinite(kp).all():
         fail("kp2d.npy has non-finite values")
-    if not np.isin(kp[:, 2], (0, 1, 2)).all():
+    if not set(kp[:, 2].tolist()) <= {0.0, 1.0, 2.0}:
         fail(f"kp2d.npy visibility must be 0, 1 or 2, got {sorted(set(kp[:, 2].tolist()))}")
     if sample.pose3d is not None:
         p = sample.pose3d
