@@ -183,6 +183,8 @@ def test_tint_matrix_keeps_grey_axis_and_luma():
     hue = tint_matrix(np.ones(3), math.radians(30), 1.0)
     np.testing.assert_allclose(hue @ np.ones(3), np.ones(3), atol=1e-12)  # greys stay grey under a hue rotation
     np.testing.assert_allclose(hue @ hue.T, np.eye(3), atol=1e-12)  # a rotation
+    third = tint_matrix(np.ones(3), math.radians(120), 1.0)  # a third of a turn about grey: R -> G -> B -> R
+    np.testing.assert_allclose(third @ [1.0, 0, 0], [0, 1.0, 0], atol=1e-12)
     np.testing.assert_allclose(tint_matrix(np.ones(3), 0.0, 0.0) @ [0.9, 0.2, 0.1], np.full(3, LUMA @ [0.9, 0.2, 0.1]))
     sat = tint_matrix(np.ones(3), 0.0, 1.3)
     rgb = np.array([0.2, 0.5, 0.7])

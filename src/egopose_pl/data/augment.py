@@ -89,12 +89,17 @@ class AugmentConfig:
     photometric: PhotometricAugment = field(default_factory=PhotometricAugment)
 
 
+_MIRROR_X = np.diag([-1.0, 1.0, 1.0])  # x -> -x in camera-frame 3D
+_LAST_ROW = np.array([[0.0, 0.0, 1.0]])  # completes a 2x3 affine to 3x3
+
+
 @dataclass
 class Geometry:
     """Labels moving with the image: camera, kp2d (15, 3) px + visibility, pose3d (16, 3) metres
     camera frame (absolute) or None, pose3d_mask (16,) bool or None; `affine` (3, 3) maps stored-image
     pixels to current pixels and `linear3d` (3, 3) maps stored 3D to current 3D (flips not yet swapped:
-    `flipped` says whether an odd number of flips happened)."""
+    `flipped` says whether an odd number of flips happened; `resampled` whether any step other than a
+    flip happened)."""
 
     camera: Camera
     kp2d: np.ndarray
@@ -103,12 +108,15 @@ class Geometry:
     affine: np.ndarray = field(default_factory=lambda: np.eye(3))
     linear3d: np.ndarray = field(default_factory=lambda: np.eye(3))
     flipped: bool = False
+    resampled: bool = False
 
-    def _image_op(self, affine2x3: np.ndarray, camera: Camera, linear3d: np.ndarray | None = None) -> None:
-        self.affine = np.vstack([affine2x3, [0.0, 0.0, 1.0]]) @ self.affine
+    def _image_op(self, affine2x3: np.ndarray, camera: Camera, linear3d: np.ndarray | None = None,
+                  mirror: bool = False) -> None:
+        self.affine = np.concatenate([affine2x3, _LAST_ROW]) @ self.affine
         self.camera = camera
         if linear3d is not None:
             self.linear3d = linear3d @ self.linear3d
+        self.resampled = self.resampled or not mirror
 
     # -- steps, each one camera method and its *_affine twin -------------------------------------
     def resize(self, width: int, height: int) -> None:
@@ -125,7 +133,7 @@ class Geometry:
 
     def flip(self) -> None:
         """Horizontal mirror: u -> W - 1 - u, x -> -x in 3D, left/right swapped (at `finish`)."""
-        self._image_op(self.camera.flip_affine(), self.camera.flip(), np.diag([-1.0, 1.0, 1.0]))
+        self._image_op(self.camera.flip_affine(), self.camera.flip(), _MIRROR_X, mirror=True)
         self.flipped = not self.flipped
 
     def shift(self, dx: float, dy: float) -> None:
@@ -165,14 +173,13 @@ class Geometry:
         written into `out` when given. No steps: the image itself (copied into `out`); a mirror only:
         cv2.flip (the same pixels as the warp, 30x cheaper)."""
         h, w = self.camera.height, self.camera.width
-        if image.shape[:2] == (h, w):
-            if (np.abs(self.affine - np.eye(3)) < 1e-9).all():
-                if out is None:
-                    return image
-                out[...] = image
-                return out
-            if (np.abs(self.affine - [[-1, 0, w - 1], [0, 1, 0], [0, 0, 1]]) < 1e-9).all():
+        if not self.resampled and image.shape[:2] == (h, w):
+            if self.flipped:  # an odd number of mirrors and nothing else: the affine is one mirror
                 return cv2.flip(image, 1, dst=out)
+            if out is None:
+                return image
+            out[...] = image
+            return out
         return cv2.warpAffine(image, self.affine[:2], (w, h), dst=out, flags=cv2.INTER_LINEAR,
                               borderMode=cv2.BORDER_CONSTANT, borderValue=0)
 
@@ -216,14 +223,21 @@ LUMA = np.array([0.299, 0.587, 0.114])  # Rec. 601 weights of R, G, B
 NOISE_BANK_SCALE = 32.0  # noise bank levels per standard deviation (uint8 around 128, clipped at 4 sigma)
 
 
+_GREY_AXIS = np.full(3, 1 / math.sqrt(3))
+_GREY_CROSS = np.cross(np.eye(3), _GREY_AXIS)  # K with K v = u x v (u: the grey axis)
+_GREY_OUTER = np.outer(_GREY_AXIS, _GREY_AXIS)
+_LUMA_ROWS = np.tile(LUMA, (3, 1))
+_LEVELS = np.linspace(0.0, 1.0, 256)  # v / 255 for every uint8 value
+
+
 def tint_matrix(gains: np.ndarray, hue_rad: float, saturation: float) -> np.ndarray:
     """(3, 3) RGB colour matrix: diag(gains) @ saturation (about the luma grey) @ hue rotation (about the
-    grey axis (1, 1, 1)). Linear, so black stays black; gains 1, hue 0, saturation 1 give the identity."""
-    u = np.full(3, 1 / math.sqrt(3))
-    cross = np.array([[0, -u[2], u[1]], [u[2], 0, -u[0]], [-u[1], u[0], 0]])
-    hue = math.cos(hue_rad) * np.eye(3) + math.sin(hue_rad) * cross + (1 - math.cos(hue_rad)) * np.outer(u, u)
-    sat = saturation * np.eye(3) + (1 - saturation) * np.tile(LUMA, (3, 1))
-    return np.diag(gains) @ sat @ hue
+    grey axis (1, 1, 1), Rodrigues). Linear, so black stays black; gains 1, hue 0, saturation 1 give the
+    identity."""
+    c = math.cos(hue_rad)
+    hue = c * np.eye(3) + math.sin(hue_rad) * _GREY_CROSS + (1 - c) * _GREY_OUTER
+    sat = saturation * np.eye(3) + (1 - saturation) * _LUMA_ROWS
+    return np.asarray(gains)[:, None] * (sat @ hue)
 
 
 class Photometric:
@@ -247,7 +261,7 @@ class Photometric:
         """v -> gain * 255 * (v / 255) ** gamma, rounded and clipped, the same table for every channel."""
         cfg, r = self.cfg, self.params
         gain, gamma = r.uniform(1 - cfg.brightness, 1 + cfg.brightness), r.uniform(*cfg.gamma)
-        table = np.clip(gain * 255.0 * (np.arange(256) / 255.0) ** gamma + 0.5, 0, 255).astype(np.uint8)
+        table = np.clip(gain * 255.0 * _LEVELS ** gamma + 0.5, 0, 255).astype(np.uint8)
         cv2.LUT(image, table, dst=image)
 
     def _tint(self, image: np.ndarray) -> None:
@@ -262,21 +276,21 @@ class Photometric:
         upsampled, made once per image size; each call adds a randomly placed (h, w) window of it."""
         if (h, w) not in self._noise_banks:
             noise = self.params.standard_normal((h, w, 3), dtype=np.float32)
-            noise = cv2.resize(noise, (2 * w, 2 * h), interpolation=cv2.INTER_LINEAR)
-            self._noise_banks[(h, w)] = np.clip(128 + NOISE_BANK_SCALE * noise + 0.5, 0, 255).astype(np.uint8)
+            noise = np.clip(128 + NOISE_BANK_SCALE * noise + 0.5, 0, 255).astype(np.uint8)
+            self._noise_banks[(h, w)] = cv2.resize(noise, (2 * w, 2 * h), interpolation=cv2.INTER_LINEAR)
         return self._noise_banks[(h, w)]
 
     def _noise(self, image: np.ndarray) -> None:
         """Additive Gaussian noise, std a fraction of 255 (a window of the noise bank, scaled)."""
         h, w = image.shape[:2]
-        y, x = (int(v) for v in self.params.integers(0, (h + 1, w + 1)))
+        y, x = int(self.params.integers(h + 1)), int(self.params.integers(w + 1))
         scale = 255.0 * self.params.uniform(*self.cfg.noise_std) / NOISE_BANK_SCALE
         cv2.addWeighted(image, 1.0, self._noise_bank(h, w)[y:y + h, x:x + w], scale, -128.0 * scale, dst=image,
                         dtype=cv2.CV_8U)
 
     def _blur(self, image: np.ndarray) -> None:
         """Gaussian blur, kernel 3 or 5, sigma 0.3..1.2 px."""
-        k = int(self.params.choice((3, 5)))
+        k = 3 + 2 * int(self.params.integers(2))
         cv2.GaussianBlur(image, (k, k), float(self.params.uniform(0.3, 1.2)), dst=image)
 
     def _jpeg(self, image: np.ndarray) -> None:

@@ -27,6 +27,7 @@ Pose-only mode decodes no images; `input_heatmaps` are detector-like maps from t
 
 from __future__ import annotations
 
+import bisect
 import math
 import multiprocessing
 import os
@@ -234,7 +235,7 @@ class MixedTrainStream(IterableDataset):
         weights = np.array([s.weight for _, s, _ in sources], np.float64)
         if len(weights) == 0 or (weights < 0).any() or weights.sum() <= 0:
             raise ValueError(f"training sources need non-negative weights with a positive sum, got {weights}")
-        self.probs = weights / weights.sum()
+        self.cumulative = (np.cumsum(weights) / weights.sum()).tolist()  # source i: uniform draw below entry i
 
     def _raw_stream(self, urls: list[str], name: str, index: int, rng: np.random.Generator) -> Iterator[dict]:
         """Raw samples of shards drawn with replacement, through a shuffle buffer."""
@@ -281,7 +282,7 @@ class MixedTrainStream(IterableDataset):
         while True:
             batch = self.transform.batch(self.batch_size)
             while len(batch) < self.batch_size:
-                i = int(mix_rng.choice(len(self.sources), p=self.probs))
+                i = min(bisect.bisect_right(self.cumulative, mix_rng.random()), len(self.sources) - 1)
                 source_id, cfg, _ = self.sources[i]
                 raw = next(streams[i])
                 try:

@@ -71,7 +71,7 @@ def _npy_bytes(array: np.ndarray) -> bytes:
     return buf.getvalue()
 
 
-_NPY_HEADERS: dict[bytes, tuple[np.dtype, tuple[int, ...], bool, int]] = {}  # header bytes -> parsed
+_NPY_HEADERS: dict[bytes, tuple[np.dtype, tuple[int, ...], int, bool, int]] = {}  # header -> dtype, shape, size, fortran, offset
 
 
 def _npy_load(data: bytes) -> np.ndarray:
@@ -85,11 +85,10 @@ def _npy_load(data: bytes) -> np.ndarray:
     if parsed is None:  # numpy parses (and checks) this header once; the data starts right after it
         array = np.load(io.BytesIO(data), allow_pickle=False)
         if len(_NPY_HEADERS) < 256:
-            _NPY_HEADERS[data[:end]] = (array.dtype, array.shape,
+            _NPY_HEADERS[data[:end]] = (array.dtype, array.shape, array.size,
                                         array.flags.f_contiguous and not array.flags.c_contiguous, end)
         return array
-    dtype, shape, fortran, offset = parsed
-    count = int(np.prod(shape, dtype=np.int64))
+    dtype, shape, count, fortran, offset = parsed
     if len(data) - offset != count * dtype.itemsize:
         raise ValueError(f"npy data is {len(data) - offset} bytes, header says {shape} {dtype}")
     array = np.frombuffer(data, dtype, count, offset)
