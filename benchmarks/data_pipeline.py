@@ -10,11 +10,13 @@ then measures in ONE process (what one DataLoader worker does, 1 thread):
                         on_after_batch_transfer, data/batch.py, and is not timed here)
   decode_samples_per_s  bare JPEG decode (cv2.imdecode + BGR->RGB) of the same shards' images
   ratio                 samples_per_s / decode_samples_per_s (target >= 0.5); also without photometric
+  photometric_part_ms   with --parts: what each photometric part adds at its default probability
+                        (the path with all parts minus the path without that one), ms/sample
   peak_rss_mb           peak resident memory of a fresh process streaming the same number of batches
                         from 10 shards and from 100 shards (same samples, x10 shard count): flat is good
 Last line: one JSON object.
 
-    python benchmarks/data_pipeline.py [--samples 600] [--per-shard 40] [--repeats 3]
+    python benchmarks/data_pipeline.py [--samples 600] [--per-shard 40] [--repeats 3] [--parts]
 """
 
 from __future__ import annotations
@@ -78,8 +80,8 @@ def generate(directory: Path, n_shards: int, per_shard: int, seed: int = 0) -> l
     return sorted(str(p) for p in directory.glob("bench-*.tar"))
 
 
-NO_PHOTOMETRIC = AugmentConfig(photometric=PhotometricAugment(color_prob=0, tint_prob=0, noise_prob=0, blur_prob=0,
-                                                              jpeg_prob=0))
+PARTS = ("color_prob", "tint_prob", "noise_prob", "blur_prob", "jpeg_prob")  # PhotometricAugment probabilities
+NO_PHOTOMETRIC = AugmentConfig(photometric=PhotometricAugment(**{part: 0.0 for part in PARTS}))
 
 
 def make_datamodule(shards: list[str], batch_size: int = 16, augment: AugmentConfig | None = None) -> EgoPoseDataModule:
@@ -131,6 +133,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--per-shard", type=int, default=40)
     ap.add_argument("--repeats", type=int, default=3, help="interleaved repeats; the best of each is kept")
     ap.add_argument("--shards", type=int, default=10, help="shards of the small set (the large one has x10)")
+    ap.add_argument("--parts", action="store_true",
+                    help="also time the training path without each photometric part in turn (its cost, ms/sample)")
     ap.add_argument("--probe", help=argparse.SUPPRESS)
     ap.add_argument("--probe-batches", type=int, default=40, help=argparse.SUPPRESS)
     args = ap.parse_args(argv)
@@ -150,14 +154,22 @@ def main(argv: list[str] | None = None) -> int:
                 shutil.copy(shard, large_dir / f"c{copy}-{Path(shard).name}")
         print(f"generated {len(small)} shards x {args.per_shard} samples in {time.perf_counter() - t:.1f} s; "
               f"{sum(Path(s).stat().st_size for s in small) / len(small) / args.per_shard / 1e3:.1f} kB/sample")
+        without = {part: AugmentConfig(photometric=PhotometricAugment(**{part: 0.0})) for part in PARTS} \
+            if args.parts else {}
         rates, decs, plains = [], [], []
+        part_rates: dict[str, list[float]] = {part: [] for part in without}
         for _ in range(args.repeats):  # interleaved, best of each: robust to other load on the machine
             rates.append(pipeline_rate(small, args.samples))
             decs.append(decode_rate(small, args.samples))
             plains.append(pipeline_rate(small, args.samples, augment=NO_PHOTOMETRIC))
+            for part, augment in without.items():
+                part_rates[part].append(pipeline_rate(small, args.samples, augment=augment))
         rate, dec, plain = max(rates), max(decs), max(plains)
         print(f"training path: {rate:.1f} samples/s ({plain:.1f} without photometric); "
               f"bare JPEG decode: {dec:.1f} samples/s; ratio {rate / dec:.2f} ({plain / dec:.2f})")
+        part_ms = {part: round(1e3 / rate - 1e3 / max(r), 3) for part, r in part_rates.items()}
+        for part, ms in part_ms.items():
+            print(f"  {part} at its default probability costs {ms:+.3f} ms/sample")
         memory = {}
         for name in ("small", "large"):
             out = subprocess.run([sys.executable, __file__, "--probe", str(work / name),
@@ -172,7 +184,8 @@ def main(argv: list[str] | None = None) -> int:
     print(json.dumps({"samples_per_s": round(rate, 1), "decode_samples_per_s": round(dec, 1),
                       "ratio": round(rate / dec, 3), "samples_per_s_no_photometric": round(plain, 1),
                       "ratio_no_photometric": round(plain / dec, 3), "peak_rss_mb": memory, "image_size": SIZE,
-                      "samples": args.samples, "repeats": args.repeats, "threads": 1}))
+                      "samples": args.samples, "repeats": args.repeats, "threads": 1,
+                      **({"photometric_part_ms": part_ms} if part_ms else {})}))
     return 0
 
 

@@ -1,4 +1,5 @@
-"""The batch every stage consumes: a dict of fixed-shape tensors (collated with default_collate).
+"""The batch every stage consumes: a dict of fixed-shape tensors (assembled by data/datamodule.py's
+BatchBuilder; any dict with these fields works, e.g. default_collate of per-sample rows).
 
 B = batch size, K = 15 heatmap joints, J = 16 pose joints, H x W model input, h x w heatmap grid.
 A missing label is a zero tensor plus an explicit mask, never inferred from zeros.
@@ -18,7 +19,8 @@ CAMERA_PARAMS = 9
 
 
 class Batch(TypedDict, total=False):
-    image: torch.Tensor          # (B, 3, H, W) uint8 RGB from the loaders (4x less to collate / move); the
+    image: torch.Tensor          # (B, 3, H, W) uint8 RGB from the loaders (4x less to move), channels-last
+                                 # memory (a view of (B, H, W, 3)); the
                                  # stages' on_after_batch_transfer turn it, on the device, into float32
                                  # normalised with IMAGENET mean/std (normalise_images) before any step or
                                  # callback sees it; a float image is taken as already normalised (infer,
