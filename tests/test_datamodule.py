@@ -289,3 +289,48 @@ def test_lightning_fit_uses_fixed_epochs_and_checkpoints_the_stream_position(mak
     assert trainer.global_step == 6 and len(model.val_keys) == 2 * 8
     ckpt = torch.load(next((tmp_path / "checkpoints").glob("*.ckpt")), weights_only=True)
     assert ckpt["EgoPoseDataModule"] == {"batches_drawn": 6}
+
+
+def test_augmented_batch_images_move_with_their_labels():
+    """Through the real training path (BatchBuilder, fisheye geometry and photometric parts on): a bright dot
+    drawn at the Neck of the stored image lands on the batch's Neck label."""
+    import math
+
+    from egopose_pl.camera import synthetic_equidistant_camera
+    from egopose_pl.data.augment import AugmentConfig, FisheyeAugment, Photometric, PhotometricAugment
+    from egopose_pl.data.datamodule import SampleTransform
+    from egopose_pl.data.sample import make_meta
+
+    size, neck = 96, HEATMAP_JOINTS.index("Neck")
+    cam = synthetic_equidistant_camera(size, 190.0)
+    augment = AugmentConfig(fisheye=FisheyeAugment(rotate_prob=1.0, max_rotate_deg=40.0, flip_prob=0.5, zoom_prob=1.0),
+                            photometric=PhotometricAugment(color_prob=1.0, tint_prob=1.0, noise_prob=0.0, blur_prob=1.0,
+                                                           jpeg_prob=1.0))
+    transform = SampleTransform(image_size=size, heatmap_size=11, augment=augment, train=True)
+    rng = np.random.default_rng(0)
+    photometric = Photometric(augment.photometric, seed=0)
+    checked = 0
+    for n in range(20):
+        theta, phi = rng.uniform(0, math.radians(60), 16), rng.uniform(0, 2 * math.pi, 16)
+        pose = (np.stack([np.sin(theta) * np.cos(phi), np.sin(theta) * np.sin(phi), np.cos(theta)], -1)
+                * rng.uniform(0.3, 1.2, 16)[:, None]).astype(np.float32)
+        kp = np.concatenate([cam.project(pose[HEATMAP_TO_POSE].astype(np.float64)), np.full((15, 1), 2.0)], -1)
+        u, v = kp[neck, :2]
+        image = np.full((size, size, 3), 40, np.uint8)
+        yy, xx = np.mgrid[:size, :size]
+        image[np.hypot(xx - u, yy - v) <= 2.5] = 255
+        sample = Sample(key=f"k{n}", kp2d=kp.astype(np.float32), image=image, pose3d=pose,
+                        meta=make_meta("synthetic", "train", cam, frame=n))
+        builder = transform.batch(1)
+        builder.add(sample, SourceConfig("ego", ["unused"]), 0, rng, photometric)
+        b = builder.build()
+        target = b["kp2d"][0, neck, :2].numpy()
+        if not (6 < target[0] < size - 6 and 6 < target[1] < size - 6):
+            continue
+        out = b["image"][0].permute(1, 2, 0).numpy()
+        w = out[..., 0].astype(np.float64)
+        w = np.where(w > 0.6 * w.max(), w, 0)
+        centre = np.array([(w * xx).sum(), (w * yy).sum()]) / w.sum()
+        np.testing.assert_allclose(centre, target, atol=0.7)
+        checked += 1
+    assert checked >= 8
