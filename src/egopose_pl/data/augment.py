@@ -170,8 +170,9 @@ class Geometry:
 
     def warp(self, image: np.ndarray, out: np.ndarray | None = None) -> np.ndarray:
         """The stored image through every step at once: (H, W, 3) uint8 of the current camera's size,
-        written into `out` when given. No steps: the image itself (copied into `out`); a mirror only:
-        cv2.flip (the same pixels as the warp, 30x cheaper)."""
+        written into `out` when given (an (H, W, 3) uint8 array of that size, else OpenCV would write a new
+        one). No steps: the image itself (copied into `out`); a mirror only: cv2.flip (the same pixels as
+        the warp, 30x cheaper)."""
         h, w = self.camera.height, self.camera.width
         if not self.resampled and image.shape[:2] == (h, w):
             if self.flipped:  # an odd number of mirrors and nothing else: the affine is one mirror

@@ -184,11 +184,9 @@ class BatchBuilder:
                                                       t.corruption, crng)
         else:
             slot = a["image"][i]
-            image = geo.warp(sample.image, out=slot)
+            geo.warp(sample.image, out=slot)
             if photometric is not None and t.train and source.augmentation != "none":
-                image = photometric(image, rng, keep_black=source.augmentation == "fisheye")
-            if image is not slot:
-                slot[...] = image
+                photometric(slot, rng, keep_black=source.augmentation == "fisheye")
         a["kp2d"][i] = kp2d
         known = np.ones(NUM_JOINTS, bool) if mask is None else mask.astype(bool)
         has_3d = bool(pose3d is not None and source.use_3d and known[ROOT_IDX])

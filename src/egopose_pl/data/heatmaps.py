@@ -49,8 +49,8 @@ def encode(kp2d, image_size: int, heatmap_size: int, sigma=DEFAULT_SIGMA, out=No
             torch.as_tensor(sigma, dtype=torch.float32, device=kp.device)[..., None, None]
     centre = image_to_heatmap(kp[..., :2], image_size, heatmap_size)  # (..., K, 2)
     inside = ((centre >= -0.5) & (centre < heatmap_size - 0.5)).all(-1)
-    weight = ((kp[..., 2] > 0) & inside) * 1.0
-    weight = weight.astype(np.float32) if xp is np else weight.to(torch.float32)
+    labelled = (kp[..., 2] > 0) & inside
+    weight = labelled.astype(np.float32) if xp is np else labelled.to(torch.float32)
     d = grid - centre[..., None]  # (..., K, 2, h): distances along x, then y
     g = xp.exp(d * d / (-2.0 * sig * sig))
     g[g < TAIL] = 0.0
