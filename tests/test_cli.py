@@ -219,9 +219,10 @@ def test_ddp_cpu_two_processes(shards, tmp_path):
         ok(egopose("validate", *lifting_args(shards, out, *val), *ddp_args(devices), "--ckpt_path", str(best),
                    cwd=tmp_path, timeout=DDP_TIMEOUT))
         rows = read_metrics(out / "metrics.csv")
-        results[devices] = {k: last_value(rows, f"val/{k}") for k in ("mpjpe_mm", "samples")}
+        results[devices] = {k: last_value(rows, f"val/{k}") for k in ("mpjpe_mm", "samples", "loss", "recon")}
     assert results[2]["samples"] == results[1]["samples"] == 41
-    assert results[2]["mpjpe_mm"] == pytest.approx(results[1]["mpjpe_mm"], rel=1e-5)
+    for k in ("mpjpe_mm", "loss", "recon"):  # exact over ranks (3 + 2 batches), not rank 0's 3 batches only
+        assert results[2][k] == pytest.approx(results[1][k], rel=1e-5), k
 
     pred = tmp_path / "pred"
     ok(egopose("predict", *lifting_args(shards, pred, *val), *ddp_args(2), "--ckpt_path", str(best),
@@ -292,12 +293,13 @@ def test_error_wrong_stage_checkpoint(shards, tmp_path):
     ok(egopose("fit", *lifting_args(shards, run, "--data.batches_per_epoch", "1", "--trainer.max_epochs", "1"),
                cwd=tmp_path))
     lifting_ckpt = run / "checkpoints/last.ckpt"
-    failed(egopose("fit", "--config", str(CONF / "end_to_end_cpu.yaml"), "--config", str(CONF / "data/synthetic.yaml"),
-                   "--shards_root", str(shards), "--data.image_size", "64", "--data.heatmap_size", "7",
-                   "--trainer.default_root_dir", str(tmp_path / "e2e"),
-                   "--model.init_args.heatmap_checkpoint", str(lifting_ckpt),
-                   "--model.init_args.lifter_checkpoint", "null", cwd=tmp_path),
-           str(lifting_ckpt), "LiftingStage", "HeatmapStage")
+    err = failed(egopose("fit", "--config", str(CONF / "end_to_end_cpu.yaml"), "--config",
+                         str(CONF / "data/synthetic.yaml"), "--shards_root", str(shards), "--data.image_size", "64",
+                         "--data.heatmap_size", "7", "--trainer.default_root_dir", str(tmp_path / "e2e"),
+                         "--model.init_args.heatmap_checkpoint", str(lifting_ckpt),
+                         "--model.init_args.lifter_checkpoint", "null", cwd=tmp_path),
+                 f"egopose: error: {lifting_ckpt}: checkpoint of LiftingStage, expected HeatmapStage")
+    assert "Traceback" not in err and "Union subtypes" not in err
 
 
 # -- 5. SLURM script -----------------------------------------------------------------------------------

@@ -6,7 +6,7 @@ import torch
 
 from egopose_pl import metrics
 from egopose_pl.actions import CATEGORIES
-from egopose_pl.metrics import PCK, PoseMetrics, to_python
+from egopose_pl.metrics import PCK, LossMeans, PoseMetrics, to_python
 from egopose_pl.skeleton import JOINTS, LOWER_IDX, UPPER_IDX
 
 J, C = len(JOINTS), len(CATEGORIES)
@@ -206,18 +206,33 @@ def test_to_python():
     assert py["mpjpe_mm"] == pytest.approx(1000 * math.sqrt(3) * 0.001)
 
 
+def test_loss_means_weight_batches_by_size():
+    m = LossMeans(("loss", "recon", "pose"))
+    m.update({"loss": torch.tensor(1.0), "recon": torch.tensor(4.0)}, batch_size=3)
+    m.update({"loss": torch.tensor(2.0)}, batch_size=1)
+    out = to_python(m.compute())
+    assert out == {"loss": pytest.approx((3 * 1.0 + 2.0) / 4), "recon": pytest.approx(4.0)}  # "pose" never seen
+    with pytest.raises(KeyError, match="'cos' is not one of"):
+        m.update({"cos": torch.tensor(0.5)}, batch_size=2)
+    m.reset()
+    with pytest.warns(UserWarning, match="before the ``update``"):  # torchmetrics' own warning
+        assert m.compute() == {}
+
+
 def _ddp_worker(rank, world, port, data, queue):
     import torch.distributed as dist
 
     dist.init_process_group("gloo", init_method=f"tcp://127.0.0.1:{port}", rank=rank, world_size=world)
     try:
-        pose, pck = PoseMetrics(pa=True, official=True), PCK(image_size=64)
+        pose, pck, losses = PoseMetrics(pa=True, official=True), PCK(image_size=64), LossMeans(("loss", "recon"))
+        losses.update({"loss": torch.tensor(float(rank + 1))}, batch_size=2 + rank)  # 1 x 2 and 2 x 3
         if rank == 0:  # rank 1 sees no samples at all
+            losses.update({"recon": torch.tensor(5.0)}, batch_size=4)
             pred, target, mask, action = (torch.tensor(a) for a in data)
             pose.update(pred, target, mask, action)
             kp = torch.cat([target[:, 1:, :2] * 100, torch.full((len(target), 15, 1), 2.0, dtype=target.dtype)], -1)
             pck.update(pred[:, 1:, :2] * 100, kp, torch.ones(len(target), 15))
-        queue.put((rank, to_python(pose.compute()), to_python(pck.compute())))
+        queue.put((rank, to_python(pose.compute()), to_python(pck.compute()), to_python(losses.compute())))
     finally:
         dist.destroy_process_group()
 
@@ -260,7 +275,8 @@ def test_real_ddp_reduction_with_an_empty_rank():
     single = PoseMetrics(pa=True, official=True)
     single.update(*(torch.tensor(a) for a in data))
     want = to_python(single.compute())
-    for rank, pose, pck in got:
+    for rank, pose, pck, losses in got:
+        assert losses == {"loss": pytest.approx((1 * 2 + 2 * 3) / 5), "recon": pytest.approx(5.0)}, rank
         assert pose["samples"] == want["samples"] == 12
         for k in ("mpjpe_mm", "upper_mm", "lower_mm", "pa_mpjpe_mm"):
             assert pose[k] == pytest.approx(want[k]), (rank, k)

@@ -107,6 +107,35 @@ def run_lightning_cli(argv: list[str]) -> EgoPoseCLI:
     except FileNotFoundError as e:  # a missing shard pattern or checkpoint: one line, no traceback
         print(f"egopose: error: {e}", file=sys.stderr)
         sys.exit(2)
+    except ValueError as e:
+        cause = _configuration_error(e)
+        if cause is None:
+            raise
+        print(f"egopose: error: {cause}", file=sys.stderr)
+        sys.exit(2)
+
+
+def _raised_in(error: BaseException) -> str:
+    """File of the frame that raised `error`."""
+    tb = error.__traceback__
+    while tb is not None and tb.tb_next is not None:
+        tb = tb.tb_next
+    return "" if tb is None else tb.tb_frame.f_code.co_filename
+
+
+def _configuration_error(error: ValueError) -> ValueError | None:
+    """When jsonargparse failed to build a class because this package's code rejected its arguments (a
+    checkpoint of the wrong stage, sizes that do not match, ...), that ValueError; else None. jsonargparse
+    wraps it in its own ValueError listing every Union subtype it tried."""
+    if f"{Path('jsonargparse')}" not in _raised_in(error):
+        return None
+    package, seen, cause = str(Path(__file__).parent), set(), error.__cause__ or error.__context__
+    while cause is not None and id(cause) not in seen:
+        seen.add(id(cause))
+        if isinstance(cause, ValueError) and _raised_in(cause).startswith(package):
+            return cause
+        cause = cause.__cause__ or cause.__context__
+    return None
 
 
 def _make_cli(argv: list[str]) -> EgoPoseCLI:

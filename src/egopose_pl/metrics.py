@@ -1,8 +1,8 @@
 """Pose metrics: MPJPE (per joint, per action, upper / lower body), PA-MPJPE and 2D PCK.
 
 Functional versions (`joint_errors`, `mpjpe`, `procrustes_align`, `pa_mpjpe`, `pck`) take numpy arrays
-or torch tensors and return the same kind. The torchmetrics accumulators (`PoseMetrics`, `PCK`) keep only
-fixed-size sum / count tensors, so DDP reduction (`dist_reduce_fx="sum"`) is exact, also for a rank that
+or torch tensors and return the same kind. The torchmetrics accumulators (`PoseMetrics`, `PCK`,
+`LossMeans`) keep only fixed-size sum / count tensors, so DDP reduction (`dist_reduce_fx="sum"`) is exact, also for a rank that
 saw no samples.
 
 Averaging: every MPJPE figure is sum of per-joint Euclidean errors / number of valid (sample, joint)
@@ -221,6 +221,36 @@ class PCK(Metric):
     def compute(self) -> dict[str, torch.Tensor]:
         return {"pck": _div(self.hits.sum(), self.cnt.sum()), "per_joint": _div(self.hits, self.cnt),
                 "samples_2d": self.samples_2d.clone()}
+
+
+class LossMeans(Metric):
+    """Epoch means of named scalar losses, each batch weighted by its size (what Lightning's on_epoch
+    logging computes on one process), as fixed-size sum / weight states over a fixed list of names.
+
+    update(losses {name: scalar tensor}, batch_size); a name outside `names` raises KeyError.
+    compute() -> {name: mean} for the names updated on any rank.
+    """
+
+    full_state_update = False
+    is_differentiable = False
+
+    def __init__(self, names: tuple[str, ...], **kwargs):
+        super().__init__(**kwargs)
+        self.names = tuple(names)
+        self.add_state("total", torch.zeros(len(self.names), dtype=torch.float64), dist_reduce_fx="sum")
+        self.add_state("weight", torch.zeros(len(self.names), dtype=torch.float64), dist_reduce_fx="sum")
+
+    def update(self, losses: dict[str, torch.Tensor], batch_size: int) -> None:
+        for name, value in losses.items():
+            if name not in self.names:
+                raise KeyError(f"loss {name!r} is not one of {self.names}")
+            i = self.names.index(name)
+            self.total[i] += value.detach().double() * batch_size
+            self.weight[i] += batch_size
+
+    def compute(self) -> dict[str, torch.Tensor]:
+        seen = (self.weight > 0).tolist()
+        return {name: self.total[i] / self.weight[i] for i, name in enumerate(self.names) if seen[i]}
 
 
 def to_python(results: dict) -> dict:

@@ -57,6 +57,9 @@ def pose_terms(pred: torch.Tensor, target: torch.Tensor, mask: torch.Tensor, has
             "length": _masked_sample_mean(length, bone_mask, w)}
 
 
+LOSS_NAMES = ("loss", "heatmap_mse", "pose", "cos", "length", "recon", "pose_total")  # what the stages log
+
+
 def reconstruction_loss(recon: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
     """(B, K, h, w) -> scalar: per-sample sum of squared errors, averaged over the batch."""
     return ((recon - target) ** 2).flatten(1).sum(-1).mean()

@@ -1,9 +1,11 @@
 """What the three stages share: optimiser / scheduler from init args, the checkpoint stage tag, metric
 computation and logging at epoch end, predict_step, and the lifter factory.
 
-Metrics: `val_pose_metrics` / `test_pose_metrics` (PoseMetrics) and `val_pck` / `test_pck` (PCK) where a stage
-has them. They are computed in on_{validation,test}_epoch_end on every rank (DDP-safe: Metric objects are
-never passed to self.log), their scalars logged as `val/<name>` / `test/<name>`, then reset. After a test
+Metrics: `val_losses` / `test_losses` (LossMeans: the loss and its parts) in every stage,
+`val_pose_metrics` / `test_pose_metrics` (PoseMetrics) and `val_pck` / `test_pck` (PCK) where a stage has
+them. They are computed in on_{validation,test}_epoch_end on every rank (DDP-safe and exact over ranks,
+also for a rank with fewer or no batches: Metric objects are never passed to self.log), their scalars
+logged as `val/<name>` / `test/<name>`, then reset. After a test
 epoch `self.last_test_results` holds the full breakdown as plain floats / lists:
 {"pose": PoseMetrics.compute() (with PA), "pck": PCK.compute()} (keys present where the stage has them).
 """
@@ -19,8 +21,9 @@ from torch import nn
 from ..checkpoints import STAGE_KEY
 from ..data.batch import normalise_images
 from ..data.heatmaps import decode, heatmap_to_image
-from ..metrics import PCK, PoseMetrics, to_python
+from ..metrics import PCK, LossMeans, PoseMetrics, to_python
 from ..models import CoordinateLifter, DualBranchLifter
+from ..models.losses import LOSS_NAMES
 
 LifterKind = Literal["dual", "single", "coordinate"]
 
@@ -47,6 +50,7 @@ class EgoPoseStage(L.LightningModule):
         self.lr, self.weight_decay = lr, weight_decay
         self.scheduler, self.step_size, self.gamma = scheduler, step_size, gamma
         self.last_test_results: dict[str, Any] = {}
+        self.val_losses, self.test_losses = LossMeans(LOSS_NAMES), LossMeans(LOSS_NAMES)
 
     # -- optimisation ---------------------------------------------------------------------------
     def configure_optimizers(self):
@@ -85,6 +89,10 @@ class EgoPoseStage(L.LightningModule):
 
     def _epoch_metrics(self, prefix: str) -> dict[str, Any]:
         """Compute, log scalars as `<prefix>/<name>`, reset; return the breakdown as python values."""
+        losses = getattr(self, f"{prefix}_losses")
+        for name, value in losses.compute().items():
+            self.log(f"{prefix}/{name}", value.float(), prog_bar=name == "loss", sync_dist=False)
+        losses.reset()
         results: dict[str, Any] = {}
         for kind in ("pose", "pck"):
             metric = getattr(self, f"{prefix}_pose_metrics" if kind == "pose" else f"{prefix}_pck", None)
@@ -105,11 +113,13 @@ class EgoPoseStage(L.LightningModule):
         self.last_test_results = self._epoch_metrics("test")
 
     def _log_losses(self, prefix: str, loss: torch.Tensor, parts: dict[str, torch.Tensor], batch_size: int) -> None:
-        on_step = prefix == "train"
-        self.log(f"{prefix}/loss", loss.detach(), prog_bar=True, on_step=on_step, on_epoch=not on_step,
-                 batch_size=batch_size)
+        """train: logged per step; val / test: accumulated in `<prefix>_losses`, logged at epoch end."""
+        if prefix != "train":
+            getattr(self, f"{prefix}_losses").update({"loss": loss, **parts}, batch_size)
+            return
+        self.log("train/loss", loss.detach(), prog_bar=True, batch_size=batch_size)
         for name, value in parts.items():
-            self.log(f"{prefix}/{name}", value, on_step=on_step, on_epoch=not on_step, batch_size=batch_size)
+            self.log(f"train/{name}", value, batch_size=batch_size)
 
     # -- steps ----------------------------------------------------------------------------------
     def loss(self, batch: dict, out: dict) -> tuple[torch.Tensor, dict]:
