@@ -306,6 +306,37 @@ def test_error_wrong_stage_checkpoint(shards, tmp_path):
 SBATCH = REPO / "launch/slurm/train.sbatch"
 
 
+@pytest.mark.slow
+def test_slurm_signal_saves_hpc_checkpoint_requeues_and_resumes(shards, tmp_path):
+    """Under SLURM variables, SIGUSR1 at step 5 (what `--signal=SIGUSR1@90` sends) makes Lightning save
+    hpc_ckpt_1.ckpt and call `scontrol requeue <job id>`; a fake scontrol records that and kills the job
+    (as SLURM does). The same command run again (the requeued job) resumes from the hpc checkpoint by
+    itself and finishes the run with one stream of batches."""
+    bin_dir, calls = tmp_path / "bin", tmp_path / "scontrol.args"
+    bin_dir.mkdir()
+    (bin_dir / "scontrol").write_text(f'#!/bin/bash\necho "$@" > {calls}\nkill -9 $PPID\n')
+    (bin_dir / "scontrol").chmod(0o755)
+    slurm = {"PATH": f"{bin_dir}:{os.environ['PATH']}", "SLURM_JOB_ID": "4242", "SLURM_JOB_NAME": "egopose",
+             "SLURM_NTASKS": "1", "SLURM_NTASKS_PER_NODE": "1", "SLURM_PROCID": "0", "SLURM_LOCALID": "0",
+             "SLURM_NODEID": "0", "SLURM_NODELIST": "127.0.0.1"}
+    run = tmp_path / "run"
+    args = lifting_args(shards, run, "--data.batches_per_epoch", "8", "--trainer.max_epochs", "2",
+                        "--checkpoint_every_n_steps", "100")
+    first = egopose("fit", *args, "--trainer.callbacks+=cluster_signal.SignalAtStep",
+                    "--trainer.callbacks.step", "5", cwd=tmp_path,
+                    env={**slurm, "PYTHONPATH": os.pathsep.join([str(Path(__file__).parent),
+                                                                 os.environ.get("PYTHONPATH", "")])})
+    assert first.returncode == -signal.SIGKILL, first.stderr[-3000:]
+    assert calls.read_text().split() == ["requeue", "4242"]
+    hpc = run / "hpc_ckpt_1.ckpt"
+    saved = ckpt(hpc)
+    assert saved["global_step"] == 5 and saved["egopose_stage"] == "LiftingStage"
+    second = ok(egopose("fit", *args, cwd=tmp_path, env=slurm))
+    assert f"Restored all states from the checkpoint at {hpc}" in second.stdout + second.stderr
+    final = ckpt(run / "checkpoints/last.ckpt")
+    assert final["global_step"] == 16 and final["EgoPoseDataModule"]["batches_drawn"] == 16
+
+
 def test_sbatch_syntax():
     subprocess.run(["bash", "-n", str(SBATCH)], check=True)
 
