@@ -149,8 +149,13 @@ def test_lifting_on_frozen_stage1(tmp_path):
     stage1 = load_stage(hm_path, HeatmapStage)
     with torch.no_grad():
         torch.testing.assert_close(model.eval()(data[0])["input_heatmaps"], stage1(data[0])["heatmaps"])
+    with pytest.raises(ValueError, match="backbone_depth is 18, heatmap_backbone_depth says 34"):
+        small(LiftingStage, input="stage1", heatmap_checkpoint=str(hm_path), heatmap_backbone_depth=34)
+    hm_path.unlink()  # the saved LiftingStage rebuilds its frozen net without the stage-1 file
     loaded = load_stage(path, LiftingStage)
+    assert loaded.hparams.heatmap_backbone_depth == 18 and loaded.hparams.heatmap_checkpoint is None
     with torch.no_grad():
+        torch.testing.assert_close(loaded(data[0])["input_heatmaps"], model(data[0])["input_heatmaps"])
         torch.testing.assert_close(loaded(data[0])["pose3d"], model(data[0])["pose3d"])
     with pytest.raises(ValueError, match="needs heatmap_checkpoint"):
         small(LiftingStage, input="stage1")

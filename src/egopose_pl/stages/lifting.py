@@ -8,6 +8,7 @@ import torch
 
 from ..checkpoints import load_stage
 from ..metrics import PoseMetrics
+from ..models import HeatmapNet
 from ..models import heatmap_size as heatmap_size_for
 from ..models.losses import lifting_loss
 from .base import EgoPoseStage, LifterKind, make_lifter
@@ -20,14 +21,19 @@ class LiftingStage(EgoPoseStage):
     input="pose_only": the lifter reads batch["input_heatmaps"] (heatmaps rendered from 2D labels with
     detector-like corruption); input="stage1": it reads the heatmaps a frozen HeatmapNet (loaded from
     `heatmap_checkpoint`, kept in eval mode, saved with this stage's weights) predicts from batch["image"].
+    heatmap_backbone_depth / heatmap_head_channels: that network's architecture, read from
+    heatmap_checkpoint (given ones must match it) and saved in this stage's hyper-parameters, so a saved
+    checkpoint rebuilds without the stage-1 file (load_stage). Unused with input="pose_only".
     The reconstruction target is the lifter's input. Loss: models.losses.lifting_loss (paper lambdas).
     """
 
     monitor = ("val/mpjpe_mm", "min")
+    FROM_STATE_DICT = ("heatmap_checkpoint",)
 
     def __init__(self, lifter: LifterKind = "dual", heatmap_size: int = 47, image_size: int = 368,
                  latent_dim: int = 20, hidden: int = 512, pose_hidden: int = 32,
                  input: Literal["pose_only", "stage1"] = "pose_only", heatmap_checkpoint: str | None = None,
+                 heatmap_backbone_depth: Literal[18, 34, 50, 101] | None = None, heatmap_head_channels: int | None = None,
                  lambda_hm: float = 1e-3, lambda_p: float = 1e-1, lambda_theta: float = -1e-2,
                  lambda_L: float = 0.5, lr: float = 1e-3, weight_decay: float = 0.0,
                  scheduler: Literal["none", "step"] = "none", step_size: int = 1, gamma: float = 0.1):
@@ -41,19 +47,33 @@ class LiftingStage(EgoPoseStage):
         self.lifter = make_lifter(lifter, heatmap_size, latent_dim, hidden, pose_hidden)
         self.frozen_heatmap_net = None
         if input == "stage1":
-            if heatmap_checkpoint is None:
-                raise ValueError("LiftingStage(input='stage1') needs heatmap_checkpoint (a HeatmapStage checkpoint)")
-            from .heatmap import HeatmapStage
-
-            stage1 = load_stage(heatmap_checkpoint, HeatmapStage)
-            if stage1.heatmap_size != heatmap_size:
-                raise ValueError(f"{heatmap_checkpoint}: HeatmapStage outputs {stage1.heatmap_size}px heatmaps, "
-                                 f"this LiftingStage expects heatmap_size {heatmap_size}")
-            self.frozen_heatmap_net = stage1.net.requires_grad_(False).eval()
+            self.frozen_heatmap_net = self._stage1_net(heatmap_checkpoint, heatmap_backbone_depth,
+                                                       heatmap_head_channels).requires_grad_(False).eval()
         elif heatmap_checkpoint is not None:
             raise ValueError("heatmap_checkpoint is only used with input='stage1'")
         self.val_pose_metrics = PoseMetrics()
         self.test_pose_metrics = PoseMetrics(pa=True)
+
+    def _stage1_net(self, checkpoint: str | None, depth: int | None, head_channels: int | None) -> HeatmapNet:
+        """The frozen HeatmapNet: from `checkpoint` (its architecture recorded in self.hparams), or built
+        from the recorded architecture (a saved LiftingStage; its state_dict holds the weights)."""
+        if checkpoint is None:
+            if depth is None or head_channels is None:
+                raise ValueError("LiftingStage(input='stage1') needs heatmap_checkpoint (a HeatmapStage checkpoint), "
+                                 "or heatmap_backbone_depth and heatmap_head_channels when a saved LiftingStage "
+                                 "holds the weights")
+            return HeatmapNet(depth, head_channels=head_channels)
+        from .heatmap import HeatmapStage
+
+        stage1 = load_stage(checkpoint, HeatmapStage)
+        if stage1.heatmap_size != self.hparams.heatmap_size:
+            raise ValueError(f"{checkpoint}: HeatmapStage outputs {stage1.heatmap_size}px heatmaps, "
+                             f"this LiftingStage expects heatmap_size {self.hparams.heatmap_size}")
+        for name, given in (("backbone_depth", depth), ("head_channels", head_channels)):
+            if given is not None and given != stage1.hparams[name]:
+                raise ValueError(f"{checkpoint}: {name} is {stage1.hparams[name]}, heatmap_{name} says {given}")
+            self.hparams[f"heatmap_{name}"] = stage1.hparams[name]
+        return stage1.net
 
     def train(self, mode: bool = True):
         super().train(mode)
