@@ -127,7 +127,7 @@ def _configuration_error(error: ValueError) -> ValueError | None:
     """When jsonargparse failed to build a class because this package's code rejected its arguments (a
     checkpoint of the wrong stage, sizes that do not match, ...), that ValueError; else None. jsonargparse
     wraps it in its own ValueError listing every Union subtype it tried."""
-    if f"{Path('jsonargparse')}" not in _raised_in(error):
+    if "jsonargparse" not in _raised_in(error):
         return None
     package, seen, cause = str(Path(__file__).parent), set(), error.__cause__ or error.__context__
     while cause is not None and id(cause) not in seen:
