@@ -2,8 +2,8 @@
 
 Functional versions (`joint_errors`, `mpjpe`, `procrustes_align`, `pa_mpjpe`, `pck`) take numpy arrays
 or torch tensors and return the same kind. The torchmetrics accumulators (`PoseMetrics`, `PCK`,
-`LossMeans`) keep only fixed-size sum / count tensors, so DDP reduction (`dist_reduce_fx="sum"`) is exact, also for a rank that
-saw no samples.
+`LossMeans`) keep only fixed-size sum / count tensors, so DDP reduction (`dist_reduce_fx="sum"`) is
+exact, also for a rank that saw no samples.
 
 Averaging: every MPJPE figure is sum of per-joint Euclidean errors / number of valid (sample, joint)
 pairs. With full masks this is the paper's "mean over frames of the mean over joints" (the released

@@ -5,9 +5,9 @@ Metrics: `val_losses` / `test_losses` (LossMeans: the loss and its parts) in eve
 `val_pose_metrics` / `test_pose_metrics` (PoseMetrics) and `val_pck` / `test_pck` (PCK) where a stage has
 them. They are computed in on_{validation,test}_epoch_end on every rank (DDP-safe and exact over ranks,
 also for a rank with fewer or no batches: Metric objects are never passed to self.log), their scalars
-logged as `val/<name>` / `test/<name>`, then reset. After a test
-epoch `self.last_test_results` holds the full breakdown as plain floats / lists:
-{"pose": PoseMetrics.compute() (with PA), "pck": PCK.compute()} (keys present where the stage has them).
+logged as `val/<name>` / `test/<name>`, then reset. After a test epoch `self.last_test_results` holds
+the full breakdown as plain floats / lists: {"pose": PoseMetrics.compute() (with PA), "pck":
+PCK.compute()} (keys present where the stage has them).
 """
 
 from __future__ import annotations
