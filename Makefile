@@ -27,6 +27,7 @@ benchmarks: setup
 	$(BIN)/python benchmarks/data_pipeline.py
 	$(BIN)/python benchmarks/renderer.py
 	$(BIN)/python benchmarks/inference.py
+	$(BIN)/python benchmarks/training.py --fit --workers 1
 
 clean:
 	rm -rf runs .pytest_cache
