@@ -255,3 +255,18 @@ def test_check_flags_a_count_that_disagrees_with_index_json(tmp_path):
     assert report.samples == 2
     assert report.errors == [{"shard": str(tmp_path / name), "key": "<index>",
                               "reason": "index.json says 3 samples, found 2"}]
+
+
+def test_sample_error_rebuilds_from_its_message():
+    """One-argument SampleError(text): how pickle and PyTorch's worker re-raise rebuild it."""
+    import pickle
+
+    err = S.SampleError("/d/x-000001.tar", "k7", "json lacks ['split']")
+    back = pickle.loads(pickle.dumps(err))
+    assert (back.shard, back.key, back.reason, str(back)) == (err.shard, err.key, err.reason, str(err))
+    worker_text = f"Caught SampleError in DataLoader worker process 1.\nOriginal Traceback ...\n" \
+                  f"egopose_pl.data.sample.SampleError: {err}\n"
+    again = S.SampleError(worker_text)
+    assert (again.shard, again.key, again.reason) == (err.shard, err.key, err.reason) and str(again) == worker_text
+    other = S.SampleError("some text without the pattern")
+    assert (other.shard, other.key, other.reason) == ("?", "?", "some text without the pattern")

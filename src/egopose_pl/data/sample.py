@@ -14,9 +14,11 @@ Arrays are plain .npy (never pickled); images decode with OpenCV.
 
 from __future__ import annotations
 
+import ast
 import functools
 import io
 import json
+import re
 from dataclasses import dataclass, field
 from typing import Any, Mapping
 
@@ -35,11 +37,25 @@ JPEG_QUALITY = 95
 
 
 class SampleError(ValueError):
-    """A bad sample; the message names the shard, the key and the reason."""
+    """A bad sample; the message names the shard, the key and the reason.
 
-    def __init__(self, shard: str, key: str, reason: str):
-        super().__init__(f"{shard}: sample {key!r}: {reason}")
+    SampleError(text) with one argument is how PyTorch re-raises a DataLoader worker's exception in the
+    main process (the worker's traceback as text, its last SampleError line the original message): the
+    main process gets a SampleError too, with shard / key / reason read back from that line.
+    """
+
+    def __init__(self, shard: str, key: str | None = None, reason: str | None = None):
+        if key is None and reason is None:
+            text, found = shard, _ORIGINAL.findall(shard)
+            shard, key, reason = (found[-1][0], ast.literal_eval(found[-1][1]), found[-1][2]) if found \
+                else ("?", "?", text)
+            super().__init__(text)
+        else:
+            super().__init__(f"{shard}: sample {key!r}: {reason}")
         self.shard, self.key, self.reason = shard, key, reason
+
+
+_ORIGINAL = re.compile(r"SampleError: (.*): sample ('[^'\n]*'|\"[^\"\n]*\"): (.*)")  # a worker's message line
 
 
 @dataclass
