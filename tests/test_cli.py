@@ -366,3 +366,24 @@ def test_sbatch_command_line(tmp_path):
     assert (submit / "runs/slurm").is_dir()
     missing = subprocess.run(["bash", str(SBATCH)], env=env, cwd=tmp_path, capture_output=True, text=True)
     assert missing.returncode != 0 and "usage" in missing.stderr
+
+
+# -- 6. the demo ----------------------------------------------------------------------------------------
+@pytest.mark.slow
+def test_demo_runs_the_three_stages_and_writes_the_report(tmp_path):
+    """`egopose demo` at a tiny size (the extra arguments go to every fit / test): lifting, heatmap and
+    end-to-end runs, the report with its figures and the final results."""
+    out = tmp_path / "demo"
+    proc = ok(egopose("demo", "--out", str(out), "--subjects", "3", "--frames", "2", "--pose-subjects", "3",
+                      "--pose-frames", "8", "--lifting-epochs", "1", "--heatmap-epochs", "1", "--workers", "1",
+                      "--quiet", "--data.image_size", "64", "--data.heatmap_size", "7", "--data.batch_size", "2",
+                      "--data.batches_per_epoch", "2", "--data.num_workers", "0", cwd=tmp_path, timeout=600))
+    assert "[demo] end-to-end test MPJPE" in proc.stdout
+    for stage in ("lifting", "heatmap", "end_to_end"):
+        assert (out / stage / "checkpoints/best.ckpt").is_file() and (out / stage / "results.json").is_file()
+    results = json.loads((out / "results.json").read_text())
+    assert results["samples"] == 2 and math.isfinite(results["mpjpe_mm"])  # the test subject's 2 frames
+    report = (out / "report.md").read_text()
+    figures = [line for line in report.splitlines() if line.startswith("![")]
+    assert "end to end (image -> 3D)" in report and figures
+    assert all((out / line.split("(")[1].rstrip(")")).is_file() for line in figures)

@@ -18,6 +18,7 @@ import subprocess
 import sys
 import time
 from pathlib import Path
+from typing import Sequence
 
 from .recipes.synthetic import generate
 from .report import PAPER_TABLE2, format_table2, normalize_results
@@ -55,14 +56,15 @@ def _no_progress_bar(quiet: bool) -> list[str]:
 
 def demo(out: Path, subjects: int = 10, frames: int = 100, pose_subjects: int = 20, pose_frames: int = 1000,
          lifting_epochs: int = 4, heatmap_epochs: int = 8, e2e_epochs: int = 1, workers: int = 2,
-         quiet: bool = False) -> dict[str, Path]:
-    """The whole pipeline on synthetic data; returns the paths of the report and the checkpoints."""
+         quiet: bool = False, extra: Sequence[str] = ()) -> dict[str, Path]:
+    """The whole pipeline on synthetic data; returns the paths of the report and the checkpoints. `extra`:
+    CLI arguments appended to every `egopose fit` / `test` (e.g. ["--trainer.accelerator", "gpu"])."""
     start = time.time()
     shards = out / "data"
     print(f"[demo] generating synthetic data under {shards}", flush=True)
     generate(shards / "synthetic", subjects, frames, seed=0, workers=workers)
     generate(shards / "synthetic_pose", pose_subjects, pose_frames, seed=1, pose_only=True, workers=workers)
-    extra = _no_progress_bar(quiet)
+    extra = [*_no_progress_bar(quiet), *extra]
     lifting = fit_and_test("lifting_cpu.yaml", "data/synthetic_pose.yaml", out / "lifting", shards,
                            "--trainer.max_epochs", str(lifting_epochs), *extra)
     heatmap = fit_and_test("heatmap_cpu.yaml", "data/synthetic.yaml", out / "heatmap", shards,
@@ -155,9 +157,10 @@ def demo_main(argv: list[str]) -> int:
     parser.add_argument("--e2e-epochs", type=int, default=1)
     parser.add_argument("--workers", type=int, default=2)
     parser.add_argument("--quiet", action="store_true", help="no progress bars")
-    a = parser.parse_args(argv)
+    parser.epilog = "Other arguments (e.g. --trainer.accelerator gpu) are passed to every egopose fit / test."
+    a, extra = parser.parse_known_args(argv)
     paths = demo(Path(a.out), a.subjects, a.frames, a.pose_subjects, a.pose_frames, a.lifting_epochs,
-                 a.heatmap_epochs, a.e2e_epochs, a.workers, a.quiet)
+                 a.heatmap_epochs, a.e2e_epochs, a.workers, a.quiet, extra)
     results = normalize_results(json.loads(paths["results"].read_text()))
     print(f"\n[demo] end-to-end test MPJPE {results['mpjpe_mm']:.1f} mm "
           f"(upper {results['upper_mm']:.1f}, lower {results['lower_mm']:.1f})")
