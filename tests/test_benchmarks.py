@@ -1,5 +1,5 @@
-"""The training benchmark runs end to end at a tiny size (its numbers are not checked: benchmarks measure,
-tests do not time)."""
+"""The benchmarks run end to end at tiny sizes (their numbers are not checked: benchmarks measure, tests do
+not time)."""
 
 from __future__ import annotations
 
@@ -7,13 +7,29 @@ import importlib.util
 import json
 from pathlib import Path
 
-BENCH = Path(__file__).resolve().parents[1] / "benchmarks/training.py"
+import pytest
+
+BENCHMARKS = Path(__file__).resolve().parents[1] / "benchmarks"
+
+
+def load(name: str):
+    spec = importlib.util.spec_from_file_location(f"{name}_benchmark", BENCHMARKS / f"{name}.py")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+def test_data_pipeline_benchmark_reports_ratio_and_memory(capsys):
+    bench = load("data_pipeline")
+    assert bench.main(["--samples", "32", "--per-shard", "8", "--shards", "2", "--repeats", "1", "--parts",
+                       "--probe-batches", "2"]) == 0
+    out = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    assert out["ratio"] == pytest.approx(out["samples_per_s"] / out["decode_samples_per_s"], abs=2e-3)  # JSON rounds
+    assert set(out["peak_rss_mb"]) == {"2", "20"} and set(out["photometric_part_ms"]) == set(bench.PARTS)
 
 
 def test_training_benchmark_runs_model_only_and_fit(capsys):
-    spec = importlib.util.spec_from_file_location("training_benchmark", BENCH)
-    bench = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(bench)
+    bench = load("training")
     assert bench.main(["--size", "64", "--batch", "2", "--steps", "2", "--warmup", "1", "--frames", "4", "--fit",
                        "--workers", "0", "--precision", "32", "bf16-mixed", "--device", "cpu"]) == 0
     out = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
