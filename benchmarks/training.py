@@ -143,9 +143,7 @@ def main(argv: list[str] | None = None) -> int:
             torch.manual_seed(0)
             return HeatmapStage(backbone_depth=args.depth, image_size=args.size)
 
-        first = next(iter(EgoPoseDataModule(
-            train_sources=datamodule.train_sources, batch_size=args.batch, num_workers=0, image_size=args.size,
-            heatmap_size=heatmap_size(args.size), batches_per_epoch=1, shuffle_buffer=1).train_dataloader()))
+        first = next(iter(datamodule.train_dataset()))  # one batch of the training stream, in this process
         batch = {k: v.to(device) if torch.is_tensor(v) else v for k, v in first.items()}
         results: dict[str, dict] = {}
         for precision in precisions:
