@@ -371,13 +371,16 @@ def test_sbatch_command_line(tmp_path):
 # -- 6. the demo ----------------------------------------------------------------------------------------
 @pytest.mark.slow
 def test_demo_runs_the_three_stages_and_writes_the_report(tmp_path):
-    """`egopose demo` at a tiny size (the extra arguments go to every fit / test): lifting, heatmap and
-    end-to-end runs, the report with its figures and the final results."""
+    """`egopose demo` at a tiny size (the arguments after -- go to every fit / test): lifting, heatmap and
+    end-to-end runs, the report with its figures and the final results. A mistyped demo option is an error
+    before any data is made."""
     out = tmp_path / "demo"
+    typo = egopose("demo", "--out", str(out), "--frams", "2", cwd=tmp_path)
+    assert typo.returncode == 2 and "unrecognized arguments: --frams 2" in typo.stderr and not out.exists()
     proc = ok(egopose("demo", "--out", str(out), "--subjects", "3", "--frames", "2", "--pose-subjects", "3",
                       "--pose-frames", "8", "--lifting-epochs", "1", "--heatmap-epochs", "1", "--workers", "1",
-                      "--quiet", "--data.image_size", "64", "--data.heatmap_size", "7", "--data.batch_size", "2",
-                      "--data.batches_per_epoch", "2", "--data.num_workers", "0", cwd=tmp_path, timeout=600))
+                      "--quiet", "--", "--data.image_size", "64", "--data.heatmap_size", "7", "--data.batch_size",
+                      "2", "--data.batches_per_epoch", "2", "--data.num_workers", "0", cwd=tmp_path, timeout=600))
     assert "[demo] end-to-end test MPJPE" in proc.stdout
     for stage in ("lifting", "heatmap", "end_to_end"):
         assert (out / stage / "checkpoints/best.ckpt").is_file() and (out / stage / "results.json").is_file()

@@ -157,8 +157,9 @@ def demo_main(argv: list[str]) -> int:
     parser.add_argument("--e2e-epochs", type=int, default=1)
     parser.add_argument("--workers", type=int, default=2)
     parser.add_argument("--quiet", action="store_true", help="no progress bars")
-    parser.epilog = "Other arguments (e.g. --trainer.accelerator gpu) are passed to every egopose fit / test."
-    a, extra = parser.parse_known_args(argv)
+    parser.epilog = "Arguments after -- (e.g. -- --trainer.accelerator gpu) are passed to every egopose fit / test."
+    cut = argv.index("--") if "--" in argv else len(argv)
+    a, extra = parser.parse_args(argv[:cut]), argv[cut + 1:]
     paths = demo(Path(a.out), a.subjects, a.frames, a.pose_subjects, a.pose_frames, a.lifting_epochs,
                  a.heatmap_epochs, a.e2e_epochs, a.workers, a.quiet, extra)
     results = normalize_results(json.loads(paths["results"].read_text()))
