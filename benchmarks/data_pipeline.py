@@ -52,11 +52,12 @@ def fake_image(rng: np.random.Generator, camera) -> np.ndarray:
     for _ in range(12):
         centre = tuple(int(v) for v in rng.integers(0, SIZE, 2))
         axes = tuple(int(v) for v in rng.integers(10, 90, 2))
-        cv2.ellipse(img, centre, axes, float(rng.uniform(0, 180)), 0, 360, tuple(int(c) for c in rng.integers(0, 255, 3)), -1)
+        cv2.ellipse(img, centre, axes, float(rng.uniform(0, 180)), 0, 360,
+                    tuple(int(c) for c in rng.integers(0, 255, 3)), -1)
     for _ in range(10):
         p, q = rng.integers(0, SIZE, (2, 2))
-        cv2.line(img, tuple(int(v) for v in p), tuple(int(v) for v in q), tuple(int(c) for c in rng.integers(0, 255, 3)),
-                 int(rng.integers(3, 15)))
+        cv2.line(img, tuple(int(v) for v in p), tuple(int(v) for v in q),
+                 tuple(int(c) for c in rng.integers(0, 255, 3)), int(rng.integers(3, 15)))
     img = cv2.add(img, rng.integers(0, 12, img.shape, dtype=np.uint8))
     yy, xx = np.mgrid[:SIZE, :SIZE]
     img[np.hypot(xx - camera.cx, yy - camera.cy) > 0.55 * SIZE] = 0
@@ -86,7 +87,7 @@ NO_PHOTOMETRIC = AugmentConfig(photometric=PhotometricAugment(**{part: 0.0 for p
 
 def make_datamodule(shards: list[str], batch_size: int = 16, augment: AugmentConfig | None = None) -> EgoPoseDataModule:
     return EgoPoseDataModule(train_sources=[SourceConfig("bench", shards)], batch_size=batch_size, num_workers=0,
-                             image_size=SIZE, heatmap_size=47, batches_per_epoch=10**9, shuffle_buffer=200,
+                             image_size=SIZE, batches_per_epoch=10**9, shuffle_buffer=200,
                              augment=augment or AugmentConfig())
 
 

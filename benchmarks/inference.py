@@ -25,8 +25,10 @@ import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "src"))
 
-from egopose_pl.export import InferenceModel, example_input, inference_model  # noqa: E402
-from egopose_pl.models import DualBranchLifter, HeatmapNet, heatmap_size  # noqa: E402
+from egopose_pl.data.heatmaps import heatmap_size_for  # noqa: E402
+from egopose_pl.export import example_input  # noqa: E402
+from egopose_pl.models import DualBranchLifter, HeatmapNet  # noqa: E402
+from egopose_pl.networks import InferenceModel, inference_model  # noqa: E402
 
 
 def compile_runtime(module: torch.nn.Module, image_size: int, runtime: str, workdir: Path, name: str):
@@ -76,7 +78,8 @@ def main(argv: list[str] | None = None) -> dict:
         model = inference_model(args.checkpoint)
         args.image_size = model.image_size
     else:
-        model = InferenceModel(HeatmapNet(args.depth), DualBranchLifter(heatmap_size(args.image_size)), args.image_size)
+        model = InferenceModel(HeatmapNet(args.depth), DualBranchLifter(heatmap_size_for(args.image_size)),
+                               args.image_size)
     backbone = model.heatmap_net
     image = example_input(args.image_size, args.batch, seed=1)
     with tempfile.TemporaryDirectory() as tmp, torch.no_grad():
@@ -91,7 +94,7 @@ def main(argv: list[str] | None = None) -> dict:
     ms, ms_net = statistics.median(calls_full), statistics.median(calls_net)
     result = {"ms_per_frame": round(ms, 3), "backbone_ms_per_frame": round(ms_net, 3), "ratio": round(ms / ms_net, 4),
               "runtime": args.runtime, "depth": args.depth, "image_size": args.image_size,
-              "heatmap_size": heatmap_size(args.image_size), "batch": args.batch, "threads": args.threads,
+              "heatmap_size": heatmap_size_for(args.image_size), "batch": args.batch, "threads": args.threads,
               "calls": args.calls, "min_ms_per_frame": round(min(calls_full), 3),
               "min_backbone_ms_per_frame": round(min(calls_net), 3),
               "lifter_params": sum(p.numel() for p in model.lifter.parameters())}

@@ -25,8 +25,14 @@ import numpy as np  # noqa: E402
 from egopose_pl.data.sample import decode  # noqa: E402
 from egopose_pl.data.shards import expand_paths, iter_raw_samples  # noqa: E402
 from egopose_pl.data.synthetic.body import FAMILIES, procedural_motion, random_body  # noqa: E402
-from egopose_pl.data.synthetic.render import (OCCLUSION_SPHERES, Renderer, joint_visibility, part_spheres,  # noqa: E402
-                                              random_appearance, random_room)
+from egopose_pl.data.synthetic.render import (  # noqa: E402
+    OCCLUSION_SPHERES,
+    Renderer,
+    joint_visibility,
+    part_spheres,
+    random_appearance,
+    random_room,
+)
 from egopose_pl.data.synthetic.rig import camera_poses, density_table, lens_camera, random_mount, world_to_camera  # noqa: E402
 from egopose_pl.recipes.synthetic import generate  # noqa: E402
 from egopose_pl.skeleton import HEATMAP_TO_POSE  # noqa: E402
@@ -79,8 +85,9 @@ def main() -> None:
     print("| joint | radial | tangential |\n|---|---|---|")
     for name, (r, t) in table.items():
         print(f"| {name} | {r:.2f} | {t:.2f} |")
-    print(json.dumps({"frames_per_s": round(fps, 1), "frames_per_cpu_s": round(fps_cpu, 1), "samples_per_s": round(sps, 1),
-                      "pose_only_samples_per_s": round(pps, 1), "image_size": args.image_size, "lens": args.lens,
+    print(json.dumps({"frames_per_s": round(fps, 1), "frames_per_cpu_s": round(fps_cpu, 1),
+                      "samples_per_s": round(sps, 1), "pose_only_samples_per_s": round(pps, 1),
+                      "image_size": args.image_size, "lens": args.lens,
                       "px_per_cm": {k: [round(r, 2), round(t, 2)] for k, (r, t) in table.items()}}))
 
 

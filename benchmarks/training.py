@@ -36,7 +36,7 @@ import torch
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "src"))
 
 from egopose_pl.data.datamodule import EgoPoseDataModule, SourceConfig  # noqa: E402
-from egopose_pl.models import heatmap_size  # noqa: E402
+from egopose_pl.models import HeatmapNetConfig  # noqa: E402
 from egopose_pl.recipes.synthetic import generate  # noqa: E402
 from egopose_pl.stages import HeatmapStage  # noqa: E402
 
@@ -136,12 +136,12 @@ def main(argv: list[str] | None = None) -> int:
         print(f"rendered {args.frames} frames at {args.size} px in {time.perf_counter() - t:.1f} s")
         datamodule = EgoPoseDataModule(
             train_sources=[SourceConfig("synthetic", [str(work / "synthetic/train-*.tar")])], batch_size=args.batch,
-            num_workers=args.workers, image_size=args.size, heatmap_size=heatmap_size(args.size),
-            batches_per_epoch=10**9, shuffle_buffer=min(args.frames, 100), pin_memory=device.type == "cuda")
+            num_workers=args.workers, image_size=args.size, batches_per_epoch=10**9,
+            shuffle_buffer=min(args.frames, 100), pin_memory=device.type == "cuda")
 
         def make_stage() -> HeatmapStage:
             torch.manual_seed(0)
-            return HeatmapStage(backbone_depth=args.depth, image_size=args.size)
+            return HeatmapStage(image_size=args.size, heatmap_net=HeatmapNetConfig(args.depth))
 
         first = next(iter(datamodule.train_dataset()))  # one batch of the training stream, in this process
         batch = {k: v.to(device) if torch.is_tensor(v) else v for k, v in first.items()}
@@ -158,7 +158,7 @@ def main(argv: list[str] | None = None) -> int:
                 line += f", Trainer.fit with {args.workers} workers {fit:.1f} images/s ({fit / rate:.2f} of model-only)"
             print(line + ("" if peak is None else f", peak {peak:.2f} GB"))
         if "32" in results:
-            for precision, r in results.items():
+            for _precision, r in results.items():
                 r["speedup_vs_32"] = round(r["model_images_per_s"] / results["32"]["model_images_per_s"], 3)
     finally:
         shutil.rmtree(work, ignore_errors=True)

@@ -19,13 +19,12 @@ model:
   init_args:
     heatmap_checkpoint: runs/heatmap/checkpoints/best.ckpt
     lifter_checkpoint: runs/lifting/checkpoints/best.ckpt
-    backbone_depth: 101
     image_size: ${data.image_size}
-    lifter: dual
-    lr: 1.0e-4
+    heatmap_net: {backbone_depth: 101}
+    lifter: {kind: dual}
+    optim: {lr: 1.0e-4}
 data:
   image_size: 368
-  heatmap_size: 47
   batch_size: 16
   num_workers: 8
   batches_per_epoch: 20000

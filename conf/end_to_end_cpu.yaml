@@ -19,14 +19,13 @@ model:
   init_args:
     heatmap_checkpoint: runs/heatmap_cpu/checkpoints/best.ckpt
     lifter_checkpoint: runs/lifting_cpu/checkpoints/best.ckpt
-    backbone_depth: 18
     image_size: ${data.image_size}
-    lifter: dual
+    heatmap_net: {backbone_depth: 18}
+    lifter: {kind: dual}
     lambda_2d: 1000.0   # per-pixel heatmap MSE is ~1e-3 of the 3D terms; 1000 keeps val PCK@0.1 at 0.81 (0.50 with 1.0) after 40 steps
-    lr: 1.0e-4
+    optim: {lr: 1.0e-4}
 data:
   image_size: 256
-  heatmap_size: 31
   sigma: 2.0
   batch_size: 8
   num_workers: 1

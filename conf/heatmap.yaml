@@ -12,12 +12,11 @@ trainer:
 model:
   class_path: egopose_pl.stages.HeatmapStage
   init_args:
-    backbone_depth: 101
-    image_size: ${data.image_size}
-    lr: 1.0e-3
+    image_size: ${data.image_size}   # 368 px -> 47x47 heatmaps (4 * ceil(S / 32) - 1)
+    heatmap_net: {backbone_depth: 101}
+    optim: {lr: 1.0e-3}
 data:
   image_size: 368
-  heatmap_size: 47
   batch_size: 16
   num_workers: 8
   batches_per_epoch: 20000

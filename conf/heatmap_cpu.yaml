@@ -16,12 +16,11 @@ trainer:
 model:
   class_path: egopose_pl.stages.HeatmapStage
   init_args:
-    backbone_depth: 18
-    image_size: ${data.image_size}
-    lr: 1.0e-3
+    image_size: ${data.image_size}   # 256 px -> 31x31 heatmaps
+    heatmap_net: {backbone_depth: 18}
+    optim: {lr: 1.0e-3}
 data:
   image_size: 256
-  heatmap_size: 31
   sigma: 2.0               # heatmap px; the coarse 31x31 grid learns much faster than with 1.5
   batch_size: 8
   num_workers: 1

@@ -14,20 +14,16 @@ trainer:
 model:
   class_path: egopose_pl.stages.LiftingStage
   init_args:
-    lifter: dual            # dual | single (paper's ablation) | coordinate (Martinez-style baseline)
-    latent_dim: 20
-    image_size: ${data.image_size}
-    heatmap_size: ${data.heatmap_size}
-    input: pose_only
-    lambda_hm: 1.0e-3
-    lambda_p: 1.0e-1
-    lambda_theta: -1.0e-2
-    lambda_L: 0.5
-    lr: 1.0e-3
+    image_size: ${data.image_size}   # 368 px -> 47x47 heatmaps
+    lifter:
+      kind: dual            # dual | single (paper's ablation) | coordinate (Martinez-style baseline)
+      latent_dim: 20
+    heatmap_source: pose_only
+    loss: {lambda_hm: 1.0e-3, lambda_p: 1.0e-1, lambda_theta: -1.0e-2, lambda_L: 0.5}
+    optim: {lr: 1.0e-3}
 data:
   pose_only: true
   image_size: 368
-  heatmap_size: 47
   batch_size: 16
   num_workers: 4
   batches_per_epoch: 20000

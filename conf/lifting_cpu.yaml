@@ -17,16 +17,13 @@ trainer:
 model:
   class_path: egopose_pl.stages.LiftingStage
   init_args:
-    lifter: dual
-    latent_dim: 20
-    image_size: ${data.image_size}
-    heatmap_size: ${data.heatmap_size}
-    input: pose_only
-    lr: 1.0e-3
+    image_size: ${data.image_size}   # 256 px -> 31x31 heatmaps
+    lifter: {kind: dual, latent_dim: 20}
+    heatmap_source: pose_only
+    optim: {lr: 1.0e-3}
 data:
   pose_only: true
   image_size: 256
-  heatmap_size: 31
   sigma: 2.0
   batch_size: 32
   num_workers: 1

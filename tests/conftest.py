@@ -28,7 +28,8 @@ def write_fisheye_shards(directory, n_shards: int = 2, per_shard: int = 4, size:
         theta = rng.uniform(0, _math.radians(75), 16)
         phi = rng.uniform(0, 2 * _math.pi, 16)
         dist = rng.uniform(0.2, 1.5, 16)
-        p3 = _np.stack([_np.sin(theta) * _np.cos(phi), _np.sin(theta) * _np.sin(phi), _np.cos(theta)], -1) * dist[:, None]
+        p3 = _np.stack([_np.sin(theta) * _np.cos(phi), _np.sin(theta) * _np.sin(phi), _np.cos(theta)],
+                       -1) * dist[:, None]
         p3 = p3.astype(_np.float32)
         uv = cam.project(p3[HEATMAP_TO_POSE].astype(_np.float64))
         kp = _np.concatenate([uv, _np.full((15, 1), 2.0)], -1).astype(_np.float32)

@@ -6,8 +6,7 @@ import pytest
 import torch
 from torch.utils.data import DataLoader, Dataset
 
-from egopose_pl.data.heatmaps import encode
-from egopose_pl.models import heatmap_size
+from egopose_pl.data.heatmaps import encode, heatmap_size_for
 from egopose_pl.skeleton import HEATMAP_TO_POSE, NUM_JOINTS
 
 
@@ -16,7 +15,7 @@ def make_batch(batch_size: int = 4, image_size: int = 64, n_3d: int | None = Non
     Neck-relative 3D pose (metres) whose heatmap joints project near those 2D joints, the first n_3d samples
     (default all) with has_3d, corrupted input_heatmaps = noisy clean heatmaps."""
     g = torch.Generator().manual_seed(seed)
-    b, h = batch_size, heatmap_size(image_size)
+    b, h = batch_size, heatmap_size_for(image_size)
     n_3d = b if n_3d is None else n_3d
     pose = torch.randn(b, NUM_JOINTS, 3, generator=g) * 0.3
     pose[:, 0] = 0.0

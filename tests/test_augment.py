@@ -3,14 +3,28 @@
 from __future__ import annotations
 
 import math
+from typing import get_args
 
 import numpy as np
 import pytest
 import torch
 
 from egopose_pl.camera import Pinhole, synthetic_equidistant_camera, xr_egopose_camera
-from egopose_pl.data.augment import (LUMA, FisheyeAugment, Geometry, Photometric, PhotometricAugment, TopdownAugment,
-                                     fisheye_geometry, tint_matrix, topdown_geometry)
+from egopose_pl.data.augment import (
+    LUMA,
+    PROFILES,
+    AugmentConfig,
+    FisheyeAugment,
+    Geometry,
+    Photometric,
+    PhotometricAugment,
+    Profile,
+    ProfileName,
+    TopdownAugment,
+    fisheye_geometry,
+    tint_matrix,
+    topdown_geometry,
+)
 from egopose_pl.data.batch import normalise_images
 from egopose_pl.skeleton import HEATMAP_FLIP_PERM, HEATMAP_JOINTS, HEATMAP_TO_POSE, JOINTS
 
@@ -115,6 +129,24 @@ def test_image_content_moves_with_the_labels(profile):
     assert checked >= 5
 
 
+def test_profiles_table_covers_every_source_augmentation_and_applies_its_geometry():
+    assert set(PROFILES) == set(get_args(ProfileName))
+    assert PROFILES["none"] == Profile(geometry=None, photometric=False, keep_black=False)
+    assert PROFILES["fisheye"].photometric and PROFILES["fisheye"].keep_black
+    assert PROFILES["topdown"].photometric and not PROFILES["topdown"].keep_black
+    camera = xr_egopose_camera(800, 160)
+    pose = random_pose(np.random.default_rng(0)).astype(np.float32)
+    augment = AugmentConfig(fisheye=ALWAYS, topdown=TopdownAugment(1.0, (0.8, 1.2), 1.0, 30.0, 0.5))
+    for name, geometry, cfg in (("fisheye", fisheye_geometry, augment.fisheye),
+                                ("topdown", topdown_geometry, augment.topdown)):
+        by_table, direct = (Geometry(camera, labels_for(camera, pose), pose),
+                            Geometry(camera, labels_for(camera, pose), pose))
+        PROFILES[name].geometry(by_table, augment, np.random.default_rng(1))
+        geometry(direct, cfg, np.random.default_rng(1))
+        np.testing.assert_array_equal(by_table.affine, direct.affine)
+        assert not np.allclose(by_table.affine, np.eye(3))
+
+
 def test_topdown_keeps_a_pinhole_camera_consistent():
     rng = np.random.default_rng(4)
     camera = Pinhole(fx=150.0, fy=150.0, cx=70.0, cy=60.0, width=128, height=128, k=(-0.1, 0.01, 0.0))
@@ -194,7 +226,8 @@ def test_tint_matrix_keeps_grey_axis_and_luma():
 
 def test_noise_has_the_drawn_strength():
     flat = np.full((128, 128, 3), 128, np.uint8)
-    cfg = PhotometricAugment(color_prob=0, tint_prob=0, noise_prob=1.0, noise_std=(0.02, 0.02), blur_prob=0, jpeg_prob=0)
+    cfg = PhotometricAugment(color_prob=0, tint_prob=0, noise_prob=1.0, noise_std=(0.02, 0.02), blur_prob=0,
+                             jpeg_prob=0)
     photometric = Photometric(cfg, seed=0)
     first = photometric(flat.copy(), np.random.default_rng(0)).astype(float) - 128
     second = photometric(flat.copy(), np.random.default_rng(1)).astype(float) - 128

@@ -14,9 +14,10 @@ from torch.utils.data import DataLoader, Dataset
 
 from egopose_pl import viz
 from egopose_pl.callbacks import HeatmapReconstructionLogger, PoseFigureLogger, PosePredictionWriter, ResultsReport
-from egopose_pl.data.heatmaps import encode
+from egopose_pl.data.heatmaps import HeatmapCodec, encode
 from egopose_pl.metrics import PoseMetrics, to_python
 from egopose_pl.skeleton import JOINTS
+from egopose_pl.stages import StageOutput
 
 S, H, K, J = 64, 7, 15, 16  # tiny input 64 px -> 7x7 heatmaps
 
@@ -34,8 +35,9 @@ class TinyData(Dataset):
         hm, weight = encode(kp, S, H, 1.0)
         pose = g.normal(0, 0.3, (J, 3)).astype(np.float32)
         pose[0] = 0
-        return {"image": torch.randn(3, S, S), "heatmaps": torch.from_numpy(hm), "joint_weight": torch.from_numpy(weight),
-                "kp2d": torch.from_numpy(kp), "pose3d": torch.from_numpy(pose), "pose3d_mask": torch.ones(J),
+        return {"image": torch.randn(3, S, S), "heatmaps": torch.from_numpy(hm),
+                "joint_weight": torch.from_numpy(weight), "kp2d": torch.from_numpy(kp),
+                "pose3d": torch.from_numpy(pose), "pose3d_mask": torch.ones(J),
                 "has_3d": torch.tensor(i % 2 == 0), "action": torch.tensor(i % 3 - 1)}
 
 
@@ -51,16 +53,18 @@ class TinyStage(pl.LightningModule):
         self.test_metrics = PoseMetrics(pa=True)
         self.last_test_results = {}
 
+    codec = HeatmapCodec(S)
+
     def forward(self, batch):
         hm = self.backbone(batch["image"])
         z = self.encoder(hm.flatten(1))
-        return {"heatmaps": hm, "pose3d": self.pose(z).view(-1, J, 3),
-                "reconstructed_heatmaps": self.recon(z).view(-1, K, H, H)}
+        return StageOutput(heatmaps=hm, lifter_input=hm, pose3d=self.pose(z).view(-1, J, 3),
+                           reconstructed_heatmaps=self.recon(z).view(-1, K, H, H))
 
     def _loss(self, batch):
         out = self(batch)
-        return (nn.functional.mse_loss(out["heatmaps"], batch["heatmaps"])
-                + nn.functional.mse_loss(out["pose3d"], batch["pose3d"])), out
+        return (nn.functional.mse_loss(out.heatmaps, batch["heatmaps"])
+                + nn.functional.mse_loss(out.pose3d, batch["pose3d"])), out
 
     def training_step(self, batch, batch_idx):
         return self._loss(batch)[0]
@@ -70,7 +74,7 @@ class TinyStage(pl.LightningModule):
 
     def test_step(self, batch, batch_idx):
         out = self(batch)
-        self.test_metrics.update(out["pose3d"], batch["pose3d"], batch["pose3d_mask"], batch["action"])
+        self.test_metrics.update(out.pose3d, batch["pose3d"], batch["pose3d_mask"], batch["action"])
 
     def on_test_epoch_end(self):
         self.last_test_results = to_python(self.test_metrics.compute())
@@ -165,12 +169,15 @@ def test_viz_primitives():
 def test_callbacks_with_real_stages(tmp_path, stage):
     from stage_batches import loader, make_batch
 
+    from egopose_pl.models import HeatmapNetConfig, LifterConfig
     from egopose_pl.stages import EndToEnd, LiftingStage
 
     torch.manual_seed(0)
-    model = (EndToEnd(backbone_depth=18, image_size=S, head_channels=16, hidden=32) if stage == "EndToEnd"
-             else LiftingStage(heatmap_size=H, image_size=S, hidden=32))
-    hm_cb, pose_cb, report = HeatmapReconstructionLogger(every_n_steps=2, num_samples=1), PoseFigureLogger(0, 1), ResultsReport()
+    lifter = LifterConfig(hidden=32)
+    model = (EndToEnd(image_size=S, heatmap_net=HeatmapNetConfig(18, 16), lifter=lifter) if stage == "EndToEnd"
+             else LiftingStage(image_size=S, lifter=lifter))
+    hm_cb, pose_cb, report = (HeatmapReconstructionLogger(every_n_steps=2, num_samples=1), PoseFigureLogger(0, 1),
+                              ResultsReport())
     trainer = _trainer(tmp_path, CSVLogger(tmp_path, name="csv"), [hm_cb, pose_cb, report])
     batches = [make_batch(2, image_size=S, seed=i) for i in range(2)]
     if stage == "LiftingStage":  # pose-only batches, as the datamodule makes them
@@ -193,5 +200,5 @@ def test_callbacks_with_real_stages(tmp_path, stage):
     saved = np.load(writer.path, allow_pickle=False)
     assert writer.path == tmp_path / "pred" / "version_0" / "predictions.npz"
     assert list(saved["keys"]) == [k for b in batches for k in b["key"]]
-    np.testing.assert_allclose(saved["pose3d"], torch.cat([r["pose3d"] for r in returned]).numpy())
+    np.testing.assert_allclose(saved["pose3d"], torch.cat([r.pose3d for r in returned]).numpy())
     assert saved["kp2d"].shape == (4, 15, 3)

@@ -49,7 +49,7 @@ def lifting_args(shards_root: Path, run_dir: Path, *extra: str) -> list[str]:
     """CPU lifting config on 64 px / 7x7 heatmaps, batch 8, no workers."""
     return ["--config", str(CONF / "lifting_cpu.yaml"), "--config", str(CONF / "data/synthetic_pose.yaml"),
             "--shards_root", str(shards_root), "--trainer.default_root_dir", str(run_dir),
-            "--data.image_size", "64", "--data.heatmap_size", "7", "--data.batch_size", "8",
+            "--data.image_size", "64", "--data.batch_size", "8",
             "--data.num_workers", "0", "--data.shuffle_buffer", "20", "--trainer.enable_progress_bar", "false",
             "--trainer.enable_model_summary", "false", *extra]
 
@@ -115,7 +115,8 @@ def test_print_config_resolves_interpolation(shards, tmp_path):
 
     cfg = yaml.safe_load(proc.stdout)
     assert cfg["data"]["image_size"] == 96  # the later override wins
-    assert cfg["model"]["init_args"]["image_size"] == 96 and cfg["model"]["init_args"]["heatmap_size"] == 7
+    assert cfg["model"]["init_args"]["image_size"] == 96 and "heatmap_size" not in cfg["data"]
+    assert cfg["model"]["init_args"]["lifter"]["kind"] == "dual" and cfg["model"]["init_args"]["optim"]["lr"] == 1e-3
     assert cfg["data"]["train_sources"][0]["shards"] == [f"{shards}/synthetic_pose/train-*.tar"]
     assert "${" not in proc.stdout
 
@@ -239,7 +240,7 @@ def test_ddp_cpu_two_processes(shards, tmp_path):
 # -- heatmap / end to end at tiny sizes -------------------------------------------------------------------
 @pytest.mark.slow
 def test_heatmap_then_end_to_end(shards, tmp_path):
-    tiny = ["--shards_root", str(shards), "--data.image_size", "64", "--data.heatmap_size", "7",
+    tiny = ["--shards_root", str(shards), "--data.image_size", "64",
             "--data.batch_size", "2", "--data.num_workers", "0", "--data.batches_per_epoch", "2",
             "--data.shuffle_buffer", "4", "--trainer.max_epochs", "1", "--trainer.enable_progress_bar", "false",
             "--trainer.limit_val_batches", "2", "--config", str(CONF / "data/synthetic.yaml")]
@@ -295,10 +296,10 @@ def test_error_wrong_stage_checkpoint(shards, tmp_path):
     lifting_ckpt = run / "checkpoints/last.ckpt"
     err = failed(egopose("fit", "--config", str(CONF / "end_to_end_cpu.yaml"), "--config",
                          str(CONF / "data/synthetic.yaml"), "--shards_root", str(shards), "--data.image_size", "64",
-                         "--data.heatmap_size", "7", "--trainer.default_root_dir", str(tmp_path / "e2e"),
+                         "--trainer.default_root_dir", str(tmp_path / "e2e"),
                          "--model.init_args.heatmap_checkpoint", str(lifting_ckpt),
                          "--model.init_args.lifter_checkpoint", "null", cwd=tmp_path),
-                 f"egopose: error: {lifting_ckpt}: checkpoint of LiftingStage, expected HeatmapStage")
+                 f"egopose: error: {lifting_ckpt}: this LiftingStage holds no heatmap_net")
     assert "Traceback" not in err and "Union subtypes" not in err
 
 
@@ -379,7 +380,7 @@ def test_demo_runs_the_three_stages_and_writes_the_report(tmp_path):
     assert typo.returncode == 2 and "unrecognized arguments: --frams 2" in typo.stderr and not out.exists()
     proc = ok(egopose("demo", "--out", str(out), "--subjects", "3", "--frames", "2", "--pose-subjects", "3",
                       "--pose-frames", "8", "--lifting-epochs", "1", "--heatmap-epochs", "1", "--workers", "1",
-                      "--quiet", "--", "--data.image_size", "64", "--data.heatmap_size", "7", "--data.batch_size",
+                      "--quiet", "--", "--data.image_size", "64", "--data.batch_size",
                       "2", "--data.batches_per_epoch", "2", "--data.num_workers", "0", cwd=tmp_path, timeout=600))
     assert "[demo] end-to-end test MPJPE" in proc.stdout
     for stage in ("lifting", "heatmap", "end_to_end"):

@@ -10,15 +10,16 @@ import numpy as np
 import pytest
 import torch
 
-from egopose_pl.camera import camera_from_dict
+from egopose_pl.camera import camera_from_dict, pixel_density
 from egopose_pl.data.batch import CAMERA_MODEL_IDS
-from egopose_pl.camera import pixel_density
 from egopose_pl.data.corruption import CorruptionConfig, corrupt_heatmaps
-from egopose_pl.data.datamodule import EgoPoseDataModule, SourceConfig, dist_info
+from egopose_pl.data.datamodule import EgoPoseDataModule, SourceConfig
+from egopose_pl.data.heatmaps import HeatmapCodec
 from egopose_pl.data.sample import Sample, SampleError, encode
+from egopose_pl.data.streams import dist_info
 from egopose_pl.skeleton import HEATMAP_JOINTS, HEATMAP_TO_POSE, JOINTS, ROOT_IDX
 
-SMALL = dict(batch_size=4, num_workers=0, image_size=64, heatmap_size=7, batches_per_epoch=3, shuffle_buffer=4)
+SMALL = dict(batch_size=4, num_workers=0, image_size=64, batches_per_epoch=3, shuffle_buffer=4)
 
 
 def keys_of(loader):
@@ -50,6 +51,12 @@ data:
     assert dm.source_names == ["ego", "coco"] and dm.batch_size == 8 and dm.pose_only
 
 
+def test_a_source_augmentation_must_name_a_profile():
+    with pytest.raises(ValueError,
+                       match=r"source 'ego': augmentation 'flip' is none of \['fisheye', 'topdown', 'none'\]"):
+        SourceConfig("ego", ["unused"], augmentation="flip")
+
+
 def test_train_batches_follow_the_batch_contract(make_fisheye_shards):
     paths, keys = make_fisheye_shards("ego", n_shards=2, per_shard=6, size=96)
     dm = EgoPoseDataModule(train_sources=[SourceConfig("ego", paths)], **SMALL)
@@ -60,6 +67,7 @@ def test_train_batches_follow_the_batch_contract(make_fisheye_shards):
     assert b["image"].shape == (4, 3, 64, 64) and b["image"].dtype == torch.uint8  # normalised on the device
     assert b["image"].is_contiguous(memory_format=torch.channels_last)
     assert b["image"].float().std() > 5  # real image content, not a constant
+    assert dm.heatmap_size == 7 and dm.codec == HeatmapCodec(64)  # derived from image_size
     assert b["heatmaps"].shape == (4, 15, 7, 7) and b["joint_weight"].shape == (4, 15)
     assert b["kp2d"].shape == (4, 15, 3) and b["pose3d"].shape == (4, 16, 3)
     assert (b["pose3d"][:, ROOT_IDX] == 0).all() and b["has_3d"].all() and (b["pose3d_mask"] == 1).all()
@@ -128,16 +136,16 @@ def test_weighted_mixing_and_topdown_source(make_fisheye_shards):
 def test_batch_builder_rows_equal_the_per_sample_geometry(make_fisheye_shards):
     """Each row of a built batch is that sample's warped image, labels and targets; a partial batch
     has only the rows added; a bad sample leaves its row free for the next one."""
-    from egopose_pl.data import heatmaps as hm
     from egopose_pl.data.augment import Geometry
-    from egopose_pl.data.datamodule import SampleTransform
+    from egopose_pl.data.batching import SampleTransform
     from egopose_pl.data.sample import decode
     from egopose_pl.data.shards import iter_raw_samples
 
     paths, keys = make_fisheye_shards("ego", n_shards=1, per_shard=3, size=96)
     samples = [decode(raw) for raw in iter_raw_samples(paths[0])]
     source = SourceConfig("ego", paths)
-    builder = SampleTransform(image_size=64, heatmap_size=15).batch(4)
+    codec = HeatmapCodec(64)
+    builder = SampleTransform(codec).batch(4)
     builder.add(samples[0], source, 0, np.random.default_rng(0))
     no_image = decode(next(iter_raw_samples(paths[0])), decode_images=False)
     with pytest.raises(SampleError, match="no image"):
@@ -153,7 +161,7 @@ def test_batch_builder_rows_equal_the_per_sample_geometry(make_fisheye_shards):
         np.testing.assert_array_equal(b["image"][i].permute(1, 2, 0).numpy(), geo.warp(sample.image))
         np.testing.assert_allclose(b["kp2d"][i].numpy(), kp)
         np.testing.assert_allclose(b["pose3d"][i].numpy(), pose - pose[ROOT_IDX], atol=1e-6)
-        maps, weight = hm.encode(kp, 64, 15)
+        maps, weight = codec.encode(kp)
         np.testing.assert_allclose(b["heatmaps"][i].numpy(), maps, atol=1e-7)
         np.testing.assert_array_equal(b["joint_weight"][i].numpy(), weight)
 
@@ -167,20 +175,20 @@ def test_eval_split_over_2_ranks_x_2_workers_is_exact(make_fisheye_shards, monke
         monkeypatch.setenv("WORLD_SIZE", "2")
         assert dist_info() == (rank, 2)
         dm = EgoPoseDataModule(val_sources=[SourceConfig("ego", [str(paths[0].rsplit("/", 1)[0])])],
-                               **dict(SMALL, num_workers=2, image_size=32, heatmap_size=3, batch_size=2))
+                               **dict(SMALL, num_workers=2, image_size=32, batch_size=2))
         per_rank.append(keys_of(dm.val_dataloader()))
     seen = per_rank[0] + per_rank[1]
     assert sorted(seen) == sorted(keys) and len(seen) == len(set(seen))  # each sample exactly once
     assert all(len(r) > 0 for r in per_rank)
     # the same split again gives the same order (deterministic)
     dm = EgoPoseDataModule(val_sources=[SourceConfig("ego", paths)], **dict(SMALL, num_workers=2, image_size=32,
-                                                                           heatmap_size=3, batch_size=2))
+                                                                           batch_size=2))
     assert keys_of(dm.test_dataloader()) == per_rank[1]  # RANK=1 still set
 
 
 def test_eval_single_process_reads_everything_in_order(make_fisheye_shards):
     paths, keys = make_fisheye_shards("val", n_shards=3, per_shard=5, size=32)
-    dm = EgoPoseDataModule(val_sources=[SourceConfig("ego", paths)], **dict(SMALL, image_size=32, heatmap_size=3))
+    dm = EgoPoseDataModule(val_sources=[SourceConfig("ego", paths)], **dict(SMALL, image_size=32))
     batches = list(dm.val_dataloader())
     assert keys_of(batches) == keys
     assert all(not torch.is_tensor(b.get("image")) or b["image"].shape[-1] == 32 for b in batches)
@@ -209,8 +217,9 @@ def test_bad_samples_are_skipped_in_training_and_raise_in_validation(make_fishey
     good = decode(next(iter_raw_samples(paths[0])))
     bad = tmp_path / "bad-000000.tar"
     _bad_shard(bad, good)
-    dm = EgoPoseDataModule(train_sources=[SourceConfig("ego", [str(bad)])], val_sources=[SourceConfig("ego", [str(bad)])],
-                           **dict(SMALL, image_size=32, heatmap_size=3, shuffle_buffer=1))
+    dm = EgoPoseDataModule(train_sources=[SourceConfig("ego", [str(bad)])],
+                           val_sources=[SourceConfig("ego", [str(bad)])],
+                           **dict(SMALL, image_size=32, shuffle_buffer=1))
     with pytest.warns(RuntimeWarning, match=r"bad-000000\.tar: sample 'bad'"):
         keys = keys_of(dm.train_dataloader())
     assert len(keys) == 12 and set(keys) == {"good1", "good2"}
@@ -229,9 +238,9 @@ def test_bad_samples_are_skipped_in_training_and_raise_in_validation(make_fishey
 def test_pose_only_batches_and_detector_like_corruption(make_fisheye_shards):
     paths, _ = make_fisheye_shards("ego", n_shards=1, per_shard=6, size=64, image=False)
     dm = EgoPoseDataModule(train_sources=[SourceConfig("ego", paths)], val_sources=[SourceConfig("ego", paths)],
-                           **dict(SMALL, pose_only=True, image_size=64, heatmap_size=15))
+                           **dict(SMALL, pose_only=True))
     b = next(iter(dm.train_dataloader()))
-    assert "image" not in b and b["input_heatmaps"].shape == (4, 15, 15, 15)
+    assert "image" not in b and b["input_heatmaps"].shape == (4, 15, 7, 7)
     v1, v2 = list(dm.val_dataloader()), list(dm.val_dataloader())
     torch.testing.assert_close(v1[0]["input_heatmaps"], v2[0]["input_heatmaps"])  # deterministic outside training
     with pytest.raises(SampleError, match="no image"):
@@ -250,12 +259,13 @@ def test_corruption_sigma_grows_where_pixels_per_cm_are_few():
     pose[ROOT_IDX] = near[0]
     kp = np.concatenate([cam.project(pose[HEATMAP_TO_POSE]), np.full((15, 1), 2.0)], -1).astype(np.float32)
     clean = CorruptionConfig(jitter_prob=0, miss_prob=0, swap_prob=0)
-    maps = corrupt_heatmaps(kp, cam, pose, 368, 47, 1.5, clean, np.random.default_rng(0))
+    codec = HeatmapCodec(368, 1.5)
+    maps = corrupt_heatmaps(kp, cam, pose, codec, clean, np.random.default_rng(0))
     foot, neck = HEATMAP_JOINTS.index("LeftFoot"), HEATMAP_JOINTS.index("Neck")
     assert (maps[foot] > 0.5).sum() > 2 * (maps[neck] > 0.5).sum()
-    missed = corrupt_heatmaps(kp, cam, pose, 368, 47, 1.5, CorruptionConfig(miss_prob=1.0), np.random.default_rng(0))
+    missed = corrupt_heatmaps(kp, cam, pose, codec, CorruptionConfig(miss_prob=1.0), np.random.default_rng(0))
     assert (missed == 0).all()
-    swapped = corrupt_heatmaps(kp, cam, pose, 368, 47, 1.5, CorruptionConfig(jitter_prob=0, miss_prob=0, swap_prob=1.0),
+    swapped = corrupt_heatmaps(kp, cam, pose, codec, CorruptionConfig(jitter_prob=0, miss_prob=0, swap_prob=1.0),
                                np.random.default_rng(0))
     moved = [j for j in range(15) if not np.allclose(swapped[j], maps[j])]
     assert len(moved) == 2 and HEATMAP_JOINTS[moved[0]].replace("Left", "Right") == HEATMAP_JOINTS[moved[1]]
@@ -282,7 +292,7 @@ def test_lightning_fit_uses_fixed_epochs_and_checkpoints_the_stream_position(mak
             return torch.optim.SGD(self.parameters(), lr=0.01)
 
     dm = EgoPoseDataModule(train_sources=[SourceConfig("ego", paths)], val_sources=[SourceConfig("ego", paths)],
-                           **dict(SMALL, image_size=32, heatmap_size=3, pose_only=True))
+                           **dict(SMALL, image_size=32, pose_only=True))
     model = Tiny()
     trainer = L.Trainer(max_epochs=2, accelerator="cpu", devices=1, logger=False, enable_progress_bar=False,
                         enable_model_summary=False, num_sanity_val_steps=0, default_root_dir=tmp_path)
@@ -299,7 +309,7 @@ def test_augmented_batch_images_move_with_their_labels():
 
     from egopose_pl.camera import synthetic_equidistant_camera
     from egopose_pl.data.augment import AugmentConfig, FisheyeAugment, Photometric, PhotometricAugment
-    from egopose_pl.data.datamodule import SampleTransform
+    from egopose_pl.data.batching import SampleTransform
     from egopose_pl.data.sample import make_meta
 
     size, neck = 96, HEATMAP_JOINTS.index("Neck")
@@ -307,7 +317,7 @@ def test_augmented_batch_images_move_with_their_labels():
     augment = AugmentConfig(fisheye=FisheyeAugment(rotate_prob=1.0, max_rotate_deg=40.0, flip_prob=0.5, zoom_prob=1.0),
                             photometric=PhotometricAugment(color_prob=1.0, tint_prob=1.0, noise_prob=0.0, blur_prob=1.0,
                                                            jpeg_prob=1.0))
-    transform = SampleTransform(image_size=size, heatmap_size=11, augment=augment, train=True)
+    transform = SampleTransform(HeatmapCodec(size), augment=augment, train=True)
     rng = np.random.default_rng(0)
     photometric = Photometric(augment.photometric, seed=0)
     checked = 0

@@ -1,24 +1,22 @@
 """`egopose evaluate` and `egopose infer` on tiny real stage checkpoints saved through a real Trainer."""
 
 import json
-from pathlib import Path
 
 import cv2
 import lightning.pytorch as pl
 import numpy as np
 import pytest
 import torch
-
 from conftest import write_fisheye_shards
 from stage_batches import loader, make_batch
 
 from egopose_pl import evaluate, infer
 from egopose_pl.camera import synthetic_equidistant_camera
-from egopose_pl.checkpoints import load_stage
 from egopose_pl.data.datamodule import EgoPoseDataModule, SourceConfig
 from egopose_pl.metrics import mpjpe
+from egopose_pl.models import HeatmapNetConfig, LifterConfig
 from egopose_pl.skeleton import JOINTS
-from egopose_pl.stages import EndToEnd, HeatmapStage, LiftingStage
+from egopose_pl.stages import EndToEnd, HeatmapStage, LiftingStage, load_stage
 
 S = 64  # tiny input: 7x7 heatmaps
 
@@ -38,9 +36,10 @@ def work(tmp_path_factory):
     shards, keys = write_fisheye_shards(d / "shards", n_shards=2, per_shard=3, size=S)
     batch = make_batch(2, image_size=S)
     ck = {
-        "lift": _save(LiftingStage(heatmap_size=7, image_size=S, hidden=32), d / "lift.ckpt", batch),
-        "e2e": _save(EndToEnd(backbone_depth=18, image_size=S, head_channels=16, hidden=32), d / "e2e.ckpt", batch),
-        "hm": _save(HeatmapStage(backbone_depth=18, image_size=S, head_channels=16), d / "hm.ckpt", batch),
+        "lift": _save(LiftingStage(image_size=S, lifter=LifterConfig(hidden=32)), d / "lift.ckpt", batch),
+        "e2e": _save(EndToEnd(image_size=S, heatmap_net=HeatmapNetConfig(18, 16), lifter=LifterConfig(hidden=32)),
+                     d / "e2e.ckpt", batch),
+        "hm": _save(HeatmapStage(image_size=S, heatmap_net=HeatmapNetConfig(18, 16)), d / "hm.ckpt", batch),
     }
     camera = synthetic_equidistant_camera(S, 190.0)
     (d / "camera.json").write_text(json.dumps(camera.to_dict()))
@@ -64,10 +63,10 @@ def test_evaluate_lifting_matches_direct_computation(work, capsys):
     # the same numbers by hand: the stage on the datamodule's pose-only batches, functional MPJPE
     model = load_stage(work["ckpt"]["lift"])
     dm = EgoPoseDataModule(test_sources=[SourceConfig("x", [str(work["shards"])], augmentation="none")],
-                           batch_size=6, num_workers=0, image_size=S, heatmap_size=7, pose_only=True)
+                           batch_size=6, num_workers=0, image_size=S, pose_only=True)
     batch = next(iter(dm.test_dataloader()))
     with torch.no_grad():
-        pred = model(batch)["pose3d"]
+        pred = model(batch).pose3d
     assert data["mpjpe_mm"] == pytest.approx(1000 * float(mpjpe(pred, batch["pose3d"], batch["pose3d_mask"])), rel=1e-5)
 
 
@@ -80,7 +79,7 @@ def test_evaluate_heatmap_stage_writes_pck(work):
 
 
 def test_evaluate_default_out_and_official(work):
-    assert evaluate.main([str(work["ckpt"]["e2e"]), str(work["shards"]), "--official"]) == 0
+    assert evaluate.main([str(work["ckpt"]["e2e"]), str(work["shards"]), "--official-counting"]) == 0
     data = json.loads((work["dir"] / "eval_e2e" / "results.json").read_text())
     assert data["official_counting"] is True and data["samples"] == 6 and "pck" in data
 
@@ -94,7 +93,7 @@ def test_evaluate_errors(work, tmp_path, capsys):
     assert "junk.ckpt" in capsys.readouterr().err
     assert evaluate.main([str(work["ckpt"]["lift"]), str(tmp_path / "nope.tar")]) == 2
     assert "shard not found" in capsys.readouterr().err
-    assert evaluate.main([str(work["ckpt"]["hm"]), str(work["shards"]), "--official"]) == 2
+    assert evaluate.main([str(work["ckpt"]["hm"]), str(work["shards"]), "--official-counting"]) == 2
     assert "no 3D metrics" in capsys.readouterr().err
 
 
@@ -116,7 +115,7 @@ def test_infer_images_end_to_end(work, tmp_path):
     x = (torch.from_numpy(rgb).permute(2, 0, 1).float() / 255 - torch.tensor([0.485, 0.456, 0.406])[:, None, None]) \
         / torch.tensor([0.229, 0.224, 0.225])[:, None, None]
     with torch.no_grad():
-        direct = model({"image": x[None]})["pose3d"][0].numpy()
+        direct = model({"image": x[None]}).pose3d[0].numpy()
     np.testing.assert_allclose(npz["pose3d"][1], direct, atol=1e-5)
 
 
@@ -154,7 +153,8 @@ def test_infer_errors(work, tmp_path, capsys):
     e2e = str(work["ckpt"]["e2e"])
     bad = tmp_path / "bad.png"
     bad.write_bytes(b"no image")
-    assert infer.main([str(bad), "--checkpoint", e2e, "--camera", str(work["camera"]), "--out", str(tmp_path / "o")]) == 2
+    assert infer.main([str(bad), "--checkpoint", e2e, "--camera", str(work["camera"]),
+                       "--out", str(tmp_path / "o")]) == 2
     assert "bad.png: cannot read as an image" in capsys.readouterr().err
     img = str(work["images"] / "f0.png")
     assert infer.main([img, "--checkpoint", e2e, "--camera", "xr_egopose_raw", "--out", str(tmp_path / "o")]) == 2
@@ -162,7 +162,7 @@ def test_infer_errors(work, tmp_path, capsys):
     assert infer.main([img, "--checkpoint", str(work["ckpt"]["lift"]), "--camera", str(work["camera"])]) == 2
     assert "cannot read images" in capsys.readouterr().err
     assert infer.main([img, "--checkpoint", str(work["ckpt"]["hm"]), "--camera", str(work["camera"])]) == 2
-    assert "expected EndToEnd or LiftingStage" in capsys.readouterr().err
+    assert "holds no lifter" in capsys.readouterr().err
     assert infer.main([img, "--checkpoint", e2e, "--camera", "no_such_preset"]) == 2
     assert "neither a preset" in capsys.readouterr().err
     assert infer.main([str(tmp_path / "missing.jpg"), "--checkpoint", e2e, "--camera", str(work["camera"])]) == 2

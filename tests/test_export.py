@@ -5,12 +5,13 @@ import json
 import lightning.pytorch as pl
 import pytest
 import torch
+from stage_batches import loader, make_batch, one_thread  # noqa: F401 (autouse fixture)
 
 from egopose_pl import export
-from egopose_pl.export import InferenceModel, example_input, export_onnx, export_pt2, inference_model, run_exported
+from egopose_pl.export import example_input, export_onnx, export_pt2, run_exported
+from egopose_pl.models import HeatmapNetConfig, LifterConfig
+from egopose_pl.networks import InferenceModel, inference_model
 from egopose_pl.stages import EndToEnd, HeatmapStage, LiftingStage
-
-from stage_batches import loader, make_batch, one_thread  # noqa: F401 (autouse fixture)
 
 S = 64
 
@@ -27,11 +28,11 @@ def _save(model, path):
 def e2e_ckpt(tmp_path_factory):
     torch.manual_seed(0)
     path = tmp_path_factory.mktemp("export") / "e2e.ckpt"
-    return _save(EndToEnd(backbone_depth=18, image_size=S, head_channels=32, hidden=64), path)
+    return _save(EndToEnd(image_size=S, heatmap_net=HeatmapNetConfig(18, 32), lifter=LifterConfig(hidden=64)), path)
 
 
 def test_inference_model_drops_heatmap_decoder_and_matches_stage(e2e_ckpt):
-    from egopose_pl.checkpoints import load_stage
+    from egopose_pl.stages import load_stage
 
     stage = load_stage(e2e_ckpt, EndToEnd)
     model = inference_model(e2e_ckpt)
@@ -40,7 +41,7 @@ def test_inference_model_drops_heatmap_decoder_and_matches_stage(e2e_ckpt):
     assert sum(p.numel() for p in model.parameters()) == sum(p.numel() for p in stage.parameters()) - n_dec
     image = example_input(S, 3)
     with torch.no_grad():
-        torch.testing.assert_close(model(image), stage({"image": image})["pose3d"])
+        torch.testing.assert_close(model(image), stage({"image": image}).pose3d)
 
 
 @pytest.mark.parametrize("fmt", ["pt2", pytest.param("onnx", marks=pytest.mark.slow)])
@@ -63,8 +64,8 @@ def test_cli_export_with_check(e2e_ckpt, tmp_path, capsys):
 
 
 def test_cli_export_from_lifting_plus_heatmap_checkpoint(tmp_path):
-    hm = _save(HeatmapStage(backbone_depth=18, image_size=S, head_channels=32), tmp_path / "hm.ckpt")
-    lift = _save(LiftingStage(heatmap_size=7, image_size=S, hidden=64), tmp_path / "lift.ckpt")
+    hm = _save(HeatmapStage(image_size=S, heatmap_net=HeatmapNetConfig(18, 32)), tmp_path / "hm.ckpt")
+    lift = _save(LiftingStage(image_size=S, lifter=LifterConfig(hidden=64)), tmp_path / "lift.ckpt")
     assert export.main([str(lift), "--format", "pt2", "--out", str(tmp_path / "a.pt2")]) == 2  # no image net
     assert export.main([str(hm), "--format", "pt2", "--out", str(tmp_path / "a.pt2")]) == 2  # no 3D
     model = inference_model(lift, heatmap_checkpoint=hm)

@@ -1,4 +1,4 @@
-"""Heatmap codec (data/heatmaps.py): targets, weights, sub-pixel decode, numpy/torch parity."""
+"""Heatmap codec (data/heatmaps.py): sizes, targets, weights, sub-pixel decode, numpy/torch parity."""
 
 from __future__ import annotations
 
@@ -98,3 +98,21 @@ def test_encode_writes_into_out_and_batches_equal_single_samples():
         np.testing.assert_array_equal(weight[i], w)
     far = hm.encode(np.array([[10.0, 10.0, 2.0]], np.float32), 368, 47)[0][0]
     assert far[0, 0] > 0.5 and far[-1, -1] == 0.0  # the tail below TAIL is exactly zero
+
+
+def test_codec_derives_the_heatmap_side_and_wraps_the_functions():
+    assert [hm.heatmap_size_for(s) for s in (368, 256, 128, 96, 64, 32)] == [47, 31, 15, 11, 7, 3]
+    with pytest.raises(ValueError):
+        hm.heatmap_size_for(0)
+    codec = hm.HeatmapCodec(368, 2.0)
+    assert (codec.heatmap_size, codec.stride) == (47, 368 / 47)
+    kp = random_kp(np.random.default_rng(2), 3, 368, margin=codec.stride / 2)
+    maps, weight = codec.encode(kp)
+    np.testing.assert_array_equal(maps, hm.encode(kp, 368, 47, 2.0)[0])
+    np.testing.assert_array_equal(weight, hm.encode(kp, 368, 47, 2.0)[1])
+    np.testing.assert_array_equal(codec.encode(kp, sigma=1.0)[0], hm.encode(kp, 368, 47, 1.0)[0])
+    coords, peak = codec.decode(maps)  # model-input pixels
+    assert np.abs(coords - kp[..., :2]).max() < 0.1 * codec.stride and (peak > 0.6).all()
+    np.testing.assert_allclose(codec.to_image(codec.to_heatmap(kp[..., :2])), kp[..., :2], atol=1e-4)
+    with pytest.raises(ValueError, match="368px input has 47x47"):
+        codec.decode(maps[..., :31, :31])

@@ -3,12 +3,11 @@ predictions reach the minimum."""
 
 import pytest
 import torch
+from stage_batches import make_batch, one_thread  # noqa: F401 (autouse fixture)
 
 from egopose_pl.models import DualBranchLifter
-from egopose_pl.models.losses import heatmap_mse, lifting_loss, pose_terms
+from egopose_pl.models.losses import LossWeights, heatmap_mse, lifting_loss, pose_terms
 from egopose_pl.skeleton import BONES
-
-from stage_batches import make_batch, one_thread  # noqa: F401 (autouse fixture)
 
 
 def _cat(a: dict, b: dict) -> dict:
@@ -68,7 +67,7 @@ def test_pose_term_is_paper_norm_and_masked_joints_rescale():
 def test_perfect_prediction_is_the_minimum():
     torch.manual_seed(0)
     batch = make_batch(4, 128, n_3d=3)
-    lam = dict(lambda_hm=1e-3, lambda_p=1e-1, lambda_theta=-1e-2, lambda_L=0.5)
+    lam = dict(weights=LossWeights(lambda_hm=1e-3, lambda_p=1e-1, lambda_theta=-1e-2, lambda_L=0.5))
     args = (batch["pose3d"], batch["pose3d_mask"], batch["has_3d"])
     best, parts = lifting_loss(batch["pose3d"], *args, batch["heatmaps"], batch["heatmaps"], **lam)
     n_bones = len(BONES)

@@ -114,17 +114,21 @@ def test_pck_hand_computed():
 
 def _loop_breakdown(pred, target, mask, action, official=False):
     """The released evaluator's bookkeeping as a plain loop over (sample, joint)."""
-    all_num = np.zeros(J); all_den = np.zeros(J)
-    act_num = np.zeros((C, J)); act_den = np.zeros((C, J))
+    all_num = np.zeros(J)
+    all_den = np.zeros(J)
+    act_num = np.zeros((C, J))
+    act_den = np.zeros((C, J))
     for b in range(len(pred)):
         times = 2 if (official and action[b] < 0) else 1
         for j in range(J):
             if not mask[b, j]:
                 continue
             e = math.dist(pred[b, j], target[b, j])
-            all_num[j] += times * e; all_den[j] += times
+            all_num[j] += times * e
+            all_den[j] += times
             if action[b] >= 0:
-                act_num[action[b], j] += e; act_den[action[b], j] += 1
+                act_num[action[b], j] += e
+                act_den[action[b], j] += 1
     return all_num, all_den, act_num, act_den
 
 
@@ -133,7 +137,7 @@ def test_pose_metrics_matches_loop(official):
     pred, target, mask, action = _poses(40, seed=3)
     action[:3] = -1
     action[action == 4] = 5  # category 4 has no samples -> NaN
-    m = PoseMetrics(official=official)
+    m = PoseMetrics(double_count_unmapped=official)
     for s in (slice(0, 13), slice(13, 40)):
         m.update(torch.tensor(pred[s]), torch.tensor(target[s]), torch.tensor(mask[s]), torch.tensor(action[s]))
     out = m.compute()
@@ -157,7 +161,7 @@ def test_official_mode_double_counts_unmapped():
     pred[0, :, 2] = 0.01  # action 0, 10 mm
     pred[1, :, 2] = 0.04  # no category, 40 mm
     mask, action = torch.ones(2, J), torch.tensor([0, -1])
-    fixed, official = PoseMetrics(), PoseMetrics(official=True)
+    fixed, official = PoseMetrics(), PoseMetrics(double_count_unmapped=True)
     for m in (fixed, official):
         m.update(pred, target, mask, action)
     assert float(fixed.compute()["mpjpe_mm"]) == pytest.approx(25.0)
@@ -188,6 +192,30 @@ def test_pa_state_and_merge_like_ddp():
     empty = PoseMetrics(pa=True)
     empty._update_count = 1
     assert math.isnan(float(empty.compute()["mpjpe_mm"])) and int(empty.compute()["samples"]) == 0
+
+
+def test_accumulators_equal_functional_on_the_concatenation():
+    """Batched PoseMetrics / PCK equal mpjpe, pa_mpjpe, pck_hits and pck over all the data at once."""
+    pred, target, mask, action = _poses(30, seed=7)
+    pose = PoseMetrics(pa=True)
+    for s in (slice(0, 4), slice(4, 5), slice(5, 30)):
+        pose.update(*(torch.tensor(a[s]) for a in (pred, target, mask, action)))
+    out = pose.compute()
+    assert float(out["mpjpe_mm"]) == pytest.approx(1000 * metrics.mpjpe(pred, target, mask), rel=1e-12)
+    assert float(out["pa_mpjpe_mm"]) == pytest.approx(1000 * metrics.pa_mpjpe(pred, target, mask), rel=1e-12)
+    g = np.random.default_rng(8)
+    kp = np.concatenate([g.uniform(0, 64, (30, 15, 2)), g.integers(0, 3, (30, 15, 1))], -1)
+    xy = kp[..., :2] + g.normal(0, 6, (30, 15, 2))
+    weight = (g.random((30, 15)) > 0.3).astype(np.float64)
+    m = PCK(threshold=0.1, image_size=64)
+    for s in (slice(0, 11), slice(11, 30)):
+        m.update(torch.tensor(xy[s]), torch.tensor(kp[s]), torch.tensor(weight[s]))
+    got = m.compute()
+    hits, valid = metrics.pck_hits(xy, kp, weight, m.threshold_px)
+    assert hits.dtype == valid.dtype == bool and not (hits & ~valid).any()
+    assert float(got["pck"]) == pytest.approx(metrics.pck(xy, kp, weight, m.threshold_px), rel=1e-12)
+    np.testing.assert_allclose(got["per_joint"].numpy(), hits.sum(0) / valid.sum(0))
+    assert int(got["samples_2d"]) == int(valid.any(1).sum())
 
 
 def test_pose_metrics_rejects_bad_shapes():
@@ -224,7 +252,8 @@ def _ddp_worker(rank, world, port, data, queue):
 
     dist.init_process_group("gloo", init_method=f"tcp://127.0.0.1:{port}", rank=rank, world_size=world)
     try:
-        pose, pck, losses = PoseMetrics(pa=True, official=True), PCK(image_size=64), LossMeans(("loss", "recon"))
+        pose, pck, losses = (PoseMetrics(pa=True, double_count_unmapped=True), PCK(image_size=64),
+                             LossMeans(("loss", "recon")))
         losses.update({"loss": torch.tensor(float(rank + 1))}, batch_size=2 + rank)  # 1 x 2 and 2 x 3
         if rank == 0:  # rank 1 sees no samples at all
             losses.update({"recon": torch.tensor(5.0)}, batch_size=4)
@@ -272,7 +301,7 @@ def test_real_ddp_reduction_with_an_empty_rank():
         p.join(timeout=30)
         if p.is_alive():
             p.kill()
-    single = PoseMetrics(pa=True, official=True)
+    single = PoseMetrics(pa=True, double_count_unmapped=True)
     single.update(*(torch.tensor(a) for a in data))
     want = to_python(single.compute())
     for rank, pose, pck, losses in got:

@@ -2,12 +2,12 @@
 
 import pytest
 import torch
+from stage_batches import one_thread  # noqa: F401 (autouse fixture)
 from torchvision.models import resnet18
 
 from egopose_pl.data.heatmaps import encode
-from egopose_pl.models import CoordinateLifter, DualBranchLifter, HeatmapNet, heatmap_size
-
-from stage_batches import one_thread  # noqa: F401 (autouse fixture)
+from egopose_pl.data.heatmaps import heatmap_size_for as heatmap_size
+from egopose_pl.models import CoordinateLifter, DualBranchLifter, HeatmapNet
 
 
 def test_heatmap_size_formula():

@@ -10,8 +10,13 @@ import numpy as np
 import pytest
 
 from egopose_pl.actions import action_category
-from egopose_pl.camera import XR_EGOPOSE_RAW, centered_crop_box, transform_points, xr_egopose_camera, \
-    xr_egopose_world_to_camera
+from egopose_pl.camera import (
+    XR_EGOPOSE_RAW,
+    centered_crop_box,
+    transform_points,
+    xr_egopose_camera,
+    xr_egopose_world_to_camera,
+)
 from egopose_pl.data.sample import decode
 from egopose_pl.data.shards import check_shards, expand_paths, iter_raw_samples
 from egopose_pl.recipes.xr_egopose import main
@@ -81,7 +86,8 @@ def build_fixture(root: Path) -> dict:
         cam_dir = root / set_name / char / env / "cam_down"
         for sub in ("rgba", "json", "depth", "objectId"):
             (cam_dir / sub).mkdir(parents=True, exist_ok=True)
-        cam_block = {"cam_fov": 190.0, "trans": rng.uniform(-50, 50, 3).tolist(), "rot": rng.uniform(-20, 20, 3).tolist()}
+        cam_block = {"cam_fov": 190.0, "trans": rng.uniform(-50, 50, 3).tolist(),
+                     "rot": rng.uniform(-20, 20, 3).tolist()}
         cam_to_world = np.linalg.inv(xr_egopose_world_to_camera(cam_block["trans"], cam_block["rot"]))
         for frame in FRAMES:
             defect = DEFECTS.get((char, env, frame))
@@ -110,7 +116,8 @@ def build_fixture(root: Path) -> dict:
             if defect != "missing_json":
                 (cam_dir / "json" / f"{char}_{frame:06d}.json").write_text(json.dumps(d))
             if defect != "missing_png":
-                cv2.imwrite(str(cam_dir / "rgba" / f"{char}.rgba.{frame:06d}.png"), image, [cv2.IMWRITE_PNG_COMPRESSION, 1])
+                cv2.imwrite(str(cam_dir / "rgba" / f"{char}.rgba.{frame:06d}.png"), image,
+                            [cv2.IMWRITE_PNG_COMPRESSION, 1])
             if defect in (None, "no_char_height"):
                 where = {MIXAMO_BONES[i]: i for i in range(len(MIXAMO_BONES))}
                 expected[f"{char}_{env}_{frame:06d}"] = dict(

@@ -2,25 +2,27 @@
 round-trip through load_stage (weights_only), resume works, and EndToEnd starts as the two stages."""
 
 import lightning.pytorch as pl
-from lightning.pytorch.callbacks import ModelCheckpoint
 import pytest
 import torch
-
-from egopose_pl.checkpoints import STAGE_KEY, load_checkpoint, load_stage
-from egopose_pl.stages import EndToEnd, HeatmapStage, LiftingStage
-
+from lightning.pytorch.callbacks import ModelCheckpoint
 from stage_batches import loader, make_batch, one_thread  # noqa: F401 (autouse fixture)
+
+from egopose_pl.checkpoints import STAGE_KEY, load_checkpoint
+from egopose_pl.models import HeatmapNetConfig, LifterConfig
+from egopose_pl.stages import EndToEnd, HeatmapStage, LiftingStage, OptimConfig, StageOutput, load_stage
 
 S = 64  # image px -> 7 x 7 heatmaps
 H = 7
 
 
-def small(cls, **kw):
+def small(cls, lifter="dual", scheduler="none", **kw):
+    """A tiny stage: ResNet-18 with 32 head channels, lifter hidden width 64, 64 px input (7x7 heatmaps)."""
+    kw["optim"] = OptimConfig(scheduler=scheduler)
     if cls is HeatmapStage:
-        return HeatmapStage(backbone_depth=18, image_size=S, head_channels=32, **kw)
+        return HeatmapStage(image_size=S, heatmap_net=HeatmapNetConfig(18, 32), **kw)
     if cls is LiftingStage:
-        return LiftingStage(heatmap_size=H, image_size=S, hidden=64, **kw)
-    return EndToEnd(backbone_depth=18, image_size=S, head_channels=32, hidden=64, **kw)
+        return LiftingStage(image_size=S, lifter=LifterConfig(lifter, hidden=64), **kw)
+    return EndToEnd(image_size=S, heatmap_net=HeatmapNetConfig(18, 32), lifter=LifterConfig(lifter, hidden=64), **kw)
 
 
 def trainer(tmp_path, steps=2, **kw):
@@ -54,11 +56,14 @@ def test_a_few_steps_lower_the_loss(cls, kw):
 def test_forward_contract():
     batch = make_batch(2, S)
     out = small(EndToEnd).eval()(batch)
-    assert out["heatmaps"].shape == (2, 15, H, H) and out["pose3d"].shape == (2, 16, 3)
-    assert out["reconstructed_heatmaps"].shape == (2, 15, H, H)
+    assert isinstance(out, StageOutput) and out.batch_size == 2
+    assert out.heatmaps.shape == (2, 15, H, H) and out.pose3d.shape == (2, 16, 3)
+    assert out.lifter_input is out.heatmaps and out.reconstructed_heatmaps.shape == (2, 15, H, H)
     out = small(LiftingStage, lifter="single").eval()(batch)
-    assert out["pose3d"].shape == (2, 16, 3) and "reconstructed_heatmaps" not in out
-    assert set(small(HeatmapStage)(batch)) == {"heatmaps"}
+    assert out.pose3d.shape == (2, 16, 3) and out.reconstructed_heatmaps is None and out.heatmaps is None
+    assert out.lifter_input is batch["input_heatmaps"]
+    out = small(HeatmapStage)(batch)
+    assert out.heatmaps.shape == (2, 15, H, H) and out.pose3d is None and out.lifter_input is None
     with pytest.raises(KeyError, match="input_heatmaps"):
         small(LiftingStage)({"image": batch["image"]})
 
@@ -87,9 +92,10 @@ def test_trainer_fit_checkpoint_roundtrip(tmp_path, cls):
     model.eval()
     with torch.no_grad():
         a, b = model(data[0]), loaded(data[0])
-    assert a.keys() == b.keys()
-    for k in a:
-        torch.testing.assert_close(a[k], b[k])
+    for x, y in zip(a.tensors(), b.tensors()):
+        assert (x is None) == (y is None)
+        if x is not None:
+            torch.testing.assert_close(x, y)
     # test loop: scalars logged with units, breakdown kept for the report callback
     results = t.test(loaded, loader(data[:1]), verbose=False)[0]
     if cls is HeatmapStage:
@@ -99,7 +105,7 @@ def test_trainer_fit_checkpoint_roundtrip(tmp_path, cls):
         assert len(loaded.last_test_results["pose"]["per_joint_mm"]) == 16
         assert loaded.last_test_results["pose"]["samples"] == 3
     preds = t.predict(loaded, loader(data[:1]))
-    assert preds[0]["key"] == data[0]["key"] and "reconstructed_heatmaps" not in preds[0]
+    assert preds[0].batch_size == len(data[0]["key"]) and preds[0].reconstructed_heatmaps is None
 
 
 def test_wrong_or_foreign_checkpoint_is_a_clear_error(tmp_path):
@@ -138,27 +144,29 @@ def test_resume_with_ckpt_path_weights_only(tmp_path):
 
 def test_lifting_on_frozen_stage1(tmp_path):
     _, hm_path, data = _fit_and_save(small(HeatmapStage), tmp_path, "hm", steps=1)
-    model = small(LiftingStage, input="stage1", heatmap_checkpoint=str(hm_path))
-    frozen_before = {k: v.clone() for k, v in model.frozen_heatmap_net.state_dict().items()}
+    model = small(LiftingStage, heatmap_source="stage1", heatmap_checkpoint=str(hm_path))
+    frozen_before = {k: v.clone() for k, v in model.heatmap_net.state_dict().items()}
     t, path, _ = _fit_and_save(model, tmp_path, "lift1", steps=2)
     model.train()
-    assert model.training and not model.frozen_heatmap_net.training
-    for k, v in model.frozen_heatmap_net.state_dict().items():
+    assert model.training and not model.heatmap_net.training
+    for k, v in model.heatmap_net.state_dict().items():
         torch.testing.assert_close(v, frozen_before[k])  # weights and BN statistics untouched
-    assert all(not p.requires_grad for p in model.frozen_heatmap_net.parameters())
+    assert all(not p.requires_grad for p in model.heatmap_net.parameters())
     stage1 = load_stage(hm_path, HeatmapStage)
     with torch.no_grad():
-        torch.testing.assert_close(model.eval()(data[0])["input_heatmaps"], stage1(data[0])["heatmaps"])
-    with pytest.raises(ValueError, match="backbone_depth is 18, heatmap_backbone_depth says 34"):
-        small(LiftingStage, input="stage1", heatmap_checkpoint=str(hm_path), heatmap_backbone_depth=34)
+        torch.testing.assert_close(model.eval()(data[0]).lifter_input, stage1(data[0]).heatmaps)
+    with pytest.raises(ValueError, match="architecture differs"):
+        small(LiftingStage, heatmap_source="stage1", heatmap_checkpoint=str(hm_path),
+              heatmap_net=HeatmapNetConfig(34, 32))
     hm_path.unlink()  # the saved LiftingStage rebuilds its frozen net without the stage-1 file
     loaded = load_stage(path, LiftingStage)
-    assert loaded.hparams.heatmap_backbone_depth == 18 and loaded.hparams.heatmap_checkpoint is None
+    assert (loaded.hparams.heatmap_net == {"backbone_depth": 18, "head_channels": 32}
+            and loaded.hparams.heatmap_checkpoint is None)
     with torch.no_grad():
-        torch.testing.assert_close(loaded(data[0])["input_heatmaps"], model(data[0])["input_heatmaps"])
-        torch.testing.assert_close(loaded(data[0])["pose3d"], model(data[0])["pose3d"])
+        torch.testing.assert_close(loaded(data[0]).heatmaps, model(data[0]).heatmaps)
+        torch.testing.assert_close(loaded(data[0]).pose3d, model(data[0]).pose3d)
     with pytest.raises(ValueError, match="needs heatmap_checkpoint"):
-        small(LiftingStage, input="stage1")
+        small(LiftingStage, heatmap_source="stage1")
 
 
 def test_end_to_end_starts_as_the_two_stages(tmp_path):
@@ -169,18 +177,18 @@ def test_end_to_end_starts_as_the_two_stages(tmp_path):
     batch = data[1]
     with torch.no_grad():
         out = e2e(batch)
-        heatmaps = stage1(batch)["heatmaps"]
+        heatmaps = stage1(batch).heatmaps
         lifted = stage2({"input_heatmaps": heatmaps})
-    torch.testing.assert_close(out["heatmaps"], heatmaps)
-    torch.testing.assert_close(out["pose3d"], lifted["pose3d"])
-    torch.testing.assert_close(out["reconstructed_heatmaps"], lifted["reconstructed_heatmaps"])
+    torch.testing.assert_close(out.heatmaps, heatmaps)
+    torch.testing.assert_close(out.pose3d, lifted.pose3d)
+    torch.testing.assert_close(out.reconstructed_heatmaps, lifted.reconstructed_heatmaps)
     # fine-tune, save, rebuild without the stage files
     _, e2e_path, _ = _fit_and_save(e2e, tmp_path, "e2e", steps=1)
     hm_path.unlink(), lift_path.unlink()
     rebuilt = load_stage(e2e_path, EndToEnd)
     with torch.no_grad():
-        torch.testing.assert_close(rebuilt(batch)["pose3d"], e2e.eval()(batch)["pose3d"])
-    with pytest.raises(ValueError, match="architecture differs.*lifter"):
+        torch.testing.assert_close(rebuilt(batch).pose3d, e2e.eval()(batch).pose3d)
+    with pytest.raises(ValueError, match="architecture differs.*single"):
         _, single_path, _ = _fit_and_save(small(LiftingStage, lifter="single"), tmp_path, "single", steps=1)
         small(EndToEnd, lifter_checkpoint=str(single_path))
 

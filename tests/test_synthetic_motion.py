@@ -8,8 +8,15 @@ import numpy as np
 import pytest
 
 from egopose_pl.actions import action_category
-from egopose_pl.data.synthetic.body import (ADULT_BONE_RANGE, FAMILIES, bone_kind, bone_lengths,
-                                            head_frame_from_joints, procedural_motion, random_body)
+from egopose_pl.data.synthetic.body import (
+    ADULT_BONE_RANGE,
+    FAMILIES,
+    bone_kind,
+    bone_lengths,
+    head_frame_from_joints,
+    procedural_motion,
+    random_body,
+)
 from egopose_pl.data.synthetic.motion_io import CMU_UNIT_M, MotionError, load_bvh, load_motion, load_npz
 from egopose_pl.skeleton import JOINTS
 

@@ -136,7 +136,8 @@ def test_cli_and_bad_motion(tmp_path, capsys):
     assert json.loads((tmp_path / "o" / "summary.json").read_text())["samples"] == 6
     bad = tmp_path / "bad.npz"
     np.savez(bad, joints=np.zeros((4, 15, 3)), fps=30)
-    assert main(["--out", str(tmp_path / "b"), "--subjects", "1", "--frames-per-subject", "3", "--motion", str(bad)]) == 2
+    assert main(["--out", str(tmp_path / "b"), "--subjects", "1", "--frames-per-subject", "3",
+                 "--motion", str(bad)]) == 2
     assert "bad.npz" in capsys.readouterr().err
     # the thin script runs the same main
     r = subprocess.run([sys.executable, str(REPO / "data_recipes" / "synthetic.py"), "--out", str(tmp_path / "s"),

@@ -5,13 +5,23 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from egopose_pl.data.synthetic.body import DOFS, forward_kinematics, procedural_motion, random_body
-from egopose_pl.data.synthetic.render import (JOINT_PARTS, OCCLUSION_SPHERES, PART_NAMES, PARTS, Appearance,
-                                              Renderer, _anchor, _radii, joint_visibility, part_spheres,
-                                              random_appearance, random_room)
 from egopose_pl.camera import pixel_density
-from egopose_pl.data.synthetic.rig import (camera_poses, density_table, lens_camera, random_mount,
-                                           world_to_camera)
+from egopose_pl.data.synthetic.body import DOFS, forward_kinematics, procedural_motion, random_body
+from egopose_pl.data.synthetic.render import (
+    JOINT_PARTS,
+    OCCLUSION_SPHERES,
+    PART_NAMES,
+    PARTS,
+    Appearance,
+    Renderer,
+    _anchor,
+    _radii,
+    joint_visibility,
+    part_spheres,
+    random_appearance,
+    random_room,
+)
+from egopose_pl.data.synthetic.rig import camera_poses, density_table, lens_camera, random_mount, world_to_camera
 from egopose_pl.skeleton import HEATMAP_JOINTS, HEATMAP_TO_POSE, LOWER_BODY, UPPER_BODY
 
 SIZE = 368
@@ -81,7 +91,7 @@ def test_occlusion_flags_agree_with_depth_order(scene):
     for f in frames[::2]:
         body = f["body"]
         caps = []
-        for name, a, b, rad, *_ in PARTS:
+        for _name, a, b, rad, *_ in PARTS:
             pa = _anchor(a, f["joints"][None], body)[0]
             pb = _anchor(b, f["joints"][None], body)[0]
             pa, pb = world_to_camera(np.stack([pa, pb])[None], f["C"][None], f["R"][None])[0]

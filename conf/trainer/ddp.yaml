@@ -1,7 +1,8 @@
 # Distributed data parallel, stacked after a job config:
 #   egopose fit --config conf/lifting.yaml --config conf/trainer/ddp.yaml --trainer.devices 4
 # broadcast_buffers=false: a rank with fewer validation batches must not wait in a BatchNorm buffer
-# broadcast (see reference/lightning-webdataset.md); metrics reduce at epoch end from sum/count states.
+# broadcast (DDP broadcasts buffers from rank 0 before every forward, a collective); metrics reduce at
+# epoch end from sum/count states.
 trainer:
   strategy:
     class_path: lightning.pytorch.strategies.DDPStrategy

@@ -2,7 +2,7 @@
 
 Clip names may carry a `_mixamo_com...` suffix, which is stripped. Unknown clips get no category
 (None): they count once in "All" and in no category (the official evaluator counts them twice;
-`metrics` offers that as its `official` mode).
+`metrics.PoseMetrics` offers that as `double_count_unmapped`).
 """
 
 from __future__ import annotations

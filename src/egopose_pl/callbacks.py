@@ -2,8 +2,7 @@
 
 Figures are PNG files under `<log dir>/figures/...` (readable with any logger, the CSV logger
 included) and, when a logger is a TensorBoardLogger, TensorBoard images. Only global rank 0 draws.
-Stages follow the forward contract: `forward(batch)` returns a dict with "heatmaps" (B, 15, h, w),
-"pose3d" (B, 16, 3) metres Neck-relative, "reconstructed_heatmaps" (B, 15, h, w) (each when produced),
+Stages (stages/base.py) return a StageOutput from `forward(batch)`, decode heatmaps with their `codec`
 and set `last_test_results` in `on_test_epoch_end`.
 """
 
@@ -20,9 +19,10 @@ from lightning.pytorch.loggers import CSVLogger, TensorBoardLogger
 from lightning.pytorch.utilities import rank_zero_warn
 
 from . import viz
-from .data.heatmaps import decode, heatmap_to_image
+from .data.heatmaps import HeatmapCodec
 from .report import write_report
 from .skeleton import HEATMAP_JOINTS, JOINTS
+from .stages import StageOutput
 
 
 def log_dir(trainer: pl.Trainer) -> Path:
@@ -60,8 +60,8 @@ def _first(batch: dict, n: int) -> dict:
 
 
 @torch.no_grad()
-def _forward_eval(pl_module: pl.LightningModule, batch: dict) -> dict:
-    """forward(batch) in eval mode (BatchNorm statistics untouched), mode restored afterwards."""
+def _forward_eval(pl_module: pl.LightningModule, batch: dict) -> StageOutput:
+    """forward(batch) in eval mode (BatchNorm statistics untouched), mode restored afterwards; on the CPU."""
     was_training = pl_module.training
     pl_module.eval()
     try:
@@ -69,7 +69,7 @@ def _forward_eval(pl_module: pl.LightningModule, batch: dict) -> dict:
         out = pl_module(moved)
     finally:
         pl_module.train(was_training)
-    return {k: v.detach().float().cpu() for k, v in out.items() if isinstance(v, torch.Tensor)}
+    return out.detached()
 
 
 class _FigureLogger(pl.Callback):
@@ -85,13 +85,13 @@ class _FigureLogger(pl.Callback):
         self._val_batch: dict | None = None
         self.written: list[Path] = []
 
-    def figure(self, batch: dict, out: dict) -> list[np.ndarray]:
+    def figure(self, batch: dict, out: StageOutput, codec: HeatmapCodec) -> list[np.ndarray]:
         """One RGB image per sample; [] when the batch / output lacks what this figure needs."""
         raise NotImplementedError
 
     def _log(self, trainer, pl_module, batch, split: str) -> None:
         out = _forward_eval(pl_module, batch)
-        for i, image in enumerate(self.figure(batch, out)):
+        for i, image in enumerate(self.figure(batch, out, pl_module.codec)):
             self.written.append(log_image(trainer, f"{self.tag}/{split}_{i}", image, trainer.global_step))
 
     def on_train_batch_end(self, trainer, pl_module, outputs, batch, batch_idx) -> None:
@@ -111,9 +111,9 @@ class _FigureLogger(pl.Callback):
 
 class HeatmapReconstructionLogger(_FigureLogger):
     """Per sample, side by side: the input image (when the batch has one) with GT (green) and predicted
-    (red) 2D skeletons (decoded from the stage-1 heatmaps), the GT heatmaps, the stage-1 heatmaps (a
-    LiftingStage: its input, out["input_heatmaps"]) and the heatmaps the second branch reconstructed
-    from the latent code (out["reconstructed_heatmaps"])."""
+    (red, decoded from out.heatmaps) 2D skeletons, the GT heatmaps, the stage-1 heatmaps (out.heatmaps),
+    the lifter's input when it is not those (the pose-only rendered maps, out.lifter_input) and the heatmaps
+    the second branch reconstructed from the latent code (out.reconstructed_heatmaps)."""
 
     tag = "heatmaps"
 
@@ -121,30 +121,27 @@ class HeatmapReconstructionLogger(_FigureLogger):
         super().__init__(every_n_steps, num_samples)
         self.cell = cell
 
-    def figure(self, batch: dict, out: dict) -> list[np.ndarray]:
-        stage1 = next((m for m in (out.get("heatmaps"), out.get("input_heatmaps"), batch.get("input_heatmaps"))
-                       if m is not None), None)
-        recon = out.get("reconstructed_heatmaps")
-        if stage1 is None and recon is None:
+    def figure(self, batch: dict, out: StageOutput, codec: HeatmapCodec) -> list[np.ndarray]:
+        if out.heatmaps is None and out.lifter_input is None and out.reconstructed_heatmaps is None:
             return []
+        rendered_input = out.lifter_input if out.heatmaps is None else None
+        grids = [(name, maps) for name, maps in (("GT heatmaps", batch.get("heatmaps")),
+                                                 ("stage-1 heatmaps", out.heatmaps),
+                                                 ("lifter input", rendered_input),
+                                                 ("reconstructed", out.reconstructed_heatmaps)) if maps is not None]
         height = 3 * self.cell
         images = []
-        for i in range(len(stage1 if stage1 is not None else recon)):
+        for i in range(out.batch_size):
             panels = []
             if "image" in batch:
                 img = viz.to_uint8_image(batch["image"][i])
                 if "kp2d" in batch:
                     img = viz.draw_skeleton_2d(img, batch["kp2d"][i].numpy(), viz.GT_COLOR)
-                if stage1 is not None:
-                    hm = stage1[i]
-                    xy, _ = decode(hm.numpy())
-                    img = viz.draw_skeleton_2d(img, heatmap_to_image(xy, img.shape[1], hm.shape[-1]), viz.PRED_COLOR)
+                if out.heatmaps is not None:
+                    xy, _ = codec.decode(out.heatmaps[i].numpy())
+                    img = viz.draw_skeleton_2d(img, xy, viz.PRED_COLOR)
                 panels.append(viz.label(viz.fit_height(img, height), "input: GT green, pred red"))
-            for name, maps in (("GT heatmaps", batch.get("heatmaps")),
-                               ("stage-1 heatmaps" if "heatmaps" in out else "lifter input", stage1),
-                               ("reconstructed", recon)):
-                if maps is not None:
-                    panels.append(viz.label(viz.heatmap_grid(maps[i], cell=self.cell), name))
+            panels += [viz.label(viz.heatmap_grid(maps[i], cell=self.cell), name) for name, maps in grids]
             images.append(viz.hconcat(panels))
         return images
 
@@ -159,8 +156,8 @@ class PoseFigureLogger(_FigureLogger):
         super().__init__(every_n_steps, num_samples)
         self.size = size
 
-    def figure(self, batch: dict, out: dict) -> list[np.ndarray]:
-        pred = out.get("pose3d")
+    def figure(self, batch: dict, out: StageOutput, codec: HeatmapCodec) -> list[np.ndarray]:
+        pred = out.pose3d
         if pred is None:
             return []
         images = []
@@ -211,23 +208,17 @@ class PosePredictionWriter(BasePredictionWriter):
     def on_predict_epoch_start(self, trainer, pl_module) -> None:
         self._parts = {"keys": [], "pose3d": [], "kp2d": []}
 
-    def write_on_batch_end(self, trainer, pl_module, prediction, batch_indices, batch, batch_idx, dataloader_idx):
-        n = None
-        if "pose3d" in prediction:
-            pose = prediction["pose3d"].float().cpu().numpy()
-            self._parts["pose3d"].append(pose)
-            n = len(pose)
-        heatmaps = prediction.get("heatmaps", prediction.get("input_heatmaps"))
+    def write_on_batch_end(self, trainer, pl_module, prediction: StageOutput, batch_indices, batch, batch_idx,
+                           dataloader_idx):
+        if prediction.pose3d is not None:
+            self._parts["pose3d"].append(prediction.pose3d.numpy())
+        heatmaps = prediction.heatmaps if prediction.heatmaps is not None else prediction.lifter_input
         if heatmaps is not None:
-            xy, peak = decode(heatmaps.float().cpu())
-            size = getattr(pl_module, "image_size", None) or pl_module.hparams["image_size"]
-            xy = heatmap_to_image(xy, size, heatmaps.shape[-1])
+            xy, peak = pl_module.codec.decode(heatmaps)
             self._parts["kp2d"].append(torch.cat([xy, peak[..., None]], -1).numpy())
-            n = len(xy)
-        keys = prediction.get("key")
-        if keys is None and isinstance(batch, dict):
-            keys = batch.get("key")
-        self._parts["keys"].extend(list(keys) if keys is not None else [f"{batch_idx}_{i}" for i in range(n or 0)])
+        keys = batch.get("key") if isinstance(batch, dict) else None
+        n = prediction.batch_size
+        self._parts["keys"].extend(list(keys) if keys is not None else [f"{batch_idx}_{i}" for i in range(n)])
 
     def on_predict_epoch_end(self, trainer, pl_module) -> None:
         name = "predictions.npz" if trainer.world_size == 1 else f"predictions_rank{trainer.global_rank}.npz"

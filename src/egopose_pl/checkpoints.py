@@ -1,7 +1,8 @@
-"""Reading checkpoints safely (torch.load(weights_only=True)) and rebuilding a stage from its own checkpoint.
+"""Reading checkpoints safely: torch.load(weights_only=True), no pickled classes.
 
-Stages record their class name in `checkpoint["egopose_stage"]` (stages/base.py) and their init arguments,
-plain values only, through `save_hyperparameters`, so `load_stage` needs no pickled classes.
+Stages record their class name in `checkpoint["egopose_stage"]` (stages/base.py) and their init arguments as
+plain values (`hyper_parameters`), so a stage (stages.load_stage) or one of its networks (networks.py) is
+rebuilt from a checkpoint without unpickling anything but tensors and plain containers.
 """
 
 from __future__ import annotations
@@ -11,7 +12,6 @@ from pathlib import Path
 from typing import Any
 
 import torch
-from lightning.pytorch.core.mixins.hparams_mixin import _given_hyperparameters
 
 STAGE_KEY = "egopose_stage"
 
@@ -42,52 +42,8 @@ def load_checkpoint(path: str | Path) -> dict:
     return ckpt
 
 
-def stage_classes() -> dict[str, type]:
-    """Name -> class of every egopose stage."""
-    from .stages import EndToEnd, HeatmapStage, LiftingStage
-
-    return {c.__name__: c for c in (HeatmapStage, LiftingStage, EndToEnd)}
-
-
-def load_stage(path: str | Path, expected: type | tuple[type, ...] | None = None,
-               overrides: dict[str, Any] | None = None, map_location: str | torch.device = "cpu"):
-    """Rebuild the stage that saved `path` from its hyper-parameters and load its weights (eval mode).
-
-    expected: a stage class or tuple of classes the checkpoint must be (ValueError naming the file and both
-    classes otherwise). overrides: init arguments replaced before building (e.g. to drop the frozen stage-1
-    net of a LiftingStage); with overrides, weights the rebuilt module does not have are ignored, while
-    weights it has but the file lacks are still an error. Init arguments listed in the class'
-    `FROM_STATE_DICT` (paths of other checkpoints whose weights are already in this one) are set to None.
-    """
-    ckpt = load_checkpoint(path)
-    name = ckpt.get(STAGE_KEY)
-    classes = stage_classes()
-    if name not in classes:
-        raise ValueError(f"{path}: not an egopose stage checkpoint (no '{STAGE_KEY}' entry naming one of "
-                         f"{sorted(classes)}; found {name!r})")
-    cls = classes[name]
-    if expected is not None:
-        wanted = expected if isinstance(expected, tuple) else (expected,)
-        if not issubclass(cls, wanted):
-            raise ValueError(f"{path}: checkpoint of {name}, expected {' or '.join(c.__name__ for c in wanted)}")
-    # LightningCLI adds `_class_path` / `_instantiator` to saved hparams; they are not init arguments
+def saved_stage(ckpt: dict) -> tuple[str | None, dict[str, Any]]:
+    """(stage class name, init arguments) recorded in a checkpoint of an egopose stage. The arguments are
+    plain values (argument groups as dicts); LightningCLI's `_class_path` / `_instantiator` entries dropped."""
     hparams = {k: v for k, v in ckpt.get("hyper_parameters", {}).items() if not k.startswith("_")}
-    hparams.update({k: None for k in getattr(cls, "FROM_STATE_DICT", ())})
-    hparams.update(overrides or {})
-    # Under LightningCLI every LightningModule built while the CLI instantiates the outer model would
-    # take the outer model's hyper-parameters (a context variable); build this one outside it.
-    token = _given_hyperparameters.set(None)
-    try:
-        model = cls(**hparams)
-    finally:
-        _given_hyperparameters.reset(token)
-    model.on_load_checkpoint(ckpt)
-    state = ckpt["state_dict"]
-    if overrides:
-        own = model.state_dict()
-        missing = [k for k in own if k not in state]
-        if missing:
-            raise ValueError(f"{path}: {name} checkpoint lacks weights {missing[:5]}{' ...' if len(missing) > 5 else ''}")
-        state = {k: v for k, v in state.items() if k in own}
-    model.load_state_dict(state, strict=True)
-    return model.to(map_location).eval()
+    return ckpt.get(STAGE_KEY), hparams

@@ -1,7 +1,7 @@
 """`egopose evaluate CKPT SHARDS... [--out DIR]`: test any stage checkpoint on any shard set, no YAML.
 
-The stage class and its architecture come from the checkpoint (checkpoints.load_stage); the data
-settings (input size, heatmap size, pose-only input) from the stage. Every sample of the shards is
+The stage class and its architecture come from the checkpoint (stages.load_stage); the data settings
+(input size, and whether batches carry images or pose-only heatmaps) from the stage. Every sample of the shards is
 used once, without augmentation. Writes results.json / results.md / results.csv (report.write_report)
 into DIR (default: `<checkpoint folder>/eval_<checkpoint name>`).
 """
@@ -15,17 +15,8 @@ from pathlib import Path
 from .data.heatmaps import DEFAULT_SIGMA
 
 
-def data_settings(model) -> dict:
-    """(image_size, heatmap_size, pose_only) a stage expects of its batches."""
-    hp = model.hparams
-    image_size = int(getattr(model, "image_size", None) or hp["image_size"])
-    heatmap_size = int(getattr(model, "heatmap_size", None) or hp["heatmap_size"])
-    pose_only = getattr(model, "input_mode", None) == "pose_only"
-    return {"image_size": image_size, "heatmap_size": heatmap_size, "pose_only": pose_only}
-
-
 def evaluate(checkpoint: str | Path, shards: list[str], out_dir: str | Path | None = None, batch_size: int = 16,
-             num_workers: int = 0, sigma: float = DEFAULT_SIGMA, official: bool = False,
+             num_workers: int = 0, sigma: float = DEFAULT_SIGMA, official_counting: bool = False,
              accelerator: str = "auto", limit_batches: int | None = None) -> tuple[dict, dict[str, Path]]:
     """Test the stage saved in `checkpoint` on `shards`; returns (normalised results, written paths).
 
@@ -33,24 +24,25 @@ def evaluate(checkpoint: str | Path, shards: list[str], out_dir: str | Path | No
     """
     import lightning.pytorch as pl
 
-    from .checkpoints import load_stage
     from .data.datamodule import EgoPoseDataModule, SourceConfig
     from .data.shards import expand_paths
     from .metrics import PoseMetrics
     from .report import normalize_results, write_report
+    from .stages import load_stage
 
     checkpoint = Path(checkpoint)
     model = load_stage(checkpoint)
     urls = expand_paths(shards)
     if not urls:
         raise FileNotFoundError(f"no shards in {shards}")
-    if official:
+    if official_counting:
         if not hasattr(model, "test_pose_metrics"):
-            raise ValueError(f"{checkpoint}: {type(model).__name__} has no 3D metrics; --official does not apply")
-        model.test_pose_metrics = PoseMetrics(pa=True, official=True)
-    settings = data_settings(model)
+            raise ValueError(f"{checkpoint}: {type(model).__name__} has no 3D metrics; "
+                             "--official-counting does not apply")
+        model.test_pose_metrics = PoseMetrics(pa=True, double_count_unmapped=True)
     dm = EgoPoseDataModule(test_sources=[SourceConfig(name="eval", shards=urls, augmentation="none")],
-                           batch_size=batch_size, num_workers=num_workers, sigma=sigma, **settings)
+                           batch_size=batch_size, num_workers=num_workers, image_size=model.image_size, sigma=sigma,
+                           pose_only=not model.reads_images)
     out_dir = Path(out_dir) if out_dir else checkpoint.parent / f"eval_{checkpoint.stem}"
     trainer = pl.Trainer(accelerator=accelerator, devices=1, logger=False, enable_checkpointing=False,
                          enable_model_summary=False, enable_progress_bar=sys.stderr.isatty(),
@@ -60,7 +52,7 @@ def evaluate(checkpoint: str | Path, shards: list[str], out_dir: str | Path | No
               if "loss" in k or "mse" in k}
     stage = type(model).__name__
     results = {**model.last_test_results, **losses, "stage": stage, "checkpoint": str(checkpoint),
-               "shards": " ".join(shards), "official_counting": bool(official)}
+               "shards": " ".join(shards), "official_counting": bool(official_counting)}
     paths = write_report(results, out_dir, title=f"{stage} {checkpoint.name}")
     return normalize_results(results), paths
 
@@ -76,7 +68,7 @@ def main(argv: list[str]) -> int:
     parser.add_argument("--num-workers", type=int, default=0, help="DataLoader workers")
     parser.add_argument("--sigma", type=float, default=DEFAULT_SIGMA,
                         help="heatmap Gaussian sigma in heatmap px (targets and pose-only input heatmaps)")
-    parser.add_argument("--official", action="store_true",
+    parser.add_argument("--official-counting", action="store_true",
                         help="count like the released evaluator (frames with no action category twice in All)")
     parser.add_argument("--accelerator", default="auto", help="cpu, gpu or auto")
     parser.add_argument("--limit-batches", type=int, default=None, help="test on the first N batches only")
@@ -86,7 +78,7 @@ def main(argv: list[str]) -> int:
 
     try:
         results, paths = evaluate(args.checkpoint, args.shards, args.out, args.batch_size, args.num_workers,
-                                  args.sigma, args.official, args.accelerator, args.limit_batches)
+                                  args.sigma, args.official_counting, args.accelerator, args.limit_batches)
     except (FileNotFoundError, ValueError, SampleError) as e:  # SampleError is a ValueError: named shard/key
         print(f"egopose evaluate: {e}", file=sys.stderr)
         return 2

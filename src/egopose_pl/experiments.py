@@ -105,7 +105,7 @@ def table2(out: Path, subjects: int = 24, frames: int = 1000, epochs: int = 6, b
     for name, lifter in (("Martinez-style (2D coords)", "coordinate"), ("single-branch", "single"),
                          ("dual-branch", "dual")):
         rows[name] = fit_and_test("lifting.yaml", "data/synthetic_pose.yaml", out / lifter, shards,
-                                  "--model.init_args.lifter", lifter, "--trainer.max_epochs", str(epochs),
+                                  "--model.init_args.lifter.kind", lifter, "--trainer.max_epochs", str(epochs),
                                   "--data.batches_per_epoch", str(batches), "--data.batch_size", "32",
                                   "--data.num_workers", "1", "--trainer.accelerator", "cpu",
                                   "--trainer.precision", "32", *_no_progress_bar(quiet))

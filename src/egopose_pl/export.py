@@ -1,7 +1,7 @@
-"""Inference-only model (image -> Neck-relative 3D pose; heatmap decoder removed) and its export.
+"""Export of the inference-only model (networks.InferenceModel: image -> Neck-relative 3D pose).
 
 `egopose export CKPT --format pt2|onnx --out FILE` takes an EndToEnd checkpoint, or a LiftingStage
-checkpoint trained on stage-1 predictions (input="stage1"), or a LiftingStage checkpoint plus
+checkpoint trained on stage-1 predictions (heatmap_source="stage1"), or a LiftingStage checkpoint plus
 `--heatmap-checkpoint` (a HeatmapStage checkpoint). The exported graph maps a (B, 3, S, S) float32 image,
 normalised with IMAGENET_MEAN / IMAGENET_STD, to a (B, 16, 3) pose in metres (camera frame, Neck-relative);
 the batch dimension is dynamic. `--check` reloads the file (torch.export.load / onnxruntime) and compares
@@ -11,7 +11,6 @@ it with eager PyTorch on a random image (max abs difference printed; exit 1 abov
 from __future__ import annotations
 
 import argparse
-import copy
 import json
 import sys
 from pathlib import Path
@@ -19,44 +18,7 @@ from pathlib import Path
 import torch
 from torch import nn
 
-
-class InferenceModel(nn.Module):
-    """(B, 3, S, S) normalised image -> (B, 16, 3) pose (m). Holds the heatmap net, the lifter's encoder
-    and pose decoder only (the heatmap decoder is dropped: it does not affect the pose)."""
-
-    def __init__(self, heatmap_net: nn.Module, lifter: nn.Module, image_size: int):
-        super().__init__()
-        self.heatmap_net = heatmap_net
-        self.lifter = copy.deepcopy(lifter)
-        if getattr(self.lifter, "heatmap_decoder", None) is not None:
-            self.lifter.heatmap_decoder = None
-        self.image_size = image_size
-        self.eval()
-
-    def forward(self, image: torch.Tensor) -> torch.Tensor:
-        pose, _ = self.lifter(self.heatmap_net(image), reconstruct=False)
-        return pose
-
-
-def inference_model(checkpoint: str | Path, heatmap_checkpoint: str | Path | None = None) -> InferenceModel:
-    """Build the InferenceModel from stage checkpoints (see module docstring); eval mode, on CPU."""
-    from .checkpoints import load_stage
-    from .stages import EndToEnd, HeatmapStage, LiftingStage
-
-    if heatmap_checkpoint is not None:
-        lifting = load_stage(checkpoint, LiftingStage, overrides={"input": "pose_only", "heatmap_checkpoint": None})
-        stage1 = load_stage(heatmap_checkpoint, HeatmapStage)
-        if stage1.heatmap_size != lifting.hparams["heatmap_size"]:
-            raise ValueError(f"{heatmap_checkpoint} gives {stage1.heatmap_size}px heatmaps, {checkpoint} expects "
-                             f"{lifting.hparams['heatmap_size']}px")
-        return InferenceModel(stage1.net, lifting.lifter, stage1.image_size)
-    stage = load_stage(checkpoint, (EndToEnd, LiftingStage))
-    if isinstance(stage, EndToEnd):
-        return InferenceModel(stage.heatmap_net, stage.lifter, stage.image_size)
-    if stage.frozen_heatmap_net is None:
-        raise ValueError(f"{checkpoint}: a pose-only LiftingStage has no image network; pass "
-                         "--heatmap-checkpoint with a HeatmapStage checkpoint")
-    return InferenceModel(stage.frozen_heatmap_net, stage.lifter, stage.hparams["image_size"])
+from .networks import inference_model
 
 
 def example_input(image_size: int, batch: int = 2, seed: int = 0) -> torch.Tensor:

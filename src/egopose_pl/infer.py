@@ -3,8 +3,9 @@
 Images, folders of images or videos (OpenCV) -> per-frame 3D poses: Neck-relative, metres, in the
 camera frame of the input (OpenCV axes: x right, y down, z forward), 16 joints in skeleton.JOINTS order.
 
-Model: `--checkpoint` an EndToEnd checkpoint (or a LiftingStage trained on stage-1 heatmaps, which holds
-its heatmap net), or `--heatmap-checkpoint` (HeatmapStage) with `--lifter-checkpoint` (LiftingStage).
+Model (networks.inference_model): `--checkpoint` an EndToEnd checkpoint (or a LiftingStage trained on stage-1
+heatmaps, which holds its heatmap net), or `--heatmap-checkpoint` (HeatmapStage) with `--lifter-checkpoint`
+(LiftingStage).
 Camera: a preset name (camera.CAMERA_PRESETS) or a JSON file in `Camera.to_dict` form; every frame must
 have the camera's size. Each frame is cropped to the largest square centred on the principal point and
 resized to the model's input size, the camera following (as the xR-EgoPose recipe prepares its data).
@@ -30,7 +31,8 @@ import torch
 
 from .camera import CAMERA_PRESETS, Camera, camera_from_dict, centered_crop_box
 from .data.batch import normalise_images
-from .recipes.common import crop_and_resize, read_image
+from .images import crop_and_resize, read_image
+from .networks import InferenceModel, inference_model
 from .skeleton import HEATMAP_JOINTS, JOINTS
 
 IMAGE_SUFFIXES = {".jpg", ".jpeg", ".png", ".bmp", ".tif", ".tiff", ".webp"}
@@ -39,53 +41,6 @@ VIDEO_SUFFIXES = {".mp4", ".avi", ".mov", ".mkv", ".webm", ".m4v"}
 
 class InferError(ValueError):
     """Bad input for `egopose infer`; the message names the file and the problem."""
-
-
-# -- model -------------------------------------------------------------------------------------------
-class Predictor:
-    """(B, 3, S, S) normalised images -> {"heatmaps": (B, 15, h, h), "pose3d": (B, 16, 3) m}."""
-
-    def __init__(self, checkpoint: str | None = None, heatmap_checkpoint: str | None = None,
-                 lifter_checkpoint: str | None = None, device: str = "cpu"):
-        from .checkpoints import load_stage
-        from .stages import EndToEnd, HeatmapStage, LiftingStage
-
-        self.device = torch.device(device)
-        if checkpoint is not None:
-            if heatmap_checkpoint or lifter_checkpoint:
-                raise InferError("give --checkpoint, or --heatmap-checkpoint with --lifter-checkpoint, not both")
-            model = load_stage(checkpoint, (EndToEnd, LiftingStage), map_location=self.device)
-            if isinstance(model, LiftingStage) and model.input_mode != "stage1":
-                raise InferError(f"{checkpoint}: a LiftingStage trained on rendered heatmaps (input='pose_only') "
-                                 "cannot read images; add --heatmap-checkpoint and pass it as --lifter-checkpoint")
-            self.model, self.heatmap_net, self.lifter = model, None, None
-            self.image_size = int(model.hparams["image_size"])
-            self.heatmap_size = int(getattr(model, "heatmap_size", None) or model.hparams["heatmap_size"])
-            self.names = {"checkpoint": str(checkpoint)}
-        else:
-            if not (heatmap_checkpoint and lifter_checkpoint):
-                raise InferError("give --checkpoint (EndToEnd), or both --heatmap-checkpoint and --lifter-checkpoint")
-            hm_stage = load_stage(heatmap_checkpoint, HeatmapStage, map_location=self.device)
-            lifting = load_stage(lifter_checkpoint, LiftingStage, map_location=self.device,
-                                 overrides={"input": "pose_only", "heatmap_checkpoint": None})
-            if hm_stage.heatmap_size != lifting.hparams["heatmap_size"]:
-                raise InferError(f"{heatmap_checkpoint} makes {hm_stage.heatmap_size}px heatmaps but "
-                                 f"{lifter_checkpoint} reads {lifting.hparams['heatmap_size']}px ones")
-            self.model, self.heatmap_net, self.lifter = None, hm_stage.net, lifting.lifter
-            self.image_size, self.heatmap_size = hm_stage.image_size, hm_stage.heatmap_size
-            self.names = {"heatmap_checkpoint": str(heatmap_checkpoint), "lifter_checkpoint": str(lifter_checkpoint)}
-
-    @torch.no_grad()
-    def __call__(self, images: torch.Tensor) -> dict[str, torch.Tensor]:
-        images = images.to(self.device)
-        if self.model is not None:
-            out = self.model({"image": images}, reconstruct=False)
-            heatmaps = out.get("heatmaps", out.get("input_heatmaps"))
-            pose = out["pose3d"]
-        else:
-            heatmaps = self.heatmap_net(images)
-            pose, _ = self.lifter(heatmaps, reconstruct=False)
-        return {"heatmaps": heatmaps.float().cpu(), "pose3d": pose.float().cpu()}
 
 
 # -- inputs ------------------------------------------------------------------------------------------
@@ -201,26 +156,42 @@ def overlay_image(rgb: np.ndarray, kp2d: np.ndarray, pose3d: np.ndarray, height:
     return viz.hconcat([left, views])
 
 
-def infer(inputs: list[str], out_dir: str | Path, predictor: Predictor, camera: Camera, camera_desc: str = "",
-          overlay: bool = False, batch_size: int = 8, fps: float | None = None) -> dict[str, Path]:
-    """Run `predictor` on every frame of `inputs`; write poses.npz / poses.json (+ overlays). Returns paths."""
-    from .data.heatmaps import decode, heatmap_to_image
+def load_model(checkpoint: str | None, heatmap_checkpoint: str | None, lifter_checkpoint: str | None,
+               device: str = "cpu") -> tuple[InferenceModel, dict[str, str]]:
+    """The inference model of `checkpoint`, or of `lifter_checkpoint` behind `heatmap_checkpoint`, on
+    `device`, with the checkpoint names to record in poses.json."""
+    if checkpoint is not None:
+        if heatmap_checkpoint or lifter_checkpoint:
+            raise InferError("give --checkpoint, or --heatmap-checkpoint with --lifter-checkpoint, not both")
+        return inference_model(checkpoint).to(device), {"checkpoint": str(checkpoint)}
+    if not (heatmap_checkpoint and lifter_checkpoint):
+        raise InferError("give --checkpoint (EndToEnd), or both --heatmap-checkpoint and --lifter-checkpoint")
+    return (inference_model(lifter_checkpoint, heatmap_checkpoint).to(device),
+            {"heatmap_checkpoint": str(heatmap_checkpoint), "lifter_checkpoint": str(lifter_checkpoint)})
+
+
+def infer(inputs: list[str], out_dir: str | Path, model: InferenceModel, camera: Camera, camera_desc: str = "",
+          overlay: bool = False, batch_size: int = 8, fps: float | None = None,
+          checkpoints: dict[str, str] | None = None) -> dict[str, Path]:
+    """Run `model` on every frame of `inputs`; write poses.npz / poses.json (+ overlays). Returns paths.
+    `checkpoints`: the files the model came from, recorded in poses.json."""
     from . import viz
 
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     files = input_files(inputs)
-    prep = Preprocess(camera, predictor.image_size)
+    prep = Preprocess(camera, model.image_size)
+    device = next(model.parameters()).device
     names, sources, indices, poses, kps = [], [], [], [], []
     written: dict[str, Path] = {}
     writers: dict[str, cv2.VideoWriter] = {}
 
     def flush(batch: list[Frame]) -> None:
-        out = predictor(torch.stack([prep.image(f.image) for f in batch]))
-        xy, peak = decode(out["heatmaps"].numpy())
-        xy = prep.to_input_pixels(heatmap_to_image(xy, predictor.image_size, out["heatmaps"].shape[-1]))
-        kp = np.concatenate([xy, peak[..., None]], -1).astype(np.float32)
-        for f, pose, k in zip(batch, out["pose3d"].numpy(), kp):
+        with torch.no_grad():
+            heatmaps, pose3d = model.predict(torch.stack([prep.image(f.image) for f in batch]).to(device))
+        xy, peak = model.codec.decode(heatmaps.float().cpu().numpy())
+        kp = np.concatenate([prep.to_input_pixels(xy), peak[..., None]], -1).astype(np.float32)
+        for f, pose, k in zip(batch, pose3d.float().cpu().numpy(), kp):
             names.append(f.name), sources.append(f.source), indices.append(f.index)
             poses.append(pose.astype(np.float32)), kps.append(k)
             if overlay:
@@ -264,9 +235,9 @@ def infer(inputs: list[str], out_dir: str | Path, predictor: Predictor, camera: 
              frame_index=np.array(indices, np.int64), joints=np.array(JOINTS), heatmap_joints=np.array(HEATMAP_JOINTS))
     doc = {
         "units": "metres", "frame": "input camera (OpenCV: x right, y down, z forward), Neck-relative",
-        "joints": list(JOINTS), "heatmap_joints": list(HEATMAP_JOINTS), **predictor.names,
+        "joints": list(JOINTS), "heatmap_joints": list(HEATMAP_JOINTS), **(checkpoints or {}),
         "camera": camera.to_dict(), "model_camera": prep.model_camera.to_dict(),
-        "crop": {"x0": prep.x0, "y0": prep.y0, "side": prep.side, "resize": predictor.image_size},
+        "crop": {"x0": prep.x0, "y0": prep.y0, "side": prep.side, "resize": model.image_size},
         "frames": [{"name": n, "source": s, "frame_index": i, "pose3d": p.round(6).tolist(),
                     "kp2d": k.round(3).tolist()} for n, s, i, p, k in zip(names, sources, indices, poses, kps)],
     }
@@ -295,8 +266,8 @@ def main(argv: list[str]) -> int:
     args = parser.parse_args(argv)
     try:
         camera, desc = load_camera(args.camera)
-        predictor = Predictor(args.checkpoint, args.heatmap_checkpoint, args.lifter_checkpoint, args.device)
-        paths = infer(args.inputs, args.out, predictor, camera, desc, args.overlay, args.batch_size, args.fps)
+        model, files = load_model(args.checkpoint, args.heatmap_checkpoint, args.lifter_checkpoint, args.device)
+        paths = infer(args.inputs, args.out, model, camera, desc, args.overlay, args.batch_size, args.fps, files)
     except (InferError, FileNotFoundError, ValueError) as e:
         print(f"egopose infer: {e}", file=sys.stderr)
         return 2

@@ -1,15 +1,16 @@
 """Pose metrics: MPJPE (per joint, per action, upper / lower body), PA-MPJPE and 2D PCK.
 
-Functional versions (`joint_errors`, `mpjpe`, `procrustes_align`, `pa_mpjpe`, `pck`) take numpy arrays
-or torch tensors and return the same kind. The torchmetrics accumulators (`PoseMetrics`, `PCK`,
-`LossMeans`) keep only fixed-size sum / count tensors, so DDP reduction (`dist_reduce_fx="sum"`) is
-exact, also for a rank that saw no samples.
+Functional versions (`joint_errors`, `mpjpe`, `procrustes_align`, `pa_mpjpe`, `pck_hits`, `pck`) take
+numpy arrays or torch tensors and return the same kind. The torchmetrics accumulators (`PoseMetrics`,
+`PCK`, `LossMeans`) are thin: `update` calls the functional versions and only adds to fixed-size
+sum / count tensors, so DDP reduction (`dist_reduce_fx="sum"`) is exact, also for a rank that saw no
+samples.
 
 Averaging: every MPJPE figure is sum of per-joint Euclidean errors / number of valid (sample, joint)
 pairs. With full masks this is the paper's "mean over frames of the mean over joints" (the released
 evaluator's `compute_error`); with masks each labelled joint counts once.
 
-`official=True` reproduces the released xR-EgoPose evaluator's counting: a frame whose action maps to no
+`double_count_unmapped=True` reproduces the released xR-EgoPose evaluator's counting: a frame whose action maps to no
 category (action == -1) is appended to "All" twice (once as its own unmapped action, which falls back to
 "All", and once as every frame is), so it weighs double in every All figure (mpjpe, upper, lower,
 per joint, PA). The default counts each frame once.
@@ -57,7 +58,7 @@ def mpjpe(pred, target, mask=None):
     unit (NaN when nothing is valid).
     """
     is_np, (p, t) = _to_torch(pred, target)
-    err = torch.linalg.vector_norm(p.double() - t.double(), dim=-1)
+    err = joint_errors(p, t)
     m = _mask(mask, err.shape, err.device)
     return _back(is_np, (err * m).sum() / m.sum())
 
@@ -93,16 +94,24 @@ def pa_mpjpe(pred, target, mask=None):
     return _back(is_np, mpjpe(aligned, t.double(), mask))
 
 
-def pck(pred_xy, kp2d, weight=None, threshold_px: float = 36.8):
-    """Fraction of labelled 2D joints within `threshold_px` pixels of the label.
+def pck_hits(pred_xy, kp2d, weight=None, threshold_px: float = 36.8):
+    """Per-joint 2D hit test: (hits, valid), both (B, K) bool.
 
-    pred_xy: (B, K, 2) px; kp2d: (B, K, 3) x, y, visibility; weight: (B, K) (joint counts where weight > 0
-    and visibility > 0). Returns a scalar in [0, 1] (NaN when nothing is labelled).
+    pred_xy: (B, K, 2) px; kp2d: (B, K, 3) x, y, visibility; weight: (B, K) or None. A joint is valid
+    where visibility > 0 (and weight > 0), a hit where valid and within `threshold_px` px of the label.
     """
     is_np, (p, k, w) = _to_torch(pred_xy, kp2d, weight)
     valid = (k[..., 2] > 0) if w is None else (k[..., 2] > 0) & (w > 0)
     hit = torch.linalg.vector_norm(p.double() - k[..., :2].double(), dim=-1) <= threshold_px
-    return _back(is_np, (hit & valid).sum().double() / valid.sum().double())
+    return _back(is_np, hit & valid), _back(is_np, valid)
+
+
+def pck(pred_xy, kp2d, weight=None, threshold_px: float = 36.8):
+    """Fraction of valid 2D joints that are hits (`pck_hits`). Returns a scalar in [0, 1] (NaN when
+    nothing is labelled)."""
+    is_np, (p, k, w) = _to_torch(pred_xy, kp2d, weight)
+    hits, valid = pck_hits(p, k, w, threshold_px)
+    return _back(is_np, hits.sum().double() / valid.sum().double())
 
 
 # -- accumulators ----------------------------------------------------------------------------------
@@ -124,12 +133,12 @@ class PoseMetrics(Metric):
     is_differentiable = False
     higher_is_better = False
 
-    def __init__(self, pa: bool = False, official: bool = False, **kwargs):
+    def __init__(self, pa: bool = False, double_count_unmapped: bool = False, **kwargs):
         super().__init__(**kwargs)
-        self.pa, self.official = pa, official
+        self.pa, self.double_count_unmapped = pa, double_count_unmapped
         j, c = len(JOINTS), NUM_CATEGORIES
         f64 = torch.float64
-        # "All" sums (official mode: unmapped frames weigh 2) and per-category sums, per joint, metres.
+        # "All" sums (double_count_unmapped: unmapped frames weigh 2) and per-category sums, per joint, metres.
         self.add_state("err", torch.zeros(j, dtype=f64), dist_reduce_fx="sum")
         self.add_state("cnt", torch.zeros(j, dtype=f64), dist_reduce_fx="sum")
         self.add_state("action_err", torch.zeros(c, j, dtype=f64), dist_reduce_fx="sum")
@@ -141,7 +150,8 @@ class PoseMetrics(Metric):
 
     def update(self, pred: torch.Tensor, target: torch.Tensor, mask: torch.Tensor, action: torch.Tensor) -> None:
         if pred.shape != target.shape or pred.shape[1:] != (len(JOINTS), 3):
-            raise ValueError(f"pred {tuple(pred.shape)} and target {tuple(target.shape)} must both be (B, {len(JOINTS)}, 3)")
+            raise ValueError(f"pred {tuple(pred.shape)} and target {tuple(target.shape)} "
+                             f"must both be (B, {len(JOINTS)}, 3)")
         m = (mask > 0).to(torch.float64)
         action = action.long().to(self.err.device)
         if m.shape != pred.shape[:2] or action.shape != pred.shape[:1]:
@@ -149,8 +159,8 @@ class PoseMetrics(Metric):
         if ((action < -1) | (action >= NUM_CATEGORIES)).any():
             raise ValueError(f"action ids must be -1 or 0..{NUM_CATEGORIES - 1}, got {action.unique().tolist()}")
         pred, target = pred.detach().double(), target.detach().double()
-        err = torch.linalg.vector_norm(pred - target, dim=-1) * m  # (B, J)
-        weight = 1.0 + float(self.official) * (action < 0).double()  # official: unmapped count twice
+        err = joint_errors(pred, target) * m  # (B, J)
+        weight = 1.0 + float(self.double_count_unmapped) * (action < 0).double()
         onehot = torch.nn.functional.one_hot(action.clamp_min(0), NUM_CATEGORIES).double()
         onehot = onehot * (action >= 0).double()[:, None]  # (B, C)
         self.err += (weight[:, None] * err).sum(0)
@@ -159,7 +169,7 @@ class PoseMetrics(Metric):
         self.action_cnt += onehot.T @ m
         self.samples += int((m.sum(1) > 0).sum())
         if self.pa:
-            pa_err = torch.linalg.vector_norm(procrustes_align(pred, target, m) - target, dim=-1) * m
+            pa_err = joint_errors(procrustes_align(pred, target, m), target) * m
             self.pa_err += (weight[:, None] * pa_err).sum(0)
             self.pa_action_err += onehot.T @ pa_err
 
@@ -212,11 +222,10 @@ class PCK(Metric):
     def update(self, pred_xy: torch.Tensor, kp2d: torch.Tensor, weight: torch.Tensor) -> None:
         if pred_xy.shape[:-1] != kp2d.shape[:-1] or pred_xy.shape[-1] != 2 or kp2d.shape[-1] != 3:
             raise ValueError(f"pred_xy {tuple(pred_xy.shape)} must be (B, K, 2) and kp2d {tuple(kp2d.shape)} (B, K, 3)")
-        valid = ((kp2d[..., 2] > 0) & (weight > 0)).double()
-        dist = torch.linalg.vector_norm(pred_xy.detach().double() - kp2d[..., :2].double(), dim=-1)
-        self.hits += ((dist <= self.threshold_px).double() * valid).sum(0)
-        self.cnt += valid.sum(0)
-        self.samples_2d += int((valid.sum(1) > 0).sum())
+        hits, valid = pck_hits(pred_xy.detach(), kp2d, weight, self.threshold_px)
+        self.hits += hits.double().sum(0)
+        self.cnt += valid.double().sum(0)
+        self.samples_2d += int(valid.any(1).sum())
 
     def compute(self) -> dict[str, torch.Tensor]:
         return {"pck": _div(self.hits.sum(), self.cnt.sum()), "per_joint": _div(self.hits, self.cnt),

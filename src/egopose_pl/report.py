@@ -19,7 +19,7 @@ from .skeleton import HEATMAP_JOINTS, JOINTS
 
 # Column order of the paper's Table 2 (alphabetical by display name).
 TABLE2_ORDER: tuple[str, ...] = tuple(sorted(CATEGORIES))
-# The paper's numbers (xR-EgoPose test set, mm; reference/xr-egopose.md section 2), as results dicts for
+# The paper's numbers (Tome et al. 2019, Table 2: xR-EgoPose test set, mm), as results dicts for
 # format_table2 rows beside one's own. Only the dual-branch model has per-action (average) and per-joint values.
 PAPER_TABLE2: dict[str, dict] = {
     "paper: Martinez": {"mpjpe_mm": 122.1, "upper_mm": 79.4, "lower_mm": 164.8},
@@ -133,7 +133,8 @@ def format_joint_table(results: Mapping[str, Any]) -> str:
     """Markdown table, one row per joint: MPJPE (mm), PA-MPJPE (mm) and PCK (%) where present."""
     r = normalize_results(results)
     cols = [(name, r[key], scale) for name, key, scale in
-            (("MPJPE (mm)", "per_joint", 1.0), ("PA-MPJPE (mm)", "pa_per_joint", 1.0), ("PCK (%)", "pck_per_joint", 100.0))
+            (("MPJPE (mm)", "per_joint", 1.0), ("PA-MPJPE (mm)", "pa_per_joint", 1.0),
+             ("PCK (%)", "pck_per_joint", 100.0))
             if key in r]
     head = ["Joint"] + [c[0] for c in cols]
     lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]

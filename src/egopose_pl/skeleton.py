@@ -1,8 +1,8 @@
 """The one definition of the skeleton: joint names and order, bones, left/right flip, body halves,
 and name-based maps from other datasets' joint sets.
 
-Order follows the official xR-EgoPose 22-joint order with the spine chain, hips and shoulders dropped
-(reference/xr-egopose.md section 3). J = 16 pose joints; K = 15 heatmap joints (no Head).
+Order follows the official xR-EgoPose 22-joint order (the released evaluator's) with the spine chain, hips
+and shoulders dropped. J = 16 pose joints; K = 15 heatmap joints (no Head).
 """
 
 from __future__ import annotations

@@ -5,25 +5,29 @@ Every geometric step updates the camera with its `camera.py` method and the imag
 frame) get the matching 3x3 linear map (Rz for rotations, x -> -x for flips) and flips swap left/right
 joints (skeleton.FLIP_PERM / HEATMAP_FLIP_PERM).
 
-Profiles (reference/geometry-and-augmentation.md):
+Profiles (`PROFILES`, named by a training source's `augmentation`):
 - fisheye: rotation about the principal point, horizontal flip, zoom as a focal change; no translations
   (the principal point stays where the lens put it). Flip is only exact on a crop centred on the
-  principal point (how the recipes store fisheye images).
+  principal point (how the recipes store fisheye images). Photometric, black area kept black.
 - topdown (front-facing 2D crops): scale and rotation about the image centre, flip. The camera follows
   exactly (zoom + rotation about the principal point + a shift of the principal point), so a pinhole
-  source with 3D stays consistent too.
-- A lens that cannot be rotated consistently (fx != fy, or tangential distortion such as Human3.6M's)
-  gets no rotation; the other parts still apply.
-- photometric (OpenCV): tone (brightness and gamma as a lookup table), tint (white balance, hue,
-  saturation as a colour matrix), noise, blur, JPEG, with the black image-circle of a fisheye image
-  re-applied afterwards (pixels that were black stay black). The image stays uint8 (H, W, 3); the
-  loaders deliver it as a (3, H, W) channels-last view and normalisation happens on the device.
+  source with 3D stays consistent too. Photometric.
+- none: nothing (the stored image is only resized to the model input).
+A lens that cannot be rotated consistently (fx != fy, or tangential distortion such as Human3.6M's)
+gets no rotation; the other parts still apply.
+
+Photometric (OpenCV): tone (brightness and gamma as a lookup table), tint (white balance, hue, saturation
+as a colour matrix), noise, blur, JPEG, with the black image-circle of a fisheye image re-applied
+afterwards (pixels that were black stay black). The image stays uint8 (H, W, 3); the loaders deliver it
+as a (3, H, W) channels-last view and normalisation happens on the device.
 """
 
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from dataclasses import dataclass, field
+from typing import Literal
 
 import cv2
 import numpy as np
@@ -62,7 +66,7 @@ class PhotometricAugment:
     - tone (color_prob): brightness gain and gamma, one lookup table for all channels;
     - tint (tint_prob): per-channel gain (white balance), hue rotation about the grey axis and a
       saturation factor that keeps luma, as one 3x3 colour matrix;
-    - noise, blur, JPEG re-compression (the safe set of reference/geometry-and-augmentation.md).
+    - noise, blur, JPEG re-compression (changes that keep every label valid).
     Tone and tint map black to black; after noise, blur or JPEG the black area of a fisheye frame (outside
     the image circle, warp borders) is re-applied.
     """
@@ -220,6 +224,29 @@ def topdown_geometry(geo: Geometry, cfg: TopdownAugment, rng: np.random.Generato
         geo.flip()
 
 
+ProfileName = Literal["fisheye", "topdown", "none"]
+
+
+@dataclass(frozen=True)
+class Profile:
+    """One augmentation profile: `geometry(geo, augment, rng)` (None: no geometric step) with its settings
+    from the AugmentConfig, whether the photometric part runs, and whether it keeps the black area black
+    (the outside of a fisheye image circle)."""
+
+    geometry: Callable[[Geometry, AugmentConfig, np.random.Generator], None] | None
+    photometric: bool
+    keep_black: bool
+
+
+PROFILES: dict[ProfileName, Profile] = {
+    "fisheye": Profile(lambda geo, augment, rng: fisheye_geometry(geo, augment.fisheye, rng),
+                       photometric=True, keep_black=True),
+    "topdown": Profile(lambda geo, augment, rng: topdown_geometry(geo, augment.topdown, rng),
+                       photometric=True, keep_black=False),
+    "none": Profile(None, photometric=False, keep_black=False),
+}
+
+
 LUMA = np.array([0.299, 0.587, 0.114])  # Rec. 601 weights of R, G, B
 NOISE_BANK_SCALE = 32.0  # noise bank levels per standard deviation (uint8 around 128, clipped at 4 sigma)
 
@@ -253,8 +280,9 @@ class Photometric:
         self.params = np.random.default_rng(seed)
         # (probability, part, whether it can lift black pixels: then the black area is re-applied)
         self.parts = [(p, f, lifts) for p, f, lifts in (
-            (cfg.color_prob, self._tone, False), (cfg.tint_prob, self._tint, False), (cfg.noise_prob, self._noise, True),
-            (cfg.blur_prob, self._blur, True), (cfg.jpeg_prob, self._jpeg, True)) if p > 0]
+            (cfg.color_prob, self._tone, False), (cfg.tint_prob, self._tint, False),
+            (cfg.noise_prob, self._noise, True), (cfg.blur_prob, self._blur, True),
+            (cfg.jpeg_prob, self._jpeg, True)) if p > 0]
         self._noise_banks: dict[tuple[int, int], np.ndarray] = {}
 
     # -- the parts: change the (H, W, 3) uint8 RGB image in place -------------------------------

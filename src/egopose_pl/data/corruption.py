@@ -24,7 +24,7 @@ import numpy as np
 
 from ..camera import Camera, pixel_density
 from ..skeleton import HEATMAP_FLIP_PERM, HEATMAP_TO_POSE
-from . import heatmaps as hm
+from .heatmaps import HeatmapCodec
 
 REF_IMAGE_SIZE = 368
 
@@ -51,23 +51,22 @@ def sigma_scale(camera: Camera, pose3d: np.ndarray | None, image_size: int, cfg:
     return np.clip(scale, 1.0, cfg.max_sigma_scale)
 
 
-def corrupt_heatmaps(kp2d: np.ndarray, camera: Camera, pose3d: np.ndarray | None, image_size: int,
-                     heatmap_size: int, sigma: float, cfg: CorruptionConfig, rng: np.random.Generator) -> np.ndarray:
+def corrupt_heatmaps(kp2d: np.ndarray, camera: Camera, pose3d: np.ndarray | None, codec: HeatmapCodec,
+                     cfg: CorruptionConfig, rng: np.random.Generator) -> np.ndarray:
     """kp2d (K, 3) model-input px, camera and absolute camera-frame pose3d (J, 3) metres (or None) of
-    the same (augmented) sample -> (K, h, w) float32 detector-like heatmaps."""
+    the same (augmented) sample -> (K, h, h) float32 detector-like heatmaps (codec: sizes, base sigma)."""
     kp = np.asarray(kp2d, np.float32).copy()
-    scale = sigma_scale(camera, pose3d, image_size, cfg) if rng.random() < cfg.density_prob \
+    scale = sigma_scale(camera, pose3d, codec.image_size, cfg) if rng.random() < cfg.density_prob \
         else np.ones(len(kp))
     if cfg.jitter_prob > 0 and rng.random() < cfg.jitter_prob:
-        stride = image_size / heatmap_size
-        kp[:, :2] += rng.normal(0.0, 1.0, (len(kp), 2)) * (cfg.jitter_std * stride * scale)[:, None]
+        kp[:, :2] += rng.normal(0.0, 1.0, (len(kp), 2)) * (cfg.jitter_std * codec.stride * scale)[:, None]
     if cfg.swap_prob > 0 and rng.random() < cfg.swap_prob:
         sided = np.flatnonzero(HEATMAP_FLIP_PERM != np.arange(len(kp)))
         i = int(rng.choice(sided))
         j = int(HEATMAP_FLIP_PERM[i])
         kp[[i, j]] = kp[[j, i]]
         scale[[i, j]] = scale[[j, i]]
-    maps, _ = hm.encode(kp, image_size, heatmap_size, (sigma * scale).astype(np.float32))
+    maps, _ = codec.encode(kp, (codec.sigma * scale).astype(np.float32))
     if cfg.miss_prob > 0:
         maps[rng.random(len(kp)) < cfg.miss_prob] = 0.0
     return maps.astype(np.float32)

@@ -1,5 +1,10 @@
 """Heatmap codec: 2D joints <-> Gaussian heatmaps (numpy or torch, vectorised).
 
+`HeatmapCodec(image_size, sigma)` owns the three sizes (model input side S, heatmap side h, Gaussian sigma)
+and is the one place that derives h from S: h = 4 * ceil(S / 32) - 1, the output side of the stage-1
+network (a stride-32 ResNet, then ConvT(k3, s2, p1): n -> 2n - 1 and ConvT(k3, s2, p0): n -> 2n + 1),
+so 368 -> 47, 256 -> 31, 128 -> 15, 64 -> 7. The module-level functions take the sizes explicitly.
+
 Grid convention (pixel-centre aligned, like cv2.resize): heatmap cell j covers image coordinate
 (j + 0.5) * stride - 0.5, stride = image_size / heatmap_size (a float: 368 / 47 = 7.83).
 Targets are unnormalised Gaussians (peak 1) around float centres; a joint that is unlabelled or whose
@@ -10,11 +15,21 @@ first / last cell of an axis (corners included) the 3-cell window is shifted inw
 
 from __future__ import annotations
 
+import math
+from dataclasses import dataclass
+
 import numpy as np
 import torch
 
 DEFAULT_SIGMA = 1.5  # heatmap pixels: ~12 px on a 368 image
 TAIL = 1e-12  # 1D Gaussian values below this are set to 0
+
+
+def heatmap_size_for(image_size: int) -> int:
+    """Heatmap side h for an S-pixel square model input: 4 * ceil(S / 32) - 1 (module docstring)."""
+    if image_size < 1:
+        raise ValueError(f"image_size must be positive, got {image_size}")
+    return 4 * math.ceil(image_size / 32) - 1
 
 
 def image_to_heatmap(xy, image_size: int, heatmap_size: int):
@@ -92,3 +107,45 @@ def decode(heatmaps):
     dy = refine(y, h, lambda yy: at(yy, x))
     coords = torch.stack([x + dx, y + dy], -1).to(torch.float32)
     return (coords.numpy(), peak.numpy()) if is_np else (coords, peak)
+
+
+@dataclass(frozen=True)
+class HeatmapCodec:
+    """2D joints in model-input pixels <-> heatmaps, for one model input size.
+
+    image_size: model input side S (px); sigma: Gaussian sigma in heatmap pixels. heatmap_size (h) is
+    derived from S (heatmap_size_for). Picklable (it travels to DataLoader workers).
+    """
+
+    image_size: int
+    sigma: float = DEFAULT_SIGMA
+
+    @property
+    def heatmap_size(self) -> int:
+        return heatmap_size_for(self.image_size)
+
+    @property
+    def stride(self) -> float:
+        """Image pixels per heatmap cell (a float: 368 / 47 = 7.83)."""
+        return self.image_size / self.heatmap_size
+
+    def to_heatmap(self, xy):
+        """(..., 2) model-input pixels -> heatmap pixels."""
+        return image_to_heatmap(xy, self.image_size, self.heatmap_size)
+
+    def to_image(self, xy):
+        """(..., 2) heatmap pixels -> model-input pixels."""
+        return heatmap_to_image(xy, self.image_size, self.heatmap_size)
+
+    def encode(self, kp2d, sigma=None, out=None):
+        """kp2d (..., K, 3) model-input px -> heatmaps (..., K, h, h) and weights (..., K); see `encode`.
+        sigma: None (the codec's), a float or a (..., K) array of heatmap pixels."""
+        return encode(kp2d, self.image_size, self.heatmap_size, self.sigma if sigma is None else sigma, out=out)
+
+    def decode(self, heatmaps):
+        """heatmaps (..., K, h, h) -> coordinates (..., K, 2) in model-input pixels and peaks (..., K)."""
+        if heatmaps.shape[-1] != self.heatmap_size or heatmaps.shape[-2] != self.heatmap_size:
+            raise ValueError(f"heatmaps are {tuple(heatmaps.shape[-2:])}, a {self.image_size}px input has "
+                             f"{self.heatmap_size}x{self.heatmap_size}")
+        coords, peak = decode(heatmaps)
+        return self.to_image(coords), peak

@@ -87,7 +87,8 @@ def _npy_bytes(array: np.ndarray) -> bytes:
     return buf.getvalue()
 
 
-_NPY_HEADERS: dict[bytes, tuple[np.dtype, tuple[int, ...], int, bool, int]] = {}  # header -> dtype, shape, size, fortran, offset
+# header -> dtype, shape, size, fortran, offset
+_NPY_HEADERS: dict[bytes, tuple[np.dtype, tuple[int, ...], int, bool, int]] = {}
 
 
 def _npy_load(data: bytes) -> np.ndarray:
@@ -136,7 +137,8 @@ def validate(sample: Sample, shard: str = "<memory>") -> None:
     if sample.pose3d is not None:
         p = sample.pose3d
         if not isinstance(p, np.ndarray) or p.shape != POSE3D_SHAPE or p.dtype != np.float32:
-            fail(f"pose3d.npy must be float32 {POSE3D_SHAPE}, got {getattr(p, 'dtype', type(p))} {getattr(p, 'shape', '')}")
+            fail(f"pose3d.npy must be float32 {POSE3D_SHAPE}, "
+                 f"got {getattr(p, 'dtype', type(p))} {getattr(p, 'shape', '')}")
         if not np.isfinite(p).all():
             fail("pose3d.npy has non-finite values")
     if sample.pose3d_mask is not None:

@@ -1,13 +1,15 @@
 """Stage 1: ResNet backbone (avgpool and fc removed) + two-deconvolution head -> K heatmaps.
 
 For an S x S input the backbone gives ceil(S/32) cells; ConvT(k3, s2, p1) maps n -> 2n - 1 and
-ConvT(k3, s2, p0) maps n -> 2n + 1, so h = 4 * ceil(S / 32) - 1 (368 -> 47, 256 -> 31, 128 -> 15).
+ConvT(k3, s2, p0) maps n -> 2n + 1, so h = 4 * ceil(S / 32) - 1 (368 -> 47, 256 -> 31, 128 -> 15): the
+rule `data.heatmaps.heatmap_size_for` states once for the whole package.
 """
 
 from __future__ import annotations
 
-import math
+from dataclasses import dataclass
 from pathlib import Path
+from typing import Literal
 
 import torch
 from torch import nn
@@ -18,9 +20,15 @@ from ..skeleton import NUM_HEATMAP_JOINTS
 RESNETS = {18: "resnet18", 34: "resnet34", 50: "resnet50", 101: "resnet101"}
 
 
-def heatmap_size(image_size: int) -> int:
-    """Heatmap side h for an S-pixel square input: 4 * ceil(S / 32) - 1."""
-    return 4 * math.ceil(image_size / 32) - 1
+@dataclass(frozen=True)
+class HeatmapNetConfig:
+    """The heatmap network's architecture: ResNet depth (18 / 34 / 50 / 101) and deconvolution channels."""
+
+    backbone_depth: Literal[18, 34, 50, 101] = 101
+    head_channels: int = 256
+
+    def build(self, pretrained: str | None = None) -> HeatmapNet:
+        return HeatmapNet(self.backbone_depth, pretrained=pretrained, head_channels=self.head_channels)
 
 
 def xavier_init(module: nn.Module) -> None:
@@ -36,7 +44,7 @@ def xavier_init(module: nn.Module) -> None:
 
 
 class HeatmapNet(nn.Module):
-    """(B, 3, S, S) normalised image -> (B, K, h, h) heatmaps, h = heatmap_size(S).
+    """(B, 3, S, S) normalised image -> (B, K, h, h) heatmaps, h = 4 * ceil(S / 32) - 1.
 
     depth: ResNet 18 / 34 / 50 / 101. pretrained: None (Xavier init, the paper), "torchvision"
     (torchvision's ImageNet weights, from its cache or downloaded by torchvision), or a path to a local

@@ -1,4 +1,4 @@
-"""Losses, each normalised by the samples / joints that carry it (reference/xr-egopose.md section 1).
+"""Losses, each normalised by the samples / joints that carry it (xR-EgoPose, Tome et al. 2019, section 3).
 
 L_2D   = mean over labelled joints (joint_weight) of the per-pixel MSE of a heatmap (the paper's MSE).
 L_AE   = lambda_p * (||P - P_hat||^2 + lambda_theta * sum_bones cos(b, b_hat) + lambda_L * sum_bones | |b| - |b_hat| |)
@@ -11,12 +11,25 @@ The reconstruction term is a per-sample sum over the K x h x w cells, averaged o
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import torch
 import torch.nn.functional as F
 
 from ..skeleton import BONES
 
 _EPS = 1e-12
+
+
+@dataclass(frozen=True)
+class LossWeights:
+    """The paper's L_AE weights: lambda_p on the pose terms, lambda_theta on the bone cosines, lambda_L on the
+    bone lengths (both inside the lambda_p term), lambda_hm on the heatmap reconstruction."""
+
+    lambda_hm: float = 1e-3
+    lambda_p: float = 1e-1
+    lambda_theta: float = -1e-2
+    lambda_L: float = 0.5  # noqa: N815 (the paper's symbol)
 
 
 def heatmap_mse(pred: torch.Tensor, target: torch.Tensor, weight: torch.Tensor) -> torch.Tensor:
@@ -67,20 +80,20 @@ def reconstruction_loss(recon: torch.Tensor, target: torch.Tensor) -> torch.Tens
 
 def lifting_loss(pred_pose: torch.Tensor, target_pose: torch.Tensor, pose_mask: torch.Tensor,
                  has_3d: torch.Tensor, recon: torch.Tensor | None = None, recon_target: torch.Tensor | None = None,
-                 lambda_hm: float = 1e-3, lambda_p: float = 1e-1, lambda_theta: float = -1e-2,
-                 lambda_L: float = 0.5) -> tuple[torch.Tensor, dict]:
+                 weights: LossWeights = LossWeights()) -> tuple[torch.Tensor, dict]:
     """The paper's L_AE. Returns (total, parts) with parts "pose", "cos", "length", "recon" (unweighted,
     detached) and "pose_total" = the lambda_p term. recon=None (single branch / coordinate lifter) drops
     the reconstruction term."""
     terms = pose_terms(pred_pose, target_pose, pose_mask, has_3d)
-    pose_total = lambda_p * (terms["pose"] + lambda_theta * terms["cos"] + lambda_L * terms["length"])
+    w = weights
+    pose_total = w.lambda_p * (terms["pose"] + w.lambda_theta * terms["cos"] + w.lambda_L * terms["length"])
     total = pose_total
     parts = dict(terms)
     if recon is not None:
         if recon_target is None:
             raise ValueError("lifting_loss: recon given without recon_target")
         rec = reconstruction_loss(recon, recon_target)
-        total = total + lambda_hm * rec
+        total = total + w.lambda_hm * rec
         parts["recon"] = rec
     parts["pose_total"] = pose_total
     return total, {k: v.detach() for k, v in parts.items()}

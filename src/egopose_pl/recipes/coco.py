@@ -17,17 +17,17 @@
 from __future__ import annotations
 
 import json
+from collections.abc import Iterator
 from functools import partial
 from pathlib import Path
-from typing import Iterator
 
 import numpy as np
 
 from ..data.sample import Sample, make_meta
 from ..data.shards import Chunk, Skip, run_recipe
+from ..images import read_image
 from ..skeleton import COCO_JOINTS, COCO_MAP, map_keypoints
-from .common import apply_affine, check_options, chunked, crop_and_resize, finish, front_facing_camera, read_image, \
-    recipe_parser, sample_key, square_box
+from .common import check_options, chunked, finish, front_facing_camera, person_crop, recipe_parser, sample_key
 
 SOURCE = "coco"
 
@@ -38,7 +38,8 @@ def load_annotations(path: Path) -> tuple[list[tuple[dict | None, list[dict]]], 
         data = json.loads(Path(path).read_text())
     except (OSError, UnicodeDecodeError, json.JSONDecodeError) as e:
         raise ValueError(f"{path}: cannot read the annotations: {e}") from None
-    if not isinstance(data, dict) or not isinstance(data.get("images"), list) or not isinstance(data.get("annotations"), list):
+    if (not isinstance(data, dict) or not isinstance(data.get("images"), list)
+            or not isinstance(data.get("annotations"), list)):
         raise ValueError(f"{path}: not a COCO keypoints file (needs 'images' and 'annotations' lists)")
     names = COCO_JOINTS
     for cat in data.get("categories", []):
@@ -84,7 +85,8 @@ def produce(chunk: Chunk, images_dir: str, names: tuple[str, ...], size: int, bb
     for info, anns in chunk.payload:
         if info is None:
             for ann in anns:
-                yield Skip("annotation of an unknown image id", f"annotation {ann.get('id')}: image_id {ann.get('image_id')}")
+                yield Skip("annotation of an unknown image id",
+                           f"annotation {ann.get('id')}: image_id {ann.get('image_id')}")
             continue
         path = Path(images_dir) / info["file_name"]
         checked = [(ann, _check(ann, names, f"{path.name} annotation {ann.get('id')}")) for ann in anns]
@@ -98,21 +100,20 @@ def produce(chunk: Chunk, images_dir: str, names: tuple[str, ...], size: int, bb
             problem = Skip("missing image" if not path.exists() else "unreadable image", str(path))
         elif (info.get("width"), info.get("height")) not in ((None, None), (image.shape[1], image.shape[0])):
             problem = Skip("image size disagrees with the annotations",
-                           f"{path}: {image.shape[1]}x{image.shape[0]}, JSON says {info.get('width')}x{info.get('height')}")
+                           f"{path}: {image.shape[1]}x{image.shape[0]}, "
+                           f"JSON says {info.get('width')}x{info.get('height')}")
         if problem:
             yield from (problem for _ in good)
             continue
         camera = front_facing_camera(size)
         for ann, kp in good:
             x, y, w, h = ann["bbox"]
-            x0, y0, side = square_box((x + w / 2, y + h / 2), max(w, h) * bbox_scale)
-            crop, affine = crop_and_resize(image, x0, y0, side, size)
             kp15 = map_keypoints(kp, names, COCO_MAP)
-            labelled = kp15[:, 2] > 0
-            kp15[:, :2] = np.where(labelled[:, None], apply_affine(affine, kp15[:, :2]), 0.0)
+            crop, kp15[:, :2], box = person_crop(image, (x + w / 2, y + h / 2), max(w, h) * bbox_scale, size,
+                                                 kp15[:, :2], kp15[:, 2] > 0)
             meta = make_meta(SOURCE, chunk.split, camera, subject=str(info["id"]), sequence="", frame=int(info["id"]),
                              image_file=info["file_name"], annotation_id=ann.get("id"),
-                             bbox=[float(v) for v in ann["bbox"]], crop_box=[x0, y0, side])
+                             bbox=[float(v) for v in ann["bbox"]], crop_box=box)
             yield Sample(key=sample_key(SOURCE, info["id"], ann.get("id")), kp2d=kp15.astype(np.float32), meta=meta,
                          image=crop, image_format=image_format)
 
@@ -121,7 +122,8 @@ def main(argv: list[str] | None = None) -> int:
     p = recipe_parser("coco.py", "COCO person keypoints -> 2D-only person-crop shards.")
     p.add_argument("--annotations", required=True, type=Path, help="person_keypoints_*.json")
     p.add_argument("--images", required=True, type=Path, help="folder holding the images of file_name")
-    p.add_argument("--split", default=None, help="split name (default: 'train' when the file name says train, else 'val')")
+    p.add_argument("--split", default=None,
+                   help="split name (default: 'train' when the file name says train, else 'val')")
     p.add_argument("--bbox-scale", type=float, default=1.25, help="crop side / max(bbox w, h)")
     args = p.parse_args(argv)
     split = args.split or ("train" if "train" in args.annotations.name else "val")

@@ -1,8 +1,9 @@
-"""Helpers shared by the real-data recipes: argument parsing, image reading, square person crops with
-the camera adjusted, sample keys.
+"""Helpers shared by the real-data recipes: argument parsing, square person crops with the 2D labels
+and the camera following, sample keys.
 
 Pixel convention: pixel centres at integer coordinates (as in camera.py). A crop box is (x0, y0, side)
-in source pixels: image[y0:y0+side, x0:x0+side], padded with black where it leaves the image.
+in source pixels: image[y0:y0+side, x0:x0+side], padded with black where it leaves the image (see
+egopose_pl.images.crop_and_resize).
 """
 
 from __future__ import annotations
@@ -10,15 +11,14 @@ from __future__ import annotations
 import argparse
 import json
 import re
+from collections.abc import Sequence
 from pathlib import Path
-from typing import Sequence
 
-import cv2
 import numpy as np
 
 from ..camera import Camera, Pinhole
-from ..data.sample import decode_image
 from ..data.shards import RecipeSummary, print_summary
+from ..images import crop_and_resize
 
 DEFAULT_SIZE = 368
 
@@ -32,7 +32,8 @@ def recipe_parser(prog: str, description: str) -> argparse.ArgumentParser:
     p.add_argument("--size", type=int, default=DEFAULT_SIZE, help=f"stored image side in px (default {DEFAULT_SIZE})")
     p.add_argument("--image-format", choices=("jpg", "png"), default="jpg", help="stored image encoding")
     p.add_argument("--chunk-size", type=int, default=500,
-                   help="samples per resumable chunk (memory stays flat; a killed run redoes at most one chunk per worker)")
+                   help="samples per resumable chunk "
+                        "(memory stays flat; a killed run redoes at most one chunk per worker)")
     p.add_argument("--max-count", type=int, default=1000, help="samples per shard at most")
     return p
 
@@ -81,30 +82,13 @@ def sample_key(*parts: object) -> str:
     return _KEY_BAD.sub("_", "_".join(str(p) for p in parts)).strip("_")
 
 
-def read_image(path: str | Path) -> np.ndarray | None:
-    """(H, W, 3) uint8 RGB of a JPEG/PNG (alpha dropped, 16-bit scaled to 8), None when the file is
-    missing, unreadable or does not decode."""
-    try:
-        data = Path(path).read_bytes()
-    except OSError:
-        return None
-    return decode_image(data) if data else None
-
-
 def square_box(center: Sequence[float], side: float) -> tuple[int, int, int]:
     """Integer (x0, y0, side) of a square of `side` px centred on `center` (x, y) in pixel-centre
     coordinates (the box's centre lands within half a pixel of `center`)."""
-    side_i = max(1, int(round(float(side))))
-    x0 = int(round(float(center[0]) + 0.5 - side_i / 2))
-    y0 = int(round(float(center[1]) + 0.5 - side_i / 2))
+    side_i = max(1, round(float(side)))
+    x0 = round(float(center[0]) + 0.5 - side_i / 2)
+    y0 = round(float(center[1]) + 0.5 - side_i / 2)
     return x0, y0, side_i
-
-
-def box_affine(x0: int, y0: int, side: int, size: int) -> np.ndarray:
-    """(2, 3) source -> stored pixel affine of the square crop (x0, y0, side) resized to size x size
-    (pixel-centre aligned like cv2.resize and Camera.resize)."""
-    s = size / side
-    return np.array([[s, 0.0, s * (0.5 - x0) - 0.5], [0.0, s, s * (0.5 - y0) - 0.5]])
 
 
 def crop_camera(camera: Camera, x0: int, y0: int, side: int, size: int) -> Camera:
@@ -112,28 +96,26 @@ def crop_camera(camera: Camera, x0: int, y0: int, side: int, size: int) -> Camer
     return camera.crop(x0, y0, side, side).resize(size, size)
 
 
-def crop_and_resize(image: np.ndarray, x0: int, y0: int, side: int, size: int) -> tuple[np.ndarray, np.ndarray]:
-    """Crop (x0, y0, side) of `image` (H, W, 3), resized to size x size.
-
-    Returns the (size, size, 3) image and the (2, 3) source -> stored pixel affine (box_affine). A box
-    inside the image is cut and resized with INTER_AREA (downscaling) or INTER_LINEAR; a box leaving
-    the image goes through cv2.warpAffine with black padding (same geometry).
-    """
-    h, w = image.shape[:2]
-    affine = box_affine(x0, y0, side, size)
-    if x0 >= 0 and y0 >= 0 and x0 + side <= w and y0 + side <= h:
-        interp = cv2.INTER_AREA if side > size else cv2.INTER_LINEAR
-        out = cv2.resize(image[y0:y0 + side, x0:x0 + side], (size, size), interpolation=interp)
-    else:
-        out = cv2.warpAffine(image, affine, (size, size), flags=cv2.INTER_LINEAR,
-                             borderMode=cv2.BORDER_CONSTANT, borderValue=(0, 0, 0))
-    return np.ascontiguousarray(out), affine
-
-
 def apply_affine(affine: np.ndarray, xy: np.ndarray) -> np.ndarray:
     """(..., 2) pixels through a (2, 3) affine."""
     xy = np.asarray(xy, np.float64)
     return xy @ affine[:, :2].T + affine[:, 2]
+
+
+def person_crop(image: np.ndarray, center: Sequence[float], side: float, size: int, xy: np.ndarray,
+                labelled: np.ndarray) -> tuple[np.ndarray, np.ndarray, list[int]]:
+    """The square person crop of COCO, MPII and Human3.6M, with its 2D labels.
+
+    The box is square_box(center, side) (centre (x, y) and side in source px), cut from `image`
+    (H, W, 3) and resized to size x size (crop_and_resize). Returns the (size, size, 3) crop, the
+    (N, 2) float64 points `xy` (source px) in stored px where `labelled` (N,) bool and 0 elsewhere,
+    and the box [x0, y0, side] in integer source px (the camera follows with crop_camera(camera,
+    *box, size)).
+    """
+    x0, y0, side_px = square_box(center, side)
+    crop, affine = crop_and_resize(image, x0, y0, side_px, size)
+    xy = np.where(labelled[:, None], apply_affine(affine, xy), 0.0)
+    return crop, xy, [x0, y0, side_px]
 
 
 def front_facing_camera(size: int) -> Pinhole:

@@ -29,9 +29,9 @@ from __future__ import annotations
 
 import json
 import re
+from collections.abc import Iterator
 from functools import partial
 from pathlib import Path
-from typing import Iterator
 
 import numpy as np
 
@@ -39,9 +39,9 @@ from .. import safe_pickle
 from ..camera import Pinhole
 from ..data.sample import Sample, make_meta
 from ..data.shards import Chunk, Skip, run_recipe
+from ..images import read_image
 from ..skeleton import H36M_JOINTS, H36M_MAP, HEATMAP_JOINTS, JOINTS, map_joints
-from .common import apply_affine, check_options, crop_and_resize, crop_camera, finish, read_image, recipe_parser, sample_key, \
-    square_box
+from .common import check_options, crop_camera, finish, person_crop, recipe_parser, sample_key
 
 SOURCE = "h36m"
 CAMERA_IDS = ("54138969", "55011271", "58860488", "60457274")  # Martinez camera index 1-4
@@ -105,7 +105,8 @@ def load_cameras(path: Path) -> dict[tuple[str, str], dict[str, np.ndarray]]:
             for cam, v in value.items():
                 out[(_subject(key), _camera_id(cam))] = _intrinsics(v, f"{path}: camera {key}/{cam}")
         else:
-            raise ValueError(f"{path}: camera entry {key!r}: expected (subject, camera) keys or subject -> camera dicts")
+            raise ValueError(f"{path}: camera entry {key!r}: "
+                             "expected (subject, camera) keys or subject -> camera dicts")
     return out
 
 
@@ -125,7 +126,8 @@ def load_npz(path: Path) -> dict[str, np.ndarray]:
             try:
                 arrays[k] = npz[k]
             except ValueError as e:
-                raise ValueError(f"{path}: member {k!r} is a pickled object array ({e}); re-save it as a plain array") from None
+                raise ValueError(f"{path}: member {k!r} is a pickled object array ({e}); "
+                                 "re-save it as a plain array") from None
     n = len(arrays["imgname"])
     S = arrays["S"]
     want = {"center": (n, 2), "scale": (n,), "part": (n, 17, 3)}
@@ -191,20 +193,20 @@ def produce(chunk: Chunk, images_dir: str, cameras: dict, size: int, box_scale: 
             err = np.where(labelled, np.linalg.norm(xy - projected, axis=-1), 0.0)
             if (err > max_2d_error).any():
                 j = int(np.argmax(err))
-                yield Skip("2D label disagrees with the projected 3D", f"{where}: {H36M_JOINTS[j]} off by {err[j]:.1f} px")
+                yield Skip("2D label disagrees with the projected 3D",
+                           f"{where}: {H36M_JOINTS[j]} off by {err[j]:.1f} px")
                 continue
-        x0, y0, side = square_box(center, scale * 200.0 * box_scale)
-        crop, affine = crop_and_resize(image, x0, y0, side, size)
-        stored = crop_camera(cam, x0, y0, side, size)
-        kp_xy, kp_ok = map_joints(apply_affine(affine, xy), H36M_JOINTS, H36M_MAP, HEATMAP_JOINTS, labelled)
+        crop, crop_xy, box = person_crop(image, center, scale * 200.0 * box_scale, size, xy, labelled)
+        stored = crop_camera(cam, *box, size)
+        kp_xy, kp_ok = map_joints(crop_xy, H36M_JOINTS, H36M_MAP, HEATMAP_JOINTS, labelled)
         vis = np.where(kp_ok & stored.in_image(kp_xy), 2.0, 0.0)
         kp2d = np.concatenate([np.where(kp_ok[:, None], kp_xy, 0.0), vis[:, None]], 1).astype(np.float32)
         pose3d, mask = map_joints(S[:, :3], H36M_JOINTS, H36M_MAP, JOINTS, known)
         meta = make_meta(SOURCE, chunk.split, stored, subject=subject, sequence=f"{action}_{cam_id}", frame=frame,
                          action=re.sub(r"[_ ]\d+$", "", action), action_category=None, camera_id=cam_id,
-                         protocol=protocol, image_file=name, crop_box=[x0, y0, side])
-        yield Sample(key=sample_key(Path(name).stem), kp2d=kp2d, meta=meta, image=crop, pose3d=pose3d.astype(np.float32),
-                     pose3d_mask=mask, image_format=image_format)
+                         protocol=protocol, image_file=name, crop_box=box)
+        yield Sample(key=sample_key(Path(name).stem), kp2d=kp2d, meta=meta, image=crop,
+                     pose3d=pose3d.astype(np.float32), pose3d_mask=mask, image_format=image_format)
 
 
 def plan_chunks(npz_files: list[Path], protocol: int, test_stride: int, chunk_size: int,
@@ -246,7 +248,8 @@ def plan_chunks(npz_files: list[Path], protocol: int, test_stride: int, chunk_si
             for c, start in enumerate(range(0, len(idx), chunk_size)):
                 sel = np.asarray(idx[start:start + chunk_size])
                 rows = {k: a[sel] for k, a in arrays.items()}
-                chunks.append(Chunk(split, f"p{protocol}f{fi}{split}{c:05d}", {"source": path.name, "rows": rows, "skips": []}))
+                chunks.append(Chunk(split, f"p{protocol}f{fi}{split}{c:05d}",
+                                    {"source": path.name, "rows": rows, "skips": []}))
     return chunks
 
 

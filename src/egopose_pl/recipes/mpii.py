@@ -20,17 +20,18 @@ from __future__ import annotations
 
 import json
 from collections import Counter
+from collections.abc import Iterator
 from functools import partial
 from pathlib import Path
-from typing import Any, Iterator
+from typing import Any
 
 import numpy as np
 
 from ..data.sample import Sample, make_meta
 from ..data.shards import Chunk, Skip, run_recipe
+from ..images import read_image
 from ..skeleton import MPII_JOINTS, MPII_MAP, map_keypoints
-from .common import apply_affine, check_options, chunked, crop_and_resize, finish, front_facing_camera, read_image, \
-    recipe_parser, sample_key, square_box
+from .common import check_options, chunked, finish, front_facing_camera, person_crop, recipe_parser, sample_key
 
 SOURCE = "mpii"
 NUM_MPII = len(MPII_JOINTS)  # 16
@@ -167,14 +168,11 @@ def produce(chunk: Chunk, images_dir: str, size: int, box_scale: float, image_fo
         if image is None:
             yield Skip("missing image" if not path.exists() else "unreadable image", f"{path} ({rec['where']})")
             continue
-        x0, y0, side_px = square_box(center, side * box_scale)
-        crop, affine = crop_and_resize(image, x0, y0, side_px, size)
         kp15 = map_keypoints(kp16, MPII_JOINTS, MPII_MAP)
-        labelled = kp15[:, 2] > 0
-        kp15[:, :2] = np.where(labelled[:, None], apply_affine(affine, kp15[:, :2]), 0.0)
+        crop, kp15[:, :2], box = person_crop(image, center, side * box_scale, size, kp15[:, :2], kp15[:, 2] > 0)
         stem = Path(rec["image"]).stem
         meta = make_meta(SOURCE, rec["split"], camera, subject=stem, sequence="", frame=rec["person"],
-                         image_file=rec["image"], person=rec["person"], crop_box=[x0, y0, side_px])
+                         image_file=rec["image"], person=rec["person"], crop_box=box)
         yield Sample(key=sample_key(SOURCE, stem, rec["person"]), kp2d=kp15.astype(np.float32), meta=meta,
                      image=crop, image_format=image_format)
 

@@ -31,8 +31,14 @@ from ..data.sample import Sample, make_meta
 from ..data.shards import Chunk, RecipeSummary, Skip, print_summary, run_recipe
 from ..data.synthetic.body import FAMILIES, Motion, procedural_motion, random_body, rot_x, rot_y
 from ..data.synthetic.motion_io import MotionError, load_motion
-from ..data.synthetic.render import (OCCLUSION_SPHERES, Renderer, joint_visibility, part_spheres, random_appearance,
-                                     random_room)
+from ..data.synthetic.render import (
+    OCCLUSION_SPHERES,
+    Renderer,
+    joint_visibility,
+    part_spheres,
+    random_appearance,
+    random_room,
+)
 from ..data.synthetic.rig import LENSES, camera_poses, lens_camera, random_mount, world_to_camera
 from ..skeleton import HEATMAP_TO_POSE, JOINTS
 from .common import check_options

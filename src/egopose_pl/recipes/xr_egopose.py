@@ -2,7 +2,7 @@
 
 `python data_recipes/xr_egopose.py --root ROOT --out DIR [--sets TrainSet TestSet ValSet]`
 
-Layout (reference/xr-egopose.md section 4): ROOT/<Set>/<character>/env_00N/cam_down/{rgba,json}/ with
+Layout (as released): ROOT/<Set>/<character>/env_00N/cam_down/{rgba,json}/ with
 `rgba/<char>.rgba.<id>.png` and `json/<char>_<id>.json`. Per frame:
 - rgba and json are paired by frame id (never by position); an unpaired file is a counted skip;
 - joints are looked up by name (`mixamorig:` stripped) in the unordered raw list;
@@ -35,8 +35,9 @@ from ..actions import action_category, clip_name
 from ..camera import XR_EGOPOSE_RAW, centered_crop_box
 from ..data.sample import Sample, make_meta
 from ..data.shards import Chunk, Skip, run_recipe
+from ..images import crop_and_resize, read_image
 from ..skeleton import HEATMAP_JOINTS, JOINTS
-from .common import apply_affine, check_options, chunked, crop_and_resize, crop_camera, finish, read_image, recipe_parser, sample_key
+from .common import apply_affine, check_options, chunked, crop_camera, finish, recipe_parser, sample_key
 
 SOURCE = "xr_egopose"
 SET_SPLITS = {"TrainSet": "train", "TestSet": "test", "ValSet": "val"}
@@ -183,7 +184,8 @@ def produce(chunk: Chunk, opts: Options) -> Iterator[Sample | Skip]:
             continue
         if image.shape[:2] != (raw.height, raw.width):
             yield Skip("unexpected image size",
-                       f"{ppath}: {image.shape[1]}x{image.shape[0]}, the lens is calibrated for {raw.width}x{raw.height}")
+                       f"{ppath}: {image.shape[1]}x{image.shape[0]}, "
+                       f"the lens is calibrated for {raw.width}x{raw.height}")
             continue
         image, affine = crop_and_resize(image, x0, y0, opts.crop, opts.size)
         camera = crop_camera(raw, x0, y0, opts.crop, opts.size)

@@ -1,8 +1,62 @@
-"""The three LightningModules: HeatmapStage (stage 1), LiftingStage (stage 2), EndToEnd (joint fine-tuning)."""
+"""The three LightningModules: HeatmapStage (stage 1), LiftingStage (stage 2), EndToEnd (joint fine-tuning),
+their registry (STAGES: the names checkpoints record) and `load_stage`, which rebuilds one from its own
+checkpoint."""
 
-from .base import EgoPoseStage
+from __future__ import annotations
+
+import dataclasses
+import inspect
+import typing
+from pathlib import Path
+
+import torch
+
+from ..checkpoints import STAGE_KEY, load_checkpoint, saved_stage
+from .base import EgoPoseStage, OptimConfig, StageOutput
 from .end_to_end import EndToEnd
 from .heatmap import HeatmapStage
 from .lifting import LiftingStage
 
-__all__ = ["EgoPoseStage", "HeatmapStage", "LiftingStage", "EndToEnd"]
+STAGES: dict[str, type[EgoPoseStage]] = {c.__name__: c for c in (HeatmapStage, LiftingStage, EndToEnd)}
+
+
+def _init_arguments(cls: type, saved: dict) -> dict:
+    """Saved hyper-parameters -> init arguments of `cls`: argument groups (dicts) back into their dataclasses."""
+    hints = typing.get_type_hints(cls.__init__)
+    out = {}
+    for name, value in saved.items():
+        if name not in inspect.signature(cls.__init__).parameters:
+            raise ValueError(f"{cls.__name__} has no init argument {name!r} (a checkpoint of another version?)")
+        group = next((t for t in typing.get_args(hints.get(name)) or (hints.get(name),)
+                      if dataclasses.is_dataclass(t)), None)
+        out[name] = group(**value) if group is not None and isinstance(value, dict) else value
+    return out
+
+
+def load_stage(path: str | Path, expected: type | tuple[type, ...] | None = None,
+               map_location: str | torch.device = "cpu") -> EgoPoseStage:
+    """Rebuild the stage that saved `path` from its hyper-parameters and load its weights (eval mode).
+
+    expected: a stage class or tuple of classes the checkpoint must be (ValueError naming the file and both
+    classes otherwise). The class' WEIGHT_SOURCES arguments (files whose weights this checkpoint already
+    holds) are set to None, so no other file is read.
+    """
+    ckpt = load_checkpoint(path)
+    name, hparams = saved_stage(ckpt)
+    if name not in STAGES:
+        raise ValueError(f"{path}: not an egopose stage checkpoint (no '{STAGE_KEY}' entry naming one of "
+                         f"{sorted(STAGES)}; found {name!r})")
+    cls = STAGES[name]
+    if expected is not None:
+        wanted = expected if isinstance(expected, tuple) else (expected,)
+        if not issubclass(cls, wanted):
+            raise ValueError(f"{path}: checkpoint of {name}, expected {' or '.join(c.__name__ for c in wanted)}")
+    hparams.update({k: None for k in cls.WEIGHT_SOURCES})
+    model = cls(**_init_arguments(cls, hparams))
+    model.on_load_checkpoint(ckpt)
+    model.load_state_dict(ckpt["state_dict"], strict=True)
+    return model.to(map_location).eval()
+
+
+__all__ = ["STAGES", "EgoPoseStage", "EndToEnd", "HeatmapStage", "LiftingStage", "OptimConfig", "StageOutput",
+           "load_stage"]

@@ -1,5 +1,5 @@
-"""What the three stages share: optimiser / scheduler from init args, the checkpoint stage tag, metric
-computation and logging at epoch end, predict_step, and the lifter factory.
+"""What the three stages share: the optimiser argument group, the typed forward output, the checkpoint stage
+tag, metric computation and logging at epoch end, and predict_step.
 
 Metrics: `val_losses` / `test_losses` (LossMeans: the loss and its parts) in every stage,
 `val_pose_metrics` / `test_pose_metrics` (PoseMetrics) and `val_pck` / `test_pck` (PCK) where a stage has
@@ -12,57 +12,122 @@ PCK.compute()} (keys present where the stage has them).
 
 from __future__ import annotations
 
+import dataclasses
+import inspect
+from dataclasses import dataclass
 from typing import Any, Literal
 
 import lightning as L
 import torch
-from torch import nn
 
 from ..checkpoints import STAGE_KEY
 from ..data.batch import normalise_images
-from ..data.heatmaps import decode, heatmap_to_image
+from ..data.heatmaps import HeatmapCodec
 from ..metrics import PCK, LossMeans, PoseMetrics, to_python
-from ..models import CoordinateLifter, DualBranchLifter
 from ..models.losses import LOSS_NAMES
 
-LifterKind = Literal["dual", "single", "coordinate"]
+
+@dataclass(frozen=True)
+class OptimConfig:
+    """Adam(lr, weight_decay); scheduler "step": StepLR(step_size epochs, gamma), "none": constant lr."""
+
+    lr: float = 1e-3
+    weight_decay: float = 0.0
+    scheduler: Literal["none", "step"] = "none"
+    step_size: int = 1
+    gamma: float = 0.1
 
 
-def make_lifter(kind: str, heatmap_size: int, latent_dim: int, hidden: int, pose_hidden: int) -> nn.Module:
-    """"dual" / "single": DualBranchLifter (single_branch for "single"); "coordinate": CoordinateLifter."""
-    if kind == "coordinate":
-        return CoordinateLifter(heatmap_size)
-    if kind not in ("dual", "single"):
-        raise ValueError(f"lifter must be 'dual', 'single' or 'coordinate', got {kind!r}")
-    return DualBranchLifter(heatmap_size, latent_dim, single_branch=kind == "single", hidden=hidden,
-                            pose_hidden=pose_hidden)
+@dataclass
+class StageOutput:
+    """What a stage's forward returns (None where the stage does not produce it). B samples, K = 15, J = 16.
+
+    heatmaps: (B, K, h, h) predicted by a heatmap network (HeatmapStage, EndToEnd, stage-1-input LiftingStage).
+    lifter_input: (B, K, h, h) what the lifter read (the predicted heatmaps, or the rendered pose-only maps).
+    pose3d: (B, J, 3) metres, Neck-relative camera frame.
+    reconstructed_heatmaps: (B, K, h, h) from the lifter's second branch.
+    """
+
+    heatmaps: torch.Tensor | None = None
+    lifter_input: torch.Tensor | None = None
+    pose3d: torch.Tensor | None = None
+    reconstructed_heatmaps: torch.Tensor | None = None
+
+    def tensors(self) -> list[torch.Tensor | None]:
+        """The fields in declaration order (no copies)."""
+        return [getattr(self, f.name) for f in dataclasses.fields(self)]
+
+    @property
+    def batch_size(self) -> int:
+        return len(next(t for t in self.tensors() if t is not None))
+
+    def detached(self, device: str | torch.device = "cpu") -> StageOutput:
+        """The same tensors detached, float32, on `device`."""
+        return StageOutput(*(None if t is None else t.detach().float().to(device) for t in self.tensors()))
+
+
+def plain(value: Any) -> Any:
+    """Argument groups (dataclasses), also inside dicts / lists, as plain dicts: what a checkpoint may hold."""
+    if dataclasses.is_dataclass(value) and not isinstance(value, type):
+        return dataclasses.asdict(value)
+    if isinstance(value, dict):
+        return {k: plain(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return type(value)(plain(v) for v in value)
+    return value
 
 
 class EgoPoseStage(L.LightningModule):
-    """Base class. Subclasses call `self.save_hyperparameters()` (plain typed init args only)."""
+    """Base class. Subclasses call `self.save_init_arguments()` (plain values and argument-group dataclasses,
+    saved as dicts) and set `reads_images`.
 
-    monitor: tuple[str, str] = ("val/loss", "min")  # read by the CLI's best-checkpoint callback
-    FROM_STATE_DICT: tuple[str, ...] = ()  # init args whose weights a saved checkpoint already holds
+    Uniform attributes: `codec` (HeatmapCodec of the model input: `image_size`, `heatmap_size`), `reads_images`
+    (batches carry `image`; else the lifter reads the pose-only `input_heatmaps`), `monitor` (the metric and
+    direction of the CLI's best checkpoint), `WEIGHT_SOURCES` (init arguments naming files whose weights a
+    saved checkpoint of the stage already holds: set to None when it is rebuilt, stages.load_stage).
+    """
 
-    def __init__(self, lr: float = 1e-3, weight_decay: float = 0.0, scheduler: Literal["none", "step"] = "none",
-                 step_size: int = 1, gamma: float = 0.1):
+    monitor: tuple[str, str] = ("val/loss", "min")
+    WEIGHT_SOURCES: tuple[str, ...] = ()
+    reads_images: bool = True
+
+    def __init__(self, image_size: int, optim: OptimConfig):
         super().__init__()
-        self.lr, self.weight_decay = lr, weight_decay
-        self.scheduler, self.step_size, self.gamma = scheduler, step_size, gamma
+        self.codec = HeatmapCodec(image_size)
+        self.optim = optim
         self.last_test_results: dict[str, Any] = {}
         self.val_losses, self.test_losses = LossMeans(LOSS_NAMES), LossMeans(LOSS_NAMES)
+
+    def save_init_arguments(self) -> None:
+        """save_hyperparameters of the calling subclass __init__'s arguments, argument groups as plain dicts
+        (loggers dump them to YAML; checkpoints load with weights_only), plus `_class_path`, which
+        LightningCLI reads back from a `--ckpt_path` checkpoint. Call it first thing in __init__."""
+        caller = inspect.currentframe().f_back.f_locals
+        names = [n for n in inspect.signature(type(self).__init__).parameters if n != "self"]
+        cls = type(self)
+        self.save_hyperparameters({"_class_path": f"{cls.__module__}.{cls.__qualname__}",
+                                   **{n: plain(caller[n]) for n in names}})
+
+    @property
+    def image_size(self) -> int:
+        return self.codec.image_size
+
+    @property
+    def heatmap_size(self) -> int:
+        return self.codec.heatmap_size
 
     # -- optimisation ---------------------------------------------------------------------------
     def configure_optimizers(self):
         """Adam(lr, weight_decay) over trainable parameters; StepLR(step_size epochs, gamma) when asked."""
+        o = self.optim
         params = [p for p in self.parameters() if p.requires_grad]
-        opt = torch.optim.Adam(params, lr=self.lr, weight_decay=self.weight_decay)
-        if self.scheduler == "none":
+        opt = torch.optim.Adam(params, lr=o.lr, weight_decay=o.weight_decay)
+        if o.scheduler == "none":
             return opt
-        if self.scheduler == "step":
-            sched = torch.optim.lr_scheduler.StepLR(opt, step_size=self.step_size, gamma=self.gamma)
+        if o.scheduler == "step":
+            sched = torch.optim.lr_scheduler.StepLR(opt, step_size=o.step_size, gamma=o.gamma)
             return {"optimizer": opt, "lr_scheduler": {"scheduler": sched, "interval": "epoch"}}
-        raise ValueError(f"scheduler must be 'none' or 'step', got {self.scheduler!r}")
+        raise ValueError(f"scheduler must be 'none' or 'step', got {o.scheduler!r}")
 
     def on_after_batch_transfer(self, batch: Any, dataloader_idx: int) -> Any:
         """The loaders' uint8 batch["image"] -> float32 IMAGENET-normalised, on the device (data/batch.py)."""
@@ -82,10 +147,10 @@ class EgoPoseStage(L.LightningModule):
             action = torch.full(pose.shape[:1], -1, dtype=torch.long, device=pose.device)
         metric.update(pose, batch["pose3d"], mask, action)
 
-    def _update_pck(self, metric: PCK, heatmaps: torch.Tensor, batch: dict, image_size: int) -> None:
+    def _update_pck(self, metric: PCK, heatmaps: torch.Tensor, batch: dict) -> None:
         """PCK of the heatmap argmax (sub-pixel), in model-input pixels."""
-        coords, _ = decode(heatmaps.detach().float())
-        metric.update(heatmap_to_image(coords, image_size, heatmaps.shape[-1]), batch["kp2d"], batch["joint_weight"])
+        xy, _ = self.codec.decode(heatmaps.detach().float())
+        metric.update(xy, batch["kp2d"], batch["joint_weight"])
 
     def _epoch_metrics(self, prefix: str) -> dict[str, Any]:
         """Compute, log scalars as `<prefix>/<name>`, reset; return the breakdown as python values."""
@@ -122,24 +187,27 @@ class EgoPoseStage(L.LightningModule):
             self.log(f"train/{name}", value, batch_size=batch_size)
 
     # -- steps ----------------------------------------------------------------------------------
-    def loss(self, batch: dict, out: dict) -> tuple[torch.Tensor, dict]:
+    def forward(self, batch: dict, reconstruct: bool = True) -> StageOutput:
+        raise NotImplementedError
+
+    def loss(self, batch: dict, out: StageOutput) -> tuple[torch.Tensor, dict]:
+        raise NotImplementedError
+
+    def update_metrics(self, prefix: str, batch: dict, out: StageOutput) -> None:
         raise NotImplementedError
 
     def training_step(self, batch: dict, batch_idx: int) -> torch.Tensor:
         out = self(batch)
         loss, parts = self.loss(batch, out)
-        self._log_losses("train", loss, parts, len(out[next(iter(out))]))
+        self._log_losses("train", loss, parts, out.batch_size)
         return loss
 
-    def _eval_step(self, prefix: str, batch: dict) -> dict:
+    def _eval_step(self, prefix: str, batch: dict) -> StageOutput:
         out = self(batch)
         loss, parts = self.loss(batch, out)
-        self._log_losses(prefix, loss, parts, len(out[next(iter(out))]))
+        self._log_losses(prefix, loss, parts, out.batch_size)
         self.update_metrics(prefix, batch, out)
         return out
-
-    def update_metrics(self, prefix: str, batch: dict, out: dict) -> None:
-        raise NotImplementedError
 
     def validation_step(self, batch: dict, batch_idx: int) -> None:
         self._eval_step("val", batch)
@@ -147,9 +215,6 @@ class EgoPoseStage(L.LightningModule):
     def test_step(self, batch: dict, batch_idx: int) -> None:
         self._eval_step("test", batch)
 
-    def predict_step(self, batch: dict, batch_idx: int, dataloader_idx: int = 0) -> dict:
-        """The forward outputs without the heatmap reconstruction, on CPU, plus the sample keys."""
-        out = {k: v.detach().cpu() for k, v in self(batch, reconstruct=False).items()}
-        if "key" in batch:
-            out["key"] = list(batch["key"])
-        return out
+    def predict_step(self, batch: dict, batch_idx: int, dataloader_idx: int = 0) -> StageOutput:
+        """The forward outputs without the heatmap reconstruction, float32 on the CPU."""
+        return self(batch, reconstruct=False).detached()

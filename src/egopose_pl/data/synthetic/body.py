@@ -268,7 +268,8 @@ class Motion:
         return self.head_rot if self.head_rot is not None else head_frame_from_joints(self.joints)
 
 
-def forward_kinematics(body: BodyShape, ang: dict[str, np.ndarray], root_xz: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+def forward_kinematics(body: BodyShape, ang: dict[str, np.ndarray],
+                       root_xz: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Angles (degrees, (T,) each) + root floor position (T, 2) -> joints (T, 16, 3), head frames (T, 3, 3).
 
     The body is lowered or raised each frame so its lowest foot joint rests on the floor.
@@ -300,7 +301,8 @@ def forward_kinematics(body: BodyShape, ang: dict[str, np.ndarray], root_xz: np.
         R_shin = R_thigh @ rot_x(r[f"knee_{k}"])
         ankle = knee + app(R_shin, down) * L["shin"]
         toe = ankle + app(R_shin @ rot_x(r[f"ankle_{k}"]), v(0, -0.3, 0.954)) * L["foot"]
-        out[:, J[f"{s}UpLeg"]], out[:, J[f"{s}Leg"]], out[:, J[f"{s}Foot"]], out[:, J[f"{s}ToeBase"]] = hip, knee, ankle, toe
+        (out[:, J[f"{s}UpLeg"]], out[:, J[f"{s}Leg"]],
+         out[:, J[f"{s}Foot"]], out[:, J[f"{s}ToeBase"]]) = hip, knee, ankle, toe
     feet = [J["LeftFoot"], J["RightFoot"], J["LeftToeBase"], J["RightToeBase"]]
     clear = np.array([L["ankle_h"], L["ankle_h"], L["toe_h"], L["toe_h"]])
     lift = -(out[:, feet, 1] - clear).min(axis=1)

@@ -106,7 +106,7 @@ def _bvh_world_positions(joints: list, motion: np.ndarray) -> np.ndarray:
     rot = np.zeros((F, n, 3, 3))
     col = 0
     axis_rot = {"X": rot_x, "Y": rot_y, "Z": rot_z}
-    for k, (name, parent, offset, channels) in enumerate(joints):
+    for k, (_name, parent, offset, channels) in enumerate(joints):
         local_t = np.broadcast_to(offset, (F, 3)).copy()
         local_r = np.broadcast_to(np.eye(3), (F, 3, 3)).copy()
         for ch in channels:

@@ -1,0 +1,214 @@
+"""Shard sets -> iterable datasets of Batch dicts: a seeded weighted training mix and exact eval passes.
+
+Training (MixedTrainStream, TrainLoader): one infinite stream per source (shards drawn with replacement,
+a shuffle buffer of raw samples), sources drawn by weight, a fixed number of batches per pass
+(`WebLoader.with_epoch(n).with_length(n)`). Every random choice (shard, buffer slot, source,
+augmentation, corruption) comes from a numpy SeedSequence of (seed, rank, worker, batches drawn before
+this pass): ranks and workers differ, passes differ (each starts n batches later), a rerun repeats, and a
+run that restores the count continues from it, so a resumed epoch neither replays its start nor, with
+the length set, runs longer. Training workers must not be persistent (they must see the new pass's
+count). A bad training sample (decode, schema or geometry error, damaged tar) is skipped with a warning
+naming shard and key and counted (`skipped`); a source giving MAX_CONSECUTIVE_BAD bad samples in a row
+raises.
+
+Validation / test (OrderedSamples): every sample exactly once, in shard order, split over (rank, world
+size, worker) in slots: by shard when there are at least as many shards as slots, else by sample index
+(each slot then reads every shard's bytes and decodes only its own samples). Rank and world size come
+from `dist_info` when the dataset is built, so spawned workers split correctly. Ranks may get different
+batch counts. A bad sample raises SampleError (shard, key, reason).
+"""
+
+from __future__ import annotations
+
+import bisect
+import os
+import warnings
+from collections.abc import Iterator
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+import torch
+import webdataset as wds
+from torch.utils.data import IterableDataset, get_worker_info
+
+from .augment import PROFILES, Photometric, ProfileName
+from .batching import SampleTransform
+from .sample import SampleError, decode
+from .shards import expand_paths, iter_raw_samples
+
+MAX_CONSECUTIVE_BAD = 1000
+
+
+@dataclass
+class SourceConfig:
+    """One shard set. `shards`: files, directories, brace patterns or globs (shards.expand_paths);
+    `weight`: its share of the training mix; `augmentation`: its training profile (augment.PROFILES);
+    `use_3d`: whether its 3D labels are used."""
+
+    name: str
+    shards: list[str]
+    weight: float = 1.0
+    augmentation: ProfileName = "fisheye"
+    use_3d: bool = True
+
+    def __post_init__(self):
+        if self.augmentation not in PROFILES:
+            raise ValueError(f"source {self.name!r}: augmentation {self.augmentation!r} is none of {list(PROFILES)}")
+
+
+def source_urls(cfg: SourceConfig) -> list[str]:
+    """The shard files of a source; FileNotFoundError naming the source and the pattern that matched nothing."""
+    try:
+        urls = expand_paths(cfg.shards)
+    except FileNotFoundError as e:
+        raise FileNotFoundError(f"source {cfg.name!r}: {e}") from None
+    if not urls:
+        raise FileNotFoundError(f"source {cfg.name!r}: no shards in {cfg.shards}")
+    return urls
+
+
+def dist_info() -> tuple[int, int]:
+    """(rank, world size): torch.distributed if initialised, else env RANK / WORLD_SIZE, else (0, 1)."""
+    if torch.distributed.is_available() and torch.distributed.is_initialized():
+        return torch.distributed.get_rank(), torch.distributed.get_world_size()
+    return int(os.environ.get("RANK", "0")), int(os.environ.get("WORLD_SIZE", "1"))
+
+
+def _worker() -> tuple[int, int]:
+    """(DataLoader worker id, workers): (0, 1) in the main process."""
+    info = get_worker_info()
+    return (0, 1) if info is None else (info.id, info.num_workers)
+
+
+class MixedTrainStream(IterableDataset):
+    """Infinite stream of batches of `batch_size` transformed samples drawn from `sources` by weight.
+
+    `sources`: (source id, config, shard urls) each. `start` (batches drawn before this pass) enters the
+    seed with (seed, rank, worker); `skipped` is a shared counter per source (multiprocessing Array) or None.
+    """
+
+    def __init__(self, sources: list[tuple[int, SourceConfig, list[str]]], transform: SampleTransform,
+                 batch_size: int, seed: int = 0, rank: int = 0, shuffle_buffer: int = 1000, skipped=None):
+        self.sources, self.transform, self.batch_size = sources, transform, batch_size
+        self.seed, self.rank = seed, rank
+        self.shuffle_buffer, self.skipped, self.start = shuffle_buffer, skipped, 0
+        weights = np.array([s.weight for _, s, _ in sources], np.float64)
+        if len(weights) == 0 or (weights < 0).any() or weights.sum() <= 0:
+            raise ValueError(f"training sources need non-negative weights with a positive sum, got {weights}")
+        self.cumulative = (np.cumsum(weights) / weights.sum()).tolist()  # source i: uniform draw below entry i
+
+    def _raw_stream(self, urls: list[str], name: str, index: int, rng: np.random.Generator) -> Iterator[dict]:
+        """Raw samples of shards drawn with replacement, through a shuffle buffer."""
+        buffer: list[dict] = []
+        failed_in_a_row = 0
+        while True:
+            url = urls[int(rng.integers(len(urls)))]
+            try:
+                for raw in iter_raw_samples(url):
+                    failed_in_a_row = 0
+                    if self.shuffle_buffer <= 1:
+                        yield raw
+                    elif len(buffer) < self.shuffle_buffer:
+                        buffer.append(raw)
+                    else:
+                        slot = int(rng.integers(len(buffer)))
+                        buffer[slot], raw = raw, buffer[slot]
+                        yield raw
+            except SampleError as e:  # damaged tar: the rest of this shard is lost, count it once
+                self._count(index, name, e)
+                failed_in_a_row += 1
+                if failed_in_a_row >= MAX_CONSECUTIVE_BAD:
+                    raise RuntimeError(f"source {name!r}: {failed_in_a_row} damaged shards in a row, last: {e}") from e
+
+    def _count(self, index: int, name: str, error: Exception) -> None:
+        total = None
+        if self.skipped is not None:
+            with self.skipped.get_lock():
+                self.skipped[index] += 1
+                total = self.skipped[index]
+        warnings.warn(f"skipped bad training sample of source {name!r} (skipped so far: {total}): {error}",
+                      RuntimeWarning, stacklevel=2)
+
+    def __iter__(self) -> Iterator[dict[str, Any]]:
+        worker, _ = _worker()
+        root = np.random.SeedSequence([self.seed, self.rank, worker, self.start])
+        mix_seq, aug_seq, photo_seq, *source_seqs = root.spawn(3 + len(self.sources))
+        mix_rng, aug_rng = np.random.default_rng(mix_seq), np.random.default_rng(aug_seq)
+        photometric = None if self.transform.pose_only else \
+            Photometric(self.transform.augment.photometric, seed=int(photo_seq.generate_state(1)[0]))
+        streams = [self._raw_stream(urls, cfg.name, index, np.random.default_rng(seq))
+                   for (index, (_, cfg, urls)), seq in zip(enumerate(self.sources), source_seqs)]
+        bad_in_a_row = [0] * len(self.sources)
+        while True:
+            batch = self.transform.batch(self.batch_size)
+            while len(batch) < self.batch_size:
+                index = min(bisect.bisect_right(self.cumulative, mix_rng.random()), len(self.sources) - 1)
+                source_id, cfg, _ = self.sources[index]
+                raw = next(streams[index])
+                try:
+                    batch.add(decode(raw, decode_images=not self.transform.pose_only), cfg, source_id, aug_rng,
+                              photometric)
+                except SampleError as e:
+                    self._count(index, cfg.name, e)
+                    bad_in_a_row[index] += 1
+                    if bad_in_a_row[index] >= MAX_CONSECUTIVE_BAD:
+                        raise RuntimeError(f"source {cfg.name!r}: {MAX_CONSECUTIVE_BAD} bad samples in a row, "
+                                           f"last: {e}") from e
+                    continue
+                bad_in_a_row[index] = 0
+            yield batch.build()
+
+
+class TrainLoader:
+    """A fixed number of batches per pass from a MixedTrainStream; counts batches drawn (the seed of
+    the next pass). Iterable with a length, as Lightning wants."""
+
+    def __init__(self, dataset: MixedTrainStream, batches: int, start: int = 0, **loader_kwargs):
+        self.dataset, self.batches, self.drawn, self.loader_kwargs = dataset, batches, start, loader_kwargs
+
+    def __len__(self) -> int:
+        return self.batches
+
+    def __iter__(self):
+        self.dataset.start = self.drawn  # pickled into this pass's (non-persistent) workers
+        loader = wds.WebLoader(self.dataset, **self.loader_kwargs).with_epoch(self.batches)
+        with warnings.catch_warnings():  # "with_length only sets __len__": that is what we want
+            warnings.simplefilter("ignore", UserWarning)
+            loader = loader.with_length(self.batches)
+        for batch in loader:
+            self.drawn += 1
+            yield batch
+
+
+class OrderedSamples(IterableDataset):
+    """Every sample of the ordered shard list ((source id, config, url) each) exactly once over (rank,
+    world_size, DataLoader worker), in batches of `batch_size` (the last of each worker may be smaller)."""
+
+    def __init__(self, shards: list[tuple[int, SourceConfig, str]], transform: SampleTransform, batch_size: int,
+                 rank: int = 0, world_size: int = 1):
+        if not 0 <= rank < world_size:
+            raise ValueError(f"rank {rank} outside world size {world_size}")
+        self.shards, self.transform, self.batch_size = shards, transform, batch_size
+        self.rank, self.world_size = rank, world_size
+
+    def __iter__(self) -> Iterator[dict[str, Any]]:
+        worker, workers = _worker()
+        slots, slot = self.world_size * workers, self.rank * workers + worker
+        by_shard = len(self.shards) >= slots
+        index = 0
+        rng = np.random.default_rng(0)  # unused outside training (no augmentation)
+        batch = self.transform.batch(self.batch_size)
+        for n, (source_id, cfg, url) in enumerate(self.shards):
+            if by_shard and n % slots != slot:
+                continue
+            for raw in iter_raw_samples(url):
+                mine = by_shard or index % slots == slot
+                index += 1
+                if mine:
+                    batch.add(decode(raw, url, decode_images=not self.transform.pose_only), cfg, source_id, rng)
+                    if len(batch) == self.batch_size:
+                        yield batch.build()
+                        batch = self.transform.batch(self.batch_size)
+        if len(batch):
+            yield batch.build()
