@@ -28,3 +28,7 @@ data:
   batch_size: 16
   num_workers: 8
   batches_per_epoch: 20000
+  augment:  # 3D-supervised: no focal-length change (the lifter never sees the camera, so a zoom moves the 2D
+            # while the 3D stays: an ambiguity it cannot resolve); rotation and flip keep 2D and 3D consistent
+    fisheye: {zoom_prob: 0.0}
+    topdown: {scale_prob: 0.0}

@@ -29,3 +29,7 @@ data:
   num_workers: 1
   batches_per_epoch: 100
   shuffle_buffer: 500
+  augment:  # 3D-supervised: no focal-length change (the lifter never sees the camera, so a zoom moves the 2D
+            # while the 3D stays: an ambiguity it cannot resolve); rotation and flip keep 2D and 3D consistent
+    fisheye: {zoom_prob: 0.0}
+    topdown: {scale_prob: 0.0}

@@ -37,3 +37,27 @@ def test_training_benchmark_runs_model_only_and_fit(capsys):
     for r in out["results"].values():
         assert r["model_images_per_s"] > 0 and r["fit_images_per_s"] > 0
     assert out["results"]["32"]["speedup_vs_32"] == 1.0
+
+
+def test_loss_balance_measures_both_end_to_end_terms(tmp_path, capsys):
+    import lightning.pytorch as pl
+    from stage_batches import loader, make_batch
+
+    from egopose_pl.models import HeatmapNetConfig, LifterConfig
+    from egopose_pl.recipes.synthetic import generate
+    from egopose_pl.stages import HeatmapStage, LiftingStage
+
+    generate(tmp_path / "data", 2, 3, seed=0, image_size=64, workers=1)
+    paths = {}
+    for name, model in (("hm", HeatmapStage(image_size=64, heatmap_net=HeatmapNetConfig(18, 16))),
+                        ("lift", LiftingStage(image_size=64, lifter=LifterConfig(hidden=32)))):
+        trainer = pl.Trainer(max_steps=1, logger=False, enable_checkpointing=False, enable_progress_bar=False,
+                             enable_model_summary=False, accelerator="cpu", default_root_dir=tmp_path)
+        trainer.fit(model, loader([make_batch(2, image_size=64)]))
+        paths[name] = tmp_path / f"{name}.ckpt"
+        trainer.save_checkpoint(paths[name], weights_only=True)
+    load("loss_balance").main(["--heatmap-checkpoint", str(paths["hm"]), "--lifter-checkpoint", str(paths["lift"]),
+                               "--shards", str(tmp_path / "data" / "*.tar"), "--batches", "2"])
+    out = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    assert out["batches"] >= 1 and out["heatmap_size"] == 7 and out["heatmap_sse"] > 0 and out["loss_3d"] != 0
+    assert out["balanced_lambda_2d"] == pytest.approx(out["loss_3d"] / out["heatmap_sse"])

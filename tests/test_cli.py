@@ -371,23 +371,31 @@ def test_sbatch_command_line(tmp_path):
 
 # -- 6. the demo ----------------------------------------------------------------------------------------
 @pytest.mark.slow
-def test_demo_runs_the_three_stages_and_writes_the_report(tmp_path):
-    """`egopose demo` at a tiny size (the arguments after -- go to every fit / test): lifting, heatmap and
-    end-to-end runs, the report with its figures and the final results. A mistyped demo option is an error
-    before any data is made."""
+def test_demo_runs_the_chain_and_writes_the_report(tmp_path):
+    """`egopose demo` at a tiny size (the arguments after -- go to every fit / test): the lifter pose-only,
+    the heatmap stage, its heatmaps written as shards, the lifter fine-tuned on them, end to end; the report
+    with the four 3D figures on the same test frames, PCK before / after, its figures and the final results.
+    A mistyped demo option is an error before any data is made."""
     out = tmp_path / "demo"
     typo = egopose("demo", "--out", str(out), "--frams", "2", cwd=tmp_path)
     assert typo.returncode == 2 and "unrecognized arguments: --frams 2" in typo.stderr and not out.exists()
     proc = ok(egopose("demo", "--out", str(out), "--subjects", "3", "--frames", "2", "--pose-subjects", "3",
-                      "--pose-frames", "8", "--lifting-epochs", "1", "--heatmap-epochs", "1", "--workers", "1",
-                      "--quiet", "--", "--data.image_size", "64", "--data.batch_size",
+                      "--pose-frames", "8", "--lifting-epochs", "1", "--heatmap-epochs", "1", "--finetune-epochs",
+                      "1", "--workers", "1", "--quiet", "--", "--data.image_size", "64", "--data.batch_size",
                       "2", "--data.batches_per_epoch", "2", "--data.num_workers", "0", cwd=tmp_path, timeout=600))
-    assert "[demo] end-to-end test MPJPE" in proc.stdout
-    for stage in ("lifting", "heatmap", "end_to_end"):
+    assert "[demo]   end to end (image -> 3D):" in proc.stdout and "[demo] PCK@0.1: heatmap stage" in proc.stdout
+    for stage in ("lifting", "heatmap", "lifting_finetuned", "end_to_end"):
         assert (out / stage / "checkpoints/best.ckpt").is_file() and (out / stage / "results.json").is_file()
+    for tested in ("lifting_on_labels", "lifting_on_stage1"):
+        assert json.loads((out / tested / "results.json").read_text())["samples"] == 2
+    assert sorted(p.name for p in (out / "data" / "synthetic_stage1").glob("*.tar")) == \
+        sorted(p.name for p in (out / "data" / "synthetic").glob("*.tar"))
     results = json.loads((out / "results.json").read_text())
     assert results["samples"] == 2 and math.isfinite(results["mpjpe_mm"])  # the test subject's 2 frames
+    chain = json.loads((out / "chain.json").read_text())
+    assert len(chain["mpjpe_mm"]) == 4 and all(math.isfinite(v) for v in chain["mpjpe_mm"].values())
+    assert set(chain["pck"]) == {"heatmap stage", "end to end"}
     report = (out / "report.md").read_text()
     figures = [line for line in report.splitlines() if line.startswith("![")]
-    assert "end to end (image -> 3D)" in report and figures
+    assert "end to end (image -> 3D)" in report and "lifter fine-tuned on stage-1 heatmaps" in report and figures
     assert all((out / line.split("(")[1].rstrip(")")).is_file() for line in figures)

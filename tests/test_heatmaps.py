@@ -43,17 +43,22 @@ def test_grid_convention_and_unit_peak():
     assert weight[0] == 1 and (weight[1:] == 0).all() and (maps[1:] == 0).all()
 
 
-def test_unlabelled_and_out_of_crop_joints_get_zero_maps_and_weight():
+def test_out_of_view_joints_train_empty_maps_and_unlabelled_ones_are_ignored():
+    """The out-of-crop weight rule: labelled (v > 0) but outside the grid -> weight 1, all-zero target;
+    unlabelled (v = 0, e.g. COCO / MPII toes) -> weight 0."""
     kp = np.zeros((15, 3), np.float32)
     kp[:, :2] = 100.0
     kp[:, 2] = 2
     kp[1, 2] = 0  # unlabelled
     kp[2, :2] = [-10.0, 50.0]  # left of the crop
-    kp[3, :2] = [50.0, 400.0]  # below
+    kp[3, :2], kp[3, 2] = [50.0, 400.0], 1  # below, labelled not visible
     kp[4, 2] = 1  # labelled but occluded: still a target
-    maps, weight = hm.encode(kp, 368, 47)
-    assert weight.tolist() == [1, 0, 0, 0] + [1] * 11
-    assert (maps[1:4] == 0).all() and maps[4].max() > 0.5
+    for codec_input in (kp, torch.from_numpy(kp)):
+        maps, weight = hm.encode(codec_input, 368, 47)
+        assert np.asarray(weight).tolist() == [1, 0, 1, 1] + [1] * 11
+        assert (np.asarray(maps[1:4]) == 0).all() and float(maps[4].max()) > 0.5
+    codec = hm.HeatmapCodec(368)
+    assert codec.in_view(kp).tolist() == [True, True, False, False] + [True] * 11
 
 
 def test_numpy_and_torch_agree_with_batch_dims_and_per_joint_sigma():

@@ -102,3 +102,18 @@ def test_losses_stay_finite_with_zero_filled_3d(n_3d):
     loss, _ = lifting_loss(pred, batch["pose3d"], batch["pose3d_mask"], batch["has_3d"])
     loss.backward()
     assert torch.isfinite(loss) and torch.isfinite(pred.grad).all()
+
+
+def test_heatmap_sse_is_the_per_sample_map_sum_over_labelled_joints():
+    from egopose_pl.models.losses import heatmap_sse
+
+    g = torch.Generator().manual_seed(0)
+    pred, target = torch.rand(3, 15, 7, 7, generator=g), torch.rand(3, 15, 7, 7, generator=g)
+    weight = torch.ones(3, 15)
+    weight[0, 2] = 0  # unlabelled joint: not counted
+    weight[2] = 0  # no 2D labels at all: the sample does not dilute the mean
+    expected = (((pred - target) ** 2).sum((-2, -1)) * weight).sum(-1)[:2].mean()
+    torch.testing.assert_close(heatmap_sse(pred, target, weight), expected)
+    # per-pixel MSE and SSE relate through the pixel count for full weights
+    full = torch.ones(3, 15)
+    torch.testing.assert_close(heatmap_sse(pred, target, full) / (15 * 49), heatmap_mse(pred, target, full))

@@ -209,3 +209,25 @@ def test_uint8_loader_images_are_normalised_on_the_device_before_the_steps(tmp_p
         trainer(tmp_path).validate(model, loader([batch]), verbose=False)
         losses.append(model.trainer.callback_metrics["val/loss"].item())
     assert losses[0] == pytest.approx(losses[1], rel=1e-5)
+
+
+def test_pck_counts_labelled_joints_in_view_only():
+    from egopose_pl.data.heatmaps import encode
+
+    model = small(HeatmapStage).eval()
+    batch = make_batch(2, S)
+    batch["kp2d"][:, 0, :2] = -20.0  # the Neck out of view, still labelled: trains an empty map
+    target, batch["joint_weight"] = encode(batch["kp2d"], S, H)
+    assert (batch["joint_weight"][:, 0] == 1).all() and (target[:, 0] == 0).all()
+    model.update_metrics("val", batch, StageOutput(heatmaps=target))
+    result = model.val_pck.compute()
+    assert result["pck"] == 1.0 and torch.isnan(result["per_joint"][0])
+
+
+def test_lifting_stage_starts_from_another_lifter(tmp_path):
+    _, lift_path, data = _fit_and_save(small(LiftingStage), tmp_path, "lift", steps=1)
+    finetune = small(LiftingStage, lifter_checkpoint=str(lift_path)).eval()
+    with torch.no_grad():
+        torch.testing.assert_close(finetune(data[0]).pose3d, load_stage(lift_path)(data[0]).pose3d)
+    with pytest.raises(ValueError, match="architecture differs.*single"):
+        small(LiftingStage, lifter="single", lifter_checkpoint=str(lift_path))

@@ -1,7 +1,8 @@
 """The main jobs, each a sequence of real `egopose` CLI runs on generated synthetic data.
 
-- `egopose demo --out runs/demo`: synthetic data -> lifting stage (dual, pose-only) -> CPU heatmap stage
-  -> end-to-end fine-tuning -> test -> report (tables + figures).
+- `egopose demo --out runs/demo`: the paper's chain on synthetic data: lifting stage (dual, pose-only) ->
+  CPU heatmap stage -> its heatmaps over the rendered frames -> lifter fine-tuned on them -> end to end ->
+  tests -> report (tables + figures).
 - `egopose experiment table2 --out runs/table2`: the paper's Table 2 ablation (coordinate / single /
   dual lifter, same data and budget, heatmaps with detector-like uncertainty).
 - `egopose experiment mixing --out runs/mixing`: 50% of the subjects with 3D, then the same plus the other
@@ -43,11 +44,19 @@ def egopose(*args: str) -> None:
 
 def fit_and_test(job: str, data: str, root: Path, shards_root: Path, *overrides: str) -> dict:
     """`egopose fit` then `egopose test` on the best checkpoint; returns the run's results.json."""
-    common = ["--config", _conf(job), "--config", _conf(data), "--shards_root", str(shards_root),
-              "--trainer.default_root_dir", str(root), *overrides]
-    egopose("fit", *common)
-    egopose("test", *common, "--ckpt_path", str(root / "checkpoints" / "best.ckpt"))
+    egopose("fit", *_job_args(job, data, root, shards_root, *overrides))
+    return test_only(job, data, root, shards_root, root / "checkpoints" / "best.ckpt", *overrides)
+
+
+def test_only(job: str, data: str, root: Path, shards_root: Path, checkpoint: Path, *overrides: str) -> dict:
+    """`egopose test` of `checkpoint` on the test sources of `data`, writing into `root`; its results.json."""
+    egopose("test", *_job_args(job, data, root, shards_root, *overrides), "--ckpt_path", str(checkpoint))
     return json.loads((root / "results.json").read_text())
+
+
+def _job_args(job: str, data: str, root: Path, shards_root: Path, *overrides: str) -> list[str]:
+    return ["--config", _conf(job), "--config", _conf(data), "--shards_root", str(shards_root),
+            "--trainer.default_root_dir", str(root), *overrides]
 
 
 def _no_progress_bar(quiet: bool) -> list[str]:
@@ -55,44 +64,66 @@ def _no_progress_bar(quiet: bool) -> list[str]:
 
 
 def demo(out: Path, subjects: int = 10, frames: int = 100, pose_subjects: int = 20, pose_frames: int = 1000,
-         lifting_epochs: int = 4, heatmap_epochs: int = 8, e2e_epochs: int = 1, workers: int = 2,
-         quiet: bool = False, extra: Sequence[str] = ()) -> dict[str, Path]:
-    """The whole pipeline on synthetic data; returns the paths of the report and the checkpoints. `extra`:
-    CLI arguments appended to every `egopose fit` / `test` (e.g. ["--trainer.accelerator", "gpu"])."""
+         lifting_epochs: int = 4, heatmap_epochs: int = 8, finetune_epochs: int = 2, e2e_epochs: int = 1,
+         workers: int = 2, quiet: bool = False, extra: Sequence[str] = ()) -> dict[str, Path]:
+    """The paper's chain on synthetic data: the lifter pre-trained pose-only -> the heatmap stage -> its
+    heatmaps written over the rendered frames (`egopose heatmaps`) -> the lifter fine-tuned on them -> end to
+    end. Four 3D figures on the same rendered test frames (the lifter on label heatmaps, on stage-1 heatmaps
+    before and after fine-tuning, end to end) and PCK before / after end-to-end training. Returns the paths
+    of the report and the checkpoints. `extra`: CLI arguments appended to every `egopose fit` / `test`."""
     start = time.time()
     shards = out / "data"
     print(f"[demo] generating synthetic data under {shards}", flush=True)
     generate(shards / "synthetic", subjects, frames, seed=0, workers=workers)
     generate(shards / "synthetic_pose", pose_subjects, pose_frames, seed=1, pose_only=True, workers=workers)
     extra = [*_no_progress_bar(quiet), *extra]
-    lifting = fit_and_test("lifting_cpu.yaml", "data/synthetic_pose.yaml", out / "lifting", shards,
-                           "--trainer.max_epochs", str(lifting_epochs), *extra)
+    lifting_ckpt = out / "lifting" / "checkpoints" / "best.ckpt"
+    heatmap_ckpt = out / "heatmap" / "checkpoints" / "best.ckpt"
+    finetuned_ckpt = out / "lifting_finetuned" / "checkpoints" / "best.ckpt"
+    fit_and_test("lifting_cpu.yaml", "data/synthetic_pose.yaml", out / "lifting", shards,
+                 "--trainer.max_epochs", str(lifting_epochs), *extra)
     heatmap = fit_and_test("heatmap_cpu.yaml", "data/synthetic.yaml", out / "heatmap", shards,
                            "--trainer.max_epochs", str(heatmap_epochs), *extra)
+    egopose("heatmaps", str(heatmap_ckpt), str(shards / "synthetic"), "--out", str(shards / "synthetic_stage1"))
+    on_labels = test_only("lifting_cpu.yaml", "data/synthetic.yaml", out / "lifting_on_labels", shards,
+                          lifting_ckpt, *extra)
+    on_stage1 = test_only("lifting_cpu.yaml", "data/synthetic_stage1.yaml", out / "lifting_on_stage1", shards,
+                          lifting_ckpt, *extra)
+    finetuned = fit_and_test("lifting_cpu.yaml", "data/synthetic_stage1.yaml", out / "lifting_finetuned", shards,
+                             "--model.init_args.lifter_checkpoint", str(lifting_ckpt),
+                             "--trainer.max_epochs", str(finetune_epochs), *extra)
     e2e = fit_and_test("end_to_end_cpu.yaml", "data/synthetic.yaml", out / "end_to_end", shards,
                        "--trainer.max_epochs", str(e2e_epochs),
-                       "--model.init_args.heatmap_checkpoint", str(out / "heatmap" / "checkpoints" / "best.ckpt"),
-                       "--model.init_args.lifter_checkpoint", str(out / "lifting" / "checkpoints" / "best.ckpt"),
-                       *extra)
+                       "--model.init_args.heatmap_checkpoint", str(heatmap_ckpt),
+                       "--model.init_args.lifter_checkpoint", str(finetuned_ckpt), *extra)
     shutil.copy(out / "end_to_end" / "results.json", out / "results.json")
+    rows = {"lifter (pose-only) on label heatmaps": on_labels,
+            "lifter (pose-only) on stage-1 heatmaps": on_stage1,
+            "lifter fine-tuned on stage-1 heatmaps": finetuned,
+            "end to end (image -> 3D)": e2e}
+    summary = {name: normalize_results(r) for name, r in rows.items()}
+    pck = {"heatmap stage": normalize_results(heatmap).get("pck"), "end to end": summary[list(rows)[-1]].get("pck")}
+    (out / "chain.json").write_text(json.dumps({"mpjpe_mm": {k: v["mpjpe_mm"] for k, v in summary.items()},
+                                                "pck": pck}, indent=1) + "\n")
     figures = sorted((out / "end_to_end" / "figures").rglob("*.png"))
+    n_test = summary[list(rows)[-1]]["samples"]
     lines = [
         "# egopose demo report (synthetic data, CPU-sized models)", "",
         f"Made by `egopose demo --out {out}` in {(time.time() - start) / 60:.1f} min.", "",
-        "## 3D pose error (mm, Neck-relative, test subjects)", "",
-        format_table2({"lifting stage alone (corrupted heatmaps from 2D labels)": lifting,
-                       "end to end (image -> 3D)": e2e}), "",
-        f"Heatmap stage PCK@0.1: {normalize_results(heatmap).get('pck', float('nan')):.3f}; "
-        f"end to end PCK@0.1: {normalize_results(e2e).get('pck', float('nan')):.3f}.", "",
+        f"## The chain, image -> heatmaps -> lifter -> 3D (mm, Neck-relative, the same {n_test} rendered test "
+        "frames)", "",
+        format_table2(rows), "",
+        f"PCK@0.1 of the heatmaps: heatmap stage {pck['heatmap stage']:.3f}, after end-to-end training "
+        f"{pck['end to end']:.3f}.", "",
         "## Figures", "",
         *[f"![{p.stem}]({p.relative_to(out)})" for p in figures], "",
-        "Per-joint tables: `end_to_end/results.md`, `lifting/results.md`, `heatmap/results.md`.",
+        "Per-joint tables: `<run>/results.md` in each run folder.",
     ]
     report = out / "report.md"
     report.write_text("\n".join(lines) + "\n")
-    return {"report": report, "results": out / "results.json",
-            "lifting checkpoint": out / "lifting" / "checkpoints" / "best.ckpt",
-            "heatmap checkpoint": out / "heatmap" / "checkpoints" / "best.ckpt",
+    return {"report": report, "results": out / "results.json", "chain": out / "chain.json",
+            "lifting checkpoint": lifting_ckpt, "heatmap checkpoint": heatmap_ckpt,
+            "fine-tuned lifting checkpoint": finetuned_ckpt,
             "end-to-end checkpoint": out / "end_to_end" / "checkpoints" / "best.ckpt"}
 
 
@@ -154,6 +185,7 @@ def demo_main(argv: list[str]) -> int:
     parser.add_argument("--pose-frames", type=int, default=1000)
     parser.add_argument("--lifting-epochs", type=int, default=4)
     parser.add_argument("--heatmap-epochs", type=int, default=8)
+    parser.add_argument("--finetune-epochs", type=int, default=2, help="lifter epochs on stage-1 heatmaps")
     parser.add_argument("--e2e-epochs", type=int, default=1)
     parser.add_argument("--workers", type=int, default=2)
     parser.add_argument("--quiet", action="store_true", help="no progress bars")
@@ -161,10 +193,13 @@ def demo_main(argv: list[str]) -> int:
     cut = argv.index("--") if "--" in argv else len(argv)
     a, extra = parser.parse_args(argv[:cut]), argv[cut + 1:]
     paths = demo(Path(a.out), a.subjects, a.frames, a.pose_subjects, a.pose_frames, a.lifting_epochs,
-                 a.heatmap_epochs, a.e2e_epochs, a.workers, a.quiet, extra)
-    results = normalize_results(json.loads(paths["results"].read_text()))
-    print(f"\n[demo] end-to-end test MPJPE {results['mpjpe_mm']:.1f} mm "
-          f"(upper {results['upper_mm']:.1f}, lower {results['lower_mm']:.1f})")
+                 a.heatmap_epochs, a.finetune_epochs, a.e2e_epochs, a.workers, a.quiet, extra)
+    chain = json.loads(paths["chain"].read_text())
+    print("\n[demo] test MPJPE (mm) on the rendered test frames:")
+    for name, value in chain["mpjpe_mm"].items():
+        print(f"[demo]   {name}: {value:.1f}")
+    print(f"[demo] PCK@0.1: heatmap stage {chain['pck']['heatmap stage']:.3f}, "
+          f"after end to end {chain['pck']['end to end']:.3f}")
     for name, path in paths.items():
         print(f"[demo] {name}: {path}")
     return 0

@@ -27,7 +27,8 @@ class Batch(TypedDict, total=False):
                                  # export). Absent in pose-only mode
     heatmaps: torch.Tensor       # (B, K, h, w) float32 ground-truth Gaussian targets
     input_heatmaps: torch.Tensor # (B, K, h, w) pose-only mode: detector-like corrupted heatmaps (lifter input)
-    joint_weight: torch.Tensor   # (B, K) float32: 1 where the joint is labelled and inside the crop
+    joint_weight: torch.Tensor   # (B, K) float32: 1 where the joint is labelled (visibility > 0), in view or
+                                 # not (a labelled joint out of view trains an empty heatmap)
     kp2d: torch.Tensor           # (B, K, 3) float32: x, y in model-input pixels, visibility 0/1/2
     pose3d: torch.Tensor         # (B, J, 3) float32 metres, camera frame, Neck-relative; zeros when absent
     pose3d_mask: torch.Tensor    # (B, J) float32: 1 where that joint's 3D is known and used

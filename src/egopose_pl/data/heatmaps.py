@@ -7,9 +7,10 @@ so 368 -> 47, 256 -> 31, 128 -> 15, 64 -> 7. The module-level functions take the
 
 Grid convention (pixel-centre aligned, like cv2.resize): heatmap cell j covers image coordinate
 (j + 0.5) * stride - 0.5, stride = image_size / heatmap_size (a float: 368 / 47 = 7.83).
-Targets are unnormalised Gaussians (peak 1) around float centres; a joint that is unlabelled or whose
-centre falls outside the grid gets an all-zero map and weight 0. Decoding takes the argmax and refines it
-with a parabola through the log of 3 consecutive cells on each axis (exact for a Gaussian); on the
+Targets are unnormalised Gaussians (peak 1) around float centres. A labelled joint (visibility > 0) has
+weight 1; when its centre falls outside the grid (a hand out of view) its target is the all-zero map, so
+the network learns an empty map there. An unlabelled joint (visibility 0) has an all-zero map and weight 0.
+Decoding takes the argmax and refines it with a parabola through the log of 3 consecutive cells on each axis (exact for a Gaussian); on the
 first / last cell of an axis (corners included) the 3-cell window is shifted inwards.
 """
 
@@ -45,7 +46,7 @@ def heatmap_to_image(xy, image_size: int, heatmap_size: int):
 
 
 def encode(kp2d, image_size: int, heatmap_size: int, sigma=DEFAULT_SIGMA, out=None):
-    """kp2d (..., K, 3) [x, y, v] in image pixels -> heatmaps (..., K, h, h) and weights (..., K).
+    """kp2d (..., K, 3) [x, y, v] in image pixels -> heatmaps (..., K, h, h) and weights (..., K) = v > 0.
 
     numpy in, numpy out (computed in numpy: cheap in data workers); torch in, torch out (on kp2d's
     device). `sigma` is a float or a (..., K) array (heatmap pixels). Each map is the outer product of
@@ -64,12 +65,16 @@ def encode(kp2d, image_size: int, heatmap_size: int, sigma=DEFAULT_SIGMA, out=No
             torch.as_tensor(sigma, dtype=torch.float32, device=kp.device)[..., None, None]
     centre = image_to_heatmap(kp[..., :2], image_size, heatmap_size)  # (..., K, 2)
     inside = ((centre >= -0.5) & (centre < heatmap_size - 0.5)).all(-1)
-    labelled = (kp[..., 2] > 0) & inside
-    weight = labelled.astype(np.float32) if xp is np else labelled.to(torch.float32)
+    labelled = kp[..., 2] > 0
+    drawn = labelled & inside
+    if xp is np:
+        weight, drawn = labelled.astype(np.float32), drawn.astype(np.float32)
+    else:
+        weight, drawn = labelled.to(torch.float32), drawn.to(torch.float32)
     d = grid - centre[..., None]  # (..., K, 2, h): distances along x, then y
     g = xp.exp(d * d / (-2.0 * sig * sig))
     g[g < TAIL] = 0.0
-    gy, gx = g[..., 1, :] * weight[..., None], g[..., 0, :]
+    gy, gx = g[..., 1, :] * drawn[..., None], g[..., 0, :]
     if xp is np:
         return np.einsum("...ki,...kj->...kij", gy, gx, out=out), weight
     return torch.einsum("...ki,...kj->...kij", gy, gx), weight
@@ -136,6 +141,11 @@ class HeatmapCodec:
     def to_image(self, xy):
         """(..., 2) heatmap pixels -> model-input pixels."""
         return heatmap_to_image(xy, self.image_size, self.heatmap_size)
+
+    def in_view(self, kp2d):
+        """(..., K, >=2) model-input pixels -> (..., K) bool: the point lies on the heatmap grid (the image)."""
+        centre = self.to_heatmap(kp2d[..., :2])
+        return ((centre >= -0.5) & (centre < self.heatmap_size - 0.5)).all(-1)
 
     def encode(self, kp2d, sigma=None, out=None):
         """kp2d (..., K, 3) model-input px -> heatmaps (..., K, h, h) and weights (..., K); see `encode`.

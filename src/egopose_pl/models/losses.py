@@ -1,6 +1,7 @@
 """Losses, each normalised by the samples / joints that carry it (xR-EgoPose, Tome et al. 2019, section 3).
 
-L_2D   = mean over labelled joints (joint_weight) of the per-pixel MSE of a heatmap (the paper's MSE).
+L_2D   = mean over labelled joints (joint_weight; out-of-view ones have an all-zero target) of the per-pixel MSE
+         of a heatmap (the paper's MSE).
 L_AE   = lambda_p * (||P - P_hat||^2 + lambda_theta * sum_bones cos(b, b_hat) + lambda_L * sum_bones | |b| - |b_hat| |)
          + lambda_hm * ||HM_rec - HM_in||^2.
 The pose terms are sums over the joints / bones of one sample (as in the paper's norms); a sample's sum over its
@@ -32,10 +33,25 @@ class LossWeights:
     lambda_L: float = 0.5  # noqa: N815 (the paper's symbol)
 
 
+def _map_sse(pred: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
+    """pred, target (B, K, h, w) -> (B, K) sum of squared errors over each map."""
+    return ((pred - target) ** 2).sum(dim=(-2, -1))
+
+
 def heatmap_mse(pred: torch.Tensor, target: torch.Tensor, weight: torch.Tensor) -> torch.Tensor:
-    """pred, target (B, K, h, w); weight (B, K) -> scalar: per-pixel MSE averaged over weighted joints."""
-    per_joint = ((pred - target) ** 2).mean(dim=(-2, -1))
-    return (per_joint * weight).sum() / weight.sum().clamp_min(_EPS)
+    """pred, target (B, K, h, w); weight (B, K) -> scalar: per-pixel MSE averaged over weighted joints
+    (the paper's stage-1 loss)."""
+    pixels = pred.shape[-1] * pred.shape[-2]
+    return (_map_sse(pred, target) * weight).sum() / (pixels * weight.sum().clamp_min(_EPS))
+
+
+def heatmap_sse(pred: torch.Tensor, target: torch.Tensor, weight: torch.Tensor) -> torch.Tensor:
+    """pred, target (B, K, h, w); weight (B, K) -> scalar: per-sample sum of squared errors over the weighted
+    maps, averaged over the samples with a weighted joint. Normalised like the reconstruction term, and
+    independent of the grid size for Gaussian peaks of a fixed sigma in heatmap pixels (end-to-end 2D term)."""
+    per_sample = (_map_sse(pred, target) * weight).sum(-1)
+    carry = (weight.sum(-1) > 0).to(per_sample.dtype)
+    return (per_sample * carry).sum() / carry.sum().clamp_min(_EPS)
 
 
 def _masked_sample_mean(values: torch.Tensor, mask: torch.Tensor, sample_weight: torch.Tensor) -> torch.Tensor:
@@ -70,7 +86,7 @@ def pose_terms(pred: torch.Tensor, target: torch.Tensor, mask: torch.Tensor, has
             "length": _masked_sample_mean(length, bone_mask, w)}
 
 
-LOSS_NAMES = ("loss", "heatmap_mse", "pose", "cos", "length", "recon", "pose_total")  # what the stages log
+LOSS_NAMES = ("loss", "heatmap_sse", "pose", "cos", "length", "recon", "pose_total")  # what the stages log
 
 
 def reconstruction_loss(recon: torch.Tensor, target: torch.Tensor) -> torch.Tensor:

@@ -148,9 +148,10 @@ class EgoPoseStage(L.LightningModule):
         metric.update(pose, batch["pose3d"], mask, action)
 
     def _update_pck(self, metric: PCK, heatmaps: torch.Tensor, batch: dict) -> None:
-        """PCK of the heatmap argmax (sub-pixel), in model-input pixels."""
+        """PCK of the heatmap argmax (sub-pixel), in model-input pixels, over the labelled joints in view."""
         xy, _ = self.codec.decode(heatmaps.detach().float())
-        metric.update(xy, batch["kp2d"], batch["joint_weight"])
+        in_view = self.codec.in_view(batch["kp2d"]).to(batch["joint_weight"].dtype)
+        metric.update(xy, batch["kp2d"], batch["joint_weight"] * in_view)
 
     def _epoch_metrics(self, prefix: str) -> dict[str, Any]:
         """Compute, log scalars as `<prefix>/<name>`, reset; return the breakdown as python values."""

@@ -6,7 +6,7 @@ import torch
 
 from ..metrics import PCK, PoseMetrics
 from ..models import HeatmapNetConfig, LifterConfig
-from ..models.losses import LossWeights, heatmap_mse, lifting_loss
+from ..models.losses import LossWeights, heatmap_sse, lifting_loss
 from ..networks import load_heatmap_net, load_lifter
 from .base import EgoPoseStage, OptimConfig, StageOutput
 
@@ -16,9 +16,10 @@ class EndToEnd(EgoPoseStage):
 
     heatmap_checkpoint / lifter_checkpoint: checkpoints holding a heatmap net / a lifter (HeatmapStage /
     LiftingStage, or another EndToEnd) whose weights initialise the two networks; their architecture and
-    input size must equal this module's (a mismatch is an error naming the file). Loss: lambda_2d x heatmap
-    MSE where 2D labels exist (joint_weight) + the lifting loss, 3D terms only where has_3d, reconstruction
-    against the (detached) predicted heatmaps. A saved EndToEnd checkpoint holds all weights, so rebuilding
+    input size must equal this module's (a mismatch is an error naming the file). Loss: lambda_2d x the
+    per-sample heatmap SSE (models.losses.heatmap_sse: summed over the labelled joints' maps, like the
+    reconstruction term, so lambda_2d balances it against the 3D terms at any heatmap size) + the lifting
+    loss, 3D terms only where has_3d, reconstruction against the (detached) predicted heatmaps. A saved EndToEnd checkpoint holds all weights, so rebuilding
     it (stages.load_stage) does not read the two stage files again.
     """
 
@@ -50,10 +51,10 @@ class EndToEnd(EgoPoseStage):
         return StageOutput(heatmaps=heatmaps, lifter_input=heatmaps, pose3d=pose, reconstructed_heatmaps=recon)
 
     def loss(self, batch: dict, out: StageOutput) -> tuple[torch.Tensor, dict]:
-        loss2d = heatmap_mse(out.heatmaps, batch["heatmaps"], batch["joint_weight"])
+        loss2d = heatmap_sse(out.heatmaps, batch["heatmaps"], batch["joint_weight"])
         loss3d, parts = lifting_loss(out.pose3d, batch["pose3d"], batch["pose3d_mask"], batch["has_3d"],
                                      out.reconstructed_heatmaps, out.heatmaps.detach(), self.loss_weights)
-        return self.lambda_2d * loss2d + loss3d, {"heatmap_mse": loss2d.detach(), **parts}
+        return self.lambda_2d * loss2d + loss3d, {"heatmap_sse": loss2d.detach(), **parts}
 
     def update_metrics(self, prefix: str, batch: dict, out: StageOutput) -> None:
         self._update_pck(getattr(self, f"{prefix}_pck"), out.heatmaps, batch)

@@ -10,7 +10,7 @@ import torch
 from ..metrics import PoseMetrics
 from ..models import HeatmapNetConfig, LifterConfig
 from ..models.losses import LossWeights, lifting_loss
-from ..networks import load_heatmap_net
+from ..networks import load_heatmap_net, load_lifter
 from .base import EgoPoseStage, OptimConfig, StageOutput
 
 
@@ -23,21 +23,27 @@ class LiftingStage(EgoPoseStage):
     from batch["image"] (its weights from `heatmap_checkpoint`, kept in eval mode and saved with this stage's
     weights; `heatmap_net`, its architecture, is read from that checkpoint and recorded in this stage's
     hyper-parameters, so a saved checkpoint rebuilds without the stage-1 file). The reconstruction target is
-    the lifter's input. Loss: models.losses.lifting_loss with `loss` weights (the paper's by default).
+    the lifter's input. lifter_checkpoint: a checkpoint holding a lifter of the same architecture (a LiftingStage
+    or EndToEnd) whose weights initialise this one, e.g. the pose-only lifter fine-tuned on stage-1 heatmaps.
+    Loss: models.losses.lifting_loss with `loss` weights (the paper's by default).
     """
 
     monitor = ("val/mpjpe_mm", "min")
-    WEIGHT_SOURCES = ("heatmap_checkpoint",)
+    WEIGHT_SOURCES = ("heatmap_checkpoint", "lifter_checkpoint")
 
     def __init__(self, image_size: int = 368, lifter: LifterConfig = LifterConfig(),
                  heatmap_source: Literal["pose_only", "stage1"] = "pose_only", heatmap_checkpoint: str | None = None,
-                 heatmap_net: HeatmapNetConfig | None = None, loss: LossWeights = LossWeights(),
-                 optim: OptimConfig = OptimConfig()):
+                 heatmap_net: HeatmapNetConfig | None = None, lifter_checkpoint: str | None = None,
+                 loss: LossWeights = LossWeights(), optim: OptimConfig = OptimConfig()):
         super().__init__(image_size, optim)
         self.save_init_arguments()
         self.reads_images = heatmap_source == "stage1"
         self.loss_weights = loss
         self.lifter = lifter.build(self.heatmap_size)
+        if lifter_checkpoint is not None:
+            saved = load_lifter(lifter_checkpoint)
+            saved.check(lifter, image_size)
+            self.lifter.load_state_dict(saved.net.state_dict())
         self.heatmap_net = None
         if heatmap_source == "stage1":
             self.heatmap_net = self._stage1_net(heatmap_checkpoint, heatmap_net).requires_grad_(False).eval()
