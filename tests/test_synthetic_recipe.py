@@ -60,7 +60,7 @@ def test_samples_follow_the_schema(rendered):
         uv = s.camera.project(s.pose3d[HEATMAP_TO_POSE].astype(np.float64))
         assert np.abs(uv - s.kp2d[:, :2]).max() < 1e-3
         inside = s.camera.in_image(s.kp2d[:, :2])
-        assert np.all(s.kp2d[~inside, 2] == 0)
+        assert np.all(s.kp2d[~inside, 2] == 1)  # off the image: labelled, not visible
         assert 0.1 < np.linalg.norm(s.pose3d[0]) < 0.5  # the neck is a few decimetres from the lens
         assert s.image[0, 0].max() < 10 and s.image[184, 184].max() > 0  # black outside the image circle
     # every subject in exactly one split
@@ -81,6 +81,10 @@ def test_deterministic_given_seed(tmp_path):
     shard = lambda d: sorted((tmp_path / d).glob("*.tar"))[0].read_bytes()  # noqa: E731
     assert shard("a") == shard("b")
     assert shard("a") != shard("c")
+    for workers in (1, 2):
+        generate(tmp_path / f"w{workers}", subjects=2, frames_per_subject=3, seed=5, pose_only=True, workers=workers)
+    tars = lambda d: {p.name: p.read_bytes() for p in (tmp_path / d).glob("*.tar")}  # noqa: E731
+    assert tars("w1") == tars("w2") and len(tars("w1")) == 2
 
 
 def test_pose_only_is_fast_and_labelled(tmp_path):
@@ -90,11 +94,13 @@ def test_pose_only_is_fast_and_labelled(tmp_path):
     samples = _samples(tmp_path, images=False)
     assert len(samples) == 1200 and not any(s.extra["has_image"] for s in samples)
     assert rate > 200  # thousands per second on a free core; loose bound for a shared CI machine
-    vis = np.stack([s.kp2d[:, 2] for s in samples])
-    assert {0.0, 1.0, 2.0} <= set(np.unique(vis).tolist())
+    kp = np.stack([s.kp2d for s in samples])
+    vis, off = kp[..., 2], ~samples[0].camera.in_image(kp[..., :2])
+    assert set(np.unique(vis).tolist()) == {1.0, 2.0}
+    assert off.any() and (vis[off] == 1).all()  # off the image: labelled, not visible
     # the torso hides the legs more often than the arms
-    upper, lower = vis[:, :7], vis[:, 7:]
-    assert (lower == 1).mean() > (upper == 1).mean()
+    hidden = (vis == 1) & ~off
+    assert hidden[:, 7:].mean() > hidden[:, :7].mean()
     assert check_shards([str(tmp_path)], progress=False).errors == []
 
 

@@ -74,6 +74,18 @@ def test_pixel_under_visible_joint_belongs_to_its_part(scene):
     assert hits / total > 0.93, f"{hits}/{total}"
 
 
+def test_joint_off_the_image_is_labelled_not_visible():
+    camera = lens_camera("xr_egopose", SIZE)
+    kp = np.zeros((1, 15, 3))
+    kp[..., 2] = 1.0  # on the axis, 1 m ahead: visible
+    kp[0, 4] = [1.0, 0.0, 0.1]  # 84 deg off-axis to the side: off the image
+    kp[0, 5] = [0.0, 0.0, -1.0]  # straight behind the lens: no projection
+    uv = camera.project(kp)
+    vis = joint_visibility(kp, np.array([[[0.0, 0.0, -5.0]]]), np.array([0.01]), np.array([0]), camera, uv)
+    assert np.isfinite(uv[0, 4]).all() and not camera.in_image(uv[0, 4])
+    assert vis[0, 4] == 1 and vis[0, 5] == 0 and (np.delete(vis[0], [4, 5]) == 2).all()
+
+
 def _capsule_inside(points, a, b, ra, rb, samples=24):
     """(N, 3) points inside the tapered capsule a-b (radii ra-rb), by dense sampling of the axis."""
     s = np.linspace(0, 1, samples)

@@ -3,8 +3,8 @@
 Writing is atomic per shard (`.tar.tmp` renamed when complete) and resumable per chunk: a recipe splits
 its work into chunks, each chunk writes `<split>-<chunk>-NNNNNN.tar` and, once all its shards are
 complete, a marker `.done/<chunk>.json`. A rerun keeps finished chunks and redoes the rest.
-`index.json` (samples per shard) and `summary.json` (written per split, skipped per reason) sit beside
-the shards.
+`index.json` (samples per shard) and `summary.json` (written per split, skipped per reason, counted
+repairs per name and reason) sit beside the shards.
 """
 
 from __future__ import annotations
@@ -103,6 +103,15 @@ class Skip:
 
 
 @dataclass(frozen=True)
+class Count:
+    """Yielded by a recipe beside a Sample it writes, for a repair made to it (e.g. a joint it unlabelled);
+    summary.json's `counted` holds {name: {reason: n}}."""
+
+    name: str
+    reason: str
+
+
+@dataclass(frozen=True)
 class Chunk:
     """A unit of recipe work: all its samples go to one split. `name` has no '-' or '.'."""
 
@@ -116,11 +125,14 @@ class RecipeSummary:
     written: Counter = field(default_factory=Counter)  # split -> samples
     skipped: Counter = field(default_factory=Counter)  # reason -> samples
     skipped_examples: list = field(default_factory=list)
+    counted: dict = field(default_factory=dict)  # Count name -> Counter(reason -> n)
     shards: dict = field(default_factory=dict)  # shard name -> samples
     resumed_chunks: int = 0
 
     def to_dict(self) -> dict[str, Any]:
-        return {"written": dict(self.written), "skipped": dict(self.skipped), "samples": sum(self.written.values()),
+        return {"written": dict(self.written), "skipped": dict(self.skipped),
+                "counted": {name: dict(c) for name, c in sorted(self.counted.items())},
+                "samples": sum(self.written.values()),
                 "shards": len(self.shards), "resumed_chunks": self.resumed_chunks,
                 "skipped_examples": self.skipped_examples[:50]}
 
@@ -135,6 +147,7 @@ def _run_chunk(args) -> dict[str, Any]:
     for stale in out_dir.glob(f"{prefix}-*.tar*"):
         stale.unlink()
     skipped: Counter = Counter()
+    counted: dict[str, Counter] = {}
     examples = []
     with ShardWriter(out_dir, prefix, max_count, max_size) as writer:
         for item in produce(chunk):
@@ -142,9 +155,12 @@ def _run_chunk(args) -> dict[str, Any]:
                 skipped[item.reason] += 1
                 if len(examples) < 50:
                     examples.append(f"{item.reason}: {item.detail}")
+            elif isinstance(item, Count):
+                counted.setdefault(item.name, Counter())[item.reason] += 1
             else:
                 writer.write(item)
-    result = {"split": chunk.split, "shards": writer.counts, "skipped": dict(skipped), "skipped_examples": examples}
+    result = {"split": chunk.split, "shards": writer.counts, "skipped": dict(skipped), "counted": counted,
+              "skipped_examples": examples}
     marker.parent.mkdir(exist_ok=True)
     tmp = marker.with_suffix(".tmp")
     tmp.write_text(json.dumps(result))
@@ -152,7 +168,8 @@ def _run_chunk(args) -> dict[str, Any]:
     return {**result, "resumed": False}
 
 
-def run_recipe(out_dir: str | os.PathLike, chunks: Sequence[Chunk], produce: Callable[[Chunk], Iterable[Sample | Skip]],
+def run_recipe(out_dir: str | os.PathLike, chunks: Sequence[Chunk],
+               produce: Callable[[Chunk], Iterable[Sample | Skip | Count]],
                workers: int = 1, max_count: int = 1000, max_size: float = 256e6, desc: str = "recipe") -> RecipeSummary:
     """Run `produce` over the chunks (in `workers` processes), write shards, index.json and summary.json.
 
@@ -174,6 +191,8 @@ def run_recipe(out_dir: str | os.PathLike, chunks: Sequence[Chunk], produce: Cal
             summary.written[result["split"]] += n
             summary.skipped.update(result["skipped"])
             summary.skipped_examples.extend(result["skipped_examples"])
+            for name, reasons in result.get("counted", {}).items():
+                summary.counted.setdefault(name, Counter()).update(reasons)
             summary.shards.update(result["shards"])
             summary.resumed_chunks += result["resumed"]
             bar.update(1)
@@ -198,6 +217,9 @@ def print_summary(summary: RecipeSummary, out_dir) -> None:
         print(f"  {split:>6}: {n}")
     for reason, n in sorted(d["skipped"].items()):
         print(f"  skipped {n}: {reason}")
+    for name, reasons in d["counted"].items():
+        for reason, n in sorted(reasons.items()):
+            print(f"  {name} {n}: {reason}")
 
 
 # -- reading and checking --------------------------------------------------------------------------

@@ -5,13 +5,13 @@
 
 One chunk per subject; subjects are split train / val / test (~70 / 15 / 15, at least one subject per
 split from 3 subjects on). Every sample follows data/sample.py: kp2d in stored-image pixels with
-visibility (0 outside the image or image circle, 1 self-occluded, 2 visible), pose3d absolute
-camera-frame metres, the stored camera (for the default lens the xR-EgoPose Kannala-Brandt lens cropped
-800x800 on the principal point and resized to --image-size; the renderer draws directly through that
-camera), action = an official clip name (procedural) or the motion file's action (NPZ) or none (BVH).
-Imported motion without head orientation (BVH, NPZ without head_rot) gets its head frame from the joints
-(body.head_frame_from_joints) pitched down by a per-subject 10-30 degrees (the wearer looks down a little,
-like the procedural families' 5-35 degrees).
+visibility (1 outside the image or image circle, x, y the true projection, or self-occluded; 2 visible),
+pose3d absolute camera-frame metres, the stored camera (for the default lens the xR-EgoPose
+Kannala-Brandt lens cropped 800x800 on the principal point and resized to --image-size; the renderer
+draws directly through that camera), action = an official clip name (procedural) or the motion file's
+action (NPZ) or none (BVH). Imported motion without head orientation (BVH, NPZ without head_rot) gets
+its head frame from the joints (body.head_frame_from_joints) pitched down by a per-subject 10-30 degrees
+(the wearer looks down a little, like the procedural families' 5-35 degrees).
 --pose-only writes no images; visibility uses the same sphere-chain depth test as with images.
 Deterministic given --seed.
 """
@@ -126,8 +126,7 @@ def produce(chunk: Chunk) -> Iterator[Sample | Skip]:
         uv = camera.project(kp_cam)
         dense, d_rad, d_own = part_spheres(joints, body, OCCLUSION_SPHERES)
         vis = joint_visibility(kp_cam, world_to_camera(dense, C, R), d_rad, d_own, camera, uv)
-        finite = np.isfinite(uv).all(-1)
-        kp2d = np.concatenate([np.where(finite[..., None], uv, 0.0), np.where(finite, vis, 0)[..., None]], -1)
+        kp2d = np.concatenate([np.where(vis[..., None] > 0, uv, 0.0), vis[..., None]], -1)
         kp2d = kp2d.astype(np.float32)
         if renderer is not None:
             spheres, rad, own = part_spheres(joints, body)

@@ -7,14 +7,19 @@ Layout (as released): ROOT/<Set>/<character>/env_00N/cam_down/{rgba,json}/ with
 - rgba and json are paired by frame id (never by position); an unpaired file is a counted skip;
 - joints are looked up by name (`mixamorig:` stripped) in the unordered raw list;
 - `pts3d_fisheye` (cm, camera frame) -> pose3d in metres, all 16 joints;
-- `pts2d_fisheye` (full-image px) -> kp2d for the 15 heatmap joints, mapped through the crop; frames
-  with a 2D label more than --far-outside px beyond the 1280x800 image, or whose 2D disagrees by more
-  than --max-2d-error px with the projection of the 3D through the dataset lens (checked where that
-  projection falls inside the image), are counted skips;
+- `pts2d_fisheye` (full-image px) -> kp2d for the 15 heatmap joints, mapped through the crop. A bad 2D
+  label: non-finite, more than --far-outside px beyond the 1280x800 image, or more than --max-2d-error px
+  from the projection of the 3D through the dataset lens (checked where that projection falls inside the
+  image). A training frame with a bad 2D label, or a missing / null / malformed `pts2d_fisheye`, is a
+  counted skip. Every val / test frame with usable 3D is kept (all are scored): a bad 2D label makes
+  that joint unlabelled (counted in summary.json `counted.joints_unlabelled` per reason), and an
+  unusable `pts2d_fisheye` is replaced by the projected 3D (`counted.frames_2d_from_3d` per reason);
+- a missing / null / malformed / non-finite `pts3d_fisheye` is a counted skip in every split;
 - the image is cropped crop x crop (default 800) centred on the principal point and resized to size x
   size (default 368); the stored camera is XR_EGOPOSE_RAW cropped and resized the same way, so
   stored_camera.project(pose3d) reproduces kp2d;
-- visibility: 2 inside the stored image, 0 outside (the dataset has no occlusion flags);
+- visibility: 2 inside the stored image, 1 outside with the true (outside) x, y kept, 0 unlabelled (the
+  dataset has no occlusion flags);
 - split from the set folder (TrainSet -> train, TestSet -> test, ValSet -> val); a character of the
   official split lists found under another set is an error; the clip name gives the action category;
   `char_height` is kept in the json (None when missing or null).
@@ -34,9 +39,9 @@ import numpy as np
 from ..actions import action_category, clip_name
 from ..camera import XR_EGOPOSE_RAW, centered_crop_box
 from ..data.sample import Sample, make_meta
-from ..data.shards import Chunk, Skip, run_recipe
+from ..data.shards import Chunk, Count, Skip, run_recipe
 from ..images import crop_and_resize, read_image
-from ..skeleton import HEATMAP_JOINTS, JOINTS
+from ..skeleton import HEATMAP_JOINTS, HEATMAP_TO_POSE, JOINTS
 from .common import apply_affine, check_options, chunked, crop_camera, finish, recipe_parser, sample_key
 
 SOURCE = "xr_egopose"
@@ -103,25 +108,49 @@ def plan_chunks(root: Path, sets: Sequence[str], chunk_size: int) -> list[Chunk]
     return chunks
 
 
-def parse_frame(d: dict, path: Path, opts: Options) -> Skip | tuple[np.ndarray, np.ndarray]:
-    """A per-frame JSON -> (pose3d (16, 3) metres, kp2d (15, 2) full-image px), or a Skip."""
+def _field(d: dict, field: str, rows: int, n: int, path: Path) -> Skip | np.ndarray:
+    """d[field] as a (rows, n) float array, or the Skip it earns."""
+    value = d.get(field)
+    if value is None:
+        return Skip(f"missing or null {field}", str(path))
+    try:
+        arr = np.asarray(value, np.float64)
+    except (ValueError, TypeError):
+        return Skip(f"malformed {field}", str(path))
+    if arr.shape != (rows, n):
+        return Skip(f"{field} shape disagrees with the joints list",
+                    f"{path}: {field} is {arr.shape}, joints list has {n}")
+    return arr
+
+
+def label_problems(kp2d: np.ndarray, pose3d: np.ndarray, path: Path, opts: Options) -> dict[int, Skip]:
+    """Heatmap joint -> the Skip its 2D label (15, 2) full-image px earns, for the bad ones, worst kind
+    first: non-finite, far outside the image, disagreeing with the projected 3D (16, 3) metres."""
+    raw = XR_EGOPOSE_RAW
+    finite = np.isfinite(kp2d).all(1)
+    bad = {int(j): Skip("non-finite coordinates", f"{path}: {HEATMAP_JOINTS[j]}") for j in np.flatnonzero(~finite)}
+    xy = np.where(finite[:, None], kp2d, 0.0)
+    outside = np.max([-0.5 - xy[:, 0], xy[:, 0] - (raw.width - 0.5), -0.5 - xy[:, 1], xy[:, 1] - (raw.height - 0.5)], 0)
+    for j in np.flatnonzero(outside > opts.far_outside):
+        bad.setdefault(int(j), Skip("2D label far outside the image",
+                                    f"{path}: {HEATMAP_JOINTS[j]} at ({xy[j, 0]:.0f}, {xy[j, 1]:.0f})"))
+    projected = raw.project(pose3d[HEATMAP_TO_POSE])
+    checked = raw.in_image(projected) & np.isfinite(projected).all(-1)
+    err = np.where(checked, np.linalg.norm(xy - np.nan_to_num(projected), axis=-1), 0.0)
+    for j in np.flatnonzero(err > opts.max_2d_error):
+        bad.setdefault(int(j), Skip("2D label disagrees with the projected 3D",
+                                    f"{path}: {HEATMAP_JOINTS[j]} off by {err[j]:.1f} px"))
+    return bad
+
+
+def parse_frame(d: dict, path: Path, opts: Options,
+                scored: bool = False) -> Skip | tuple[np.ndarray, np.ndarray, list[Count]]:
+    """A per-frame JSON -> (pose3d (16, 3) metres, kp2d (15, 2) full-image px, NaN where unlabelled, the
+    Counts of its repairs), or a Skip. scored (val / test): bad 2D unlabels joints instead of skipping."""
     joints = d.get("joints")
     if not isinstance(joints, list) or not all(isinstance(j, dict) and isinstance(j.get("name"), str) for j in joints):
         return Skip("missing or malformed joints list", str(path))
     names = [j["name"][len(JOINT_PREFIX):] if j["name"].startswith(JOINT_PREFIX) else j["name"] for j in joints]
-    arrays = {}
-    for field, dim in (("pts2d_fisheye", 2), ("pts3d_fisheye", 3)):
-        value = d.get(field)
-        if value is None:
-            return Skip(f"missing or null {field}", str(path))
-        try:
-            arr = np.asarray(value, np.float64)
-        except (ValueError, TypeError):
-            return Skip(f"malformed {field}", str(path))
-        if arr.shape != (dim, len(names)):
-            return Skip(f"{field} shape disagrees with the joints list",
-                        f"{path}: {field} is {arr.shape}, joints list has {len(names)}")
-        arrays[field] = arr
     where: dict[str, int] = {}
     for i, n in enumerate(names):
         if n in JOINTS and n in where:
@@ -130,28 +159,26 @@ def parse_frame(d: dict, path: Path, opts: Options) -> Skip | tuple[np.ndarray, 
     missing = [n for n in JOINTS if n not in where]
     if missing:
         return Skip("missing joint", f"{path}: {missing}")
-    pose3d = arrays["pts3d_fisheye"][:, [where[n] for n in JOINTS]].T / 100.0
-    kp2d = arrays["pts2d_fisheye"][:, [where[n] for n in HEATMAP_JOINTS]].T
-    if not (np.isfinite(pose3d).all() and np.isfinite(kp2d).all()):
+    pts2d = _field(d, "pts2d_fisheye", 2, len(names), path)
+    pts3d = _field(d, "pts3d_fisheye", 3, len(names), path)
+    if isinstance(pts2d, Skip) and not scored:
+        return pts2d
+    if isinstance(pts3d, Skip):
+        return pts3d
+    pose3d = pts3d[:, [where[n] for n in JOINTS]].T / 100.0
+    if not np.isfinite(pose3d).all():
         return Skip("non-finite coordinates", str(path))
-    raw = XR_EGOPOSE_RAW
-    outside = np.maximum.reduce([-0.5 - kp2d[:, 0], kp2d[:, 0] - (raw.width - 0.5),
-                                 -0.5 - kp2d[:, 1], kp2d[:, 1] - (raw.height - 0.5), np.zeros(len(kp2d))])
-    if (outside > opts.far_outside).any():
-        j = int(np.argmax(outside))
-        return Skip("2D label far outside the image",
-                    f"{path}: {HEATMAP_JOINTS[j]} at ({kp2d[j, 0]:.0f}, {kp2d[j, 1]:.0f})")
-    projected = raw.project(pose3d[[JOINTS.index(n) for n in HEATMAP_JOINTS]])
-    checked = raw.in_image(projected) & np.isfinite(projected).all(-1)
-    err = np.where(checked, np.linalg.norm(kp2d - np.nan_to_num(projected), axis=-1), 0.0)
-    if (err > opts.max_2d_error).any():
-        j = int(np.argmax(err))
-        return Skip("2D label disagrees with the projected 3D",
-                    f"{path}: {HEATMAP_JOINTS[j]} off by {err[j]:.1f} px")
-    return pose3d, kp2d
+    if isinstance(pts2d, Skip):
+        return pose3d, XR_EGOPOSE_RAW.project(pose3d[HEATMAP_TO_POSE]), [Count("frames_2d_from_3d", pts2d.reason)]
+    kp2d = pts2d[:, [where[n] for n in HEATMAP_JOINTS]].T
+    bad = label_problems(kp2d, pose3d, path, opts)
+    if bad and not scored:
+        return next(iter(bad.values()))
+    kp2d[list(bad)] = np.nan
+    return pose3d, kp2d, [Count("joints_unlabelled", skip.reason) for skip in bad.values()]
 
 
-def produce(chunk: Chunk, opts: Options) -> Iterator[Sample | Skip]:
+def produce(chunk: Chunk, opts: Options) -> Iterator[Sample | Skip | Count]:
     cam_dir, set_name, char, env, frames = chunk.payload
     cam_dir = Path(cam_dir)
     raw = XR_EGOPOSE_RAW
@@ -173,11 +200,11 @@ def produce(chunk: Chunk, opts: Options) -> Iterator[Sample | Skip]:
         if not isinstance(d, dict):
             yield Skip("unreadable json", f"{jpath}: not an object")
             continue
-        parsed = parse_frame(d, jpath, opts)
+        parsed = parse_frame(d, jpath, opts, scored=chunk.split != "train")
         if isinstance(parsed, Skip):
             yield parsed
             continue
-        pose3d, kp_raw = parsed
+        pose3d, kp_raw, counts = parsed
         image = read_image(ppath)
         if image is None:
             yield Skip("unreadable image", str(ppath))
@@ -190,13 +217,16 @@ def produce(chunk: Chunk, opts: Options) -> Iterator[Sample | Skip]:
         image, affine = crop_and_resize(image, x0, y0, opts.crop, opts.size)
         camera = crop_camera(raw, x0, y0, opts.crop, opts.size)
         xy = apply_affine(affine, kp_raw)
-        kp2d = np.concatenate([xy, np.where(camera.in_image(xy), 2.0, 0.0)[:, None]], 1).astype(np.float32)
+        labelled = np.isfinite(xy).all(1)
+        vis = np.where(labelled, np.where(camera.in_image(xy), 2.0, 1.0), 0.0)
+        kp2d = np.concatenate([np.where(labelled[:, None], xy, 0.0), vis[:, None]], 1).astype(np.float32)
         action = d.get("action") if isinstance(d.get("action"), str) else None
         height = d.get("char_height")
         meta = make_meta(SOURCE, chunk.split, camera, subject=char, sequence=env, frame=frame,
                          action=clip_name(action) if action else None, action_category=action_category(action),
                          set=set_name, env=env, char_height=float(height) if isinstance(height, (int, float)) else None,
                          image_file=f"{set_name}/{char}/{env}/cam_down/rgba/{ppath.name}")
+        yield from counts
         yield Sample(key=sample_key(char, env, f"{frame:06d}"), kp2d=kp2d, meta=meta, image=image,
                      pose3d=pose3d.astype(np.float32), image_format=opts.image_format)
 
@@ -207,9 +237,10 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--sets", nargs="+", default=list(SET_SPLITS), choices=list(SET_SPLITS))
     p.add_argument("--crop", type=int, default=800, help="square crop side centred on the principal point (px)")
     p.add_argument("--far-outside", type=float, default=300.0,
-                   help="skip frames with a 2D label this many px beyond the 1280x800 image")
+                   help="a 2D label this many px beyond the 1280x800 image is bad (training frame skipped, "
+                        "val / test joint unlabelled)")
     p.add_argument("--max-2d-error", type=float, default=20.0,
-                   help="skip frames whose in-image 2D differs this much (px) from the projected 3D")
+                   help="an in-image 2D label this far (px) from the projected 3D is bad (as --far-outside)")
     args = p.parse_args(argv)
     if not args.root.is_dir():
         p.error(f"--root {args.root}: not a directory")

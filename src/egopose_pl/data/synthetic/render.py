@@ -7,9 +7,10 @@ The room is an axis-aligned box (floor y = 0, walls, ceiling): each pixel's ray 
 pixel grid, computed once per camera) is intersected with the box and textured from procedural images.
 
 Visibility of a joint (`joint_visibility`) is a depth test along the ray to the joint against dense
-sphere chains of every body part: self-occluded (1) when another part's surface is nearer than the
-joint's own parts' surface, outside (0) when off the image or outside the image circle, else visible
-(2). The same test runs with and without images (pose-only mode).
+sphere chains of every body part: visible (2), or labelled but not visible (1) when another part's
+surface is nearer than the joint's own parts' surface or when off the image or outside the image circle
+(x, y stay the true projection); 0 only where the projection is not finite. The same test runs with and
+without images (pose-only mode).
 """
 
 from __future__ import annotations
@@ -115,9 +116,9 @@ def joint_visibility(kp_cam: np.ndarray, spheres: np.ndarray, radii: np.ndarray,
     """Visibility 0/1/2 of the 15 heatmap joints.
 
     kp_cam (T, 15, 3) camera-frame joints, spheres (T, S, 3) camera-frame sphere centres with radii (S,)
-    and part index owner (S,), uv (T, 15, 2) their projections. 0: outside the image or the image
-    circle; 1: another part's surface is nearer along the joint's ray than the joint's own parts' surface
-    (1 mm tolerance); 2: visible.
+    and part index owner (S,), uv (T, 15, 2) their projections. 0: uv not finite; 1: outside the image or
+    the image circle, or another part's surface is nearer along the joint's ray than the joint's own parts'
+    surface (1 mm tolerance); 2: visible.
     """
     dist = np.linalg.norm(kp_cam, axis=-1)  # (T, K)
     u = kp_cam / np.maximum(dist, 1e-9)[..., None]
@@ -131,9 +132,10 @@ def joint_visibility(kp_cam: np.ndarray, spheres: np.ndarray, radii: np.ndarray,
     own_entry = np.minimum(np.where(own, entry, np.inf).min(-1), dist)
     other_entry = np.where(~own, entry, np.inf).min(-1)
     theta = np.arctan2(np.hypot(kp_cam[..., 0], kp_cam[..., 1]), kp_cam[..., 2])
-    inside = camera.in_image(uv) & (theta <= image_circle_theta(camera)) & np.isfinite(uv).all(-1)
-    vis = np.where(other_entry < own_entry - 1e-3, 1, 2)
-    return np.where(inside, vis, 0).astype(np.float32)
+    finite = np.isfinite(uv).all(-1)
+    inside = finite & camera.in_image(uv) & (theta <= image_circle_theta(camera))
+    vis = np.where(inside & (other_entry >= own_entry - 1e-3), 2, 1)
+    return np.where(finite, vis, 0).astype(np.float32)
 
 
 # -- appearance ----------------------------------------------------------------------------------------
