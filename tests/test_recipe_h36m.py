@@ -112,8 +112,8 @@ def test_protocol1_samples_match(fixture, tmp_path):
         assert (s.kp2d[heat_toes] == 0).all()
         assert labelled.sum() >= 10
         not_toe = ~np.isin(np.arange(15), heat_toes)
-        np.testing.assert_array_equal(labelled, cam.in_image(proj) & not_toe)  # 2 inside the crop, else 0
-        assert set(s.kp2d[labelled, 2].tolist()) <= {2.0}
+        np.testing.assert_array_equal(labelled, not_toe)  # every joint with 3D is labelled
+        np.testing.assert_array_equal(s.kp2d[not_toe, 2], np.where(cam.in_image(proj[not_toe]), 2.0, 1.0))
     pinned = samples["S1_Directions_1_54138969_000001"]
     assert pinned.meta["action"] == "Directions" and pinned.meta["camera_id"] == "54138969"
 

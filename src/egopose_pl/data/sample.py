@@ -3,7 +3,8 @@
 Members of a sample `<key>` (keys contain no dots):
   <key>.jpg | <key>.png   RGB image as stored (absent in pose-only samples)
   <key>.kp2d.npy          float32 (15, 3): x, y in stored-image pixels, visibility 0 unlabelled,
-                          1 labelled but occluded, 2 visible (heatmap joint order, skeleton.HEATMAP_JOINTS)
+                          1 labelled but not visible (occluded, or out of view: x, y outside the image),
+                          2 visible (heatmap joint order, skeleton.HEATMAP_JOINTS)
   <key>.pose3d.npy        float32 (16, 3), metres, camera frame, absolute (skeleton.JOINTS); absent
                           when the source has no 3D
   <key>.pose3d_mask.npy   bool (16,): which joints of pose3d are known (absent = all known)

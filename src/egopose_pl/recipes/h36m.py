@@ -17,7 +17,8 @@ with 3D.
   official 2D), image size read from the image (some are 1000x1002); cropped + resized with the person
   box, so stored_camera.project(pose3d) gives kp2d.
 - 2D: `part` (checked against the projection of S: frames off by more than --max-2d-error px are
-  counted skips) mapped through the crop; visibility 2 inside the stored image, 0 outside or unlabelled.
+  counted skips) mapped through the crop; visibility 2 inside the stored image, 1 outside it (labelled,
+  coordinates kept: the heatmap loss trains an empty map there), 0 unlabelled.
 - 3D: the 17 H36M joints -> our 16 by name (skeleton.H36M_MAP: Neck <- thorax, Head <- head); H36M has
   no toes: their pose3d rows are zeros and pose3d_mask is False there (kp2d visibility 0).
 - splits by subject, --protocol 1: train S1 S5 S6 S7 S8, test S9 S11 (MPJPE); --protocol 2: train
@@ -199,7 +200,7 @@ def produce(chunk: Chunk, images_dir: str, cameras: dict, size: int, box_scale: 
         crop, crop_xy, box = person_crop(image, center, scale * 200.0 * box_scale, size, xy, labelled)
         stored = crop_camera(cam, *box, size)
         kp_xy, kp_ok = map_joints(crop_xy, H36M_JOINTS, H36M_MAP, HEATMAP_JOINTS, labelled)
-        vis = np.where(kp_ok & stored.in_image(kp_xy), 2.0, 0.0)
+        vis = np.where(kp_ok, np.where(stored.in_image(kp_xy), 2.0, 1.0), 0.0)
         kp2d = np.concatenate([np.where(kp_ok[:, None], kp_xy, 0.0), vis[:, None]], 1).astype(np.float32)
         pose3d, mask = map_joints(S[:, :3], H36M_JOINTS, H36M_MAP, JOINTS, known)
         meta = make_meta(SOURCE, chunk.split, stored, subject=subject, sequence=f"{action}_{cam_id}", frame=frame,
