@@ -249,13 +249,14 @@ def test_corruption_sigma_grows_where_pixels_per_cm_are_few():
     pose[JOINTS.index("LeftFoot")] = far[0]
     pose[ROOT_IDX] = near[0]
     kp = np.concatenate([cam.project(pose[HEATMAP_TO_POSE]), np.full((15, 1), 2.0)], -1).astype(np.float32)
-    clean = CorruptionConfig(jitter_prob=0, miss_prob=0, swap_prob=0)
+    fixed = {"density_prob": 1.0, "peak_range": (1.0, 1.0), "split_prob": 0.0, "jitter_prob": 0, "miss_prob": 0}
+    clean = CorruptionConfig(**fixed, swap_prob=0)
     maps = corrupt_heatmaps(kp, cam, pose, 368, 47, 1.5, clean, np.random.default_rng(0))
     foot, neck = HEATMAP_JOINTS.index("LeftFoot"), HEATMAP_JOINTS.index("Neck")
     assert (maps[foot] > 0.5).sum() > 2 * (maps[neck] > 0.5).sum()
     missed = corrupt_heatmaps(kp, cam, pose, 368, 47, 1.5, CorruptionConfig(miss_prob=1.0), np.random.default_rng(0))
     assert (missed == 0).all()
-    swapped = corrupt_heatmaps(kp, cam, pose, 368, 47, 1.5, CorruptionConfig(jitter_prob=0, miss_prob=0, swap_prob=1.0),
+    swapped = corrupt_heatmaps(kp, cam, pose, 368, 47, 1.5, CorruptionConfig(**fixed, swap_prob=1.0),
                                np.random.default_rng(0))
     moved = [j for j in range(15) if not np.allclose(swapped[j], maps[j])]
     assert len(moved) == 2 and HEATMAP_JOINTS[moved[0]].replace("Left", "Right") == HEATMAP_JOINTS[moved[1]]
