@@ -10,8 +10,9 @@ Grid convention (pixel-centre aligned, like cv2.resize): heatmap cell j covers i
 Targets are unnormalised Gaussians (peak 1) around float centres. A labelled joint (visibility > 0) has
 weight 1; when its centre falls outside the grid (a hand out of view) its target is the all-zero map, so
 the network learns an empty map there. An unlabelled joint (visibility 0) has an all-zero map and weight 0.
-Decoding takes the argmax and refines it with a parabola through the log of 3 consecutive cells on each axis (exact for a Gaussian); on the
-first / last cell of an axis (corners included) the 3-cell window is shifted inwards.
+Decoding takes the argmax and refines it with a parabola through the log of 3 consecutive cells on each
+axis (exact for a Gaussian); on the first / last cell of an axis (corners included) the 3-cell window is
+shifted inwards.
 """
 
 from __future__ import annotations

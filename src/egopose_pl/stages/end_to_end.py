@@ -19,8 +19,9 @@ class EndToEnd(EgoPoseStage):
     input size must equal this module's (a mismatch is an error naming the file). Loss: lambda_2d x the
     per-sample heatmap SSE (models.losses.heatmap_sse: summed over the labelled joints' maps, like the
     reconstruction term, so lambda_2d balances it against the 3D terms at any heatmap size) + the lifting
-    loss, 3D terms only where has_3d, reconstruction against the (detached) predicted heatmaps. A saved EndToEnd checkpoint holds all weights, so rebuilding
-    it (stages.load_stage) does not read the two stage files again.
+    loss, 3D terms only where has_3d, reconstruction against the (detached) predicted heatmaps. A saved
+    EndToEnd checkpoint holds all weights, so rebuilding it (stages.load_stage) does not read the two stage
+    files again.
     """
 
     monitor = ("val/mpjpe_mm", "min")
