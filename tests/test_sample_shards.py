@@ -13,7 +13,7 @@ from egopose_pl.data import sample as S
 from egopose_pl.data.shards import Chunk, ShardWriter, Skip, check_shards, expand_paths, iter_raw_samples, run_recipe
 
 
-def make_sample(key="s0", seed=0, with_3d=True, with_image=True, split="train", source="unit"):
+def make_sample(key="s0", seed=0, with_3d=True, with_image=True, split="train", source="unit", heatmaps=None):
     rng = np.random.default_rng(seed)
     cam = xr_egopose_camera(800, 64) if with_image else xr_egopose_camera()
     pose = (rng.normal(0, 0.3, (16, 3)) + [0, 0, 1.0]).astype(np.float32)
@@ -23,7 +23,8 @@ def make_sample(key="s0", seed=0, with_3d=True, with_image=True, split="train", 
     image = rng.integers(0, 255, (64, 64, 3), dtype=np.uint8) if with_image else None
     meta = S.make_meta(source, split, cam, subject="subj", sequence="seq", frame=seed, action="walking",
                        action_category=8)
-    return S.Sample(key=key, kp2d=kp, meta=meta, image=image, pose3d=pose if with_3d else None, image_format="png")
+    return S.Sample(key=key, kp2d=kp, meta=meta, image=image, pose3d=pose if with_3d else None, image_format="png",
+                    heatmaps=heatmaps)
 
 
 def test_round_trip_is_exact():
@@ -33,7 +34,10 @@ def test_round_trip_is_exact():
     assert np.array_equal(back.kp2d, s.kp2d) and np.array_equal(back.pose3d, s.pose3d)
     assert np.array_equal(back.image, s.image)  # png is lossless
     pose_only = S.decode(S.encode(make_sample(with_image=False, with_3d=False)))
-    assert pose_only.image is None and pose_only.pose3d is None
+    assert pose_only.image is None and pose_only.pose3d is None and pose_only.heatmaps is None
+    maps = np.random.default_rng(0).random((15, 5, 5)).astype(np.float16)
+    with_maps = S.decode(S.encode(make_sample(heatmaps=maps)))
+    assert with_maps.heatmaps.dtype == np.float16 and np.array_equal(with_maps.heatmaps, maps)
 
 
 @pytest.mark.parametrize("mutate,message", [
@@ -48,6 +52,11 @@ def test_round_trip_is_exact():
     (lambda s: s.meta.__setitem__("camera", {"model": "nope"}), "json 'camera'"),
     (lambda s: setattr(s, "image", s.image[:, :32]), "but the camera says"),
     (lambda s: setattr(s, "pose3d_mask", np.ones(16, bool)[:5]), "pose3d_mask.npy must be bool"),
+    (lambda s: setattr(s, "heatmaps", np.zeros((15, 7, 6), np.float16)), r"heatmaps.npy must be float16 \(15, h, h\)"),
+    (lambda s: setattr(s, "heatmaps", np.zeros((14, 7, 7), np.float16)), "heatmaps.npy must be float16"),
+    (lambda s: setattr(s, "heatmaps", np.zeros((15, 2, 2), np.float16)), "with h >= 3"),
+    (lambda s: setattr(s, "heatmaps", np.zeros((15, 7, 7), np.float32)), "heatmaps.npy must be float16.*float32"),
+    (lambda s: setattr(s, "heatmaps", np.full((15, 7, 7), np.inf, np.float16)), "heatmaps.npy has non-finite"),
 ])
 def test_validation_errors_name_the_reason(mutate, message):
     s = make_sample()
@@ -69,6 +78,12 @@ def test_decode_errors_name_shard_key_and_member():
         S.decode(dict(raw, **{"1.kp2d.npy": raw["kp2d.npy"]}), "x.tar")
     with pytest.raises(S.SampleError, match="json does not parse"):
         S.decode(dict(raw, json=b"{"), "x.tar")
+    wide = S.npy_bytes(np.zeros((15, 7, 7), np.float32))
+    with pytest.raises(S.SampleError, match=r"x.tar: sample 'frame7': heatmaps.npy must be float16"):
+        S.decode(dict(raw, **{"heatmaps.npy": wide}), "x.tar")
+    nan = S.npy_bytes(np.full((15, 7, 7), np.nan, np.float16))
+    with pytest.raises(S.SampleError, match=r"x.tar: sample 'frame7': heatmaps.npy has non-finite"):
+        S.decode(dict(raw, **{"heatmaps.npy": nan}), "x.tar", decode_images=False)
 
 
 def test_pickled_arrays_are_refused():
@@ -143,7 +158,8 @@ def test_expand_paths(tmp_path):
 
 @pytest.fixture
 def damaged_shards(tmp_path):
-    """good.tar (3 samples), truncated.tar, bad.tar with a corrupt image, a NaN pose and a missing key."""
+    """good.tar (3 samples), truncated.tar, bad.tar with a corrupt image, a NaN pose, a missing key and
+    heatmaps.npy of the wrong shape, dtype or with an infinity."""
     with ShardWriter(tmp_path, "good", max_count=10) as w:
         for i in range(3):
             w.write(make_sample(f"g{i}", i))
@@ -152,13 +168,17 @@ def damaged_shards(tmp_path):
     (tmp_path / "truncated.tar").write_bytes(data[: len(data) // 2 + 100])
     members = []
     for key, mutate in (("corrupt", lambda r: r.update(png=b"\xff\xd8 broken")),
-                        ("nanpose", None), ("nokp", lambda r: r.pop("kp2d.npy")), ("fine", lambda r: None)):
+                        ("nanpose", None), ("nokp", lambda r: r.pop("kp2d.npy")), ("fine", lambda r: None),
+                        ("mapshape", lambda r: r.update({"heatmaps.npy": S.npy_bytes(np.zeros((15, 7), np.float16))})),
+                        ("mapdtype", lambda r: r.update({"heatmaps.npy": S.npy_bytes(np.zeros((15, 7, 7)))})),
+                        ("mapinf", lambda r: r.update({"heatmaps.npy": S.npy_bytes(np.full((15, 7, 7), np.inf,
+                                                                                           np.float16))}))):
         s = make_sample(key)
         if mutate is None:
             raw = S.encode(s)
             p = s.pose3d.copy()
             p[3, 1] = np.nan
-            raw["pose3d.npy"] = S._npy_bytes(p)
+            raw["pose3d.npy"] = S.npy_bytes(p)
         else:
             raw = S.encode(s)
             mutate(raw)
@@ -183,6 +203,10 @@ def test_check_reports_each_damage(damaged_shards):
     assert "png does not decode" in reasons[("bad.tar", "corrupt")]
     assert "pose3d.npy has non-finite" in reasons[("bad.tar", "nanpose")]
     assert "missing kp2d.npy" in reasons[("bad.tar", "nokp")]
+    assert "heatmaps.npy must be float16 (15, h, h) with h >= 3, got float16 (15, 7)" in reasons[("bad.tar",
+                                                                                                  "mapshape")]
+    assert "got float64 (15, 7, 7)" in reasons[("bad.tar", "mapdtype")]
+    assert "heatmaps.npy has non-finite" in reasons[("bad.tar", "mapinf")]
     assert any(shard == "truncated.tar" and "damaged tar" in r for (shard, _), r in reasons.items())
     assert report.by_source["unit"] == report.samples
     assert report.samples >= 3 + 1  # good shard + "fine" (+ any complete samples before the truncation)
@@ -196,6 +220,7 @@ def test_data_check_cli_json_and_exit_status(damaged_shards):
     assert out["samples"] == 3 and out["by_source"] == {"unit": 3} and out["errors"] == []
     bad = subprocess.run(exe + [str(damaged_shards / "bad.tar")], capture_output=True, text=True)
     assert bad.returncode == 1 and "BAD" in bad.stdout and "nanpose" in bad.stdout
+    assert "bad.tar mapinf: heatmaps.npy has non-finite values" in bad.stdout
     missing = subprocess.run(exe + [str(damaged_shards / "nope.tar")], capture_output=True, text=True)
     assert missing.returncode == 2 and "nope.tar" in missing.stderr
 

@@ -1,6 +1,6 @@
 """`egopose` command line.
 
-Tool commands (argparse): `data check`, `evaluate`, `export`, `infer`, `demo`, `experiment`. Everything else
+Tool commands (argparse): `data check`, `evaluate`, `export`, `infer`, `heatmaps`, `demo`, `experiment`. Everything else
 (`fit`, `validate`, `test`, `predict`) goes to LightningCLI.
 """
 
@@ -56,6 +56,7 @@ TOOL_COMMANDS = {
     "export": _lazy("egopose_pl.export:main"),
     "evaluate": _lazy("egopose_pl.evaluate:main"),
     "infer": _lazy("egopose_pl.infer:main"),
+    "heatmaps": _lazy("egopose_pl.stage1_heatmaps:main"),
     "demo": _lazy("egopose_pl.experiments:demo_main"),
     "experiment": _lazy("egopose_pl.experiments:experiment_main"),
 }

@@ -34,6 +34,7 @@ import numpy as np
 
 from ..camera import Camera
 from ..skeleton import FLIP_PERM, HEATMAP_FLIP_PERM
+from .heatmaps import grid_affine
 
 
 @dataclass(frozen=True)
@@ -187,6 +188,24 @@ class Geometry:
             return out
         return cv2.warpAffine(image, self.affine[:2], (w, h), dst=out, flags=cv2.INTER_LINEAR,
                               borderMode=cv2.BORDER_CONSTANT, borderValue=0)
+
+    def warp_heatmaps(self, maps: np.ndarray, stored_size: tuple[int, int], out: np.ndarray) -> np.ndarray:
+        """Stored heatmaps (K, h, h), grid over the stored W x H image (`stored_size`; cell j centred at stored
+        px (j + 0.5) * W / h - 0.5), through every step at once -> `out` (K, h', h') float32 on the current
+        image's grid (the same convention): the affine of `warp` expressed in cells, one cv2.warpAffine of
+        the K channels (bilinear, zero outside); a flip also swaps the left/right maps (HEATMAP_FLIP_PERM).
+        Where that affine is the identity (a resize, no augmentation) the maps are copied."""
+        h, h_out = maps.shape[-1], out.shape[-1]
+        cells = np.linalg.inv(grid_affine(h_out, self.camera.width, self.camera.height)) @ self.affine \
+            @ grid_affine(h, *stored_size)
+        order = HEATMAP_FLIP_PERM if self.flipped else np.arange(len(maps))
+        if h == h_out and np.allclose(cells, np.eye(3), atol=1e-9):
+            out[...] = maps[order]
+            return out
+        warped = cv2.warpAffine(np.ascontiguousarray(maps.transpose(1, 2, 0), dtype=np.float32), cells[:2],
+                                (h_out, h_out), flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=0)
+        out[...] = warped.reshape(h_out, h_out, -1).transpose(2, 0, 1)[order]
+        return out
 
 
 def _chance(rng: np.random.Generator, p: float) -> bool:

@@ -7,7 +7,9 @@ The datasets therefore yield whole batches and the DataLoaders run with batch_si
 
 Pose-only mode decodes no images; `input_heatmaps` are detector-like maps from the 2D labels
 (corruption.py), drawn from the training random stream in training and seeded by the sample key
-otherwise (the same maps on every pass).
+otherwise (the same maps on every pass), or, for a source with `lifter_input: stored`, the sample's
+stored `heatmaps.npy` (a real stage-1 network's maps) moved by the same geometry as the labels
+(augment.Geometry.warp_heatmaps).
 """
 
 from __future__ import annotations
@@ -121,7 +123,16 @@ class BatchBuilder:
         except ValueError as e:  # e.g. a rotation asked of a lens that is not radially symmetric
             raise SampleError(shard, sample.key, f"augmentation: {e}") from None
         kp2d, pose3d, mask = geo.labels()
-        if transform.pose_only:
+        if transform.pose_only and source.lifter_input == "stored":
+            stored, h = sample.heatmaps, transform.codec.heatmap_size
+            if stored is None:
+                raise SampleError(shard, sample.key, "no heatmaps.npy (its source has lifter_input: stored; "
+                                                     "`egopose heatmaps` writes them)")
+            if stored.shape[-1] != h:
+                raise SampleError(shard, sample.key, f"heatmaps.npy is {stored.shape[-1]}x{stored.shape[-1]}, a "
+                                                     f"{size} px model input takes {h}x{h}")
+            geo.warp_heatmaps(stored, (sample.camera.width, sample.camera.height), out=arrays["input_heatmaps"][row])
+        elif transform.pose_only:
             corruption_rng = rng if transform.train else np.random.default_rng(zlib.crc32(sample.key.encode()))
             arrays["input_heatmaps"][row] = corrupt_heatmaps(kp2d, geo.camera, pose3d, transform.codec,
                                                              transform.corruption, corruption_rng)

@@ -34,7 +34,8 @@ class EgoPoseDataModule(L.LightningDataModule):
             heatmap side follows from it (heatmaps.heatmap_size_for: 368 -> 47).
         sigma: heatmap Gaussian sigma in heatmap pixels.
         batches_per_epoch: training batches per epoch (per rank).
-        pose_only: no images; `input_heatmaps` rendered from 2D with `corruption`.
+        pose_only: no images; `input_heatmaps` rendered from 2D with `corruption`, or the stored
+            heatmaps.npy of a source with lifter_input "stored".
         augment / corruption: probabilities and ranges of each part.
         shuffle_buffer: raw samples held per training source and worker for shuffling.
         seed: base seed of every training random choice.

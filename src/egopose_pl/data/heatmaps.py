@@ -44,6 +44,13 @@ def heatmap_to_image(xy, image_size: int, heatmap_size: int):
     return (xy + 0.5) * stride - 0.5
 
 
+def grid_affine(heatmap_size: int, width: int, height: int) -> np.ndarray:
+    """(3, 3) affine taking heatmap cells (x, y) of an h x h grid over a width x height image to image pixels:
+    (j + 0.5) * width / h - 0.5 on x, the same with height on y (heatmap_to_image per axis)."""
+    sx, sy = width / heatmap_size, height / heatmap_size
+    return np.array([[sx, 0.0, 0.5 * sx - 0.5], [0.0, sy, 0.5 * sy - 0.5], [0.0, 0.0, 1.0]])
+
+
 def encode(kp2d, image_size: int, heatmap_size: int, sigma=DEFAULT_SIGMA, out=None):
     """kp2d (..., K, 3) [x, y, v] in image pixels -> heatmaps (..., K, h, h) and weights (..., K).
 

@@ -7,6 +7,10 @@ Members of a sample `<key>` (keys contain no dots):
   <key>.pose3d.npy        float32 (16, 3), metres, camera frame, absolute (skeleton.JOINTS); absent
                           when the source has no 3D
   <key>.pose3d_mask.npy   bool (16,): which joints of pose3d are known (absent = all known)
+  <key>.heatmaps.npy      float16 (15, h, h), h >= 3, finite: a 2D detector's heatmaps of the stored image
+                          (optional; heatmap joint order). The grid covers the stored W x H image: cell
+                          (i, j) is centred at stored pixel x = (j + 0.5) * W / h - 0.5, y = (i + 0.5) * H / h - 0.5
+                          (heatmaps.py's convention once the image is resized to the model input)
   <key>.json              source, split, subject, sequence, frame, action, action_category, camera
                           ({model, params, width, height} of the stored image) and source-specific extras
 Arrays are plain .npy (never pickled); images decode with OpenCV.
@@ -31,7 +35,8 @@ from ..skeleton import NUM_HEATMAP_JOINTS, NUM_JOINTS
 KP2D_SHAPE = (NUM_HEATMAP_JOINTS, 3)
 POSE3D_SHAPE = (NUM_JOINTS, 3)
 IMAGE_EXTS = ("jpg", "png")
-MEMBER_EXTS = IMAGE_EXTS + ("kp2d.npy", "pose3d.npy", "pose3d_mask.npy", "json")
+MEMBER_EXTS = IMAGE_EXTS + ("kp2d.npy", "pose3d.npy", "pose3d_mask.npy", "heatmaps.npy", "json")
+ARRAY_MEMBERS = ("kp2d.npy", "pose3d.npy", "pose3d_mask.npy", "heatmaps.npy")
 META_FIELDS = ("source", "split", "subject", "sequence", "frame", "action", "action_category", "camera")
 JPEG_QUALITY = 95
 
@@ -60,7 +65,8 @@ _ORIGINAL = re.compile(r"SampleError: (.*): sample ('[^'\n]*'|\"[^\"\n]*\"): (.*
 
 @dataclass
 class Sample:
-    """One frame. Shapes: kp2d (15, 3), pose3d (16, 3) metres or None, image (H, W, 3) uint8 RGB or None."""
+    """One frame. Shapes: kp2d (15, 3), pose3d (16, 3) metres or None, image (H, W, 3) uint8 RGB or None,
+    heatmaps (15, h, h) float16 or None (a detector's maps on the stored image's grid)."""
 
     key: str
     kp2d: np.ndarray
@@ -68,6 +74,7 @@ class Sample:
     image: np.ndarray | None = None
     pose3d: np.ndarray | None = None
     pose3d_mask: np.ndarray | None = None
+    heatmaps: np.ndarray | None = None
     image_format: str = "jpg"
     extra: dict[str, Any] = field(default_factory=dict)  # decoded-only info (e.g. shard url)
 
@@ -81,7 +88,8 @@ class Sample:
         return self.pose3d is not None
 
 
-def _npy_bytes(array: np.ndarray) -> bytes:
+def npy_bytes(array: np.ndarray) -> bytes:
+    """An array as .npy bytes (never pickled)."""
     buf = io.BytesIO()
     np.save(buf, array, allow_pickle=False)
     return buf.getvalue()
@@ -110,6 +118,17 @@ def _npy_load(data: bytes) -> np.ndarray:
         raise ValueError(f"npy data is {len(data) - offset} bytes, header says {shape} {dtype}")
     array = np.frombuffer(data, dtype, count, offset)
     return array.reshape(shape[::-1]).T.copy() if fortran else array.reshape(shape).copy()
+
+
+def heatmaps_problem(maps) -> str | None:
+    """Why `maps` is not a valid heatmaps.npy member (float16 (15, h, h), h >= 3, finite), or None."""
+    shape, dtype = getattr(maps, "shape", ()), getattr(maps, "dtype", type(maps))
+    if dtype != np.float16 or len(shape) != 3 or shape[0] != NUM_HEATMAP_JOINTS or shape[1] != shape[2] \
+            or shape[1] < 3:
+        return f"heatmaps.npy must be float16 ({NUM_HEATMAP_JOINTS}, h, h) with h >= 3, got {dtype} {shape}"
+    if not np.isfinite(maps).all():
+        return "heatmaps.npy has non-finite values"
+    return None
 
 
 def validate(sample: Sample, shard: str = "<memory>") -> None:
@@ -147,6 +166,8 @@ def validate(sample: Sample, shard: str = "<memory>") -> None:
             fail("pose3d_mask.npy without pose3d.npy")
         if m.shape != (NUM_JOINTS,) or m.dtype != np.bool_:
             fail(f"pose3d_mask.npy must be bool ({NUM_JOINTS},), got {m.dtype} {m.shape}")
+    if sample.heatmaps is not None and (reason := heatmaps_problem(sample.heatmaps)):
+        fail(reason)
     if sample.image is not None:
         img = sample.image
         if img.ndim != 3 or img.shape[2] != 3 or img.dtype != np.uint8:
@@ -160,7 +181,7 @@ def validate(sample: Sample, shard: str = "<memory>") -> None:
 def encode(sample: Sample) -> dict[str, Any]:
     """Sample -> webdataset dict {"__key__": key, ext: bytes}. Validates first."""
     validate(sample)
-    out: dict[str, Any] = {"__key__": sample.key, "kp2d.npy": _npy_bytes(sample.kp2d),
+    out: dict[str, Any] = {"__key__": sample.key, "kp2d.npy": npy_bytes(sample.kp2d),
                            "json": json.dumps(sample.meta, sort_keys=True).encode()}
     if sample.image is not None:
         ext = sample.image_format
@@ -170,9 +191,11 @@ def encode(sample: Sample) -> dict[str, Any]:
             raise SampleError("<memory>", sample.key, f"could not encode image as {ext}")
         out[ext] = buf.tobytes()
     if sample.pose3d is not None:
-        out["pose3d.npy"] = _npy_bytes(sample.pose3d)
+        out["pose3d.npy"] = npy_bytes(sample.pose3d)
     if sample.pose3d_mask is not None:
-        out["pose3d_mask.npy"] = _npy_bytes(sample.pose3d_mask)
+        out["pose3d_mask.npy"] = npy_bytes(sample.pose3d_mask)
+    if sample.heatmaps is not None:
+        out["heatmaps.npy"] = npy_bytes(sample.heatmaps)
     return out
 
 
@@ -211,7 +234,7 @@ def decode(raw: Mapping[str, Any], shard: str | None = None, decode_images: bool
     if not isinstance(meta, dict):
         fail("json is not an object")
     arrays = {}
-    for name in ("kp2d.npy", "pose3d.npy", "pose3d_mask.npy"):
+    for name in ARRAY_MEMBERS:
         if name in members:
             try:
                 arrays[name] = _npy_load(raw[name])
@@ -224,6 +247,7 @@ def decode(raw: Mapping[str, Any], shard: str | None = None, decode_images: bool
             fail(f"{images[0]} does not decode")
     sample = Sample(key=key, kp2d=arrays["kp2d.npy"], meta=meta, image=image,
                     pose3d=arrays.get("pose3d.npy"), pose3d_mask=arrays.get("pose3d_mask.npy"),
+                    heatmaps=arrays.get("heatmaps.npy"),
                     image_format=images[0] if images else "jpg", extra={"shard": shard, "has_image": bool(images)})
     validate(sample, shard)
     return sample

@@ -18,7 +18,7 @@ import tarfile
 from collections import Counter
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Callable, Iterable, Iterator, Sequence
+from typing import Any, Callable, Iterable, Iterator, Mapping, Sequence
 
 import braceexpand
 from tqdm import tqdm
@@ -31,32 +31,53 @@ SUMMARY_FILE = "summary.json"
 DONE_DIR = ".done"
 
 
+class TarWriter:
+    """One tar written as `<path>.tmp` and renamed to `path` by `close` (`abort` deletes it), so a file under
+    its final name is complete. Members get mode 0o644 and mtime 0: the same samples give the same bytes."""
+
+    def __init__(self, path: str | os.PathLike):
+        self.path = Path(path)
+        self.tmp = self.path.with_name(self.path.name + ".tmp")
+        self._tar = tarfile.open(self.tmp, "w")
+
+    def add(self, key: str, members: Mapping[str, bytes]) -> int:
+        """Write `<key>.<ext>` for each ext -> bytes (keys starting with '__' skipped); returns the bytes added."""
+        nbytes = 0
+        for ext, data in members.items():
+            if ext.startswith("__"):
+                continue
+            info = tarfile.TarInfo(f"{key}.{ext}")
+            info.size, info.mode, info.mtime = len(data), 0o644, 0
+            self._tar.addfile(info, io.BytesIO(data))
+            nbytes += len(data)
+        return nbytes
+
+    def close(self) -> None:
+        self._tar.close()
+        os.replace(self.tmp, self.path)
+
+    def abort(self) -> None:
+        self._tar.close()
+        self.tmp.unlink(missing_ok=True)
+
+
 class ShardWriter:
     """Writes samples into `<directory>/<prefix>-NNNNNN.tar`, a new shard every max_count samples or
-    max_size bytes. Each shard appears under its final name only once complete."""
+    max_size bytes. Each shard appears under its final name only once complete (TarWriter)."""
 
     def __init__(self, directory: str | os.PathLike, prefix: str, max_count: int = 1000, max_size: float = 256e6):
         self.directory, self.prefix = Path(directory), prefix
         self.max_count, self.max_size = max_count, max_size
         self.directory.mkdir(parents=True, exist_ok=True)
         self.counts: dict[str, int] = {}
-        self._tar: tarfile.TarFile | None = None
-        self._tmp: Path | None = None
-        self._count = self._size = 0
-
-    def _open(self):
-        name = f"{self.prefix}-{len(self.counts):06d}.tar"
-        self._final = self.directory / name
-        self._tmp = self.directory / (name + ".tmp")
-        self._tar = tarfile.open(self._tmp, "w")
+        self._tar: TarWriter | None = None
         self._count = self._size = 0
 
     def _finish(self):
         if self._tar is None:
             return
         self._tar.close()
-        os.replace(self._tmp, self._final)
-        self.counts[self._final.name] = self._count
+        self.counts[self._tar.path.name] = self._count
         self._tar = None
 
     def write(self, sample: Sample) -> None:
@@ -65,13 +86,9 @@ class ShardWriter:
         if self._tar is not None and (self._count >= self.max_count or self._size + nbytes > self.max_size):
             self._finish()
         if self._tar is None:
-            self._open()
-        for ext, data in members.items():
-            if ext == "__key__":
-                continue
-            info = tarfile.TarInfo(f"{sample.key}.{ext}")
-            info.size, info.mode, info.mtime = len(data), 0o644, 0
-            self._tar.addfile(info, io.BytesIO(data))
+            self._tar = TarWriter(self.directory / f"{self.prefix}-{len(self.counts):06d}.tar")
+            self._count = self._size = 0
+        self._tar.add(sample.key, members)
         self._count += 1
         self._size += nbytes
 
@@ -82,8 +99,7 @@ class ShardWriter:
 
     def abort(self) -> None:
         if self._tar is not None:
-            self._tar.close()
-            self._tmp.unlink(missing_ok=True)
+            self._tar.abort()
             self._tar = None
 
     def __enter__(self):
@@ -185,9 +201,17 @@ def run_recipe(out_dir: str | os.PathLike, chunks: Sequence[Chunk], produce: Cal
             pool.join()
     for split in {c.split for c in chunks}:
         summary.written.setdefault(split, 0)
-    (out_dir / INDEX_FILE).write_text(json.dumps({"shards": dict(sorted(summary.shards.items()))}, indent=1))
-    (out_dir / SUMMARY_FILE).write_text(json.dumps(summary.to_dict(), indent=1))
+    write_index(out_dir, summary)
     return summary
+
+
+def write_index(out_dir: str | os.PathLike, summary: RecipeSummary) -> None:
+    """OUT/index.json (samples per shard) and OUT/summary.json (summary.to_dict()), each replaced atomically."""
+    index = {"shards": dict(sorted(summary.shards.items()))}
+    for name, data in ((INDEX_FILE, index), (SUMMARY_FILE, summary.to_dict())):
+        tmp = Path(out_dir) / f"{name}.{os.getpid()}.tmp"
+        tmp.write_text(json.dumps(data, indent=1))
+        os.replace(tmp, Path(out_dir) / name)
 
 
 def print_summary(summary: RecipeSummary, out_dir) -> None:
@@ -321,8 +345,8 @@ def check_shards(paths: Sequence[str], progress: bool = True) -> CheckReport:
     """Decode and validate every sample; count good samples per source / split / action category,
     and list bad ones. Also flags shards whose sample count disagrees with their index.json."""
     report = CheckReport()
-    indexes: dict[Path, dict[str, int]] = {}  # index.json of each shard folder, read once
     shards = expand_paths(paths)
+    expected_counts = indexed_counts(shards)
     for shard in tqdm(shards, desc="check", unit="shard", disable=not progress):
         seen = 0
         try:
@@ -339,12 +363,20 @@ def check_shards(paths: Sequence[str], progress: bool = True) -> CheckReport:
                 report.by_category[category_name(sample.meta.get("action_category")) or "none"] += 1
         except SampleError as e:
             report.errors.append({"shard": e.shard, "key": e.key, "reason": e.reason})
+        expected = expected_counts[shard]
+        if expected is not None and expected != seen:
+            report.errors.append({"shard": shard, "key": "<index>",
+                                  "reason": f"index.json says {expected} samples, found {seen}"})
+    return report
+
+
+def indexed_counts(shards: Sequence[str]) -> dict[str, int | None]:
+    """Samples of each shard as the index.json beside it lists them (None where it has no entry)."""
+    indexes: dict[Path, dict[str, int]] = {}  # index.json of each shard folder, read once
+    counts = {}
+    for shard in shards:
         index = Path(shard).parent / INDEX_FILE
         if index not in indexes:
             indexes[index] = json.loads(index.read_text()).get("shards", {}) if index.exists() else {}
-        if indexes[index]:
-            expected = indexes[index].get(Path(shard).name)
-            if expected is not None and expected != seen:
-                report.errors.append({"shard": shard, "key": "<index>",
-                                      "reason": f"index.json says {expected} samples, found {seen}"})
-    return report
+        counts[shard] = indexes[index].get(Path(shard).name)
+    return counts

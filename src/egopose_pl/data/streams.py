@@ -25,7 +25,7 @@ import os
 import warnings
 from collections.abc import Iterator
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, Literal
 
 import numpy as np
 import torch
@@ -44,17 +44,23 @@ MAX_CONSECUTIVE_BAD = 1000
 class SourceConfig:
     """One shard set. `shards`: files, directories, brace patterns or globs (shards.expand_paths);
     `weight`: its share of the training mix; `augmentation`: its training profile (augment.PROFILES);
-    `use_3d`: whether its 3D labels are used."""
+    `use_3d`: whether its 3D labels are used; `lifter_input` (pose-only mode): "rendered" (detector-like
+    maps from the 2D labels, corruption.py) or "stored" (the samples' heatmaps.npy, e.g. from
+    `egopose heatmaps`, moved with the labels by the augmentation)."""
 
     name: str
     shards: list[str]
     weight: float = 1.0
     augmentation: ProfileName = "fisheye"
     use_3d: bool = True
+    lifter_input: Literal["rendered", "stored"] = "rendered"
 
     def __post_init__(self):
         if self.augmentation not in PROFILES:
             raise ValueError(f"source {self.name!r}: augmentation {self.augmentation!r} is none of {list(PROFILES)}")
+        if self.lifter_input not in ("rendered", "stored"):
+            raise ValueError(f"source {self.name!r}: lifter_input {self.lifter_input!r} is neither 'rendered' "
+                             "nor 'stored'")
 
 
 def source_urls(cfg: SourceConfig) -> list[str]:
@@ -75,7 +81,7 @@ def dist_info() -> tuple[int, int]:
     return int(os.environ.get("RANK", "0")), int(os.environ.get("WORLD_SIZE", "1"))
 
 
-def _worker() -> tuple[int, int]:
+def loader_worker() -> tuple[int, int]:
     """(DataLoader worker id, workers): (0, 1) in the main process."""
     info = get_worker_info()
     return (0, 1) if info is None else (info.id, info.num_workers)
@@ -131,7 +137,7 @@ class MixedTrainStream(IterableDataset):
                       RuntimeWarning, stacklevel=2)
 
     def __iter__(self) -> Iterator[dict[str, Any]]:
-        worker, _ = _worker()
+        worker, _ = loader_worker()
         root = np.random.SeedSequence([self.seed, self.rank, worker, self.start])
         mix_seq, aug_seq, photo_seq, *source_seqs = root.spawn(3 + len(self.sources))
         mix_rng, aug_rng = np.random.default_rng(mix_seq), np.random.default_rng(aug_seq)
@@ -193,7 +199,7 @@ class OrderedSamples(IterableDataset):
         self.rank, self.world_size = rank, world_size
 
     def __iter__(self) -> Iterator[dict[str, Any]]:
-        worker, workers = _worker()
+        worker, workers = loader_worker()
         slots, slot = self.world_size * workers, self.rank * workers + worker
         by_shard = len(self.shards) >= slots
         index = 0

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import re
 from collections.abc import Sequence
 from pathlib import Path
@@ -65,7 +66,9 @@ def check_options(out: Path, recipe: str, args: argparse.Namespace) -> None:
                              f"or use a fresh --out")
         return
     path.parent.mkdir(parents=True, exist_ok=True)
-    path.write_text(json.dumps(record, indent=1))
+    tmp = path.with_name(f"{OPTIONS_FILE}.{os.getpid()}.tmp")  # atomic: processes starting together (ranks)
+    tmp.write_text(json.dumps(record, indent=1))
+    os.replace(tmp, path)
 
 
 def finish(summary: RecipeSummary, out: Path) -> int:
