@@ -3,7 +3,8 @@
 Every geometric step updates the camera with its `camera.py` method and the image with the matching
 `*_affine`; all steps compose into ONE 2x3 affine for a single `cv2.warpAffine`. The 3D labels (camera
 frame) get the matching 3x3 linear map (Rz for rotations, x -> -x for flips) and flips swap left/right
-joints (skeleton.FLIP_PERM / HEATMAP_FLIP_PERM).
+joints (skeleton.FLIP_PERM / HEATMAP_FLIP_PERM). Stored heatmaps (a sample's heatmaps.npy) take the same
+affine expressed in heatmap cells (`Geometry.warp_heatmaps`), so every profile applies to them too.
 
 Profiles (`PROFILES`, named by a training source's `augmentation`):
 - fisheye: rotation about the principal point, horizontal flip, zoom as a focal change; no translations
