@@ -1,7 +1,7 @@
 """`egopose heatmaps` (stage1_heatmaps.py) on a tiny real HeatmapStage checkpoint and synthetic image shards:
 outputs equal the network on the evaluation loader's images, every input member is kept byte for byte,
 resume / refusals / ranks; stored heatmaps through the BatchBuilder move with the labels; a lifter fits on
-them through the real CLI."""
+them through the real CLI and `egopose evaluate --lifter-input stored` tests it."""
 
 from __future__ import annotations
 
@@ -19,7 +19,7 @@ import pytest
 import torch
 from stage_batches import loader, make_batch
 
-from egopose_pl import stage1_heatmaps
+from egopose_pl import evaluate, stage1_heatmaps
 from egopose_pl.camera import synthetic_equidistant_camera
 from egopose_pl.checkpoints import load_checkpoint
 from egopose_pl.data.augment import AugmentConfig, FisheyeAugment
@@ -224,7 +224,9 @@ def test_stored_heatmaps_without_augmentation_are_the_stored_maps_and_errors_nam
 
 
 @pytest.mark.slow
-def test_lifter_fits_on_the_stored_heatmaps_through_the_cli(work, tmp_path):
+def test_lifter_fits_and_evaluates_on_the_stored_heatmaps(work, tmp_path, capsys):
+    """`egopose fit` with conf/data/synthetic_stage1.yaml (real CLI, a subprocess), then `egopose evaluate
+    --lifter-input stored` on the test shard; the same on the input shards (no heatmaps.npy) is refused."""
     run_dir = tmp_path / "run"
     cmd = [sys.executable, "-m", "egopose_pl", "fit", "--config", str(REPO / "conf/lifting_cpu.yaml"),
            "--config", str(REPO / "conf/data/synthetic_stage1.yaml"), "--shards_root", str(work["root"]),
@@ -239,3 +241,11 @@ def test_lifter_fits_on_the_stored_heatmaps_through_the_cli(work, tmp_path):
     config = (run_dir / "config.yaml").read_text()
     assert "lifter_input: stored" in config and "synthetic_stage1/train-*.tar" in config
     assert "val/mpjpe_mm" in (run_dir / "metrics.csv").read_text()
+    lifter = str(run_dir / "checkpoints/last.ckpt")
+    test_shard = str(work["out"] / "test-s0002-000000.tar")
+    assert evaluate.main([lifter, test_shard, "--lifter-input", "stored", "--out", str(tmp_path / "ev")]) == 0
+    results = json.loads((tmp_path / "ev/results.json").read_text())
+    assert results["samples"] == 3 and math.isfinite(results["mpjpe_mm"])
+    capsys.readouterr()
+    assert evaluate.main([lifter, str(work["in"]), "--lifter-input", "stored", "--out", str(tmp_path / "ev2")]) == 2
+    assert "no heatmaps.npy" in capsys.readouterr().err

@@ -1,9 +1,10 @@
 """`egopose evaluate CKPT SHARDS... [--out DIR]`: test any stage checkpoint on any shard set, no YAML.
 
 The stage class and its architecture come from the checkpoint (stages.load_stage); the data settings
-(input size, and whether batches carry images or pose-only heatmaps) from the stage. Every sample of the shards is
-used once, without augmentation. Writes results.json / results.md / results.csv (report.write_report)
-into DIR (default: `<checkpoint folder>/eval_<checkpoint name>`).
+(input size, and whether batches carry images or pose-only heatmaps) from the stage. A pose-only lifter reads
+heatmaps rendered from the 2D labels, or with --lifter-input stored the samples' heatmaps.npy (`egopose
+heatmaps`). Every sample of the shards is used once, without augmentation. Writes results.json / results.md /
+results.csv (report.write_report) into DIR (default: `<checkpoint folder>/eval_<checkpoint name>`).
 """
 
 from __future__ import annotations
@@ -17,7 +18,8 @@ from .data.heatmaps import DEFAULT_SIGMA
 
 def evaluate(checkpoint: str | Path, shards: list[str], out_dir: str | Path | None = None, batch_size: int = 16,
              num_workers: int = 0, sigma: float = DEFAULT_SIGMA, official_counting: bool = False,
-             accelerator: str = "auto", limit_batches: int | None = None) -> tuple[dict, dict[str, Path]]:
+             accelerator: str = "auto", limit_batches: int | None = None,
+             lifter_input: str = "rendered") -> tuple[dict, dict[str, Path]]:
     """Test the stage saved in `checkpoint` on `shards`; returns (normalised results, written paths).
 
     Raises FileNotFoundError / ValueError (bad checkpoint, missing shards) and SampleError (bad sample).
@@ -40,9 +42,9 @@ def evaluate(checkpoint: str | Path, shards: list[str], out_dir: str | Path | No
             raise ValueError(f"{checkpoint}: {type(model).__name__} has no 3D metrics; "
                              "--official-counting does not apply")
         model.test_pose_metrics = PoseMetrics(pa=True, double_count_unmapped=True)
-    dm = EgoPoseDataModule(test_sources=[SourceConfig(name="eval", shards=urls, augmentation="none")],
-                           batch_size=batch_size, num_workers=num_workers, image_size=model.image_size, sigma=sigma,
-                           pose_only=not model.reads_images)
+    source = SourceConfig(name="eval", shards=urls, augmentation="none", lifter_input=lifter_input)
+    dm = EgoPoseDataModule(test_sources=[source], batch_size=batch_size, num_workers=num_workers,
+                           image_size=model.image_size, sigma=sigma, pose_only=not model.reads_images)
     out_dir = Path(out_dir) if out_dir else checkpoint.parent / f"eval_{checkpoint.stem}"
     trainer = pl.Trainer(accelerator=accelerator, devices=1, logger=False, enable_checkpointing=False,
                          enable_model_summary=False, enable_progress_bar=sys.stderr.isatty(),
@@ -72,13 +74,16 @@ def main(argv: list[str]) -> int:
                         help="count like the released evaluator (frames with no action category twice in All)")
     parser.add_argument("--accelerator", default="auto", help="cpu, gpu or auto")
     parser.add_argument("--limit-batches", type=int, default=None, help="test on the first N batches only")
+    parser.add_argument("--lifter-input", choices=("rendered", "stored"), default="rendered",
+                        help="pose-only lifter input: heatmaps rendered from the 2D labels, or the stored heatmaps.npy")
     args = parser.parse_args(argv)
 
     from .data.sample import SampleError
 
     try:
         results, paths = evaluate(args.checkpoint, args.shards, args.out, args.batch_size, args.num_workers,
-                                  args.sigma, args.official_counting, args.accelerator, args.limit_batches)
+                                  args.sigma, args.official_counting, args.accelerator, args.limit_batches,
+                                  args.lifter_input)
     except (FileNotFoundError, ValueError, SampleError) as e:  # SampleError is a ValueError: named shard/key
         print(f"egopose evaluate: {e}", file=sys.stderr)
         return 2
