@@ -22,6 +22,10 @@ model:
     image_size: ${data.image_size}
     heatmap_net: {backbone_depth: 101}
     lifter: {kind: dual}
+    # lambda_2d x per-sample heatmap SSE ~ the 3D terms: the CPU measurement (0.0037 at 31x31, sigma 2;
+    # conf/end_to_end_cpu.yaml) scaled by the squared-error energy of a Gaussian, which grows with sigma^2
+    # and not with the grid: 0.004 x (2 / 1.5)^2 = 0.007. Not measured at this size (no GPU run here)
+    lambda_2d: 0.007
     optim: {lr: 1.0e-4}
 data:
   image_size: 368

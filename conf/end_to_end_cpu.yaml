@@ -22,7 +22,9 @@ model:
     image_size: ${data.image_size}
     heatmap_net: {backbone_depth: 18}
     lifter: {kind: dual}
-    lambda_2d: 1000.0   # per-pixel heatmap MSE is ~1e-3 of the 3D terms; 1000 keeps val PCK@0.1 at 0.81 (0.50 with 1.0) after 40 steps
+    # lambda_2d x per-sample heatmap SSE ~ the 3D terms at the start of fine-tuning: measured 0.0037 with
+    # benchmarks/loss_balance.py on the demo's stage checkpoints (SSE 92, 3D terms 0.34; README "The demo")
+    lambda_2d: 0.004
     optim: {lr: 1.0e-4}
 data:
   image_size: 256

@@ -29,7 +29,7 @@ class EndToEnd(EgoPoseStage):
 
     def __init__(self, image_size: int = 368, heatmap_net: HeatmapNetConfig = HeatmapNetConfig(),
                  lifter: LifterConfig = LifterConfig(), heatmap_checkpoint: str | None = None,
-                 lifter_checkpoint: str | None = None, pretrained: str | None = None, lambda_2d: float = 1.0,
+                 lifter_checkpoint: str | None = None, pretrained: str | None = None, lambda_2d: float = 0.007,
                  loss: LossWeights = LossWeights(), pck_threshold: float = 0.1,
                  optim: OptimConfig = OptimConfig()):
         super().__init__(image_size, optim)
