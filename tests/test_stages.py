@@ -231,3 +231,30 @@ def test_lifting_stage_starts_from_another_lifter(tmp_path):
         torch.testing.assert_close(finetune(data[0]).pose3d, load_stage(lift_path)(data[0]).pose3d)
     with pytest.raises(ValueError, match="architecture differs.*single"):
         small(LiftingStage, lifter="single", lifter_checkpoint=str(lift_path))
+
+
+def test_a_new_lifter_is_one_class_and_one_registration(tmp_path, monkeypatch):
+    """A lifter registered in models.LIFTERS works in every stage, checkpoint round trip included."""
+    from torch import nn
+
+    from egopose_pl.models import LIFTERS
+
+    class MeanPoolLifter(nn.Module):
+        def __init__(self, heatmap_size: int, hidden: int):
+            super().__init__()
+            self.heatmap_decoder = None
+            self.net = nn.Sequential(nn.Flatten(), nn.Linear(15 * heatmap_size**2, hidden), nn.ReLU(),
+                                     nn.Linear(hidden, 16 * 3))
+
+        def forward(self, heatmaps, reconstruct=True):
+            return self.net(heatmaps).view(-1, 16, 3), None
+
+    monkeypatch.setitem(LIFTERS, "mlp", lambda size, c: MeanPoolLifter(size, c.hidden))
+    _, path, data = _fit_and_save(small(LiftingStage, lifter="mlp"), tmp_path, "mlp", steps=1)
+    loaded = load_stage(path, LiftingStage)
+    assert isinstance(loaded.lifter, MeanPoolLifter) and loaded.hparams.lifter["kind"] == "mlp"
+    e2e = small(EndToEnd, lifter="mlp", lifter_checkpoint=str(path)).eval()
+    with torch.no_grad():
+        assert e2e(data[0]).pose3d.shape == (4, 16, 3)
+    with pytest.raises(ValueError, match="lifter kind must be one of"):
+        small(LiftingStage, lifter="nope")
