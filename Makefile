@@ -4,7 +4,7 @@ VENV := .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 
-.PHONY: setup demo lint test test-fast benchmarks clean
+.PHONY: setup demo notebooks lint test test-fast benchmarks clean
 
 setup: $(STAMP)
 
@@ -16,6 +16,14 @@ $(STAMP): pyproject.toml
 
 demo: setup
 	$(BIN)/egopose demo --out runs/demo
+
+# installs the [notebooks] extra (jupyter) once, then opens notebooks/ in JupyterLab
+notebooks: $(VENV)/.notebooks
+	$(BIN)/jupyter lab notebooks
+
+$(VENV)/.notebooks: $(STAMP)
+	$(BIN)/pip install -q -e '.[notebooks]'
+	touch $@
 
 lint: setup
 	$(BIN)/ruff check .

@@ -95,17 +95,28 @@ def test_fit_then_test_writes_run_dir(shards, tmp_path):
     run = tmp_path / "run"
     args = lifting_args(shards, run, "--data.batches_per_epoch", "3", "--trainer.max_epochs", "2",
                         "--checkpoint_every_n_steps", "2")
-    ok(egopose("fit", *args, cwd=tmp_path))
+    fit = ok(egopose("fit", *args, cwd=tmp_path))
     for name in ("config.yaml", "metrics.csv", "checkpoints/best.ckpt", "checkpoints/last.ckpt"):
         assert (run / name).is_file(), name
     assert list((run / "figures").rglob("*.png")), "no figures"
     assert ckpt(run / "checkpoints/last.ckpt")["global_step"] == 6
-    ok(egopose("test", *args, "--ckpt_path", str(run / "checkpoints/best.ckpt"), cwd=tmp_path))
+    # the last lines name the outputs
+    saved, logs = fit.stdout.strip().splitlines()[-2:]
+    assert saved.startswith(f"checkpoints: {run}/checkpoints/best.ckpt (val/mpjpe_mm ") and \
+        saved.endswith(f"), {run}/checkpoints/last.ckpt"), saved
+    assert logs == f"logs: {run}/metrics.csv, {run}/config.yaml, tensorboard --logdir {run}"
+    test = ok(egopose("test", *args, "--ckpt_path", str(run / "checkpoints/best.ckpt"), cwd=tmp_path))
+    assert test.stdout.strip().splitlines()[-1] == f"results: {run}/results.json, {run}/results.md, {run}/results.csv"
     results = json.loads((run / "results.json").read_text())
     assert math.isfinite(results["mpjpe_mm"]) and results["mpjpe_mm"] > 0
     rows = read_metrics(run / "metrics.csv")  # the test run appended; the fit rows are still there
     assert last_value(rows, "val/mpjpe_mm") > 0 and last_value(rows, "test/mpjpe_mm") > 0
     assert last_value(rows, "test/samples") == 41
+    predict = ok(egopose("predict", *args, "--ckpt_path", str(run / "checkpoints/best.ckpt"),
+                         "--trainer.callbacks+=egopose_pl.callbacks.PosePredictionWriter", cwd=tmp_path))
+    assert predict.stdout.strip().splitlines()[-1] == f"predictions: {run}/predictions.npz (41 samples)"
+    with np.load(run / "predictions.npz") as z:  # the test split, once
+        assert sorted(z["keys"]) == sorted(shard_keys(f"{shards}/synthetic_pose/test-*.tar"))
 
 
 def test_print_config_resolves_interpolation(shards, tmp_path):
@@ -267,13 +278,19 @@ def failed(proc: subprocess.CompletedProcess, *needles: str) -> str:
 
 @pytest.mark.slow
 def test_error_wrong_config_key(shards, tmp_path):
-    failed(egopose("fit", *lifting_args(shards, tmp_path / "r", "--model.init_args.no_such_arg", "1"), cwd=tmp_path),
-           "no_such_arg")
+    """One line naming the key, then the hint; no usage listing, no traceback."""
+    hint = "egopose fit --help lists every option"
     bad = tmp_path / "bad.yaml"
     bad.write_text("data:\n  batch_sizee: 4\n")
-    err = failed(egopose("fit", *lifting_args(shards, tmp_path / "r", "--config", str(bad)), cwd=tmp_path),
-                 "batch_sizee")
-    assert "Traceback" not in err
+    for extra, line in ((["--model.init_args.no_such_arg", "1"], "egopose fit: error: Parser key \"model\": class_path "
+                         "'egopose_pl.stages.LiftingStage': Option 'no_such_arg' is not accepted"),
+                        (["--config", str(bad)], "egopose fit: error: Subcommand 'fit' does not accept option "
+                         "'data.batch_sizee'"),
+                        (["--data.batch_sizee", "4"],
+                         "egopose fit: error: unrecognized arguments: --data.batch_sizee 4")):
+        err = failed(egopose("fit", *lifting_args(shards, tmp_path / "r", *extra), cwd=tmp_path))
+        assert err.strip().splitlines()[-2:] == [line, hint], err
+        assert "usage:" not in err and "Traceback" not in err
 
 
 def test_error_missing_shard_pattern(shards, tmp_path):
@@ -399,3 +416,95 @@ def test_demo_runs_the_chain_and_writes_the_report(tmp_path):
     figures = [line for line in report.splitlines() if line.startswith("![")]
     assert "end to end (image -> 3D)" in report and "lifter fine-tuned on stage-1 heatmaps" in report and figures
     assert all((out / line.split("(")[1].rstrip(")")).is_file() for line in figures)
+
+
+# -- 7. what a newcomer meets: help, the README's DDP command, resume after max_steps, quiet logs ---------------
+def test_help_lists_every_command(tmp_path):
+    from lightning.pytorch.cli import LightningCLI
+
+    from egopose_pl.cli import LIGHTNING_COMMANDS, TOOL_COMMANDS
+
+    assert set(LIGHTNING_COMMANDS) == set(LightningCLI.subcommands())
+    assert set(TOOL_COMMANDS) == {"data", "evaluate", "infer", "export", "heatmaps", "demo", "experiment"}
+    listing = ok(egopose("--help", cwd=tmp_path, timeout=60)).stdout
+    bare = egopose(cwd=tmp_path, timeout=60)
+    assert bare.returncode == 2 and bare.stderr == listing
+    for name in [*LIGHTNING_COMMANDS, *TOOL_COMMANDS]:
+        line = next((x for x in listing.splitlines() if x.split()[:1] == [name]), None)
+        assert line is not None and len(line.split()) > 3, f"{name} not listed with a description:\n{listing}"
+
+
+@pytest.mark.parametrize("command", ["demo", "experiment"])
+def test_demo_and_experiment_help_show_each_option_with_default(command):
+    from egopose_pl import experiments
+
+    parser = experiments.demo_parser() if command == "demo" else experiments.experiment_parser()
+    text = " ".join(parser.format_help().split())
+    options = [a for a in parser._actions if a.option_strings and a.dest != "help"]
+    assert len(options) >= 5
+    for action in options:
+        assert action.help and f"{' '.join(action.help.split())} (default: {action.default})" in text, action.dest
+
+
+def readme_command(marker: str) -> list[str]:
+    """The README's `egopose ...` command (continuation lines joined) that contains `marker`, as argv."""
+    import shlex
+
+    text = (REPO / "README.md").read_text().replace("\\\n", " ")
+    found = [line for line in text.splitlines() if line.startswith("egopose ") and marker in line]
+    assert len(found) == 1, found
+    return shlex.split(found[0])[1:]
+
+
+@pytest.mark.slow
+def test_readme_ddp_command_writes_only_its_own_run_dir(shards, tmp_path):
+    """The README's DDP-on-CPU command as written (2 processes, gloo), scaled down only by appended options, in a
+    checkout-like folder where the stage-2 run `runs/lifting_cpu` exists: it writes `runs/lifting_ddp` alone, ends
+    by naming its checkpoints, and prints none of the filtered library warnings (Python's default filters)."""
+    (tmp_path / "conf").symlink_to(CONF)
+    (tmp_path / "data").symlink_to(shards)
+    other = tmp_path / "runs/lifting_cpu/checkpoints"
+    other.mkdir(parents=True)
+    (other / "best.ckpt").write_bytes(b"stage 2")
+    args = readme_command("conf/trainer/ddp.yaml")
+    assert args[args.index("--trainer.devices") + 1] == "2"
+    scale = ["--data.image_size", "64", "--data.batch_size", "8", "--data.num_workers", "0",
+             "--data.batches_per_epoch", "2", "--trainer.max_epochs", "1", "--data.eval_batch_size", "10",
+             "--trainer.enable_progress_bar", "false"]
+    proc = ok(egopose(*args, *scale, cwd=tmp_path, timeout=DDP_TIMEOUT, env={"PYTHONWARNINGS": ""}))
+    assert sorted(p.name for p in (tmp_path / "runs").iterdir()) == ["lifting_cpu", "lifting_ddp"]
+    assert [p.name for p in other.parent.rglob("*")] == ["checkpoints", "best.ckpt"]
+    assert (other / "best.ckpt").read_bytes() == b"stage 2"
+    assert ckpt(tmp_path / "runs/lifting_ddp/checkpoints/last.ckpt")["global_step"] == 2
+    assert proc.stdout.strip().splitlines()[-2].startswith("checkpoints: runs/lifting_ddp/checkpoints/best.ckpt (")
+    for noise in ("sync_dist=True", "broadcast_buffers", "LeafSpec", "litlogger", "IterableDataset",
+                  "on_after_batch_transfer"):
+        assert noise not in proc.stderr, f"{noise!r} in:\n{proc.stderr[-3000:]}"
+
+
+@pytest.mark.slow
+def test_resume_after_max_steps_stop_is_exact(shards, tmp_path):
+    """5 batches per epoch. A run stopped by max_steps=10 (on an epoch's last batch) and resumed with
+    max_steps=20 ends at step 20 with the weights of a straight 20-step run (plain Lightning: step 15,
+    Lightning-AI/pytorch-lightning#19617). A run stopped by max_steps=8 (mid-epoch) ends at step 20 resumed with
+    max_steps=20 or with max_epochs=4 alone (plain Lightning: 15 and 18)."""
+    common = ["--data.batches_per_epoch", "5", "--checkpoint_every_n_steps", "100", "--trainer.deterministic", "true"]
+
+    def fit(run: Path, *extra: str) -> dict:
+        ok(egopose("fit", *lifting_args(shards, run, *common, *extra), cwd=tmp_path))
+        return ckpt(run / "checkpoints/last.ckpt")
+
+    straight = fit(tmp_path / "straight", "--trainer.max_steps", "20")
+    assert fit(tmp_path / "at_epoch_end", "--trainer.max_steps", "10")["global_step"] == 10
+    resumed = fit(tmp_path / "at_epoch_end", "--trainer.max_steps", "20", "--ckpt_path", "last")
+    assert fit(tmp_path / "mid_epoch", "--trainer.max_steps", "8")["global_step"] == 8
+    import shutil
+
+    shutil.copytree(tmp_path / "mid_epoch", tmp_path / "mid_epoch_epochs")
+    mid = fit(tmp_path / "mid_epoch", "--trainer.max_steps", "20", "--ckpt_path", "last")
+    mid_epochs = fit(tmp_path / "mid_epoch_epochs", "--ckpt_path", "last")  # max_epochs 4 from the job config
+    for state in (straight, resumed, mid, mid_epochs):
+        assert (state["global_step"], state["epoch"], state["EgoPoseDataModule"]["batches_drawn"]) == (20, 3, 20)
+    different = [k for k in straight["state_dict"] if not torch.equal(straight["state_dict"][k],
+                                                                     resumed["state_dict"][k])]
+    assert not different, f"weights differ after resume: {different[:5]}"

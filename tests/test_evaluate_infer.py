@@ -70,6 +70,35 @@ def test_evaluate_lifting_matches_direct_computation(work, capsys):
     assert data["mpjpe_mm"] == pytest.approx(1000 * float(mpjpe(pred, batch["pose3d"], batch["pose3d_mask"])), rel=1e-5)
 
 
+def test_evaluate_recenter_scores_the_prediction_on_its_own_neck(work, capsys):
+    """Default: the prediction as output (the Neck's own error kept); --recenter: moved onto its predicted Neck.
+    Both match the functional MPJPE computed by hand, and each results.md names its convention."""
+    runs = {}
+    for name, extra in (("as_output", []), ("recentered", ["--recenter"])):
+        out = work["dir"] / f"eval_{name}"
+        assert evaluate.main([str(work["ckpt"]["lift"]), str(work["shards"]), "--out", str(out), *extra]) == 0
+        runs[name] = (json.loads((out / "results.json").read_text()), (out / "results.md").read_text())
+    assert capsys.readouterr().out.strip().splitlines()[-1] == \
+        f"results: {out / 'results.json'}, {out / 'results.md'}, {out / 'results.csv'}"
+    (plain, plain_md), (centred, centred_md) = runs["as_output"], runs["recentered"]
+    assert plain["recentered"] is False and centred["recentered"] is True
+    assert plain["per_joint"]["Neck"] > 0 and centred["per_joint"]["Neck"] == 0
+    assert "not re-centred on its own Neck" in plain_md
+    assert "re-centred on its own Neck (`egopose evaluate --recenter`)" in centred_md
+    assert centred["pa_mpjpe_mm"] == pytest.approx(plain["pa_mpjpe_mm"], rel=1e-6)  # Procrustes aligns anyway
+    model = load_stage(work["ckpt"]["lift"])
+    dm = EgoPoseDataModule(test_sources=[SourceConfig("x", [str(work["shards"])], augmentation="none")],
+                           batch_size=6, num_workers=0, image_size=S, pose_only=True)
+    batch = next(iter(dm.test_dataloader()))
+    with torch.no_grad():
+        pred = model(batch).pose3d
+    for results, pose in ((plain, pred), (centred, pred - pred[:, :1])):
+        expected = 1000 * float(mpjpe(pose, batch["pose3d"], batch["pose3d_mask"]))
+        assert results["mpjpe_mm"] == pytest.approx(expected, rel=1e-5)
+    assert evaluate.main([str(work["ckpt"]["hm"]), str(work["shards"]), "--recenter"]) == 2
+    assert "--recenter does not apply" in capsys.readouterr().err
+
+
 def test_evaluate_heatmap_stage_writes_pck(work):
     out = work["dir"] / "eval_hm"
     assert evaluate.main([str(work["ckpt"]["hm"]), str(work["shards"] / "s-000000.tar"), "--out", str(out)]) == 0
@@ -97,11 +126,14 @@ def test_evaluate_errors(work, tmp_path, capsys):
     assert "no 3D metrics" in capsys.readouterr().err
 
 
-def test_infer_images_end_to_end(work, tmp_path):
+def test_infer_images_end_to_end(work, tmp_path, capsys):
     out = tmp_path / "inf"
     rc = infer.main([str(work["images"]), "--checkpoint", str(work["ckpt"]["e2e"]), "--camera", str(work["camera"]),
                      "--out", str(out), "--overlay", "--batch-size", "2"])
     assert rc == 0
+    printed = capsys.readouterr()
+    assert "infer: 100%" in printed.err and "3/3" in printed.err  # the progress bar counts frames
+    assert printed.out.strip() == f"3 frames -> {out / 'poses.npz'}, {out / 'poses.json'}, 3 overlay files in {out}"
     npz = np.load(out / "poses.npz", allow_pickle=False)
     assert npz["pose3d"].shape == (3, 16, 3) and npz["kp2d"].shape == (3, 15, 3)
     assert list(npz["names"]) == ["f0", "f1", "f2"] and list(npz["joints"]) == list(JOINTS)

@@ -59,8 +59,30 @@ def test_export_equals_eager(e2e_ckpt, tmp_path, fmt):
 def test_cli_export_with_check(e2e_ckpt, tmp_path, capsys):
     out = tmp_path / "sub" / "model.pt2"
     assert export.main([str(e2e_ckpt), "--format", "pt2", "--out", str(out), "--check"]) == 0
-    report = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    printed = capsys.readouterr()
+    report = json.loads(printed.out.strip().splitlines()[-1])
     assert out.is_file() and report["max_abs_diff"] < 1e-4 and report["image_size"] == S
+    assert report["files"] == [str(out)]
+    steps = [line.split("] ", 1)[1] for line in printed.err.splitlines() if line.startswith("[export ")]
+    assert [s.split()[0] for s in steps] == ["loading", "exporting", "checking", "done:"], printed.err
+
+
+@pytest.mark.slow
+def test_cli_export_onnx_is_one_file(e2e_ckpt, tmp_path, capsys):
+    """The weights are inside model.onnx: no model.onnx.data beside it (a stale one is removed), and the file
+    alone, copied elsewhere, runs in onnxruntime."""
+    out = tmp_path / "model.onnx"
+    (tmp_path / "model.onnx.data").write_bytes(b"stale")
+    assert export.main([str(e2e_ckpt), "--format", "onnx", "--out", str(out), "--check"]) == 0
+    report = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    assert report["files"] == [str(out)] and report["max_abs_diff"] < 1e-4
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["model.onnx"]
+    alone = tmp_path / "elsewhere" / "copy.onnx"
+    alone.parent.mkdir()
+    alone.write_bytes(out.read_bytes())
+    image = example_input(S, 2, seed=3)
+    with torch.no_grad():
+        assert (run_exported(alone, image) - inference_model(e2e_ckpt)(image)).abs().max().item() < 1e-4
 
 
 def test_cli_export_from_lifting_plus_heatmap_checkpoint(tmp_path):

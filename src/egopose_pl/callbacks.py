@@ -175,7 +175,7 @@ class PoseFigureLogger(_FigureLogger):
 
 class ResultsReport(pl.Callback):
     """After `trainer.test`: write results.json / .md / .csv from `pl_module.last_test_results` into
-    the log directory (or `out_dir`)."""
+    the log directory (or `out_dir`); their paths are the run's last line."""
 
     def __init__(self, out_dir: str | None = None, title: str | None = None):
         self.out_dir, self.title = out_dir, title
@@ -183,6 +183,7 @@ class ResultsReport(pl.Callback):
 
     def on_test_end(self, trainer, pl_module) -> None:
         results: Any = getattr(pl_module, "last_test_results", None)
+        self.paths = {}
         if not trainer.is_global_zero:
             return
         try:
@@ -192,12 +193,16 @@ class ResultsReport(pl.Callback):
             rank_zero_warn(f"ResultsReport: {type(pl_module).__name__}.last_test_results unusable ({e}); "
                            "no results files written")
 
+    def teardown(self, trainer, pl_module, stage: str) -> None:
+        if stage == "test" and self.paths and trainer.is_global_zero:  # after Lightning's table: the last line
+            print("results: " + ", ".join(str(p) for p in self.paths.values()))
+
 
 class PosePredictionWriter(BasePredictionWriter):
     """`egopose predict`: collect the stage's predict_step outputs and write, per rank,
     `<out_dir or log dir>/predictions.npz` (`predictions_rank<r>.npz` with several ranks): keys (N,),
     pose3d (N, 16, 3) m Neck-relative camera frame (3D stages), kp2d (N, 15, 3) x, y in model-input px and
-    the heatmap peak (heatmap stages), joints / heatmap_joints names."""
+    the heatmap peak (heatmap stages), joints / heatmap_joints names; prints the path and sample count."""
 
     def __init__(self, out_dir: str | None = None):
         super().__init__(write_interval="batch")
@@ -227,3 +232,4 @@ class PosePredictionWriter(BasePredictionWriter):
         arrays = {k: np.concatenate(v) for k, v in self._parts.items() if k != "keys" and v}
         np.savez(self.path, keys=np.array(self._parts["keys"], dtype=str), joints=np.array(JOINTS),
                  heatmap_joints=np.array(HEATMAP_JOINTS), **arrays)
+        print(f"predictions: {self.path} ({len(self._parts['keys'])} samples)")

@@ -4,7 +4,8 @@ The stage class and its architecture come from the checkpoint (stages.load_stage
 (input size, and whether batches carry images or pose-only heatmaps) from the stage. A pose-only lifter reads
 heatmaps rendered from the 2D labels, or with --lifter-input stored the samples' heatmaps.npy (`egopose
 heatmaps`). Every sample of the shards is used once, without augmentation. Writes results.json / results.md /
-results.csv (report.write_report) into DIR (default: `<checkpoint folder>/eval_<checkpoint name>`).
+results.csv (report.write_report) into DIR (default: `<checkpoint folder>/eval_<checkpoint name>`). The
+prediction is scored as output against the Neck-relative ground truth; --recenter moves it onto its own Neck.
 """
 
 from __future__ import annotations
@@ -19,8 +20,9 @@ from .data.heatmaps import DEFAULT_SIGMA
 def evaluate(checkpoint: str | Path, shards: list[str], out_dir: str | Path | None = None, batch_size: int = 16,
              num_workers: int = 0, sigma: float = DEFAULT_SIGMA, official_counting: bool = False,
              accelerator: str = "auto", limit_batches: int | None = None,
-             lifter_input: str = "rendered") -> tuple[dict, dict[str, Path]]:
+             lifter_input: str = "rendered", recenter: bool = False) -> tuple[dict, dict[str, Path]]:
     """Test the stage saved in `checkpoint` on `shards`; returns (normalised results, written paths).
+    `recenter`: score each predicted pose moved onto its own Neck (default: as predicted, the Neck's error kept).
 
     Raises FileNotFoundError / ValueError (bad checkpoint, missing shards) and SampleError (bad sample).
     """
@@ -37,11 +39,11 @@ def evaluate(checkpoint: str | Path, shards: list[str], out_dir: str | Path | No
     urls = expand_paths(shards)
     if not urls:
         raise FileNotFoundError(f"no shards in {shards}")
-    if official_counting:
+    if official_counting or recenter:
         if not hasattr(model, "test_pose_metrics"):
             raise ValueError(f"{checkpoint}: {type(model).__name__} has no 3D metrics; "
-                             "--official-counting does not apply")
-        model.test_pose_metrics = PoseMetrics(pa=True, double_count_unmapped=True)
+                             f"{'--official-counting' if official_counting else '--recenter'} does not apply")
+        model.test_pose_metrics = PoseMetrics(pa=True, double_count_unmapped=official_counting, recenter=recenter)
     source = SourceConfig(name="eval", shards=urls, augmentation="none", lifter_input=lifter_input)
     dm = EgoPoseDataModule(test_sources=[source], batch_size=batch_size, num_workers=num_workers,
                            image_size=model.image_size, sigma=sigma, pose_only=not model.reads_images)
@@ -55,6 +57,8 @@ def evaluate(checkpoint: str | Path, shards: list[str], out_dir: str | Path | No
     stage = type(model).__name__
     results = {**model.last_test_results, **losses, "stage": stage, "checkpoint": str(checkpoint),
                "shards": " ".join(shards), "official_counting": bool(official_counting)}
+    if hasattr(model, "test_pose_metrics"):
+        results["recentered"] = bool(recenter)
     paths = write_report(results, out_dir, title=f"{stage} {checkpoint.name}")
     return normalize_results(results), paths
 
@@ -76,6 +80,9 @@ def main(argv: list[str]) -> int:
     parser.add_argument("--limit-batches", type=int, default=None, help="test on the first N batches only")
     parser.add_argument("--lifter-input", choices=("rendered", "stored"), default="rendered",
                         help="pose-only lifter input: heatmaps rendered from the 2D labels, or the stored heatmaps.npy")
+    parser.add_argument("--recenter", action="store_true",
+                        help="move each predicted pose onto its own Neck before scoring (Neck error 0); default: the "
+                             "prediction as output against the Neck-relative ground truth, as the paper's table")
     args = parser.parse_args(argv)
 
     from .data.sample import SampleError
@@ -83,7 +90,7 @@ def main(argv: list[str]) -> int:
     try:
         results, paths = evaluate(args.checkpoint, args.shards, args.out, args.batch_size, args.num_workers,
                                   args.sigma, args.official_counting, args.accelerator, args.limit_batches,
-                                  args.lifter_input)
+                                  args.lifter_input, args.recenter)
     except (FileNotFoundError, ValueError, SampleError) as e:  # SampleError is a ValueError: named shard/key
         print(f"egopose evaluate: {e}", file=sys.stderr)
         return 2
@@ -93,5 +100,5 @@ def main(argv: list[str]) -> int:
         if results.get(key) is not None:
             parts.append(f"{key.removesuffix('_mm')} {scale * results[key]:.1f} {unit}")
     print(", ".join(parts))
-    print(f"wrote {', '.join(str(p) for p in paths.values())}")
+    print(f"results: {', '.join(str(p) for p in paths.values())}")
     return 0

@@ -176,20 +176,29 @@ def mixing(out: Path, subjects: int = 24, frames: int = 1000, epochs: int = 6, b
     return table
 
 
-def demo_main(argv: list[str]) -> int:
-    parser = argparse.ArgumentParser(prog="egopose demo", description=__doc__.split("\n\n")[0])
-    parser.add_argument("--out", default="runs/demo")
+def demo_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="egopose demo", description=(
+        "The paper's chain on generated synthetic data: lifting stage (pose-only) -> heatmap stage -> its heatmaps "
+        "-> lifter fine-tuned on them -> end to end -> tests -> <out>/report.md."),
+                                     formatter_class=argparse.ArgumentDefaultsHelpFormatter, epilog=(
+                                         "Arguments after -- (e.g. -- --trainer.accelerator gpu) are passed to "
+                                         "every egopose fit / test."))
+    parser.add_argument("--out", default="runs/demo", help="output folder: data, one run folder per stage, report.md")
     parser.add_argument("--subjects", type=int, default=10, help="subjects rendered with images")
     parser.add_argument("--frames", type=int, default=100, help="frames per rendered subject")
     parser.add_argument("--pose-subjects", type=int, default=20, help="pose-only subjects for the lifter")
-    parser.add_argument("--pose-frames", type=int, default=1000)
-    parser.add_argument("--lifting-epochs", type=int, default=4)
-    parser.add_argument("--heatmap-epochs", type=int, default=8)
+    parser.add_argument("--pose-frames", type=int, default=1000, help="frames per pose-only subject")
+    parser.add_argument("--lifting-epochs", type=int, default=4, help="lifter epochs on pose-only heatmaps")
+    parser.add_argument("--heatmap-epochs", type=int, default=8, help="heatmap-stage epochs")
     parser.add_argument("--finetune-epochs", type=int, default=2, help="lifter epochs on stage-1 heatmaps")
-    parser.add_argument("--e2e-epochs", type=int, default=1)
-    parser.add_argument("--workers", type=int, default=2)
+    parser.add_argument("--e2e-epochs", type=int, default=1, help="end-to-end epochs")
+    parser.add_argument("--workers", type=int, default=2, help="processes generating the synthetic data")
     parser.add_argument("--quiet", action="store_true", help="no progress bars")
-    parser.epilog = "Arguments after -- (e.g. -- --trainer.accelerator gpu) are passed to every egopose fit / test."
+    return parser
+
+
+def demo_main(argv: list[str]) -> int:
+    parser = demo_parser()
     cut = argv.index("--") if "--" in argv else len(argv)
     a, extra = parser.parse_args(argv[:cut]), argv[cut + 1:]
     paths = demo(Path(a.out), a.subjects, a.frames, a.pose_subjects, a.pose_frames, a.lifting_epochs,
@@ -205,14 +214,21 @@ def demo_main(argv: list[str]) -> int:
     return 0
 
 
-def experiment_main(argv: list[str]) -> int:
-    parser = argparse.ArgumentParser(prog="egopose experiment", description="the paper's experiments on synthetic data")
-    parser.add_argument("name", choices=["table2", "mixing"])
-    parser.add_argument("--out", default=None)
-    parser.add_argument("--subjects", type=int, default=24)
-    parser.add_argument("--frames", type=int, default=1000)
-    parser.add_argument("--epochs", type=int, default=6)
+def experiment_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="egopose experiment", description="the paper's experiments on synthetic data",
+                                     formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    parser.add_argument("name", choices=["table2", "mixing"],
+                        help="table2: coordinate / single / dual lifter; mixing: 3D alone vs 3D + 2D-only samples")
+    parser.add_argument("--out", default=None, help="output folder, runs/<name> when None")
+    parser.add_argument("--subjects", type=int, default=24, help="pose-only subjects generated")
+    parser.add_argument("--frames", type=int, default=1000, help="frames per subject")
+    parser.add_argument("--epochs", type=int, default=6, help="training epochs per model")
     parser.add_argument("--batches", type=int, default=200, help="training batches per epoch")
+    return parser
+
+
+def experiment_main(argv: list[str]) -> int:
+    parser = experiment_parser()
     a = parser.parse_args(argv)
     run = {"table2": table2, "mixing": mixing}[a.name]
     table = run(Path(a.out or f"runs/{a.name}"), a.subjects, a.frames, a.epochs, a.batches)

@@ -4,8 +4,10 @@
 checkpoint trained on stage-1 predictions (heatmap_source="stage1"), or a LiftingStage checkpoint plus
 `--heatmap-checkpoint` (a HeatmapStage checkpoint). The exported graph maps a (B, 3, S, S) float32 image,
 normalised with IMAGENET_MEAN / IMAGENET_STD, to a (B, 16, 3) pose in metres (camera frame, Neck-relative);
-the batch dimension is dynamic. `--check` reloads the file (torch.export.load / onnxruntime) and compares
-it with eager PyTorch on a random image (max abs difference printed; exit 1 above --tolerance).
+the batch dimension is dynamic; an .onnx file holds its weights (one file). `--check` reloads the file
+(torch.export.load / onnxruntime) and compares it with eager PyTorch on a random image (max abs difference
+printed; exit 1 above --tolerance). Each step is a line on stderr; the last line on stdout is a JSON report
+naming the files written.
 """
 
 from __future__ import annotations
@@ -13,6 +15,7 @@ from __future__ import annotations
 import argparse
 import json
 import sys
+import time
 from pathlib import Path
 
 import torch
@@ -38,11 +41,19 @@ def export_pt2(model: nn.Module, path: str | Path, image_size: int) -> Path:
 
 
 def export_onnx(model: nn.Module, path: str | Path, image_size: int) -> Path:
-    """torch.onnx.export (dynamo exporter, dynamic batch) to `path`; input "image", output "pose3d"."""
+    """torch.onnx.export (dynamo exporter, dynamic batch) to `path`, weights inside the file (one file: the paper
+    model is 201 MiB, far below protobuf's 2 GB, above which torch would write `<path>.data` beside it);
+    input "image", output "pose3d"."""
+    Path(f"{path}.data").unlink(missing_ok=True)  # a stale external-data file of an earlier export
     torch.onnx.export(model.eval(), (example_input(image_size),), str(path), input_names=["image"],
                       output_names=["pose3d"], dynamic_shapes={"image": {0: _batch_dim()}}, dynamo=True,
-                      verbose=False)
+                      external_data=False, verbose=False)
     return Path(path)
+
+
+def exported_files(path: str | Path) -> list[Path]:
+    """The files an export wrote: `path`, and `<path>.data` where ONNX weights went beside it."""
+    return [p for p in (Path(path), Path(f"{path}.data")) if p.is_file()]
 
 
 def run_exported(path: str | Path, image: torch.Tensor) -> torch.Tensor:
@@ -65,6 +76,12 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--check", action="store_true", help="reload the file and compare with eager PyTorch")
     parser.add_argument("--tolerance", type=float, default=1e-4, help="max abs difference for --check (m)")
     args = parser.parse_args(argv)
+    start = time.time()
+
+    def step(text: str) -> None:
+        print(f"[export {time.time() - start:5.1f} s] {text}", file=sys.stderr, flush=True)
+
+    step(f"loading {args.checkpoint}" + (f" + {args.heatmap_checkpoint}" if args.heatmap_checkpoint else ""))
     try:
         model = inference_model(args.checkpoint, args.heatmap_checkpoint)
     except (FileNotFoundError, ValueError) as e:
@@ -72,17 +89,18 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     out = Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)
+    step(f"exporting to {args.format} ({model.image_size} px input, dynamic batch)")
     (export_pt2 if args.format == "pt2" else export_onnx)(model, out, model.image_size)
-    report = {"out": str(out), "format": args.format, "image_size": model.image_size}
+    report = {"out": str(out), "files": [str(p) for p in exported_files(out)], "format": args.format,
+              "image_size": model.image_size}
     if args.check:
+        step(f"checking {out} against eager PyTorch")
         image = example_input(model.image_size, batch=3, seed=1)
         with torch.no_grad():
-            diff = (run_exported(out, image) - model(image)).abs().max().item()
-        report["max_abs_diff"] = diff
-        print(json.dumps(report))
-        return 0 if diff <= args.tolerance else 1
+            report["max_abs_diff"] = (run_exported(out, image) - model(image)).abs().max().item()
+    step("done: " + ", ".join(report["files"]))
     print(json.dumps(report))
-    return 0
+    return 0 if report.get("max_abs_diff", 0.0) <= args.tolerance else 1
 
 
 if __name__ == "__main__":

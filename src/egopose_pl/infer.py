@@ -28,6 +28,7 @@ from typing import Iterator
 import cv2
 import numpy as np
 import torch
+from tqdm import tqdm
 
 from .camera import CAMERA_PRESETS, Camera, camera_from_dict, centered_crop_box
 from .data.batch import normalise_images
@@ -105,6 +106,17 @@ def read_frames(path: Path) -> Iterator[Frame]:
     if rgb is None:
         raise InferError(f"{path}: cannot read as an image")
     yield Frame(path.stem, str(path), 0, rgb)
+
+
+def frame_count(path: Path) -> int:
+    """Frames in one input file: 1 for an image, the count OpenCV reports for a video (for the progress bar)."""
+    if path.suffix.lower() not in VIDEO_SUFFIXES:
+        return 1
+    cap = cv2.VideoCapture(str(path))
+    try:
+        return max(int(cap.get(cv2.CAP_PROP_FRAME_COUNT)), 0) if cap.isOpened() else 0
+    finally:
+        cap.release()
 
 
 def video_fps(path: Path, default: float = 30.0) -> float:
@@ -185,6 +197,7 @@ def infer(inputs: list[str], out_dir: str | Path, model: InferenceModel, camera:
     names, sources, indices, poses, kps = [], [], [], [], []
     written: dict[str, Path] = {}
     writers: dict[str, cv2.VideoWriter] = {}
+    bar = tqdm(total=sum(frame_count(p) for p in files), desc="infer", unit="frame")
 
     def flush(batch: list[Frame]) -> None:
         with torch.no_grad():
@@ -210,6 +223,7 @@ def infer(inputs: list[str], out_dir: str | Path, model: InferenceModel, camera:
                     path = out_dir / "figures" / f"{f.name}.png"
                     viz.save_png(path, img)
                     written[f"figure:{f.name}"] = path
+        bar.update(len(batch))
         batch.clear()
 
     try:
@@ -227,6 +241,7 @@ def infer(inputs: list[str], out_dir: str | Path, model: InferenceModel, camera:
         if pending:
             flush(pending)
     finally:
+        bar.close()
         for w in writers.values():
             w.release()
 
@@ -273,5 +288,5 @@ def main(argv: list[str]) -> int:
         return 2
     n = len(json.loads(paths["json"].read_text())["frames"])
     print(f"{n} frames -> {paths['npz']}, {paths['json']}"
-          + (f", {len(paths) - 2} overlay files" if len(paths) > 2 else ""))
+          + (f", {len(paths) - 2} overlay files in {args.out}" if len(paths) > 2 else ""))
     return 0

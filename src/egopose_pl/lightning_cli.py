@@ -5,7 +5,8 @@
 - Every run writes into `trainer.default_root_dir` (default `runs/<job>`): config.yaml (resolved;
   overwritten on a SLURM requeue), TensorBoard events, metrics.csv (appended to by a resumed run or a
   later validate / test in the same directory), checkpoints/{best,last}.ckpt, figures and the test report.
-- A missing shard pattern or checkpoint file ends the command with one line on stderr and exit code 2.
+- A missing shard pattern or checkpoint file, a wrong config key or a bad value ends the command with one line
+  on stderr (a config error adds a hint) and exit code 2. `fit` ends by printing where its checkpoints and logs are.
 - Checkpoints are read with `weights_only=True`; `--ckpt_path last` resumes model, optimiser,
   scheduler, loop counters and the data stream of the same run. Stage weights for another stage come
   in through init arguments (e.g. EndToEnd.heatmap_checkpoint), never through --ckpt_path.
@@ -21,7 +22,7 @@ import torch
 from lightning.fabric.loggers.logger import rank_zero_experiment
 from lightning.pytorch import LightningModule, Trainer
 from lightning.pytorch.callbacks import ModelCheckpoint
-from lightning.pytorch.cli import LightningCLI
+from lightning.pytorch.cli import LightningArgumentParser, LightningCLI
 from lightning.pytorch.loggers import CSVLogger, TensorBoardLogger
 from lightning.pytorch.loggers.csv_logs import ExperimentWriter
 
@@ -43,14 +44,40 @@ class BestCheckpoint(ModelCheckpoint):
 
 
 class PeriodicCheckpoint(ModelCheckpoint):
-    """`last.ckpt` every `every_n_train_steps` steps and at the end of each epoch (for --ckpt_path last)."""
+    """`last.ckpt` every `every_n_train_steps` steps, at the end of each epoch and where `max_steps` stops a run
+    mid-epoch (for --ckpt_path last).
+
+    An epoch-end checkpoint is saved as a finished epoch (epoch counted complete, no batch of the next one run):
+    Lightning reads the state of its on_train_epoch_end hook as an epoch to replay when the resumed run sets
+    max_steps, and counted an extra empty epoch (Lightning-AI/pytorch-lightning#19617). A max_steps stop
+    mid-epoch is saved at its last batch (as a SIGTERM stop is), not as a finished epoch."""
 
     def __init__(self, every_n_train_steps: int = 500, dirpath: str | None = None):
         super().__init__(dirpath=dirpath, every_n_train_steps=every_n_train_steps, save_top_k=0, save_last=True,
                          enable_version_counter=False)
+        self._epoch_end = False
+
+    def on_train_batch_end(self, trainer: Trainer, pl_module: LightningModule, *args) -> None:
+        super().on_train_batch_end(trainer, pl_module, *args)
+        if trainer.global_step == trainer.max_steps and not trainer.fit_loop.epoch_loop.batch_progress.is_last_batch:
+            self._save_last_checkpoint(trainer, self._monitor_candidates(trainer))
 
     def on_train_epoch_end(self, trainer: Trainer, pl_module: LightningModule) -> None:
-        self._save_last_checkpoint(trainer, self._monitor_candidates(trainer))
+        if trainer.fit_loop.epoch_loop.batch_progress.is_last_batch:
+            self._epoch_end = True
+            try:
+                self._save_last_checkpoint(trainer, self._monitor_candidates(trainer))
+            finally:
+                self._epoch_end = False
+
+    def on_save_checkpoint(self, trainer: Trainer, pl_module: LightningModule, checkpoint: dict) -> None:
+        if self._epoch_end:
+            loops = checkpoint["loops"]["fit_loop"]
+            for counts in loops["epoch_progress"].values():
+                counts["completed"] = counts["processed"]
+            batches = loops["epoch_loop.batch_progress"]
+            batches["current"] = dict.fromkeys(batches["current"], 0)
+            batches["is_last_batch"] = False
 
 
 class _AppendingWriter(ExperimentWriter):
@@ -78,6 +105,26 @@ class RunCSVLogger(CSVLogger):
         return self._experiment
 
 
+class ShortErrorParser(LightningArgumentParser):
+    """A command-line or config error as one line and a hint, without the ~100-line usage jsonargparse prints."""
+
+    def error(self, message: str, ex: Exception | None = None):
+        if not self.exit_on_error:  # jsonargparse trying alternatives (Union subtypes): it expects the raise
+            return super().error(message, ex)
+        prog = (getattr(ex, "subcommand_parser", None) or self).prog.replace(" [options]", "")
+        sys.stderr.write(f"{prog}: error: {_one_line(message)}\n{prog} --help lists every option\n")
+        self.exit(2)
+
+
+def _one_line(message: str) -> str:
+    """jsonargparse's message on one line: for a class that rejected a value, its path and the reason."""
+    lines = [line.strip() for line in message.splitlines() if line.strip()]
+    for i, line in enumerate(lines[:-1]):
+        if line.startswith("- Problem with given class_path"):
+            return f"{lines[0]} {line.removeprefix('- Problem with given ')} {lines[i + 1]}"
+    return " ".join(lines[:2])
+
+
 class EgoPoseCLI(LightningCLI):
     def add_arguments_to_parser(self, parser) -> None:
         parser.add_argument("--checkpoint_every_n_steps", type=int, default=500,
@@ -94,6 +141,23 @@ class EgoPoseCLI(LightningCLI):
         every = self.config[self.subcommand]["checkpoint_every_n_steps"] if self.subcommand else 500
         callbacks = [*callbacks, BestCheckpoint(), PeriodicCheckpoint(every)]
         return super()._instantiate_trainer(config, callbacks)
+
+    def after_fit(self) -> None:
+        """The last lines of `fit` (rank 0): where its checkpoints and logs are."""
+        trainer = self.trainer
+        if not trainer.is_global_zero:
+            return
+        saved = []
+        for callback in trainer.callbacks:
+            if isinstance(callback, BestCheckpoint) and callback.best_model_path:
+                score = callback.best_model_score
+                saved.append(f"{callback.best_model_path} ({callback.monitor} {float(score):.4g})"
+                             if score is not None else callback.best_model_path)
+            elif isinstance(callback, PeriodicCheckpoint) and callback.last_model_path:
+                saved.append(callback.last_model_path)
+        root = trainer.default_root_dir
+        print(f"checkpoints: {', '.join(saved) or 'none saved'}")
+        print(f"logs: {Path(root) / 'metrics.csv'}, {Path(root) / 'config.yaml'}, tensorboard --logdir {root}")
 
 
 def run_lightning_cli(argv: list[str]) -> EgoPoseCLI:
@@ -144,6 +208,7 @@ def _make_cli(argv: list[str]) -> EgoPoseCLI:
     return EgoPoseCLI(
         LightningModule,
         EgoPoseDataModule,
+        parser_class=ShortErrorParser,
         subclass_mode_model=True,
         parser_kwargs={"parser_mode": "omegaconf+", "default_env": False, "prog": "egopose"},
         save_config_kwargs={"overwrite": True},

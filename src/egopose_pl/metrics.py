@@ -127,15 +127,17 @@ class PoseMetrics(Metric):
     compute() -> dict of tensors: mpjpe_mm, upper_mm, lower_mm, per_joint_mm (J,), per_action_mm (9,)
     (NaN where a category has no samples), per_action_upper_mm / per_action_lower_mm (9,), samples, and with
     pa=True pa_mpjpe_mm, pa_per_joint_mm (J,), pa_per_action_mm (9,).
+    The prediction is scored as given (its Neck's own error included, as in the paper's per-joint table);
+    recenter=True first moves it onto its own Neck (Neck error 0, every other joint measured from it).
     """
 
     full_state_update = False
     is_differentiable = False
     higher_is_better = False
 
-    def __init__(self, pa: bool = False, double_count_unmapped: bool = False, **kwargs):
+    def __init__(self, pa: bool = False, double_count_unmapped: bool = False, recenter: bool = False, **kwargs):
         super().__init__(**kwargs)
-        self.pa, self.double_count_unmapped = pa, double_count_unmapped
+        self.pa, self.double_count_unmapped, self.recenter = pa, double_count_unmapped, recenter
         j, c = len(JOINTS), NUM_CATEGORIES
         f64 = torch.float64
         # "All" sums (double_count_unmapped: unmapped frames weigh 2) and per-category sums, per joint, metres.
@@ -159,6 +161,8 @@ class PoseMetrics(Metric):
         if ((action < -1) | (action >= NUM_CATEGORIES)).any():
             raise ValueError(f"action ids must be -1 or 0..{NUM_CATEGORIES - 1}, got {action.unique().tolist()}")
         pred, target = pred.detach().double(), target.detach().double()
+        if self.recenter:
+            pred = pred - pred[:, JOINTS.index("Neck")][:, None]
         err = joint_errors(pred, target) * m  # (B, J)
         weight = 1.0 + float(self.double_count_unmapped) * (action < 0).double()
         onehot = torch.nn.functional.one_hot(action.clamp_min(0), NUM_CATEGORIES).double()

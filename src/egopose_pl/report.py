@@ -34,6 +34,14 @@ PAPER_TABLE2: dict[str, dict] = {
                       "RightToeBase": 71.9},
     },
 }
+# What the 3D numbers compare (results.json `recentered`: `egopose evaluate --recenter`).
+NECK_CONVENTION = {
+    False: "Ground truth Neck-relative, prediction as the network outputs it (not re-centred on its own Neck, as in "
+           "the paper's per-joint table): the Neck row is the predicted Neck's distance from the origin, and its "
+           "offset is in every other joint's error.",
+    True: "Prediction re-centred on its own Neck (`egopose evaluate --recenter`): the Neck row is 0 by construction "
+          "and every other joint is measured from the predicted Neck.",
+}
 _PER_ACTION = {"per_action_mm": "per_action", "per_action_upper_mm": "per_action_upper",
                "per_action_lower_mm": "per_action_lower", "pa_per_action_mm": "pa_per_action"}
 _PER_JOINT = {"per_joint_mm": "per_joint", "pa_per_joint_mm": "pa_per_joint"}
@@ -162,12 +170,13 @@ def write_report(results: Mapping[str, Any], out_dir, title: str = "Results") ->
         summary.append(f"Samples with 3D labels: {r['samples']}.")
         summary.append(f"MPJPE on Neck-relative poses, no alignment: {_fmt(r['mpjpe_mm'])} mm "
                        f"(upper body {_fmt(r['upper_mm'])}, lower body {_fmt(r['lower_mm'])}).")
+        summary.append(NECK_CONVENTION[bool(r.get("recentered"))])
     if pa:
         summary.append(f"PA-MPJPE (similarity Procrustes): {_fmt(r['pa_mpjpe_mm'])} mm.")
     if pck:
         summary.append(f"2D PCK: {_fmt(None if r['pck'] is None else 100 * r['pck'])} % "
                        f"({r.get('samples_2d', r['samples'])} samples with 2D labels).")
-    shown = ("mpjpe_mm", "upper_mm", "lower_mm", "pa_mpjpe_mm", "pck", "samples", "samples_2d", "title")
+    shown = ("mpjpe_mm", "upper_mm", "lower_mm", "pa_mpjpe_mm", "pck", "samples", "samples_2d", "title", "recentered")
     extra = {k: v for k, v in r.items() if k not in shown and not isinstance(v, dict)}
     if extra:
         summary.append("Other: " + ", ".join(f"{k} = {v:.4g}" if isinstance(v, float) else f"{k} = {v}"
