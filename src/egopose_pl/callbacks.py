@@ -232,4 +232,7 @@ class PosePredictionWriter(BasePredictionWriter):
         arrays = {k: np.concatenate(v) for k, v in self._parts.items() if k != "keys" and v}
         np.savez(self.path, keys=np.array(self._parts["keys"], dtype=str), joints=np.array(JOINTS),
                  heatmap_joints=np.array(HEATMAP_JOINTS), **arrays)
-        print(f"predictions: {self.path} ({len(self._parts['keys'])} samples)")
+
+    def teardown(self, trainer, pl_module, stage: str) -> None:
+        if stage == "predict" and self.path is not None:  # after the progress bar: the last line of each rank
+            print(f"predictions: {self.path} ({len(self._parts['keys'])} samples)")
