@@ -59,7 +59,9 @@ class PeriodicCheckpoint(ModelCheckpoint):
 
     def on_train_batch_end(self, trainer: Trainer, pl_module: LightningModule, *args) -> None:
         super().on_train_batch_end(trainer, pl_module, *args)
-        if trainer.global_step == trainer.max_steps and not trainer.fit_loop.epoch_loop.batch_progress.is_last_batch:
+        stopping_mid_epoch = (trainer.global_step == trainer.max_steps
+                              and not trainer.fit_loop.epoch_loop.batch_progress.is_last_batch)
+        if stopping_mid_epoch and self._last_global_step_saved != trainer.global_step:
             self._save_last_checkpoint(trainer, self._monitor_candidates(trainer))
 
     def on_train_epoch_end(self, trainer: Trainer, pl_module: LightningModule) -> None:
