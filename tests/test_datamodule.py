@@ -230,9 +230,10 @@ def test_bad_samples_are_skipped_in_training_and_raise_in_validation(make_fishey
     dm.num_workers = 2  # worker processes add to the same counter
     keys_of(dm.train_dataloader())
     assert dm.skipped["ego"] > before
-    with pytest.raises(SampleError, match=r"(?s)DataLoader worker process.*bad-000000\.tar: sample 'bad'") as raised:
-        keys_of(dm.val_dataloader())  # re-raised from a worker: the same class, shard, key and reason
+    with pytest.raises(SampleError, match=r"bad-000000\.tar: sample 'bad'") as raised:
+        keys_of(dm.val_dataloader())  # re-raised from a worker: the same class, shard, key and reason, one line
     assert (raised.value.shard, raised.value.key) == (str(bad), "bad") and "kp2d.npy must be" in raised.value.reason
+    assert "\n" not in str(raised.value) and "Traceback" not in str(raised.value)
 
 
 def test_pose_only_batches_and_detector_like_corruption(make_fisheye_shards):

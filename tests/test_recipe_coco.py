@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import re
 from collections import Counter
 from pathlib import Path
 
@@ -93,7 +94,7 @@ def _person(rng, image_id, ann_id, **over):
     return ann
 
 
-def test_defects_are_counted(tmp_path):
+def test_defects_are_counted(tmp_path, capsys):
     rng = np.random.default_rng(0)
     images = tmp_path / "images"
     images.mkdir()
@@ -129,5 +130,6 @@ def test_defects_are_counted(tmp_path):
     assert s.image.shape == (64, 64, 3) and s.meta["annotation_id"] == 11
     bad = tmp_path / "bad.json"
     bad.write_text("{not json")
-    with pytest.raises(ValueError, match="bad.json"):
-        main(["--annotations", str(bad), "--images", str(images), "--out", str(out)])
+    capsys.readouterr()
+    assert main(["--annotations", str(bad), "--images", str(images), "--out", str(out)]) == 2
+    assert re.fullmatch(r"coco\.py: error: .*bad\.json: cannot read the annotations: .*\n", capsys.readouterr().err)

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import pickle
+import re
 from pathlib import Path
 
 import cv2
@@ -130,7 +131,7 @@ def test_protocol2_and_pickled_cameras(fixture, tmp_path):
     assert sa["S9_Eating_2_55011271_000064"].meta["split"] == "train"
 
 
-def test_test_stride_and_errors(fixture, tmp_path):
+def test_test_stride_and_errors(fixture, tmp_path, capsys):
     root, _ = fixture
     assert run(root, tmp_path / "s", "--cameras", str(root / "cameras.json"), "--test-stride", "128") == 0
     summary = json.loads((tmp_path / "s" / "summary.json").read_text())
@@ -140,19 +141,24 @@ def test_test_stride_and_errors(fixture, tmp_path):
         def __reduce__(self):
             return (print, ("pwned",))
     (tmp_path / "evil.pkl").write_bytes(pickle.dumps({("S1", "54138969"): Evil()}))
-    with pytest.raises(pickle.UnpicklingError, match="evil.pkl.*builtins.print"):
-        run(root, tmp_path / "e", "--cameras", str(tmp_path / "evil.pkl"))
+    capsys.readouterr()
+
+    def fails(pattern: str, *args) -> None:  # the recipes' one error path: one line, exit 2
+        assert main(list(args)) == 2
+        err = capsys.readouterr().err
+        assert re.fullmatch(rf"h36m\.py: error: .*{pattern}.*\n", err), err
+
+    fails("evil.pkl.*builtins.print", "--npz", str(root / "h36m.npz"), "--images", str(root), "--out",
+          str(tmp_path / "e"), "--cameras", str(tmp_path / "evil.pkl"))
     only_s1 = tmp_path / "s1.json"
     only_s1.write_text(json.dumps({"S1": {"54138969": CAMS[("S1", "54138969")]}}))
-    with pytest.raises(ValueError, match="no camera for subject S9 camera 55011271"):
-        run(root, tmp_path / "m", "--cameras", str(only_s1))
+    fails("no camera for subject S9 camera 55011271", "--npz", str(root / "h36m.npz"), "--images", str(root),
+          "--out", str(tmp_path / "m"), "--cameras", str(only_s1))
     np.savez(tmp_path / "bad.npz", imgname=np.array(["x"]), center=np.zeros((1, 2)), scale=np.ones(1),
              S=np.zeros((1, 16, 4)))
-    with pytest.raises(ValueError, match="bad.npz.*'S'"):
-        main(["--npz", str(tmp_path / "bad.npz"), "--images", str(root), "--out", str(tmp_path / "b"),
-              "--cameras", str(root / "cameras.json")])
+    fails("bad.npz.*'S'", "--npz", str(tmp_path / "bad.npz"), "--images", str(root), "--out", str(tmp_path / "b"),
+          "--cameras", str(root / "cameras.json"))
     np.savez(tmp_path / "obj.npz", imgname=np.array(["x", 1], dtype=object), center=np.zeros((2, 2)),
              scale=np.ones(2), S=np.zeros((2, 17, 4)))
-    with pytest.raises(ValueError, match="obj.npz.*imgname.*pickled"):
-        main(["--npz", str(tmp_path / "obj.npz"), "--images", str(root), "--out", str(tmp_path / "b"),
-              "--cameras", str(root / "cameras.json")])
+    fails("obj.npz.*imgname.*pickled", "--npz", str(tmp_path / "obj.npz"), "--images", str(root), "--out",
+          str(tmp_path / "b"), "--cameras", str(root / "cameras.json"))

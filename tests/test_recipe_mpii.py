@@ -128,7 +128,7 @@ def test_original_mat_structure(tmp_path):
     assert samples["mpii_000001_1"].kp2d[HEATMAP_JOINTS.index("LeftLeg"), 2] == 1  # id 4 = l_knee occluded
 
 
-def test_json_defects(tmp_path):
+def test_json_defects(tmp_path, capsys):
     images = tmp_path / "images"
     images.mkdir()
     cv2.imwrite(str(images / "a.jpg"), np.full((50, 60, 3), 90, np.uint8))
@@ -150,8 +150,8 @@ def test_json_defects(tmp_path):
     # person index = position among the records of that image in the file (skipped ones included)
     assert set(read_all(out)) == {"mpii_a_0", "mpii_a_6"}
     ann.write_text('{"not": "a list"}')
-    with pytest.raises(ValueError, match="valid.json"):
-        main(["--annotations", str(ann), "--images", str(images), "--out", str(out)])
+    assert main(["--annotations", str(ann), "--images", str(images), "--out", str(out)]) == 2
+    assert "mpii.py: error: " in capsys.readouterr().err.splitlines()[-1]
 
 
 @pytest.mark.skipif(not MPII.is_dir(), reason="../shared/data/mpii not present")

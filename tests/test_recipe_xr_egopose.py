@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import re
 from pathlib import Path
 
 import cv2
@@ -220,7 +221,7 @@ def test_every_sample_matches_the_fixture(dataset, tmp_path, capsys):
     assert all(s.pose3d[1, 2] < 0 for s in samples.values())
 
 
-def test_resume_keeps_finished_chunks(dataset, tmp_path):
+def test_resume_keeps_finished_chunks(dataset, tmp_path, capsys):
     root, _ = dataset
     out = tmp_path / "shards"
     args = ["--root", str(root), "--out", str(out), "--chunk-size", "2", "--sets", "TrainSet", "ValSet"]
@@ -240,18 +241,19 @@ def test_resume_keeps_finished_chunks(dataset, tmp_path):
     assert first["counted"] == {"joints_unlabelled": {"2D label far outside the image": 1}}
     after = {k: (s.kp2d.tobytes(), s.meta) for k, s in read_all(out).items()}
     assert after == before
-    with pytest.raises(ValueError, match="recipe.json.*other options.*size"):  # no mixing of two settings
-        main(args + ["--size", "256"])
+    capsys.readouterr()
+    assert main(args + ["--size", "256"]) == 2  # no mixing of two settings
+    assert re.fullmatch(r"xr_egopose\.py: error: .*recipe\.json: .*other options.*size.*\n", capsys.readouterr().err)
 
 
-def test_errors_name_the_folder(dataset, tmp_path):
+def test_errors_name_the_folder(dataset, tmp_path, capsys):
     root, _ = dataset
-    with pytest.raises(FileNotFoundError, match="TrainSet"):
-        main(["--root", str(tmp_path), "--out", str(tmp_path / "o")])
+    assert main(["--root", str(tmp_path), "--out", str(tmp_path / "o")]) == 2
+    assert re.fullmatch(r"xr_egopose\.py: error: .*TrainSet: set folder not found\n", capsys.readouterr().err)
     wrong = tmp_path / "TestSet" / "female_003_a_a" / "env_001"
     wrong.mkdir(parents=True)
-    with pytest.raises(ValueError, match="female_003_a_a.*official train split"):
-        main(["--root", str(tmp_path), "--out", str(tmp_path / "o"), "--sets", "TestSet"])
+    assert main(["--root", str(tmp_path), "--out", str(tmp_path / "o"), "--sets", "TestSet"]) == 2
+    assert re.fullmatch(r"xr_egopose\.py: error: .*female_003_a_a.*official train split.*\n", capsys.readouterr().err)
 
 
 def test_corrupt_or_wrong_size_image_is_a_counted_skip(dataset, tmp_path):

@@ -45,7 +45,7 @@ def test_numpy_and_containers_round_trip(protocol, tmp_path):
 
 
 @pytest.mark.parametrize("payload, name", [(RunsCode(), "system"), (Point(1), "Point"),
-                                           (np.array([Point(1)], dtype=object), "Point"),
+                                           (np.array([Point(1)], dtype=object), "object"),
                                            (pickle.loads, "loads")])
 def test_everything_else_is_refused(payload, name, tmp_path, capfd):
     path = tmp_path / "evil.pkl"

@@ -283,7 +283,8 @@ def test_check_flags_a_count_that_disagrees_with_index_json(tmp_path):
 
 
 def test_sample_error_rebuilds_from_its_message():
-    """One-argument SampleError(text): how pickle and PyTorch's worker re-raise rebuild it."""
+    """One-argument SampleError(text): how pickle and PyTorch's worker re-raise rebuild it; a worker's
+    re-raise keeps only the original message line, not the worker's traceback."""
     import pickle
 
     err = S.SampleError("/d/x-000001.tar", "k7", "json lacks ['split']")
@@ -292,6 +293,6 @@ def test_sample_error_rebuilds_from_its_message():
     worker_text = f"Caught SampleError in DataLoader worker process 1.\nOriginal Traceback ...\n" \
                   f"egopose_pl.data.sample.SampleError: {err}\n"
     again = S.SampleError(worker_text)
-    assert (again.shard, again.key, again.reason) == (err.shard, err.key, err.reason) and str(again) == worker_text
+    assert (again.shard, again.key, again.reason) == (err.shard, err.key, err.reason) and str(again) == str(err)
     other = S.SampleError("some text without the pattern")
     assert (other.shard, other.key, other.reason) == ("?", "?", "some text without the pattern")

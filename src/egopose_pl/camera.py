@@ -232,15 +232,36 @@ class Pinhole(Camera):
 CAMERA_MODELS: dict[str, type[Camera]] = {c.model: c for c in (KannalaBrandt, Equidistant, Pinhole)}
 
 
-def camera_from_dict(d: dict[str, Any]) -> Camera:
-    """Inverse of `Camera.to_dict`; raises ValueError naming what is wrong."""
+def camera_from_dict(d: Any) -> Camera:
+    """Inverse of `Camera.to_dict`; raises ValueError naming what is wrong: an unknown model, a parameter the
+    model does not have or lacks, a value that is not finite (a tuple parameter: its length), a focal length
+    that is not positive, a width or height that is not a positive integer."""
+    if not isinstance(d, dict) or not isinstance(d.get("params"), dict):
+        raise ValueError("camera dict lacks 'model' / 'params' (an object {model, params, width, height})")
+    model = d.get("model")
+    cls = CAMERA_MODELS.get(model) if isinstance(model, str) else None
+    if cls is None:
+        raise ValueError(f"camera model {model!r} is none of the models {sorted(CAMERA_MODELS)}")
+    fields = {f.name: f.default for f in dataclasses.fields(cls) if f.name not in ("width", "height")}
+    params = {}
+    for name, value in d["params"].items():
+        if name not in fields:
+            raise ValueError(f"bad camera parameters: {model} has no parameter {name!r}")
+        n = len(fields[name]) if isinstance(fields[name], tuple) else 0
+        values = value if n and isinstance(value, (list, tuple)) and len(value) == n else None if n else [value]
+        if values is None or not all(isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
+                                     for v in values):
+            raise ValueError(f"bad camera parameters: {name} must be {f'{n} finite numbers' if n else 'finite'}, "
+                             f"got {value!r}")
+        params[name] = tuple(map(float, values)) if n else float(values[0])
+    width, height = d.get("width"), d.get("height")
+    if not all(isinstance(v, int) and not isinstance(v, bool) and v > 0 for v in (width, height)):
+        raise ValueError(f"camera width and height must be positive integers, got {width!r} x {height!r}")
+    if not (params.get("fx", 1.0) > 0 and params.get("fy", 1.0) > 0):
+        raise ValueError(f"camera focal lengths must be positive, got fx {params.get('fx')}, fy {params.get('fy')}")
     try:
-        cls = CAMERA_MODELS[d["model"]]
-        params = {k: (tuple(v) if isinstance(v, list) else v) for k, v in d["params"].items()}
-        return cls(**params, width=int(d["width"]), height=int(d["height"]))
-    except KeyError as e:
-        raise ValueError(f"camera dict lacks {e} (models: {sorted(CAMERA_MODELS)})") from None
-    except TypeError as e:
+        return cls(**params, width=width, height=height)
+    except TypeError as e:  # a required parameter missing
         raise ValueError(f"bad camera parameters: {e}") from None
 
 

@@ -1,4 +1,5 @@
-"""Reading checkpoints safely: torch.load(weights_only=True), no pickled classes.
+"""Reading checkpoints safely: torch.load(weights_only=True) explicitly (so TORCH_FORCE_NO_WEIGHTS_ONLY_LOAD
+does not turn it off), no pickled classes; every error is one line naming the file.
 
 Stages record their class name in `checkpoint["egopose_stage"]` (stages/base.py) and their init arguments as
 plain values (`hyper_parameters`), so a stage (stages.load_stage) or one of its networks (networks.py) is
@@ -8,10 +9,13 @@ rebuilt from a checkpoint without unpickling anything but tensors and plain cont
 from __future__ import annotations
 
 import collections
+from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
 import torch
+
+from .errors import InputError
 
 STAGE_KEY = "egopose_stage"
 
@@ -24,22 +28,38 @@ def _safe_types() -> list:
     return [AttributeDict, collections.defaultdict]
 
 
+def _why(error: Exception) -> str:
+    """The one line of a torch.load error that says why (a weights-only load: the refused global)."""
+    lines = [line.strip() for line in str(error).splitlines() if line.strip()]
+    refused = [line for line in lines if "GLOBAL" in line]
+    return (refused or lines or [f"{type(error).__name__} (a truncated file?)"])[0]
+
+
 def load_checkpoint(path: str | Path) -> dict:
     """torch.load(path, weights_only=True) on CPU with Lightning's AttributeDict allow-listed.
 
-    Raises FileNotFoundError / ValueError naming the file when it is missing or not a checkpoint dict.
+    Raises FileNotFoundError / InputError naming the file when it is missing, empty, refused by the
+    weights-only unpickler or not a checkpoint dict.
     """
     path = Path(path)
     if not path.is_file():
         raise FileNotFoundError(f"checkpoint not found: {path}")
+    if path.stat().st_size == 0:
+        raise InputError(f"{path}: cannot read as a weights-only checkpoint: an empty file")
     try:
         with torch.serialization.safe_globals(_safe_types()):
             ckpt = torch.load(path, map_location="cpu", weights_only=True)
     except Exception as e:  # unpickling errors name the refused global; keep the file in the message
-        raise ValueError(f"{path}: cannot read as a weights-only checkpoint: {e}") from e
+        raise InputError(f"{path}: cannot read as a weights-only checkpoint: {_why(e)}") from e
     if not isinstance(ckpt, dict) or "state_dict" not in ckpt:
-        raise ValueError(f"{path}: not a Lightning checkpoint (no 'state_dict' entry)")
+        raise InputError(f"{path}: not a Lightning checkpoint (no 'state_dict' entry)")
     return ckpt
+
+
+def check_stage(path: str | Path, saved: str | None, expected: Sequence[str]) -> None:
+    """InputError naming the file and both classes unless `saved` (a checkpoint's STAGE_KEY) is in `expected`."""
+    if saved not in expected:
+        raise InputError(f"{path}: checkpoint of {saved or 'no egopose stage'}, expected {' or '.join(expected)}")
 
 
 def saved_stage(ckpt: dict) -> tuple[str | None, dict[str, Any]]:

@@ -14,7 +14,7 @@ import sys
 def data_main(argv: list[str]) -> int:
     parser = argparse.ArgumentParser(prog="egopose data", description="Inspect shard sets.")
     sub = parser.add_subparsers(dest="command", required=True)
-    check = sub.add_parser("check", help="validate every sample; exit 1 when any is bad")
+    check = sub.add_parser("check", help="validate every sample; exit 1 when any is bad or none is found")
     check.add_argument("paths", nargs="+", help="shard files, directories or brace patterns")
     check.add_argument("--json", action="store_true", help="print one JSON object instead of a table")
     args = parser.parse_args(argv)
@@ -36,7 +36,9 @@ def data_main(argv: list[str]) -> int:
                 print(f"  {name:>20}: {n}")
         for err in report.errors:
             print(f"BAD {err['shard']} {err['key']}: {err['reason']}")
-    return 1 if report.errors else 0
+    if not report.samples:
+        print(f"egopose data check: no samples in {' '.join(args.paths)}", file=sys.stderr)
+    return 1 if report.errors or not report.samples else 0
 
 
 def _lazy(target: str):

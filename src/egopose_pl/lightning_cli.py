@@ -5,15 +5,19 @@
 - Every run writes into `trainer.default_root_dir` (default `runs/<job>`): config.yaml (resolved;
   overwritten on a SLURM requeue), TensorBoard events, metrics.csv (appended to by a resumed run or a
   later validate / test in the same directory), checkpoints/{best,last}.ckpt, figures and the test report.
-- A missing shard pattern or checkpoint file ends the command with one line on stderr and exit code 2.
-- Checkpoints are read with `weights_only=True`; `--ckpt_path last` resumes model, optimiser,
-  scheduler, loop counters and the data stream of the same run. Stage weights for another stage come
-  in through init arguments (e.g. EndToEnd.heatmap_checkpoint), never through --ckpt_path.
+- A missing shard pattern or checkpoint file, or bad input (errors.InputError: a bad sample, a source with
+  no samples, an unreadable checkpoint or one of another stage) ends the command with one line on stderr
+  and exit code 2. SIGTERM saves nothing beyond the periodic checkpoints and exits with 143.
+- Checkpoints are read with `weights_only=True` (checkpoints.load_checkpoint, whatever the environment
+  says); `--ckpt_path last` resumes model, optimiser, scheduler, loop counters and the data stream of the
+  same run. A `--ckpt_path` of another stage than the configured model is an error. Stage weights for
+  another stage come in through init arguments (e.g. EndToEnd.heatmap_checkpoint), never through --ckpt_path.
 """
 
 from __future__ import annotations
 
 import csv
+import signal
 import sys
 from pathlib import Path
 
@@ -24,8 +28,12 @@ from lightning.pytorch.callbacks import ModelCheckpoint
 from lightning.pytorch.cli import LightningCLI
 from lightning.pytorch.loggers import CSVLogger, TensorBoardLogger
 from lightning.pytorch.loggers.csv_logs import ExperimentWriter
+from lightning.pytorch.plugins.io import TorchCheckpointIO
+from lightning.pytorch.utilities.exceptions import SIGTERMException
 
+from .checkpoints import STAGE_KEY, check_stage, load_checkpoint
 from .data.datamodule import EgoPoseDataModule
+from .errors import InputError
 
 
 class BestCheckpoint(ModelCheckpoint):
@@ -78,6 +86,13 @@ class RunCSVLogger(CSVLogger):
         return self._experiment
 
 
+class WeightsOnlyCheckpointIO(TorchCheckpointIO):
+    """The Trainer's checkpoint reads (--ckpt_path FILE, last, hpc) through checkpoints.load_checkpoint."""
+
+    def load_checkpoint(self, path, map_location=None, weights_only=None) -> dict:
+        return load_checkpoint(path)
+
+
 class EgoPoseCLI(LightningCLI):
     def add_arguments_to_parser(self, parser) -> None:
         parser.add_argument("--checkpoint_every_n_steps", type=int, default=500,
@@ -93,7 +108,19 @@ class EgoPoseCLI(LightningCLI):
             config["logger"] = [TensorBoardLogger(root, name="", version=""), RunCSVLogger(root)]
         every = self.config[self.subcommand]["checkpoint_every_n_steps"] if self.subcommand else 500
         callbacks = [*callbacks, BestCheckpoint(), PeriodicCheckpoint(every)]
+        plugins = config.get("plugins")
+        config["plugins"] = [*(plugins if isinstance(plugins, list) else [plugins] if plugins else []),
+                             WeightsOnlyCheckpointIO()]
         return super()._instantiate_trainer(config, callbacks)
+
+    def _parse_ckpt_path(self) -> None:
+        """A --ckpt_path file is read weights-only first and must hold the configured stage: LightningCLI would
+        otherwise switch the run to the checkpoint's class."""
+        config = self.config.get(self.config.get("subcommand") or "", {})
+        path, model = config.get("ckpt_path"), config.get("model")
+        if path and Path(path).is_file() and model is not None and model.get("class_path"):
+            check_stage(path, load_checkpoint(path).get(STAGE_KEY), [model.class_path.rsplit(".", 1)[-1]])
+        super()._parse_ckpt_path()
 
 
 def run_lightning_cli(argv: list[str]) -> EgoPoseCLI:
@@ -104,7 +131,10 @@ def run_lightning_cli(argv: list[str]) -> EgoPoseCLI:
 
     try:
         return _make_cli(argv)
-    except FileNotFoundError as e:  # a missing shard pattern or checkpoint: one line, no traceback
+    except SIGTERMException:  # Lightning stops at the next step and would exit 0: a scheduler must see it stopped
+        print("egopose: stopped by SIGTERM (resume with --ckpt_path last)", file=sys.stderr)
+        sys.exit(128 + signal.SIGTERM)
+    except (FileNotFoundError, InputError) as e:  # a missing file or bad input: one line, no traceback
         print(f"egopose: error: {e}", file=sys.stderr)
         sys.exit(2)
     except ValueError as e:

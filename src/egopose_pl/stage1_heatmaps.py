@@ -38,7 +38,7 @@ from tqdm import tqdm
 from .data.batch import normalise_images
 from .data.batching import SampleTransform
 from .data.heatmaps import HeatmapCodec
-from .data.sample import SampleError, decode, heatmaps_problem, npy_bytes
+from .data.sample import SampleError, decode, member_problem, npy_bytes
 from .data.shards import (
     DONE_DIR,
     RecipeSummary,
@@ -141,7 +141,7 @@ def write_heatmaps(checkpoint: str | os.PathLike, shards: list[str], out: str | 
                 if raws:
                     maps = net(normalise_images(images.to(dev))).float().cpu().numpy().astype(np.float16)
                     for raw, split, m in zip(raws, splits, maps):
-                        if reason := heatmaps_problem(m):
+                        if reason := member_problem("heatmaps.npy", m):
                             raise SampleError(urls[index], raw["__key__"], f"the network's output: {reason}")
                         members = {k: v for k, v in raw.items() if k != "heatmaps.npy"}
                         writers[index].add(raw["__key__"], {**members, "heatmaps.npy": npy_bytes(m)})

@@ -14,7 +14,9 @@ Members of a sample `<key>` (keys contain no dots):
                           (heatmaps.py's convention once the image is resized to the model input)
   <key>.json              source, split, subject, sequence, frame, action, action_category, camera
                           ({model, params, width, height} of the stored image) and source-specific extras
-Arrays are plain .npy (never pickled); images decode with OpenCV.
+Arrays are plain .npy (never pickled); images decode with OpenCV. Every declared size (an array header's
+dtype and shape, an image header's width and height) is checked against what the schema accepts and the
+bytes present before anything is allocated.
 """
 
 from __future__ import annotations
@@ -23,6 +25,7 @@ import ast
 import functools
 import io
 import json
+import math
 import re
 from dataclasses import dataclass, field
 from typing import Any, Mapping
@@ -30,7 +33,9 @@ from typing import Any, Mapping
 import cv2
 import numpy as np
 
+from ..actions import CATEGORIES
 from ..camera import Camera, camera_from_dict
+from ..errors import InputError
 from ..skeleton import NUM_HEATMAP_JOINTS, NUM_JOINTS
 
 KP2D_SHAPE = (NUM_HEATMAP_JOINTS, 3)
@@ -38,30 +43,38 @@ POSE3D_SHAPE = (NUM_JOINTS, 3)
 IMAGE_EXTS = ("jpg", "png")
 MEMBER_EXTS = IMAGE_EXTS + ("kp2d.npy", "pose3d.npy", "pose3d_mask.npy", "heatmaps.npy", "json")
 ARRAY_MEMBERS = ("kp2d.npy", "pose3d.npy", "pose3d_mask.npy", "heatmaps.npy")
-META_FIELDS = ("source", "split", "subject", "sequence", "frame", "action", "action_category", "camera")
+# json field -> accepted types (bool is never accepted as an int)
+META_FIELDS: dict[str, tuple[type, ...]] = {
+    "source": (str,), "split": (str,), "subject": (str,), "sequence": (str,), "frame": (int,),
+    "action": (str, type(None)), "action_category": (int, type(None)), "camera": (dict,)}
+# array member -> (dtype, shape); heatmaps are (15, h, h) with any h >= 3
+ARRAY_SPECS: dict[str, tuple[np.dtype, tuple[int, ...]]] = {
+    "kp2d.npy": (np.dtype(np.float32), KP2D_SHAPE), "pose3d.npy": (np.dtype(np.float32), POSE3D_SHAPE),
+    "pose3d_mask.npy": (np.dtype(np.bool_), (NUM_JOINTS,)),
+    "heatmaps.npy": (np.dtype(np.float16), (NUM_HEATMAP_JOINTS,))}
+MAX_IMAGE_SIDE = 8192  # px: a stored image's width / height at most (a decode allocates W x H x 3 bytes)
 JPEG_QUALITY = 95
 
 
-class SampleError(ValueError):
+class SampleError(InputError):
     """A bad sample; the message names the shard, the key and the reason.
 
-    SampleError(text) with one argument is how PyTorch re-raises a DataLoader worker's exception in the
-    main process (the worker's traceback as text, its last SampleError line the original message): the
-    main process gets a SampleError too, with shard / key / reason read back from that line.
+    SampleError(text) with one argument is how pickle and PyTorch's re-raise of a DataLoader worker's
+    exception rebuild it (InputError keeps only the original message line of a worker's traceback): shard /
+    key / reason are read back from that line.
     """
 
     def __init__(self, shard: str, key: str | None = None, reason: str | None = None):
         if key is None and reason is None:
-            text, found = shard, _ORIGINAL.findall(shard)
-            shard, key, reason = (found[-1][0], ast.literal_eval(found[-1][1]), found[-1][2]) if found \
-                else ("?", "?", text)
-            super().__init__(text)
+            super().__init__(shard)
+            found = _MESSAGE.match(str(self))
+            shard, key, reason = (found[1], ast.literal_eval(found[2]), found[3]) if found else ("?", "?", str(self))
         else:
             super().__init__(f"{shard}: sample {key!r}: {reason}")
         self.shard, self.key, self.reason = shard, key, reason
 
 
-_ORIGINAL = re.compile(r"SampleError: (.*): sample ('[^'\n]*'|\"[^\"\n]*\"): (.*)")  # a worker's message line
+_MESSAGE = re.compile(r"^(.*?): sample ('[^'\n]*'|\"[^\"\n]*\"): (.*)$")
 
 
 @dataclass
@@ -78,6 +91,7 @@ class Sample:
     heatmaps: np.ndarray | None = None
     image_format: str = "jpg"
     extra: dict[str, Any] = field(default_factory=dict)  # decoded-only info (e.g. shard url)
+    origin: str = ""  # what a recipe made it from (input file and entry), named by errors; not stored
 
     @functools.cached_property
     def camera(self) -> Camera:
@@ -96,39 +110,97 @@ def npy_bytes(array: np.ndarray) -> bytes:
     return buf.getvalue()
 
 
-# header -> dtype, shape, size, fortran, offset
-_NPY_HEADERS: dict[bytes, tuple[np.dtype, tuple[int, ...], int, bool, int]] = {}
+def array_problem(name: str, dtype, shape) -> str | None:
+    """Why an array of `dtype` and `shape` cannot be the member `name` (ARRAY_SPECS), or None."""
+    want_dtype, want = ARRAY_SPECS[name]
+    shape = tuple(shape)
+    if name == "heatmaps.npy":
+        ok, text = len(shape) == 3 and shape[0] == want[0] and shape[1] == shape[2] >= 3, "(15, h, h) with h >= 3"
+    else:
+        ok, text = shape == want, str(want)
+    if ok and isinstance(dtype, np.dtype) and dtype == want_dtype:
+        return None
+    return f"{name} must be {want_dtype} {text}, got {dtype} {shape}"
 
 
-def _npy_load(data: bytes) -> np.ndarray:
-    """.npy bytes -> array, never unpickling (np.load(..., allow_pickle=False), whose errors a new
-    header gets). Headers repeat across samples: a header seen before skips numpy's parser and the data
-    is read with np.frombuffer (copied: writable); a size mismatch raises ValueError."""
-    if len(data) < 10 or data[:6] != b"\x93NUMPY":
-        return np.load(io.BytesIO(data), allow_pickle=False)  # numpy's own error for non-npy bytes
+def member_problem(name: str, array) -> str | None:
+    """Why `array` cannot be the member `name`: its dtype or shape, or non-finite values; or None."""
+    problem = array_problem(name, getattr(array, "dtype", type(array).__name__), getattr(array, "shape", ()))
+    if problem is None and array.dtype.kind == "f" and not np.isfinite(array).all():
+        problem = f"{name} has non-finite values"
+    return problem
+
+
+# header bytes -> dtype, shape, fortran order, data offset
+_NPY_HEADERS: dict[bytes, tuple[np.dtype, tuple[int, ...], bool, int]] = {}
+_NPY_READERS = {1: np.lib.format.read_array_header_1_0, 2: np.lib.format.read_array_header_2_0}
+
+
+def _npy_load(data: bytes, name: str) -> np.ndarray:
+    """.npy bytes of the member `name` -> array, never unpickling. The header's dtype and shape are checked
+    against the schema (array_problem) and the data's length against them before anything is allocated;
+    the data is then read with np.frombuffer (copied: writable). A header seen before is not parsed again.
+    ValueError gives the whole reason."""
+    if len(data) < 10 or data[:6] != b"\x93NUMPY" or data[6] not in _NPY_READERS:
+        raise ValueError(f"{name} does not load: not a .npy array (format version 1 or 2)")
     end = 10 + int.from_bytes(data[8:10], "little") if data[6] == 1 else 12 + int.from_bytes(data[8:12], "little")
     parsed = _NPY_HEADERS.get(data[:end])
-    if parsed is None:  # numpy parses (and checks) this header once; the data starts right after it
-        array = np.load(io.BytesIO(data), allow_pickle=False)
+    if parsed is None:
+        header = io.BytesIO(data[:end])
+        header.seek(8)
+        try:
+            shape, fortran, dtype = _NPY_READERS[data[6]](header)
+        except ValueError as e:
+            raise ValueError(f"{name} does not load: {e}") from None
+        parsed = (dtype, shape, fortran, end)
         if len(_NPY_HEADERS) < 256:
-            _NPY_HEADERS[data[:end]] = (array.dtype, array.shape, array.size,
-                                        array.flags.f_contiguous and not array.flags.c_contiguous, end)
-        return array
-    dtype, shape, count, fortran, offset = parsed
+            _NPY_HEADERS[data[:end]] = parsed
+    dtype, shape, fortran, offset = parsed
+    if dtype.hasobject:
+        raise ValueError(f"{name} does not load: a pickled (object) array, refused")
+    if problem := array_problem(name, dtype, shape):
+        raise ValueError(problem)
+    count = math.prod(shape)
     if len(data) - offset != count * dtype.itemsize:
-        raise ValueError(f"npy data is {len(data) - offset} bytes, header says {shape} {dtype}")
+        raise ValueError(f"{name} does not load: {len(data) - offset} data bytes, the header says {shape} {dtype}")
     array = np.frombuffer(data, dtype, count, offset)
     return array.reshape(shape[::-1]).T.copy() if fortran else array.reshape(shape).copy()
 
 
-def heatmaps_problem(maps) -> str | None:
-    """Why `maps` is not a valid heatmaps.npy member (float16 (15, h, h), h >= 3, finite), or None."""
-    shape, dtype = getattr(maps, "shape", ()), getattr(maps, "dtype", type(maps))
-    if dtype != np.float16 or len(shape) != 3 or shape[0] != NUM_HEATMAP_JOINTS or shape[1] != shape[2] \
-            or shape[1] < 3:
-        return f"heatmaps.npy must be float16 ({NUM_HEATMAP_JOINTS}, h, h) with h >= 3, got {dtype} {shape}"
-    if not np.isfinite(maps).all():
-        return "heatmaps.npy has non-finite values"
+def meta_problem(meta: Mapping[str, Any]) -> str | None:
+    """Why `meta` is not a valid json member (META_FIELDS' types, action_category 0-8 or null, a valid camera
+    of at most MAX_IMAGE_SIDE px a side), or None."""
+    missing = [f for f in META_FIELDS if f not in meta]
+    if missing:
+        return f"json lacks {missing}"
+    for name, types in META_FIELDS.items():
+        value = meta[name]
+        if not isinstance(value, types) or isinstance(value, bool):
+            return f"json {name!r} must be {' or '.join('null' if t is type(None) else t.__name__ for t in types)}, " \
+                   f"got {value!r}"
+    category = meta["action_category"]
+    if category is not None and not 0 <= category < len(CATEGORIES):
+        return f"json 'action_category' must be 0-{len(CATEGORIES) - 1} or null, got {category}"
+    try:
+        camera = camera_from_dict(meta["camera"])
+    except ValueError as e:
+        return f"json 'camera': {e}"
+    if max(camera.width, camera.height) > MAX_IMAGE_SIDE:
+        return f"json 'camera': {camera.width}x{camera.height} exceeds {MAX_IMAGE_SIDE} px a side"
+    return None
+
+
+def image_size(data: bytes) -> tuple[int, int] | None:
+    """(width, height) read from a PNG or JPEG header without decoding, or None when there is none."""
+    if data[:8] == b"\x89PNG\r\n\x1a\n" and data[12:16] == b"IHDR" and len(data) >= 24:
+        return int.from_bytes(data[16:20], "big"), int.from_bytes(data[20:24], "big")
+    pos = 2 if data[:2] == b"\xff\xd8" else len(data)
+    while pos + 9 <= len(data) and data[pos] == 0xFF:  # JPEG segments up to the frame header (SOFn)
+        marker = data[pos + 1]
+        if 0xC0 <= marker <= 0xCF and marker not in (0xC4, 0xC8, 0xCC):
+            return int.from_bytes(data[pos + 7:pos + 9], "big"), int.from_bytes(data[pos + 5:pos + 7], "big")
+        pos += 1 if marker == 0xFF else 2 if 0xD0 <= marker <= 0xD8 or marker == 0x01 else \
+            2 + int.from_bytes(data[pos + 2:pos + 4], "big")
     return None
 
 
@@ -140,35 +212,19 @@ def validate(sample: Sample, shard: str = "<memory>") -> None:
 
     if not sample.key or "." in sample.key or "/" in sample.key:
         fail("key must be non-empty and contain no '.' or '/'")
-    missing = [f for f in META_FIELDS if f not in sample.meta]
-    if missing:
-        fail(f"json lacks {missing}")
-    try:
-        camera = sample.camera
-    except (ValueError, TypeError) as e:
-        fail(f"json 'camera': {e}")
-    kp = sample.kp2d
-    if not isinstance(kp, np.ndarray) or kp.shape != KP2D_SHAPE or kp.dtype != np.float32:
-        fail(f"kp2d.npy must be float32 {KP2D_SHAPE}, got {getattr(kp, 'dtype', type(kp))} {getattr(kp, 'shape', '')}")
-    if not np.isfinite(kp).all():
-        fail("kp2d.npy has non-finite values")
-    if not set(kp[:, 2].tolist()) <= {0.0, 1.0, 2.0}:
-        fail(f"kp2d.npy visibility must be 0, 1 or 2, got {sorted(set(kp[:, 2].tolist()))}")
-    if sample.pose3d is not None:
-        p = sample.pose3d
-        if not isinstance(p, np.ndarray) or p.shape != POSE3D_SHAPE or p.dtype != np.float32:
-            fail(f"pose3d.npy must be float32 {POSE3D_SHAPE}, "
-                 f"got {getattr(p, 'dtype', type(p))} {getattr(p, 'shape', '')}")
-        if not np.isfinite(p).all():
-            fail("pose3d.npy has non-finite values")
-    if sample.pose3d_mask is not None:
-        m = sample.pose3d_mask
-        if sample.pose3d is None:
-            fail("pose3d_mask.npy without pose3d.npy")
-        if m.shape != (NUM_JOINTS,) or m.dtype != np.bool_:
-            fail(f"pose3d_mask.npy must be bool ({NUM_JOINTS},), got {m.dtype} {m.shape}")
-    if sample.heatmaps is not None and (reason := heatmaps_problem(sample.heatmaps)):
+    if reason := meta_problem(sample.meta):
         fail(reason)
+    camera = sample.camera
+    if reason := member_problem("kp2d.npy", sample.kp2d):
+        fail(reason)
+    if not set(sample.kp2d[:, 2].tolist()) <= {0.0, 1.0, 2.0}:
+        fail(f"kp2d.npy visibility must be 0, 1 or 2, got {sorted(set(sample.kp2d[:, 2].tolist()))}")
+    if sample.pose3d_mask is not None and sample.pose3d is None:
+        fail("pose3d_mask.npy without pose3d.npy")
+    for name, array in (("pose3d.npy", sample.pose3d), ("pose3d_mask.npy", sample.pose3d_mask),
+                        ("heatmaps.npy", sample.heatmaps)):
+        if array is not None and (reason := member_problem(name, array)):
+            fail(reason)
     if sample.image is not None:
         img = sample.image
         if img.ndim != 3 or img.shape[2] != 3 or img.dtype != np.uint8:
@@ -209,8 +265,9 @@ def decode_image(data: bytes) -> np.ndarray | None:
 def decode(raw: Mapping[str, Any], shard: str | None = None, decode_images: bool = True) -> Sample:
     """webdataset dict (bytes per member) -> validated Sample; SampleError names shard, key and reason.
 
-    decode_images=False skips image decoding (pose-only use); the image bytes are still required to
-    be absent or present consistently with nothing else.
+    The json is checked first (meta_problem), then every declared size before it is allocated: array headers
+    (_npy_load) and the image header's width and height against the camera's. decode_images=False skips
+    image decoding (pose-only use); the image header is still checked.
     """
     key = str(raw.get("__key__", "?"))
     shard = shard or str(raw.get("__url__", "<memory>"))
@@ -234,17 +291,24 @@ def decode(raw: Mapping[str, Any], shard: str | None = None, decode_images: bool
         fail(f"json does not parse: {e}")
     if not isinstance(meta, dict):
         fail("json is not an object")
+    if reason := meta_problem(meta):
+        fail(reason)
     arrays = {}
     for name in ARRAY_MEMBERS:
         if name in members:
             try:
-                arrays[name] = _npy_load(raw[name])
-            except (ValueError, OSError, EOFError) as e:
-                fail(f"{name} does not load: {e}")
+                arrays[name] = _npy_load(raw[name], name)
+            except ValueError as e:
+                fail(str(e))
     image = None
-    if images and decode_images:
-        image = decode_image(raw[images[0]])
-        if image is None:
+    if images:
+        size, camera = image_size(raw[images[0]]), (meta["camera"]["width"], meta["camera"]["height"])
+        if size is None:
+            fail(f"{images[0]} does not decode (no PNG / JPEG header)")
+        if size != camera:
+            fail(f"{images[0]} is {size[0]}x{size[1]} but the camera says {camera[0]}x{camera[1]}")
+        image = decode_image(raw[images[0]]) if decode_images else None
+        if decode_images and image is None:
             fail(f"{images[0]} does not decode")
     sample = Sample(key=key, kp2d=arrays["kp2d.npy"], meta=meta, image=image,
                     pose3d=arrays.get("pose3d.npy"), pose3d_mask=arrays.get("pose3d_mask.npy"),

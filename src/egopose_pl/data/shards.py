@@ -4,18 +4,23 @@ Writing is atomic per shard (`.tar.tmp` renamed when complete) and resumable per
 its work into chunks, each chunk writes `<split>-<chunk>-NNNNNN.tar` and, once all its shards are
 complete, a marker `.done/<chunk>.json`. A rerun keeps finished chunks and redoes the rest.
 `index.json` (samples per shard) and `summary.json` (written per split, skipped per reason, counted
-repairs per name and reason) sit beside the shards.
+repairs per name and reason) sit beside the shards. Recipe workers end when the recipe process dies
+(Linux), so a killed run leaves no writer behind and a rerun only finds finished chunks and partial files
+it redoes.
 """
 
 from __future__ import annotations
 
+import ctypes
 import glob
 import io
 import json
 import multiprocessing
 import os
+import signal
 import tarfile
 from collections import Counter
+from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Callable, Iterable, Iterator, Mapping, Sequence
@@ -24,6 +29,7 @@ import braceexpand
 from tqdm import tqdm
 
 from ..actions import category_name
+from ..errors import InputError
 from .sample import Sample, SampleError, decode, encode
 
 INDEX_FILE = "index.json"
@@ -63,13 +69,15 @@ class TarWriter:
 
 class ShardWriter:
     """Writes samples into `<directory>/<prefix>-NNNNNN.tar`, a new shard every max_count samples or
-    max_size bytes. Each shard appears under its final name only once complete (TarWriter)."""
+    max_size bytes. Each shard appears under its final name only once complete (TarWriter). A key written
+    twice is an InputError naming both samples' origins (two samples of one key would merge on reading)."""
 
     def __init__(self, directory: str | os.PathLike, prefix: str, max_count: int = 1000, max_size: float = 256e6):
         self.directory, self.prefix = Path(directory), prefix
         self.max_count, self.max_size = max_count, max_size
         self.directory.mkdir(parents=True, exist_ok=True)
         self.counts: dict[str, int] = {}
+        self.origins: dict[str, str] = {}  # key -> origin of the sample written under it
         self._tar: TarWriter | None = None
         self._count = self._size = 0
 
@@ -81,7 +89,12 @@ class ShardWriter:
         self._tar = None
 
     def write(self, sample: Sample) -> None:
+        origin = sample.origin or f"sample {len(self.origins) + 1} of {self.directory / self.prefix}-*.tar"
+        if sample.key in self.origins:
+            raise InputError(f"sample key {sample.key!r} twice in one run: from {self.origins[sample.key]} "
+                             f"and from {origin}")
         members = encode(sample)
+        self.origins[sample.key] = origin
         nbytes = sum(len(v) for k, v in members.items() if k != "__key__")
         if self._tar is not None and (self._count >= self.max_count or self._size + nbytes > self.max_size):
             self._finish()
@@ -178,10 +191,20 @@ def _run_chunk(args) -> dict[str, Any]:
     result = {"split": chunk.split, "shards": writer.counts, "skipped": dict(skipped), "counted": counted,
               "skipped_examples": examples}
     marker.parent.mkdir(exist_ok=True)
-    tmp = marker.with_suffix(".tmp")
+    tmp = marker.with_name(f"{marker.name}.{os.getpid()}.tmp")
     tmp.write_text(json.dumps(result))
     os.replace(tmp, marker)
     return {**result, "resumed": False}
+
+
+def _end_with_parent(parent: int) -> None:
+    """Recipe worker initializer: the kernel kills the worker when the recipe process dies (Linux
+    prctl(PR_SET_PDEATHSIG)); a worker whose parent is already gone exits at once."""
+    libc = ctypes.CDLL(None)
+    if hasattr(libc, "prctl"):
+        libc.prctl(1, signal.SIGKILL)  # 1: PR_SET_PDEATHSIG
+    if os.getppid() != parent:
+        os._exit(1)
 
 
 def run_recipe(out_dir: str | os.PathLike, chunks: Sequence[Chunk],
@@ -189,7 +212,8 @@ def run_recipe(out_dir: str | os.PathLike, chunks: Sequence[Chunk],
                workers: int = 1, max_count: int = 1000, max_size: float = 256e6, desc: str = "recipe") -> RecipeSummary:
     """Run `produce` over the chunks (in `workers` processes), write shards, index.json and summary.json.
 
-    `produce` must be picklable (a module-level function or a functools.partial of one).
+    `produce` must be picklable (a module-level function or a functools.partial of one). Workers end with
+    this process; an error here (or a worker that died) ends them at once.
     """
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
@@ -199,9 +223,11 @@ def run_recipe(out_dir: str | os.PathLike, chunks: Sequence[Chunk],
     summary = RecipeSummary()
     jobs = [(str(out_dir), c, produce, max_count, max_size) for c in chunks]
     bar = tqdm(total=len(jobs), desc=desc, unit="chunk")
-    pool = multiprocessing.get_context("fork").Pool(workers) if workers > 1 else None
+    pool = ProcessPoolExecutor(workers, multiprocessing.get_context("fork"), _end_with_parent,
+                               (os.getpid(),)) if workers > 1 else None
     try:
-        results = pool.imap_unordered(_run_chunk, jobs) if pool else map(_run_chunk, jobs)
+        results = (f.result() for f in as_completed([pool.submit(_run_chunk, job) for job in jobs])) if pool \
+            else map(_run_chunk, jobs)
         for result in results:
             n = sum(result["shards"].values())
             summary.written[result["split"]] += n
@@ -213,11 +239,16 @@ def run_recipe(out_dir: str | os.PathLike, chunks: Sequence[Chunk],
             summary.resumed_chunks += result["resumed"]
             bar.update(1)
             bar.set_postfix(samples=sum(summary.written.values()), skipped=sum(summary.skipped.values()))
+    except BaseException:
+        if pool:
+            pool.shutdown(wait=False, cancel_futures=True)
+            for worker in multiprocessing.active_children():
+                worker.kill()
+        raise
     finally:
         bar.close()
         if pool:
-            pool.close()
-            pool.join()
+            pool.shutdown()
     for split in {c.split for c in chunks}:
         summary.written.setdefault(split, 0)
     write_index(out_dir, summary)
@@ -301,6 +332,7 @@ def _tar_files(f) -> Iterator[tuple[str, bytes]]:
     checksums checked, other member types skipped. A short read, a bad checksum or a missing
     end-of-archive block raises tarfile.ReadError (tarfile's stream mode stops silently on some)."""
     long_name, pax = None, {}
+    file_size = os.fstat(f.fileno()).st_size
     while True:
         header = f.read(512)
         if header == _ZERO_BLOCK:
@@ -312,6 +344,9 @@ def _tar_files(f) -> Iterator[tuple[str, bytes]]:
             raise tarfile.ReadError("bad checksum in a header")
         kind = header[156:157]
         size = int(pax["size"]) if "size" in pax else _tar_number(header[124:136])
+        if not 0 <= size <= file_size - f.tell():  # checked before reading: nothing beyond the file is allocated
+            raise tarfile.ReadError(f"a member header declares {size} bytes, the file holds "
+                                    f"{file_size - f.tell()} more")
         data = f.read(size)
         if len(data) < size:
             raise tarfile.ReadError("unexpected end of data")
@@ -365,10 +400,18 @@ class CheckReport:
 
 def check_shards(paths: Sequence[str], progress: bool = True) -> CheckReport:
     """Decode and validate every sample; count good samples per source / split / action category,
-    and list bad ones. Also flags shards whose sample count disagrees with their index.json."""
+    and list bad ones. Also flags shards whose sample count disagrees with their index.json, and malformed
+    index.json files. FileNotFoundError when the paths hold no shard."""
     report = CheckReport()
     shards = expand_paths(paths)
-    expected_counts = indexed_counts(shards)
+    if not shards:
+        raise FileNotFoundError(f"no shards in {' '.join(map(str, paths))}")
+    indexes: dict[Path, dict[str, int]] = {}
+    for folder in dict.fromkeys(Path(s).parent for s in shards):
+        index = read_index(folder)
+        if isinstance(index, str):
+            report.errors.append({"shard": str(folder / INDEX_FILE), "key": "<index>", "reason": index})
+        indexes[folder] = {} if isinstance(index, str) else index
     for shard in tqdm(shards, desc="check", unit="shard", disable=not progress):
         seen = 0
         try:
@@ -385,20 +428,52 @@ def check_shards(paths: Sequence[str], progress: bool = True) -> CheckReport:
                 report.by_category[category_name(sample.meta.get("action_category")) or "none"] += 1
         except SampleError as e:
             report.errors.append({"shard": e.shard, "key": e.key, "reason": e.reason})
-        expected = expected_counts[shard]
+        expected = indexes[Path(shard).parent].get(Path(shard).name)
         if expected is not None and expected != seen:
             report.errors.append({"shard": shard, "key": "<index>",
                                   "reason": f"index.json says {expected} samples, found {seen}"})
     return report
 
 
+def read_index(folder: str | os.PathLike) -> dict[str, int] | str:
+    """{shard name: samples} of folder/index.json ({} when there is none), or why it is malformed."""
+    path = Path(folder) / INDEX_FILE
+    if not path.exists():
+        return {}
+    try:
+        shards = json.loads(path.read_text()).get("shards", {})
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError, AttributeError) as e:
+        return f"not a readable index.json: {e}"
+    if not isinstance(shards, dict) or not all(isinstance(n, int) and not isinstance(n, bool) for n in shards.values()):
+        return "not an index.json: 'shards' must map shard names to sample counts"
+    return shards
+
+
 def indexed_counts(shards: Sequence[str]) -> dict[str, int | None]:
-    """Samples of each shard as the index.json beside it lists them (None where it has no entry)."""
-    indexes: dict[Path, dict[str, int]] = {}  # index.json of each shard folder, read once
+    """Samples of each shard as the index.json beside it lists them (None where it has no entry); InputError
+    naming a malformed index.json."""
+    indexes: dict[Path, dict[str, int] | str] = {}  # index.json of each shard folder, read once
     counts = {}
     for shard in shards:
-        index = Path(shard).parent / INDEX_FILE
-        if index not in indexes:
-            indexes[index] = json.loads(index.read_text()).get("shards", {}) if index.exists() else {}
-        counts[shard] = indexes[index].get(Path(shard).name)
+        folder = Path(shard).parent
+        if folder not in indexes:
+            indexes[folder] = read_index(folder)
+        index = indexes[folder]
+        if isinstance(index, str):
+            raise InputError(f"{folder / INDEX_FILE}: {index}")
+        counts[shard] = index.get(Path(shard).name)
     return counts
+
+
+def holds_samples(urls: Sequence[str]) -> bool:
+    """Whether any of the shards holds a sample; each is read only up to its first (a damaged one holds none)."""
+    for url in urls:
+        samples = iter_raw_samples(url)
+        try:
+            if next(samples, None) is not None:
+                return True
+        except SampleError:
+            continue
+        finally:
+            samples.close()
+    return False

@@ -9,7 +9,8 @@ run that restores the count continues from it, so a resumed epoch neither replay
 the length set, runs longer. Training workers must not be persistent (they must see the new pass's
 count). A bad training sample (decode, schema or geometry error, damaged tar) is skipped with a warning
 naming shard and key and counted (`skipped`); a source giving MAX_CONSECUTIVE_BAD bad samples in a row
-raises.
+raises. A source whose shards hold no sample at all is an error when its dataset is built (source_urls), in
+training and evaluation alike.
 
 Validation / test (OrderedSamples): every sample exactly once, in shard order, split over (rank, world
 size, worker) in slots: by shard when there are at least as many shards as slots, else by sample index
@@ -32,10 +33,11 @@ import torch
 import webdataset as wds
 from torch.utils.data import IterableDataset, get_worker_info
 
+from ..errors import InputError
 from .augment import PROFILES, Photometric, ProfileName
 from .batching import SampleTransform
 from .sample import SampleError, decode
-from .shards import expand_paths, iter_raw_samples
+from .shards import expand_paths, holds_samples, iter_raw_samples
 
 MAX_CONSECUTIVE_BAD = 1000
 
@@ -64,13 +66,17 @@ class SourceConfig:
 
 
 def source_urls(cfg: SourceConfig) -> list[str]:
-    """The shard files of a source; FileNotFoundError naming the source and the pattern that matched nothing."""
+    """The shard files of a source; FileNotFoundError naming the source and the pattern that matched nothing,
+    InputError naming the source when its shards hold no sample."""
     try:
         urls = expand_paths(cfg.shards)
     except FileNotFoundError as e:
         raise FileNotFoundError(f"source {cfg.name!r}: {e}") from None
     if not urls:
         raise FileNotFoundError(f"source {cfg.name!r}: no shards in {cfg.shards}")
+    if not holds_samples(urls):
+        raise InputError(f"source {cfg.name!r}: no samples in its {len(urls)} shard(s) ({', '.join(urls[:3])}"
+                         f"{', ...' if len(urls) > 3 else ''})")
     return urls
 
 
@@ -125,7 +131,7 @@ class MixedTrainStream(IterableDataset):
                 self._count(index, name, e)
                 failed_in_a_row += 1
                 if failed_in_a_row >= MAX_CONSECUTIVE_BAD:
-                    raise RuntimeError(f"source {name!r}: {failed_in_a_row} damaged shards in a row, last: {e}") from e
+                    raise InputError(f"source {name!r}: {failed_in_a_row} damaged shards in a row, last: {e}") from e
 
     def _count(self, index: int, name: str, error: Exception) -> None:
         total = None
@@ -159,8 +165,8 @@ class MixedTrainStream(IterableDataset):
                     self._count(index, cfg.name, e)
                     bad_in_a_row[index] += 1
                     if bad_in_a_row[index] >= MAX_CONSECUTIVE_BAD:
-                        raise RuntimeError(f"source {cfg.name!r}: {MAX_CONSECUTIVE_BAD} bad samples in a row, "
-                                           f"last: {e}") from e
+                        raise InputError(f"source {cfg.name!r}: {MAX_CONSECUTIVE_BAD} bad samples in a row, "
+                                         f"last: {e}") from e
                     continue
                 bad_in_a_row[index] = 0
             yield batch.build()

@@ -9,9 +9,13 @@
   v=1 (occluded) and v=2 (visible) both kept as labelled; v=0 -> (0, 0, 0). A labelled keypoint that
   falls outside the crop keeps its v (heatmap targets give it no weight);
 - camera: the nominal front-facing pinhole of common.front_facing_camera (f = size, centred); no 3D;
+- keys: `coco_<image id>_<annotation id>`, or `coco_<image id>_n<position>` (the annotation's index in the
+  file) for an annotation without an id;
 - counted skips: iscrowd, no labelled keypoint, wrong keypoint count, non-finite values, bad
-  visibility flag, empty bbox, missing / unreadable image, image size disagreeing with the JSON,
-  annotation of an unknown image id. An unreadable annotations file is an error naming it.
+  visibility flag, empty bbox, an absurd bbox (common.box_problem), missing / unreadable image, image size
+  disagreeing with the JSON, annotation of an unknown image id. An unreadable or malformed annotations
+  file (an image entry without an integer id or a file_name, an annotation that is not an object) is an
+  error naming it and the entry.
 """
 
 from __future__ import annotations
@@ -25,32 +29,52 @@ import numpy as np
 
 from ..data.sample import Sample, make_meta
 from ..data.shards import Chunk, Skip, run_recipe
+from ..errors import InputError
 from ..images import read_image
 from ..skeleton import COCO_JOINTS, COCO_MAP, map_keypoints
-from .common import check_options, chunked, finish, front_facing_camera, person_crop, recipe_parser, sample_key
+from .common import (
+    ABSURD_BOX,
+    box_problem,
+    check_options,
+    chunked,
+    finish,
+    front_facing_camera,
+    person_crop,
+    recipe_main,
+    recipe_parser,
+    sample_key,
+)
 
 SOURCE = "coco"
 
 
-def load_annotations(path: Path) -> tuple[list[tuple[dict | None, list[dict]]], tuple[str, ...]]:
-    """-> [(image entry or None for unknown ids, its annotations)] sorted by image id, keypoint names."""
+def load_annotations(path: Path) -> tuple[list[tuple[dict | None, list[tuple[int, dict]]]], tuple[str, ...]]:
+    """-> [(image entry or None for unknown ids, its (position in the file, annotation) pairs)] sorted by image
+    id, keypoint names. InputError naming the file and the entry for a malformed one."""
     try:
         data = json.loads(Path(path).read_text())
     except (OSError, UnicodeDecodeError, json.JSONDecodeError) as e:
-        raise ValueError(f"{path}: cannot read the annotations: {e}") from None
+        raise InputError(f"{path}: cannot read the annotations: {e}") from None
     if (not isinstance(data, dict) or not isinstance(data.get("images"), list)
             or not isinstance(data.get("annotations"), list)):
-        raise ValueError(f"{path}: not a COCO keypoints file (needs 'images' and 'annotations' lists)")
+        raise InputError(f"{path}: not a COCO keypoints file (needs 'images' and 'annotations' lists)")
     names = COCO_JOINTS
-    for cat in data.get("categories", []):
+    for i, cat in enumerate(data.get("categories", [])):
+        if not isinstance(cat, dict):
+            raise InputError(f"{path}: categories[{i}] is not an object")
         if cat.get("name") == "person" and cat.get("keypoints"):
-            names = tuple(cat["keypoints"])
+            names = tuple(map(str, cat["keypoints"]))
+    for i, img in enumerate(data["images"]):
+        if not (isinstance(img, dict) and isinstance(img.get("id"), int) and isinstance(img.get("file_name"), str)):
+            raise InputError(f"{path}: images[{i}] lacks an integer 'id' or a 'file_name' ({str(img)[:80]})")
     images = {img["id"]: img for img in data["images"]}
     by_image: dict = {}
-    for ann in data["annotations"]:
-        by_image.setdefault(ann.get("image_id"), []).append(ann)
+    for pos, ann in enumerate(data["annotations"]):
+        if not isinstance(ann, dict):
+            raise InputError(f"{path}: annotations[{pos}] is not an object ({str(ann)[:80]})")
+        by_image.setdefault(ann.get("image_id"), []).append((pos, ann))
     entries = [(images.get(i), anns) for i, anns in by_image.items()]
-    entries.sort(key=lambda e: (e[0] is None, str(e[1][0].get("image_id"))))
+    entries.sort(key=lambda e: (e[0] is None, str(e[1][0][1].get("image_id"))))
     return entries, names
 
 
@@ -81,17 +105,18 @@ def _check(ann: dict, names: tuple[str, ...], where: str) -> Skip | np.ndarray:
 
 
 def produce(chunk: Chunk, images_dir: str, names: tuple[str, ...], size: int, bbox_scale: float,
-            image_format: str) -> Iterator[Sample | Skip]:
+            image_format: str, annotations: str) -> Iterator[Sample | Skip]:
     for info, anns in chunk.payload:
         if info is None:
-            for ann in anns:
+            for pos, ann in anns:
                 yield Skip("annotation of an unknown image id",
-                           f"annotation {ann.get('id')}: image_id {ann.get('image_id')}")
+                           f"{annotations} annotations[{pos}] (id {ann.get('id')}): image_id {ann.get('image_id')}")
             continue
         path = Path(images_dir) / info["file_name"]
-        checked = [(ann, _check(ann, names, f"{path.name} annotation {ann.get('id')}")) for ann in anns]
-        good = [(ann, kp) for ann, kp in checked if not isinstance(kp, Skip)]
-        yield from (kp for _, kp in checked if isinstance(kp, Skip))
+        where = {pos: f"{annotations} annotations[{pos}] (id {ann.get('id')}, image {path.name})" for pos, ann in anns}
+        checked = [(pos, ann, _check(ann, names, where[pos])) for pos, ann in anns]
+        good = [(pos, ann, kp) for pos, ann, kp in checked if not isinstance(kp, Skip)]
+        yield from (kp for _, _, kp in checked if isinstance(kp, Skip))
         if not good:
             continue
         image = read_image(path)
@@ -106,18 +131,23 @@ def produce(chunk: Chunk, images_dir: str, names: tuple[str, ...], size: int, bb
             yield from (problem for _ in good)
             continue
         camera = front_facing_camera(size)
-        for ann, kp in good:
+        for pos, ann, kp in good:
             x, y, w, h = ann["bbox"]
+            if problem := box_problem((x + w / 2, y + h / 2), max(w, h) * bbox_scale, image.shape):
+                yield Skip(ABSURD_BOX, f"{where[pos]}: {problem}")
+                continue
             kp15 = map_keypoints(kp, names, COCO_MAP)
             crop, kp15[:, :2], box = person_crop(image, (x + w / 2, y + h / 2), max(w, h) * bbox_scale, size,
                                                  kp15[:, :2], kp15[:, 2] > 0)
             meta = make_meta(SOURCE, chunk.split, camera, subject=str(info["id"]), sequence="", frame=int(info["id"]),
                              image_file=info["file_name"], annotation_id=ann.get("id"),
                              bbox=[float(v) for v in ann["bbox"]], crop_box=box)
-            yield Sample(key=sample_key(SOURCE, info["id"], ann.get("id")), kp2d=kp15.astype(np.float32), meta=meta,
-                         image=crop, image_format=image_format)
+            ann_key = ann["id"] if ann.get("id") is not None else f"n{pos}"
+            yield Sample(key=sample_key(SOURCE, info["id"], ann_key), kp2d=kp15.astype(np.float32), meta=meta,
+                         image=crop, image_format=image_format, origin=where[pos])
 
 
+@recipe_main("coco.py")
 def main(argv: list[str] | None = None) -> int:
     p = recipe_parser("coco.py", "COCO person keypoints -> 2D-only person-crop shards.")
     p.add_argument("--annotations", required=True, type=Path, help="person_keypoints_*.json")
@@ -130,7 +160,7 @@ def main(argv: list[str] | None = None) -> int:
     entries, names = load_annotations(args.annotations)
     chunks = [Chunk(split, f"{split}{i:05d}", part) for i, part in enumerate(chunked(entries, args.chunk_size))]
     produce_fn = partial(produce, images_dir=str(args.images), names=names, size=args.size,
-                         bbox_scale=args.bbox_scale, image_format=args.image_format)
+                         bbox_scale=args.bbox_scale, image_format=args.image_format, annotations=args.annotations.name)
     check_options(args.out, "coco", args)
     summary = run_recipe(args.out, chunks, produce_fn, workers=args.workers, max_count=args.max_count, desc="coco")
     return finish(summary, args.out)

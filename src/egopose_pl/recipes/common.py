@@ -1,5 +1,5 @@
-"""Helpers shared by the real-data recipes: argument parsing, square person crops with the 2D labels
-and the camera following, sample keys.
+"""Helpers shared by the recipes: argument parsing, the one error path of every recipe's main (recipe_main),
+square person crops with the 2D labels and the camera following, the bound on person boxes, sample keys.
 
 Pixel convention: pixel centres at integer coordinates (as in camera.py). A crop box is (x0, y0, side)
 in source pixels: image[y0:y0+side, x0:x0+side], padded with black where it leaves the image (see
@@ -9,19 +9,44 @@ egopose_pl.images.crop_and_resize).
 from __future__ import annotations
 
 import argparse
+import functools
 import json
 import os
+import pickle
 import re
-from collections.abc import Sequence
+import sys
+from collections.abc import Callable, Sequence
 from pathlib import Path
 
 import numpy as np
 
 from ..camera import Camera, Pinhole
 from ..data.shards import RecipeSummary, print_summary
+from ..errors import InputError
 from ..images import crop_and_resize
 
 DEFAULT_SIZE = 368
+MAX_BOX_FACTOR = 4.0  # a person box's side is at most this many times the image's longer side
+ABSURD_BOX = "absurd box (not finite, far larger than the image, or centred outside it)"  # box_problem's Skip
+
+
+def recipe_main(prog: str) -> Callable:
+    """Decorator of a recipe's `main(argv) -> int`: bad input (InputError, OSError, a refused or unreadable
+    pickle), also raised in a worker process, is one line `<prog>: error: <message naming the file>` on
+    stderr and exit status 2."""
+
+    def decorate(main: Callable[[list[str] | None], int]) -> Callable[[list[str] | None], int]:
+        @functools.wraps(main)
+        def run(argv: list[str] | None = None) -> int:
+            try:
+                return main(argv)
+            except (InputError, OSError, pickle.UnpicklingError) as e:
+                print(f"{prog}: error: {e}", file=sys.stderr)
+                return 2
+
+        return run
+
+    return decorate
 
 
 def recipe_parser(prog: str, description: str) -> argparse.ArgumentParser:
@@ -57,11 +82,16 @@ def check_options(out: Path, recipe: str, args: argparse.Namespace) -> None:
                                             if k not in ("out", "workers")}}
     path = Path(out) / OPTIONS_FILE
     if path.exists():
-        old = json.loads(path.read_text())
+        try:
+            old = json.loads(path.read_text())
+        except (UnicodeDecodeError, json.JSONDecodeError) as e:
+            raise InputError(f"{path}: not a readable {OPTIONS_FILE}: {e}; use a fresh --out") from None
+        if not isinstance(old, dict):
+            raise InputError(f"{path}: not a {OPTIONS_FILE} (a JSON object); use a fresh --out")
         if old != record:
             changed = sorted(k for k in set(old.get("options", {})) | set(record["options"])
                              if old.get("options", {}).get(k) != record["options"].get(k))
-            raise ValueError(f"{path}: {out} holds a {old.get('recipe')} run with other options "
+            raise InputError(f"{path}: {out} holds a {old.get('recipe')} run with other options "
                              f"(differs in {changed or ['recipe']}); rerun with the same options to resume, "
                              f"or use a fresh --out")
         return
@@ -103,6 +133,22 @@ def apply_affine(affine: np.ndarray, xy: np.ndarray) -> np.ndarray:
     """(..., 2) pixels through a (2, 3) affine."""
     xy = np.asarray(xy, np.float64)
     return xy @ affine[:, :2].T + affine[:, 2]
+
+
+def box_problem(center: Sequence[float], side: float, image_shape: Sequence[int]) -> str | None:
+    """Why a person box (centre (x, y) and side in source px) is absurd for an image of `image_shape` (H, W,
+    ...): a side that is not finite and positive or more than MAX_BOX_FACTOR times the image's longer side,
+    or a centre outside the image; None when it is not."""
+    h, w = image_shape[:2]
+    x, y = (float(v) for v in center)
+    if not (np.isfinite([x, y, side]).all() and side > 0):
+        return f"box centre ({x}, {y}), side {side}"
+    if side > MAX_BOX_FACTOR * max(h, w):
+        return f"box side {side:.0f} px, more than {MAX_BOX_FACTOR:g} x the {w}x{h} image"
+    if not (-0.5 <= x < w - 0.5 and -0.5 <= y < h - 0.5):
+        return f"box centre ({x:.0f}, {y:.0f}) outside the {w}x{h} image"
+    return None
+
 
 
 def person_crop(image: np.ndarray, center: Sequence[float], side: float, size: int, xy: np.ndarray,

@@ -40,9 +40,20 @@ from .. import safe_pickle
 from ..camera import Pinhole
 from ..data.sample import Sample, make_meta
 from ..data.shards import Chunk, Skip, run_recipe
+from ..errors import InputError
 from ..images import read_image
 from ..skeleton import H36M_JOINTS, H36M_MAP, HEATMAP_JOINTS, JOINTS, map_joints
-from .common import check_options, crop_camera, finish, person_crop, recipe_parser, sample_key
+from .common import (
+    ABSURD_BOX,
+    box_problem,
+    check_options,
+    crop_camera,
+    finish,
+    person_crop,
+    recipe_main,
+    recipe_parser,
+    sample_key,
+)
 
 SOURCE = "h36m"
 CAMERA_IDS = ("54138969", "55011271", "58860488", "60457274")  # Martinez camera index 1-4
@@ -72,15 +83,15 @@ def _intrinsics(value, where: str) -> dict[str, np.ndarray]:
     if isinstance(value, (tuple, list)) and len(value) >= 6:
         value = dict(zip(("R", "T", "f", "c", "k", "p", "name"), value))
     if not isinstance(value, dict):
-        raise ValueError(f"{where}: expected a dict with f, c, k, p or a tuple (R, T, f, c, k, p, name)")
+        raise InputError(f"{where}: expected a dict with f, c, k, p or a tuple (R, T, f, c, k, p, name)")
     out = {}
     for name, n in (("f", 2), ("c", 2), ("k", 3), ("p", 2)):
         try:
             arr = np.asarray(value[name], np.float64).ravel()
         except KeyError:
-            raise ValueError(f"{where}: lacks {name!r}") from None
+            raise InputError(f"{where}: lacks {name!r}") from None
         if arr.shape != (n,) or not np.isfinite(arr).all():
-            raise ValueError(f"{where}: {name!r} must be {n} finite numbers, got {arr.tolist()}")
+            raise InputError(f"{where}: {name!r} must be {n} finite numbers, got {arr.tolist()}")
         out[name] = arr
     return out
 
@@ -92,22 +103,27 @@ def load_cameras(path: Path) -> dict[tuple[str, str], dict[str, np.ndarray]]:
         try:
             data = json.loads(path.read_text())
         except (OSError, UnicodeDecodeError, json.JSONDecodeError) as e:
-            raise ValueError(f"{path}: cannot read the cameras: {e}") from None
+            raise InputError(f"{path}: cannot read the cameras: {e}") from None
     else:
         data = safe_pickle.load(path)
     if not isinstance(data, dict):
-        raise ValueError(f"{path}: expected a dict of cameras")
+        raise InputError(f"{path}: expected a dict of cameras")
     out = {}
     for key, value in data.items():
-        if isinstance(key, tuple) and len(key) == 2:
-            name = value[6] if isinstance(value, (tuple, list)) and len(value) > 6 else None
-            out[(_subject(key[0]), _camera_id(key[1], name))] = _intrinsics(value, f"{path}: camera {key}")
-        elif isinstance(value, dict) and all(isinstance(v, (dict, tuple, list)) for v in value.values()):
-            for cam, v in value.items():
-                out[(_subject(key), _camera_id(cam))] = _intrinsics(v, f"{path}: camera {key}/{cam}")
-        else:
-            raise ValueError(f"{path}: camera entry {key!r}: "
-                             "expected (subject, camera) keys or subject -> camera dicts")
+        try:
+            if isinstance(key, tuple) and len(key) == 2:
+                name = value[6] if isinstance(value, (tuple, list)) and len(value) > 6 else None
+                out[(_subject(key[0]), _camera_id(key[1], name))] = _intrinsics(value, f"{path}: camera {key}")
+            elif isinstance(value, dict) and all(isinstance(v, (dict, tuple, list)) for v in value.values()):
+                for cam, v in value.items():
+                    out[(_subject(key), _camera_id(cam))] = _intrinsics(v, f"{path}: camera {key}/{cam}")
+            else:
+                raise InputError(f"{path}: camera entry {key!r}: "
+                                 "expected (subject, camera) keys or subject -> camera dicts")
+        except InputError:
+            raise
+        except (ValueError, TypeError, IndexError) as e:  # a subject / camera name or a value that is no number
+            raise InputError(f"{path}: camera entry {key!r}: {e}") from None
     return out
 
 
@@ -117,26 +133,29 @@ def load_npz(path: Path) -> dict[str, np.ndarray]:
     try:
         npz = np.load(path, allow_pickle=False)
     except (OSError, ValueError) as e:
-        raise ValueError(f"{path}: cannot read: {e}") from None
+        raise InputError(f"{path}: cannot read: {e}") from None
     with npz:
         missing = [k for k in REQUIRED if k not in npz.files]
         if missing:
-            raise ValueError(f"{path}: lacks {missing} (has {npz.files})")
+            raise InputError(f"{path}: lacks {missing} (has {npz.files})")
         arrays = {}
         for k in REQUIRED + (("part",) if "part" in npz.files else ()):
             try:
                 arrays[k] = npz[k]
             except ValueError as e:
-                raise ValueError(f"{path}: member {k!r} is a pickled object array ({e}); "
+                raise InputError(f"{path}: member {k!r} is a pickled object array ({e}); "
                                  "re-save it as a plain array") from None
     n = len(arrays["imgname"])
+    for k, a in arrays.items():
+        if k != "imgname" and a.dtype.kind not in "biuf":
+            raise InputError(f"{path}: member {k!r} holds {a.dtype}, expected numbers")
     S = arrays["S"]
     want = {"center": (n, 2), "scale": (n,), "part": (n, 17, 3)}
     for k, shape in want.items():
         if k in arrays and arrays[k].shape != shape:
-            raise ValueError(f"{path}: member {k!r} has shape {arrays[k].shape}, expected {shape}")
+            raise InputError(f"{path}: member {k!r} has shape {arrays[k].shape}, expected {shape}")
     if S.shape not in ((n, 17, 3), (n, 17, 4)):
-        raise ValueError(f"{path}: member 'S' has shape {S.shape}, expected ({n}, 17, 4) (17 H36M joints)")
+        raise InputError(f"{path}: member 'S' has shape {S.shape}, expected ({n}, 17, 4) (17 H36M joints)")
     if S.shape[2] == 3:
         arrays["S"] = np.concatenate([S, np.ones((n, 17, 1), S.dtype)], 2)
     arrays["imgname"] = arrays["imgname"].astype(str)
@@ -163,7 +182,7 @@ def produce(chunk: Chunk, images_dir: str, cameras: dict, size: int, box_scale: 
         subject, action, cam_id, frame = m["subject"], m["action"], m["camera"], int(m["frame"])
         intr = cameras.get((subject, cam_id))
         if intr is None:
-            raise ValueError(f"no camera for subject {subject} camera {cam_id} ({where}) in the cameras file")
+            raise InputError(f"no camera for subject {subject} camera {cam_id} ({where}) in the cameras file")
         S = np.asarray(row["S"], np.float64)
         part = None if row.get("part") is None else np.asarray(row["part"], np.float64)
         center, scale = np.asarray(row["center"], np.float64), float(row["scale"])
@@ -182,6 +201,9 @@ def produce(chunk: Chunk, images_dir: str, cameras: dict, size: int, box_scale: 
         image = read_image(path)
         if image is None:
             yield Skip("missing image" if not path.exists() else "unreadable image", str(path))
+            continue
+        if problem := box_problem(center, scale * 200.0 * box_scale, image.shape):
+            yield Skip(ABSURD_BOX, f"{where}: {problem}")
             continue
         h, w = image.shape[:2]
         cam = Pinhole(fx=intr["f"][0], fy=intr["f"][1], cx=intr["c"][0], cy=intr["c"][1], k=tuple(intr["k"]),
@@ -207,7 +229,7 @@ def produce(chunk: Chunk, images_dir: str, cameras: dict, size: int, box_scale: 
                          action=re.sub(r"[_ ]\d+$", "", action), action_category=None, camera_id=cam_id,
                          protocol=protocol, image_file=name, crop_box=box)
         yield Sample(key=sample_key(Path(name).stem), kp2d=kp2d, meta=meta, image=crop,
-                     pose3d=pose3d.astype(np.float32), pose3d_mask=mask, image_format=image_format)
+                     pose3d=pose3d.astype(np.float32), pose3d_mask=mask, image_format=image_format, origin=where)
 
 
 def plan_chunks(npz_files: list[Path], protocol: int, test_stride: int, chunk_size: int,
@@ -239,7 +261,7 @@ def plan_chunks(npz_files: list[Path], protocol: int, test_stride: int, chunk_si
                 skips.append((reason, f"{path}: {name}"))
                 continue
             if cameras is not None and (m["subject"], m["camera"]) not in cameras:
-                raise ValueError(f"{path}: {name}: no camera for subject {m['subject']} camera {m['camera']} "
+                raise InputError(f"{path}: {name}: no camera for subject {m['subject']} camera {m['camera']} "
                                  f"in the cameras file (has {sorted(cameras)})")
             seen.add(name)
             keep[split].append(i)
@@ -254,6 +276,7 @@ def plan_chunks(npz_files: list[Path], protocol: int, test_stride: int, chunk_si
     return chunks
 
 
+@recipe_main("h36m.py")
 def main(argv: list[str] | None = None) -> int:
     p = recipe_parser("h36m.py", "Human3.6M npz + cameras -> front-facing shards with 3D (protocol splits).")
     p.add_argument("--npz", required=True, nargs="+", type=Path, help="npz files (imgname, center, scale, part, S)")

@@ -29,9 +29,21 @@ import numpy as np
 
 from ..data.sample import Sample, make_meta
 from ..data.shards import Chunk, Skip, run_recipe
+from ..errors import InputError
 from ..images import read_image
 from ..skeleton import MPII_JOINTS, MPII_MAP, map_keypoints
-from .common import check_options, chunked, finish, front_facing_camera, person_crop, recipe_parser, sample_key
+from .common import (
+    ABSURD_BOX,
+    box_problem,
+    check_options,
+    chunked,
+    finish,
+    front_facing_camera,
+    person_crop,
+    recipe_main,
+    recipe_parser,
+    sample_key,
+)
 
 SOURCE = "mpii"
 NUM_MPII = len(MPII_JOINTS)  # 16
@@ -41,14 +53,14 @@ def _records_from_json(path: Path, split: str) -> list[dict[str, Any]]:
     try:
         data = json.loads(path.read_text())
     except (OSError, UnicodeDecodeError, json.JSONDecodeError) as e:
-        raise ValueError(f"{path}: cannot read the annotations: {e}") from None
+        raise InputError(f"{path}: cannot read the annotations: {e}") from None
     if not isinstance(data, list):
-        raise ValueError(f"{path}: expected a list of people (the MPII JSON re-encoding)")
+        raise InputError(f"{path}: expected a list of people (the MPII JSON re-encoding)")
     seen: Counter = Counter()
     out = []
     for i, p in enumerate(data):
-        if not isinstance(p, dict) or "image" not in p:
-            raise ValueError(f"{path}: entry {i} is not a person record with an 'image'")
+        if not isinstance(p, dict) or not isinstance(p.get("image"), str):
+            raise InputError(f"{path}: entry {i} is not a person record with an 'image' file name")
         vis = p.get("joints_vis")
         try:
             vis = [2 if float(v) > 0 else 0 for v in vis]
@@ -88,9 +100,9 @@ def _records_from_mat(path: Path) -> list[dict[str, Any]]:
         release = scipy.io.loadmat(str(path), squeeze_me=True, struct_as_record=False)["RELEASE"]
         annolist, img_train = _as_list(release.annolist), np.atleast_1d(release.img_train).ravel()
     except (OSError, ValueError, KeyError, AttributeError, NotImplementedError) as e:
-        raise ValueError(f"{path}: not a readable MPII RELEASE .mat: {e}") from None
+        raise InputError(f"{path}: not a readable MPII RELEASE .mat: {e}") from None
     if len(img_train) != len(annolist):
-        raise ValueError(f"{path}: img_train has {len(img_train)} entries, annolist {len(annolist)}")
+        raise InputError(f"{path}: img_train has {len(img_train)} entries, annolist {len(annolist)}")
     out = []
     for i, (ann, train) in enumerate(zip(annolist, img_train)):
         name = ann.image.name
@@ -168,15 +180,19 @@ def produce(chunk: Chunk, images_dir: str, size: int, box_scale: float, image_fo
         if image is None:
             yield Skip("missing image" if not path.exists() else "unreadable image", f"{path} ({rec['where']})")
             continue
+        if problem := box_problem(center, side * box_scale, image.shape):
+            yield Skip(ABSURD_BOX, f"{rec['where']}: {problem}")
+            continue
         kp15 = map_keypoints(kp16, MPII_JOINTS, MPII_MAP)
         crop, kp15[:, :2], box = person_crop(image, center, side * box_scale, size, kp15[:, :2], kp15[:, 2] > 0)
         stem = Path(rec["image"]).stem
         meta = make_meta(SOURCE, rec["split"], camera, subject=stem, sequence="", frame=rec["person"],
                          image_file=rec["image"], person=rec["person"], crop_box=box)
         yield Sample(key=sample_key(SOURCE, stem, rec["person"]), kp2d=kp15.astype(np.float32), meta=meta,
-                     image=crop, image_format=image_format)
+                     image=crop, image_format=image_format, origin=rec["where"])
 
 
+@recipe_main("mpii.py")
 def main(argv: list[str] | None = None) -> int:
     p = recipe_parser("mpii.py", "MPII Human Pose (JSON re-encoding or original .mat) -> 2D-only person-crop shards.")
     p.add_argument("--annotations", required=True, type=Path, help="the JSON re-encoding or the RELEASE .mat")

@@ -20,7 +20,6 @@ from __future__ import annotations
 
 import argparse
 import functools
-import sys
 from pathlib import Path
 from typing import Iterator, Sequence
 
@@ -30,7 +29,7 @@ from ..actions import action_category
 from ..data.sample import Sample, make_meta
 from ..data.shards import Chunk, RecipeSummary, Skip, print_summary, run_recipe
 from ..data.synthetic.body import FAMILIES, Motion, procedural_motion, random_body, rot_x, rot_y
-from ..data.synthetic.motion_io import MotionError, load_motion
+from ..data.synthetic.motion_io import load_motion
 from ..data.synthetic.render import (
     OCCLUSION_SPHERES,
     Renderer,
@@ -40,8 +39,9 @@ from ..data.synthetic.render import (
     random_room,
 )
 from ..data.synthetic.rig import LENSES, camera_poses, lens_camera, random_mount, world_to_camera
+from ..errors import InputError
 from ..skeleton import HEATMAP_TO_POSE, JOINTS
-from .common import check_options
+from .common import check_options, recipe_main
 
 SOURCE = "synthetic"
 SEQUENCE_FRAMES = 90  # procedural sequence length (3 s at 30 fps)
@@ -156,9 +156,9 @@ def generate(out, subjects: int, frames_per_subject: int, seed: int = 0, pose_on
     into the same `out` resumes (finished subjects are kept) only with the same options (else ValueError).
     """
     if subjects < 1 or frames_per_subject < 1:
-        raise ValueError("subjects and frames_per_subject must be >= 1")
+        raise InputError("subjects and frames_per_subject must be >= 1")
     if lens not in LENSES:
-        raise ValueError(f"unknown lens {lens!r} (choose from {LENSES})")
+        raise InputError(f"unknown lens {lens!r} (choose from {LENSES})")
     paths = [str(Path(m).resolve()) for m in motion]
     for path in paths:
         _load(path)
@@ -174,6 +174,7 @@ def generate(out, subjects: int, frames_per_subject: int, seed: int = 0, pose_on
                       desc="synthetic")
 
 
+@recipe_main("synthetic.py")
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="data_recipes/synthetic.py", description=__doc__.split("\n\n")[0])
     parser.add_argument("--out", required=True, help="output directory (resumable)")
@@ -187,11 +188,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--image-size", type=int, default=368)
     parser.add_argument("--lens", choices=LENSES, default="xr_egopose")
     args = parser.parse_args(argv)
-    try:
-        summary = generate(args.out, args.subjects, args.frames_per_subject, args.seed, args.pose_only,
-                           args.motion, args.workers, args.image_size, args.lens)
-    except (MotionError, ValueError, FileNotFoundError) as e:
-        print(f"synthetic: {e}", file=sys.stderr)
-        return 2
+    summary = generate(args.out, args.subjects, args.frames_per_subject, args.seed, args.pose_only,
+                       args.motion, args.workers, args.image_size, args.lens)
     print_summary(summary, args.out)
     return 0

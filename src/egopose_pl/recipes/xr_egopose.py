@@ -40,9 +40,10 @@ from ..actions import action_category, clip_name
 from ..camera import XR_EGOPOSE_RAW, centered_crop_box
 from ..data.sample import Sample, make_meta
 from ..data.shards import Chunk, Count, Skip, run_recipe
+from ..errors import InputError
 from ..images import crop_and_resize, read_image
 from ..skeleton import HEATMAP_JOINTS, HEATMAP_TO_POSE, JOINTS
-from .common import apply_affine, check_options, chunked, crop_camera, finish, recipe_parser, sample_key
+from .common import apply_affine, check_options, chunked, crop_camera, finish, recipe_main, recipe_parser, sample_key
 
 SOURCE = "xr_egopose"
 SET_SPLITS = {"TrainSet": "train", "TestSet": "test", "ValSet": "val"}
@@ -88,7 +89,7 @@ def plan_chunks(root: Path, sets: Sequence[str], chunk_size: int) -> list[Chunk]
     chunks = []
     for set_name in sets:
         if set_name not in SET_SPLITS:
-            raise ValueError(f"unknown set {set_name!r}; expected one of {sorted(SET_SPLITS)}")
+            raise InputError(f"unknown set {set_name!r}; expected one of {sorted(SET_SPLITS)}")
         set_dir = root / set_name
         if not set_dir.is_dir():
             raise FileNotFoundError(f"{set_dir}: set folder not found")
@@ -97,7 +98,7 @@ def plan_chunks(root: Path, sets: Sequence[str], chunk_size: int) -> list[Chunk]
             char = char_dir.name
             official = CHARACTER_SPLIT.get(char)
             if official is not None and official != split:
-                raise ValueError(f"{char_dir}: character {char} belongs to the official {official} split, "
+                raise InputError(f"{char_dir}: character {char} belongs to the official {official} split, "
                                  f"not {split}")
             for env_dir in sorted(p for p in char_dir.iterdir() if p.is_dir() and p.name.startswith("env_")):
                 cam = env_dir / "cam_down"
@@ -228,9 +229,10 @@ def produce(chunk: Chunk, opts: Options) -> Iterator[Sample | Skip | Count]:
                          image_file=f"{set_name}/{char}/{env}/cam_down/rgba/{ppath.name}")
         yield from counts
         yield Sample(key=sample_key(char, env, f"{frame:06d}"), kp2d=kp2d, meta=meta, image=image,
-                     pose3d=pose3d.astype(np.float32), image_format=opts.image_format)
+                     pose3d=pose3d.astype(np.float32), image_format=opts.image_format, origin=str(jpath))
 
 
+@recipe_main("xr_egopose.py")
 def main(argv: list[str] | None = None) -> int:
     p = recipe_parser("xr_egopose.py", "xR-EgoPose released layout -> shards (official character splits).")
     p.add_argument("--root", required=True, type=Path, help="dataset root holding TrainSet/ TestSet/ ValSet/")

@@ -11,7 +11,8 @@ from pathlib import Path
 
 import torch
 
-from ..checkpoints import STAGE_KEY, load_checkpoint, saved_stage
+from ..checkpoints import STAGE_KEY, check_stage, load_checkpoint, saved_stage
+from ..errors import InputError
 from .base import EgoPoseStage, OptimConfig, StageOutput
 from .end_to_end import EndToEnd
 from .heatmap import HeatmapStage
@@ -44,13 +45,13 @@ def load_stage(path: str | Path, expected: type | tuple[type, ...] | None = None
     ckpt = load_checkpoint(path)
     name, hparams = saved_stage(ckpt)
     if name not in STAGES:
-        raise ValueError(f"{path}: not an egopose stage checkpoint (no '{STAGE_KEY}' entry naming one of "
+        raise InputError(f"{path}: not an egopose stage checkpoint (no '{STAGE_KEY}' entry naming one of "
                          f"{sorted(STAGES)}; found {name!r})")
     cls = STAGES[name]
     if expected is not None:
         wanted = expected if isinstance(expected, tuple) else (expected,)
         if not issubclass(cls, wanted):
-            raise ValueError(f"{path}: checkpoint of {name}, expected {' or '.join(c.__name__ for c in wanted)}")
+            check_stage(path, name, [c.__name__ for c in wanted])
     hparams.update({k: None for k in cls.WEIGHT_SOURCES})
     model = cls(**_init_arguments(cls, hparams))
     model.on_load_checkpoint(ckpt)

@@ -20,7 +20,7 @@ from typing import Any, Literal
 import lightning as L
 import torch
 
-from ..checkpoints import STAGE_KEY
+from ..checkpoints import STAGE_KEY, check_stage
 from ..data.batch import normalise_images
 from ..data.heatmaps import HeatmapCodec
 from ..metrics import PCK, LossMeans, PoseMetrics, to_python
@@ -137,6 +137,12 @@ class EgoPoseStage(L.LightningModule):
 
     def on_save_checkpoint(self, checkpoint: dict) -> None:
         checkpoint[STAGE_KEY] = type(self).__name__
+
+    def on_load_checkpoint(self, checkpoint: dict) -> None:
+        """A checkpoint of another stage (`--ckpt_path last` in a folder another stage wrote, say) is an
+        InputError naming the file and both classes."""
+        path = self._trainer.ckpt_path if self._trainer is not None else "checkpoint"
+        check_stage(path, checkpoint.get(STAGE_KEY), [type(self).__name__])
 
     # -- metrics --------------------------------------------------------------------------------
     def _update_pose(self, metric: PoseMetrics, pose: torch.Tensor, batch: dict) -> None:

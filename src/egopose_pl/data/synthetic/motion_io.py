@@ -19,6 +19,7 @@ from pathlib import Path
 
 import numpy as np
 
+from ...errors import InputError
 from ...skeleton import CMU_3DSMAX_MAP, CMU_MOTIONBUILDER_MAP, JOINTS, NUM_JOINTS, map_joints
 from .body import Motion, rot_x, rot_y, rot_z
 
@@ -26,7 +27,7 @@ CMU_UNIT_M = 0.0254 / 0.45  # 1 CMU unit = 1/0.45 inch = 0.05644 m
 TARGET_FPS = 30.0
 
 
-class MotionError(ValueError):
+class MotionError(InputError):
     """A motion file that cannot be used; the message names the file."""
 
     def __init__(self, path, reason: str):
