@@ -232,6 +232,12 @@ class Pinhole(Camera):
 CAMERA_MODELS: dict[str, type[Camera]] = {c.model: c for c in (KannalaBrandt, Equidistant, Pinhole)}
 
 
+@functools.cache
+def _param_defaults(cls: type[Camera]) -> dict[str, Any]:
+    """A camera model's parameters (all but width and height) -> their defaults (MISSING where required)."""
+    return {f.name: f.default for f in dataclasses.fields(cls) if f.name not in ("width", "height")}
+
+
 def camera_from_dict(d: Any) -> Camera:
     """Inverse of `Camera.to_dict`; raises ValueError naming what is wrong: an unknown model, a parameter the
     model does not have or lacks, a value that is not finite (a tuple parameter: its length), a focal length
@@ -242,18 +248,17 @@ def camera_from_dict(d: Any) -> Camera:
     cls = CAMERA_MODELS.get(model) if isinstance(model, str) else None
     if cls is None:
         raise ValueError(f"camera model {model!r} is none of the models {sorted(CAMERA_MODELS)}")
-    fields = {f.name: f.default for f in dataclasses.fields(cls) if f.name not in ("width", "height")}
+    fields = _param_defaults(cls)
     params = {}
     for name, value in d["params"].items():
         if name not in fields:
             raise ValueError(f"bad camera parameters: {model} has no parameter {name!r}")
-        n = len(fields[name]) if isinstance(fields[name], tuple) else 0
-        values = value if n and isinstance(value, (list, tuple)) and len(value) == n else None if n else [value]
-        if values is None or not all(isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
-                                     for v in values):
+        n = len(fields[name]) if type(fields[name]) is tuple else 0
+        values = (value if type(value) in (list, tuple) and len(value) == n else None) if n else (value,)
+        if values is None or not all(type(v) in (int, float) and v - v == 0 for v in values):  # finite, not bool
             raise ValueError(f"bad camera parameters: {name} must be {f'{n} finite numbers' if n else 'finite'}, "
                              f"got {value!r}")
-        params[name] = tuple(map(float, values)) if n else float(values[0])
+        params[name] = tuple(map(float, values)) if n else float(value)
     width, height = d.get("width"), d.get("height")
     if not all(isinstance(v, int) and not isinstance(v, bool) and v > 0 for v in (width, height)):
         raise ValueError(f"camera width and height must be positive integers, got {width!r} x {height!r}")

@@ -170,6 +170,12 @@ def _npy_load(data: bytes, name: str) -> np.ndarray:
 def meta_problem(meta: Mapping[str, Any]) -> str | None:
     """Why `meta` is not a valid json member (META_FIELDS' types, action_category 0-8 or null, a valid camera
     of at most MAX_IMAGE_SIDE px a side), or None."""
+    checked = _checked_meta(meta)
+    return checked if isinstance(checked, str) else None
+
+
+def _checked_meta(meta: Mapping[str, Any]) -> Camera | str:
+    """meta_problem's reason, or the camera of a valid json member."""
     missing = [f for f in META_FIELDS if f not in meta]
     if missing:
         return f"json lacks {missing}"
@@ -187,7 +193,7 @@ def meta_problem(meta: Mapping[str, Any]) -> str | None:
         return f"json 'camera': {e}"
     if max(camera.width, camera.height) > MAX_IMAGE_SIDE:
         return f"json 'camera': {camera.width}x{camera.height} exceeds {MAX_IMAGE_SIDE} px a side"
-    return None
+    return camera
 
 
 def image_size(data: bytes) -> tuple[int, int] | None:
@@ -207,13 +213,19 @@ def image_size(data: bytes) -> tuple[int, int] | None:
 def validate(sample: Sample, shard: str = "<memory>") -> None:
     """Raise SampleError unless the sample follows the schema (shapes, dtypes, finite values, camera)."""
 
+    if reason := meta_problem(sample.meta):
+        raise SampleError(shard, sample.key, reason)
+    _validate_members(sample, shard)
+
+
+def _validate_members(sample: Sample, shard: str) -> None:
+    """validate() once the json member is known to be valid."""
+
     def fail(reason: str):
         raise SampleError(shard, sample.key, reason)
 
     if not sample.key or "." in sample.key or "/" in sample.key:
         fail("key must be non-empty and contain no '.' or '/'")
-    if reason := meta_problem(sample.meta):
-        fail(reason)
     camera = sample.camera
     if reason := member_problem("kp2d.npy", sample.kp2d):
         fail(reason)
@@ -291,8 +303,9 @@ def decode(raw: Mapping[str, Any], shard: str | None = None, decode_images: bool
         fail(f"json does not parse: {e}")
     if not isinstance(meta, dict):
         fail("json is not an object")
-    if reason := meta_problem(meta):
-        fail(reason)
+    camera = _checked_meta(meta)
+    if isinstance(camera, str):
+        fail(camera)
     arrays = {}
     for name in ARRAY_MEMBERS:
         if name in members:
@@ -302,11 +315,11 @@ def decode(raw: Mapping[str, Any], shard: str | None = None, decode_images: bool
                 fail(str(e))
     image = None
     if images:
-        size, camera = image_size(raw[images[0]]), (meta["camera"]["width"], meta["camera"]["height"])
+        size = image_size(raw[images[0]])
         if size is None:
             fail(f"{images[0]} does not decode (no PNG / JPEG header)")
-        if size != camera:
-            fail(f"{images[0]} is {size[0]}x{size[1]} but the camera says {camera[0]}x{camera[1]}")
+        if size != (camera.width, camera.height):
+            fail(f"{images[0]} is {size[0]}x{size[1]} but the camera says {camera.width}x{camera.height}")
         image = decode_image(raw[images[0]]) if decode_images else None
         if decode_images and image is None:
             fail(f"{images[0]} does not decode")
@@ -314,7 +327,8 @@ def decode(raw: Mapping[str, Any], shard: str | None = None, decode_images: bool
                     pose3d=arrays.get("pose3d.npy"), pose3d_mask=arrays.get("pose3d_mask.npy"),
                     heatmaps=arrays.get("heatmaps.npy"),
                     image_format=images[0] if images else "jpg", extra={"shard": shard, "has_image": bool(images)})
-    validate(sample, shard)
+    sample.__dict__["camera"] = camera  # the cached property, from the check above
+    _validate_members(sample, shard)
     return sample
 
 

@@ -21,6 +21,7 @@ import signal
 import tarfile
 from collections import Counter
 from concurrent.futures import ProcessPoolExecutor, as_completed
+from concurrent.futures.process import BrokenProcessPool
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Callable, Iterable, Iterator, Mapping, Sequence
@@ -213,7 +214,7 @@ def run_recipe(out_dir: str | os.PathLike, chunks: Sequence[Chunk],
     """Run `produce` over the chunks (in `workers` processes), write shards, index.json and summary.json.
 
     `produce` must be picklable (a module-level function or a functools.partial of one). Workers end with
-    this process; an error here (or a worker that died) ends them at once.
+    this process; an error here ends them at once, and a worker that died is a ChildProcessError.
     """
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
@@ -239,11 +240,14 @@ def run_recipe(out_dir: str | os.PathLike, chunks: Sequence[Chunk],
             summary.resumed_chunks += result["resumed"]
             bar.update(1)
             bar.set_postfix(samples=sum(summary.written.values()), skipped=sum(summary.skipped.values()))
-    except BaseException:
+    except BaseException as e:
         if pool:
             pool.shutdown(wait=False, cancel_futures=True)
             for worker in multiprocessing.active_children():
                 worker.kill()
+        if isinstance(e, BrokenProcessPool):
+            raise ChildProcessError(f"{out_dir}: a recipe worker died (killed, or out of memory); rerun the same "
+                                    "command to resume") from None
         raise
     finally:
         bar.close()
