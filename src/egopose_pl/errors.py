@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import re
 
-_WORKER_TEXT = re.compile(r"^Caught \w+ in DataLoader worker process \d+\.\nOriginal Traceback")
+_WORKER_TEXT = re.compile(r"^Caught \w+ in [^\n]*\.\nOriginal Traceback")  # a DataLoader worker, pin memory thread
 _LAST_LINE = re.compile(r"^[\w.]+: (.*)$")
 
 

@@ -22,7 +22,8 @@ def evaluate(checkpoint: str | Path, shards: list[str], out_dir: str | Path | No
              lifter_input: str = "rendered") -> tuple[dict, dict[str, Path]]:
     """Test the stage saved in `checkpoint` on `shards`; returns (normalised results, written paths).
 
-    Raises FileNotFoundError / ValueError (bad checkpoint, missing shards) and SampleError (bad sample).
+    Raises FileNotFoundError (a missing checkpoint or shard) and InputError (a bad checkpoint, shards holding no
+    sample, a bad sample: SampleError); nothing is written then.
     """
     import lightning.pytorch as pl
 

@@ -211,8 +211,8 @@ def image_size(data: bytes) -> tuple[int, int] | None:
 
 
 def validate(sample: Sample, shard: str = "<memory>") -> None:
-    """Raise SampleError unless the sample follows the schema (shapes, dtypes, finite values, camera)."""
-
+    """Raise SampleError unless the sample follows the schema: the json member (meta_problem), the arrays'
+    dtypes, shapes and finite values, the image's size against the camera's."""
     if reason := meta_problem(sample.meta):
         raise SampleError(shard, sample.key, reason)
     _validate_members(sample, shard)

@@ -456,17 +456,11 @@ def read_index(folder: str | os.PathLike) -> dict[str, int] | str:
 def indexed_counts(shards: Sequence[str]) -> dict[str, int | None]:
     """Samples of each shard as the index.json beside it lists them (None where it has no entry); InputError
     naming a malformed index.json."""
-    indexes: dict[Path, dict[str, int] | str] = {}  # index.json of each shard folder, read once
-    counts = {}
-    for shard in shards:
-        folder = Path(shard).parent
-        if folder not in indexes:
-            indexes[folder] = read_index(folder)
-        index = indexes[folder]
+    indexes = {folder: read_index(folder) for folder in dict.fromkeys(Path(s).parent for s in shards)}
+    for folder, index in indexes.items():
         if isinstance(index, str):
             raise InputError(f"{folder / INDEX_FILE}: {index}")
-        counts[shard] = index.get(Path(shard).name)
-    return counts
+    return {shard: indexes[Path(shard).parent].get(Path(shard).name) for shard in shards}
 
 
 def holds_samples(urls: Sequence[str]) -> bool:

@@ -150,7 +150,6 @@ def box_problem(center: Sequence[float], side: float, image_shape: Sequence[int]
     return None
 
 
-
 def person_crop(image: np.ndarray, center: Sequence[float], side: float, size: int, xy: np.ndarray,
                 labelled: np.ndarray) -> tuple[np.ndarray, np.ndarray, list[int]]:
     """The square person crop of COCO, MPII and Human3.6M, with its 2D labels.
