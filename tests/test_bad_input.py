@@ -126,10 +126,10 @@ REASONS = {"npy_huge_kp2d": r"kp2d\.npy must be float32 \(15, 3\), got float32 \
            "tar_huge": r"damaged tar: a member header declares 1125899906842624 bytes"}
 
 
-def datamodule(shards: Path, **kw) -> EgoPoseDataModule:
+def datamodule(shards: Path) -> EgoPoseDataModule:
     src = SourceConfig("src", [str(shards)])
     return EgoPoseDataModule(train_sources=[src], val_sources=[src], batch_size=2, num_workers=0, image_size=SIZE,
-                             batches_per_epoch=3, shuffle_buffer=1, **kw)
+                             batches_per_epoch=3, shuffle_buffer=1)
 
 
 def check(capsys, *paths: Path) -> tuple[int, dict, str]:
