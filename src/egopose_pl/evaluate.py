@@ -24,7 +24,8 @@ def evaluate(checkpoint: str | Path, shards: list[str], out_dir: str | Path | No
     """Test the stage saved in `checkpoint` on `shards`; returns (normalised results, written paths).
     `recenter`: score each predicted pose moved onto its own Neck (default: as predicted, the Neck's error kept).
 
-    Raises FileNotFoundError / ValueError (bad checkpoint, missing shards) and SampleError (bad sample).
+    Raises FileNotFoundError (a missing checkpoint or shard) and InputError (a bad checkpoint, shards holding no
+    sample, a bad sample: SampleError); nothing is written then.
     """
     import lightning.pytorch as pl
 
