@@ -182,7 +182,9 @@ class EgoPoseCLI(LightningCLI):
 
     def _parse_ckpt_path(self) -> None:
         """A --ckpt_path file is read weights-only first and must hold the configured stage: LightningCLI would
-        otherwise switch the run to the checkpoint's class."""
+        otherwise switch the run to the checkpoint's class. A private LightningCLI hook: no public one runs
+        between parsing and that switch; tests/test_bad_input.py (the wrong-stage --ckpt_path case) fails
+        when it changes."""
         config = self.config.get(self.config.get("subcommand") or "", {})
         path, model = config.get("ckpt_path"), config.get("model")
         if path and Path(path).is_file() and model is not None and model.get("class_path"):
