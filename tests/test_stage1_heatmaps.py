@@ -228,6 +228,8 @@ def test_lifter_fits_and_evaluates_on_the_stored_heatmaps(work, tmp_path, capsys
     """`egopose fit` with conf/data/synthetic_stage1.yaml (real CLI, a subprocess), then `egopose evaluate
     --lifter-input stored` on the test shard; the same on the input shards (no heatmaps.npy) is refused."""
     run_dir = tmp_path / "run"
+    if not (work["root"] / "synthetic_pose").exists():  # the config's pose-only half of each batch
+        generate(work["root"] / "synthetic_pose", subjects=3, frames_per_subject=3, seed=1, pose_only=True, workers=1)
     cmd = [sys.executable, "-m", "egopose_pl", "fit", "--config", str(REPO / "conf/lifting_cpu.yaml"),
            "--config", str(REPO / "conf/data/synthetic_stage1.yaml"), "--shards_root", str(work["root"]),
            "--trainer.default_root_dir", str(run_dir), "--data.image_size", str(S), "--data.batch_size", "2",
