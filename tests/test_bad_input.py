@@ -350,7 +350,10 @@ def test_a_stopped_fit_exits_non_zero_with_its_checkpoint(pose_shards, tmp_path,
     env = {**os.environ, "PYTHONWARNINGS": "ignore", "OMP_NUM_THREADS": "1"}
     proc = subprocess.Popen([sys.executable, "-m", "egopose_pl", "fit", *lifting_args(
         pose_shards, run, "--data.batches_per_epoch", "100000", "--checkpoint_every_n_steps", "2")],
-        cwd=tmp_path, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+        cwd=tmp_path, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True,
+        # a job started in the background (nohup, `&`) inherits SIGINT ignored, and Python keeps it so: give the
+        # child the default handling a terminal's Ctrl-C meets
+        preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
     last = run / "checkpoints" / "last.ckpt"
     try:
         deadline = time.time() + 120
