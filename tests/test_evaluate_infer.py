@@ -51,6 +51,16 @@ def work(tmp_path_factory):
     return {"dir": d, "shards": d / "shards", "keys": keys, "ckpt": ck, "camera": d / "camera.json", "images": images}
 
 
+def lifter_prediction(work) -> tuple[torch.Tensor, dict]:
+    """The saved lifter's (6, 16, 3) prediction on the datamodule's pose-only batch of all 6 samples, and that batch."""
+    model = load_stage(work["ckpt"]["lift"])
+    dm = EgoPoseDataModule(test_sources=[SourceConfig("x", [str(work["shards"])], augmentation="none")],
+                           batch_size=6, num_workers=0, image_size=S, pose_only=True)
+    batch = next(iter(dm.test_dataloader()))
+    with torch.no_grad():
+        return model(batch).pose3d, batch
+
+
 def test_evaluate_lifting_matches_direct_computation(work, capsys):
     out = work["dir"] / "eval_lift"
     assert evaluate.main([str(work["ckpt"]["lift"]), str(work["shards"]), "--out", str(out), "--batch-size", "4"]) == 0
@@ -61,12 +71,7 @@ def test_evaluate_lifting_matches_direct_computation(work, capsys):
     assert set(data["per_joint"]) == set(JOINTS) and data["pa_mpjpe_mm"] < data["mpjpe_mm"]
     assert (out / "results.md").exists() and (out / "results.csv").exists()
     # the same numbers by hand: the stage on the datamodule's pose-only batches, functional MPJPE
-    model = load_stage(work["ckpt"]["lift"])
-    dm = EgoPoseDataModule(test_sources=[SourceConfig("x", [str(work["shards"])], augmentation="none")],
-                           batch_size=6, num_workers=0, image_size=S, pose_only=True)
-    batch = next(iter(dm.test_dataloader()))
-    with torch.no_grad():
-        pred = model(batch).pose3d
+    pred, batch = lifter_prediction(work)
     assert data["mpjpe_mm"] == pytest.approx(1000 * float(mpjpe(pred, batch["pose3d"], batch["pose3d_mask"])), rel=1e-5)
 
 
@@ -86,12 +91,7 @@ def test_evaluate_recenter_scores_the_prediction_on_its_own_neck(work, capsys):
     assert "not re-centred on its own Neck" in plain_md
     assert "re-centred on its own Neck (`egopose evaluate --recenter`)" in centred_md
     assert centred["pa_mpjpe_mm"] == pytest.approx(plain["pa_mpjpe_mm"], rel=1e-6)  # Procrustes aligns anyway
-    model = load_stage(work["ckpt"]["lift"])
-    dm = EgoPoseDataModule(test_sources=[SourceConfig("x", [str(work["shards"])], augmentation="none")],
-                           batch_size=6, num_workers=0, image_size=S, pose_only=True)
-    batch = next(iter(dm.test_dataloader()))
-    with torch.no_grad():
-        pred = model(batch).pose3d
+    pred, batch = lifter_prediction(work)
     for results, pose in ((plain, pred), (centred, pred - pred[:, :1])):
         expected = 1000 * float(mpjpe(pose, batch["pose3d"], batch["pose3d_mask"]))
         assert results["mpjpe_mm"] == pytest.approx(expected, rel=1e-5)

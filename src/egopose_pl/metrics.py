@@ -23,7 +23,7 @@ import torch
 from torchmetrics import Metric
 
 from .actions import CATEGORIES
-from .skeleton import HEATMAP_JOINTS, JOINTS, LOWER_IDX, UPPER_IDX
+from .skeleton import HEATMAP_JOINTS, JOINTS, LOWER_IDX, ROOT_IDX, UPPER_IDX
 
 NUM_CATEGORIES = len(CATEGORIES)
 
@@ -162,7 +162,7 @@ class PoseMetrics(Metric):
             raise ValueError(f"action ids must be -1 or 0..{NUM_CATEGORIES - 1}, got {action.unique().tolist()}")
         pred, target = pred.detach().double(), target.detach().double()
         if self.recenter:
-            pred = pred - pred[:, JOINTS.index("Neck")][:, None]
+            pred = pred - pred[:, ROOT_IDX][:, None]
         err = joint_errors(pred, target) * m  # (B, J)
         weight = 1.0 + float(self.double_count_unmapped) * (action < 0).double()
         onehot = torch.nn.functional.one_hot(action.clamp_min(0), NUM_CATEGORIES).double()

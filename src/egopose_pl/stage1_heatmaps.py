@@ -48,6 +48,7 @@ from .data.shards import (
     iter_raw_samples,
     print_summary,
     write_index,
+    write_json,
 )
 from .data.streams import SourceConfig, dist_info, loader_worker
 from .networks import load_heatmap_net
@@ -149,10 +150,7 @@ def write_heatmaps(checkpoint: str | os.PathLike, shards: list[str], out: str | 
                     bar.update(len(raws))
                 if last:
                     writers.pop(index).close()
-                    record = {"input": urls[index], "written": dict(written[index])}
-                    tmp = _marker(out, names[index]).with_suffix(".tmp")
-                    tmp.write_text(json.dumps(record))
-                    os.replace(tmp, _marker(out, names[index]))
+                    write_json(_marker(out, names[index]), {"input": urls[index], "written": dict(written[index])})
     finally:
         bar.close()
         for writer in writers.values():  # an error or a kill mid-shard: no complete-looking shard is left

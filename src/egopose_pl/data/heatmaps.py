@@ -53,6 +53,11 @@ def grid_affine(heatmap_size: int, width: int, height: int) -> np.ndarray:
     return np.array([[sx, 0.0, 0.5 * sx - 0.5], [0.0, sy, 0.5 * sy - 0.5], [0.0, 0.0, 1.0]])
 
 
+def on_grid(centre, heatmap_size: int):
+    """(..., 2) heatmap pixels -> (...,) bool: inside the h x h grid (cell centres -0.5 .. h - 0.5)."""
+    return ((centre >= -0.5) & (centre < heatmap_size - 0.5)).all(-1)
+
+
 def encode(kp2d, image_size: int, heatmap_size: int, sigma=DEFAULT_SIGMA, out=None):
     """kp2d (..., K, 3) [x, y, v] in image pixels -> heatmaps (..., K, h, h) and weights (..., K) = v > 0.
 
@@ -72,9 +77,8 @@ def encode(kp2d, image_size: int, heatmap_size: int, sigma=DEFAULT_SIGMA, out=No
         sig = sigma if isinstance(sigma, (int, float)) else \
             torch.as_tensor(sigma, dtype=torch.float32, device=kp.device)[..., None, None]
     centre = image_to_heatmap(kp[..., :2], image_size, heatmap_size)  # (..., K, 2)
-    inside = ((centre >= -0.5) & (centre < heatmap_size - 0.5)).all(-1)
     labelled = kp[..., 2] > 0
-    drawn = labelled & inside
+    drawn = labelled & on_grid(centre, heatmap_size)
     if xp is np:
         weight, drawn = labelled.astype(np.float32), drawn.astype(np.float32)
     else:
@@ -152,8 +156,7 @@ class HeatmapCodec:
 
     def in_view(self, kp2d):
         """(..., K, >=2) model-input pixels -> (..., K) bool: the point lies on the heatmap grid (the image)."""
-        centre = self.to_heatmap(kp2d[..., :2])
-        return ((centre >= -0.5) & (centre < self.heatmap_size - 0.5)).all(-1)
+        return on_grid(self.to_heatmap(kp2d[..., :2]), self.heatmap_size)
 
     def encode(self, kp2d, sigma=None, out=None):
         """kp2d (..., K, 3) model-input px -> heatmaps (..., K, h, h) and weights (..., K); see `encode`.

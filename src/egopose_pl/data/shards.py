@@ -192,9 +192,7 @@ def _run_chunk(args) -> dict[str, Any]:
     result = {"split": chunk.split, "shards": writer.counts, "skipped": dict(skipped), "counted": counted,
               "skipped_examples": examples}
     marker.parent.mkdir(exist_ok=True)
-    tmp = marker.with_name(f"{marker.name}.{os.getpid()}.tmp")
-    tmp.write_text(json.dumps(result))
-    os.replace(tmp, marker)
+    write_json(marker, result)
     return {**result, "resumed": False}
 
 
@@ -259,13 +257,19 @@ def run_recipe(out_dir: str | os.PathLike, chunks: Sequence[Chunk],
     return summary
 
 
+def write_json(path: str | os.PathLike, data: Any, indent: int | None = None) -> None:
+    """`data` as JSON into `path`, replaced atomically (a per-process temporary file, so ranks or workers
+    writing the same file at once never leave a partial one)."""
+    path = Path(path)
+    tmp = path.with_name(f"{path.name}.{os.getpid()}.tmp")
+    tmp.write_text(json.dumps(data, indent=indent))
+    os.replace(tmp, path)
+
+
 def write_index(out_dir: str | os.PathLike, summary: RecipeSummary) -> None:
     """OUT/index.json (samples per shard) and OUT/summary.json (summary.to_dict()), each replaced atomically."""
-    index = {"shards": dict(sorted(summary.shards.items()))}
-    for name, data in ((INDEX_FILE, index), (SUMMARY_FILE, summary.to_dict())):
-        tmp = Path(out_dir) / f"{name}.{os.getpid()}.tmp"
-        tmp.write_text(json.dumps(data, indent=1))
-        os.replace(tmp, Path(out_dir) / name)
+    write_json(Path(out_dir) / INDEX_FILE, {"shards": dict(sorted(summary.shards.items()))}, indent=1)
+    write_json(Path(out_dir) / SUMMARY_FILE, summary.to_dict(), indent=1)
 
 
 def print_summary(summary: RecipeSummary, out_dir) -> None:

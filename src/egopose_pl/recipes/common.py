@@ -11,7 +11,6 @@ from __future__ import annotations
 import argparse
 import functools
 import json
-import os
 import pickle
 import re
 import sys
@@ -21,7 +20,7 @@ from pathlib import Path
 import numpy as np
 
 from ..camera import Camera, Pinhole
-from ..data.shards import RecipeSummary, print_summary
+from ..data.shards import RecipeSummary, print_summary, write_json
 from ..errors import InputError
 from ..images import crop_and_resize
 
@@ -96,9 +95,7 @@ def check_options(out: Path, recipe: str, args: argparse.Namespace) -> None:
                              f"or use a fresh --out")
         return
     path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f"{OPTIONS_FILE}.{os.getpid()}.tmp")  # atomic: processes starting together (ranks)
-    tmp.write_text(json.dumps(record, indent=1))
-    os.replace(tmp, path)
+    write_json(path, record, indent=1)  # atomic: processes starting together (ranks)
 
 
 def finish(summary: RecipeSummary, out: Path) -> int:

@@ -24,9 +24,10 @@ STAGES: dict[str, type[EgoPoseStage]] = {c.__name__: c for c in (HeatmapStage, L
 def _init_arguments(cls: type, saved: dict) -> dict:
     """Saved hyper-parameters -> init arguments of `cls`: argument groups (dicts) back into their dataclasses."""
     hints = typing.get_type_hints(cls.__init__)
+    parameters = inspect.signature(cls.__init__).parameters
     out = {}
     for name, value in saved.items():
-        if name not in inspect.signature(cls.__init__).parameters:
+        if name not in parameters:
             raise ValueError(f"{cls.__name__} has no init argument {name!r} (a checkpoint of another version?)")
         group = next((t for t in typing.get_args(hints.get(name)) or (hints.get(name),)
                       if dataclasses.is_dataclass(t)), None)

@@ -67,13 +67,9 @@ class StageOutput:
 
 
 def plain(value: Any) -> Any:
-    """Argument groups (dataclasses), also inside dicts / lists, as plain dicts: what a checkpoint may hold."""
+    """An init argument as a checkpoint may hold it: an argument group (dataclass) as a dict, else itself."""
     if dataclasses.is_dataclass(value) and not isinstance(value, type):
         return dataclasses.asdict(value)
-    if isinstance(value, dict):
-        return {k: plain(v) for k, v in value.items()}
-    if isinstance(value, (list, tuple)):
-        return type(value)(plain(v) for v in value)
     return value
 
 
