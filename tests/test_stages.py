@@ -258,3 +258,24 @@ def test_a_new_lifter_is_one_class_and_one_registration(tmp_path, monkeypatch):
         assert e2e(data[0]).pose3d.shape == (4, 16, 3)
     with pytest.raises(ValueError, match="lifter kind must be one of"):
         small(LiftingStage, lifter="nope")
+
+
+def test_cosine_schedule_decays_per_step_to_lr_times_gamma(tmp_path):
+    """scheduler 'cosine': one step of the schedule per optimiser step, over the trainer's max_steps."""
+    data = [make_batch(4, S, n_3d=3, seed=i) for i in range(2)]
+    model = small(LiftingStage)
+    model.optim = OptimConfig(lr=1e-3, scheduler="cosine", gamma=0.01)
+    seen = []
+
+    class Record(pl.Callback):
+        def on_train_batch_start(self, trainer, module, batch, batch_idx):
+            seen.append(trainer.optimizers[0].param_groups[0]["lr"])
+
+    trainer(tmp_path, 6, callbacks=[Record()], limit_val_batches=0).fit(model, loader(data))
+    assert seen[0] == pytest.approx(1e-3) and all(a > b for a, b in zip(seen, seen[1:]))
+    assert model.lr_schedulers().get_last_lr()[0] == pytest.approx(1e-5)
+    with pytest.raises(ValueError, match="finite number of steps"):
+        unbounded = small(LiftingStage)
+        unbounded.optim = OptimConfig(scheduler="cosine")
+        pl.Trainer(accelerator="cpu", max_epochs=-1, logger=False, enable_progress_bar=False,
+                   enable_model_summary=False).fit(unbounded, loader(data))

@@ -29,11 +29,13 @@ from ..models.losses import LOSS_NAMES
 
 @dataclass(frozen=True)
 class OptimConfig:
-    """Adam(lr, weight_decay); scheduler "step": StepLR(step_size epochs, gamma), "none": constant lr."""
+    """Adam(lr, weight_decay); scheduler "step": StepLR(step_size epochs, gamma); "cosine": per step from lr down
+    to lr x gamma over the run's steps (Trainer.estimated_stepping_batches: max_steps, or max_epochs x
+    batches_per_epoch); "none": constant lr."""
 
     lr: float = 1e-3
     weight_decay: float = 0.0
-    scheduler: Literal["none", "step"] = "none"
+    scheduler: Literal["none", "step", "cosine"] = "none"
     step_size: int = 1
     gamma: float = 0.1
 
@@ -114,7 +116,7 @@ class EgoPoseStage(L.LightningModule):
 
     # -- optimisation ---------------------------------------------------------------------------
     def configure_optimizers(self):
-        """Adam(lr, weight_decay) over trainable parameters; StepLR(step_size epochs, gamma) when asked."""
+        """Adam(lr, weight_decay) over trainable parameters, with the scheduler OptimConfig names."""
         o = self.optim
         params = [p for p in self.parameters() if p.requires_grad]
         opt = torch.optim.Adam(params, lr=o.lr, weight_decay=o.weight_decay)
@@ -123,7 +125,13 @@ class EgoPoseStage(L.LightningModule):
         if o.scheduler == "step":
             sched = torch.optim.lr_scheduler.StepLR(opt, step_size=o.step_size, gamma=o.gamma)
             return {"optimizer": opt, "lr_scheduler": {"scheduler": sched, "interval": "epoch"}}
-        raise ValueError(f"scheduler must be 'none' or 'step', got {o.scheduler!r}")
+        if o.scheduler == "cosine":
+            steps = self.trainer.estimated_stepping_batches
+            if not 0 < steps < float("inf"):
+                raise ValueError(f"scheduler 'cosine' needs a finite number of steps (max_steps or max_epochs), got {steps}")
+            sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, T_max=int(steps), eta_min=o.lr * o.gamma)
+            return {"optimizer": opt, "lr_scheduler": {"scheduler": sched, "interval": "step"}}
+        raise ValueError(f"scheduler must be 'none', 'step' or 'cosine', got {o.scheduler!r}")
 
     def on_after_batch_transfer(self, batch: Any, dataloader_idx: int) -> Any:
         """The loaders' uint8 batch["image"] -> float32 IMAGENET-normalised, on the device (data/batch.py)."""
