@@ -57,7 +57,9 @@ def test_loss_balance_measures_both_end_to_end_terms(tmp_path, capsys):
         paths[name] = tmp_path / f"{name}.ckpt"
         trainer.save_checkpoint(paths[name], weights_only=True)
     load("loss_balance").main(["--heatmap-checkpoint", str(paths["hm"]), "--lifter-checkpoint", str(paths["lift"]),
-                               "--shards", str(tmp_path / "data" / "*.tar"), "--batches", "2"])
+                               "--shards", str(tmp_path / "data" / "*.tar"), "--batches", "2", "--gradients"])
     out = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
     assert out["batches"] >= 1 and out["heatmap_size"] == 7 and out["heatmap_sse"] > 0 and out["loss_3d"] != 0
     assert out["balanced_lambda_2d"] == pytest.approx(out["loss_3d"] / out["heatmap_sse"])
+    assert out["grad_2d"] > 0 and out["grad_3d"] > 0
+    assert out["gradient_balanced_lambda_2d"] == pytest.approx(out["grad_3d"] / out["grad_2d"])
