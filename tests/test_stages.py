@@ -279,3 +279,22 @@ def test_cosine_schedule_decays_per_step_to_lr_times_gamma(tmp_path):
         unbounded.optim = OptimConfig(scheduler="cosine")
         pl.Trainer(accelerator="cpu", max_epochs=-1, logger=False, enable_progress_bar=False,
                    enable_model_summary=False).fit(unbounded, loader(data))
+
+
+def test_end_to_end_stage1_rate_and_frozen_batchnorm(tmp_path):
+    """heatmap_lr_scale gives the heatmap network its own Adam rate; freeze_batchnorm keeps its BatchNorm
+    running statistics through training while its weights still move."""
+    data = [make_batch(4, S, n_3d=3, seed=i) for i in range(2)]
+    model = small(EndToEnd, heatmap_lr_scale=0.1, freeze_batchnorm=True)
+    lifter_group, heatmap_group = model.configure_optimizers().param_groups
+    assert lifter_group["lr"] == pytest.approx(1e-3) and heatmap_group["lr"] == pytest.approx(1e-4)
+    assert len(lifter_group["params"]) + len(heatmap_group["params"]) == len(list(model.parameters()))
+    bn = next(m for m in model.heatmap_net.modules() if isinstance(m, torch.nn.BatchNorm2d))
+    stats, weight = bn.running_mean.clone(), bn.weight.detach().clone()
+    trainer(tmp_path, 2, limit_val_batches=0).fit(model, loader(data))
+    assert torch.equal(bn.running_mean, stats) and not torch.equal(bn.weight, weight)
+    moving = small(EndToEnd).train()
+    bn = next(m for m in moving.heatmap_net.modules() if isinstance(m, torch.nn.BatchNorm2d))
+    stats = bn.running_mean.clone()
+    moving(make_batch(4, S))
+    assert not torch.equal(bn.running_mean, stats)

@@ -13,7 +13,9 @@ PCK.compute()} (keys present where the stage has them).
 from __future__ import annotations
 
 import dataclasses
+import functools
 import inspect
+import math
 from dataclasses import dataclass
 from typing import Any, Literal
 
@@ -68,6 +70,11 @@ class StageOutput:
         return StageOutput(*(None if t is None else t.detach().float().to(device) for t in self.tensors()))
 
 
+def cosine_factor(step: int, steps: int, floor: float) -> float:
+    """The learning-rate multiplier at `step` of a cosine decay from 1 to `floor` over `steps` (floor after)."""
+    return floor + (1.0 - floor) * 0.5 * (1.0 + math.cos(math.pi * min(step, steps) / steps))
+
+
 def plain(value: Any) -> Any:
     """An init argument as a checkpoint may hold it: an argument group (dataclass) as a dict, else itself."""
     if dataclasses.is_dataclass(value) and not isinstance(value, type):
@@ -115,11 +122,14 @@ class EgoPoseStage(L.LightningModule):
         return self.codec.heatmap_size
 
     # -- optimisation ---------------------------------------------------------------------------
+    def parameter_groups(self) -> list[dict]:
+        """Adam's parameter groups: every trainable parameter at optim.lr (EndToEnd gives stage 1 its own rate)."""
+        return [{"params": [p for p in self.parameters() if p.requires_grad]}]
+
     def configure_optimizers(self):
-        """Adam(lr, weight_decay) over trainable parameters, with the scheduler OptimConfig names."""
+        """Adam(lr, weight_decay) over parameter_groups(), with the scheduler OptimConfig names."""
         o = self.optim
-        params = [p for p in self.parameters() if p.requires_grad]
-        opt = torch.optim.Adam(params, lr=o.lr, weight_decay=o.weight_decay)
+        opt = torch.optim.Adam(self.parameter_groups(), lr=o.lr, weight_decay=o.weight_decay)
         if o.scheduler == "none":
             return opt
         if o.scheduler == "step":
@@ -129,7 +139,8 @@ class EgoPoseStage(L.LightningModule):
             steps = self.trainer.estimated_stepping_batches
             if not 0 < steps < float("inf"):
                 raise ValueError(f"scheduler 'cosine' needs a finite number of steps (max_steps or max_epochs), got {steps}")
-            sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, T_max=int(steps), eta_min=o.lr * o.gamma)
+            sched = torch.optim.lr_scheduler.LambdaLR(opt, functools.partial(cosine_factor, steps=int(steps),
+                                                                             floor=o.gamma))
             return {"optimizer": opt, "lr_scheduler": {"scheduler": sched, "interval": "step"}}
         raise ValueError(f"scheduler must be 'none', 'step' or 'cosine', got {o.scheduler!r}")
 

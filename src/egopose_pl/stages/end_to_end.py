@@ -22,6 +22,11 @@ class EndToEnd(EgoPoseStage):
     loss, 3D terms only where has_3d, reconstruction against the (detached) predicted heatmaps. A saved
     EndToEnd checkpoint holds all weights, so rebuilding it (stages.load_stage) does not read the two stage
     files again.
+
+    heatmap_lr_scale: the heatmap network's learning rate as a multiple of optim.lr (the lifter's).
+    freeze_batchnorm: the heatmap network's BatchNorm layers stay in eval mode while training (running
+    statistics from stage 1 are kept; their affine weights still train), as usual when fine-tuning a
+    network with small batches.
     """
 
     monitor = ("val/mpjpe_mm", "min")
@@ -31,10 +36,11 @@ class EndToEnd(EgoPoseStage):
                  lifter: LifterConfig = LifterConfig(), heatmap_checkpoint: str | None = None,
                  lifter_checkpoint: str | None = None, pretrained: str | None = None, lambda_2d: float = 0.007,
                  loss: LossWeights = LossWeights(), pck_threshold: float = 0.1,
-                 optim: OptimConfig = OptimConfig()):
+                 optim: OptimConfig = OptimConfig(), heatmap_lr_scale: float = 1.0, freeze_batchnorm: bool = False):
         super().__init__(image_size, optim)
         self.save_init_arguments()
         self.lambda_2d, self.loss_weights = lambda_2d, loss
+        self.heatmap_lr_scale, self.freeze_batchnorm = heatmap_lr_scale, freeze_batchnorm
         self.heatmap_net = heatmap_net.build(pretrained)
         self.lifter = lifter.build(self.heatmap_size)
         for path, target, load, config in ((heatmap_checkpoint, self.heatmap_net, load_heatmap_net, heatmap_net),
@@ -45,6 +51,19 @@ class EndToEnd(EgoPoseStage):
                 target.load_state_dict(saved.net.state_dict())
         self.val_pck, self.test_pck = PCK(pck_threshold, image_size), PCK(pck_threshold, image_size)
         self.val_pose_metrics, self.test_pose_metrics = PoseMetrics(), PoseMetrics(pa=True)
+
+    def on_train_batch_start(self, batch: dict, batch_idx: int) -> None:
+        """freeze_batchnorm: the heatmap network's BatchNorm layers in eval mode for every training step
+        (Lightning puts modules back into the modes it captured before each validation, so once per step)."""
+        if self.freeze_batchnorm:
+            for m in self.heatmap_net.modules():
+                if isinstance(m, torch.nn.BatchNorm2d):
+                    m.eval()
+
+    def parameter_groups(self) -> list[dict]:
+        """The lifter at optim.lr, the heatmap network at heatmap_lr_scale x optim.lr."""
+        lifter, heatmap_net = ([p for p in net.parameters() if p.requires_grad] for net in (self.lifter, self.heatmap_net))
+        return [{"params": lifter}, {"params": heatmap_net, "lr": self.optim.lr * self.heatmap_lr_scale}]
 
     def forward(self, batch: dict, reconstruct: bool = True) -> StageOutput:
         heatmaps = self.heatmap_net(batch["image"])
