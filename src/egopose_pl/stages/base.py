@@ -138,7 +138,8 @@ class EgoPoseStage(L.LightningModule):
         if o.scheduler == "cosine":
             steps = self.trainer.estimated_stepping_batches
             if not 0 < steps < float("inf"):
-                raise ValueError(f"scheduler 'cosine' needs a finite number of steps (max_steps or max_epochs), got {steps}")
+                raise ValueError(f"scheduler 'cosine' needs a finite number of steps (max_steps or max_epochs), "
+                                 f"got {steps}")
             sched = torch.optim.lr_scheduler.LambdaLR(opt, functools.partial(cosine_factor, steps=int(steps),
                                                                              floor=o.gamma))
             return {"optimizer": opt, "lr_scheduler": {"scheduler": sched, "interval": "step"}}

@@ -62,8 +62,8 @@ class EndToEnd(EgoPoseStage):
 
     def parameter_groups(self) -> list[dict]:
         """The lifter at optim.lr, the heatmap network at heatmap_lr_scale x optim.lr."""
-        lifter, heatmap_net = ([p for p in net.parameters() if p.requires_grad] for net in (self.lifter, self.heatmap_net))
-        return [{"params": lifter}, {"params": heatmap_net, "lr": self.optim.lr * self.heatmap_lr_scale}]
+        lifter, stage1 = ([p for p in net.parameters() if p.requires_grad] for net in (self.lifter, self.heatmap_net))
+        return [{"params": lifter}, {"params": stage1, "lr": self.optim.lr * self.heatmap_lr_scale}]
 
     def forward(self, batch: dict, reconstruct: bool = True) -> StageOutput:
         heatmaps = self.heatmap_net(batch["image"])
