@@ -18,10 +18,7 @@ model:
   init_args:
     image_size: ${data.image_size}   # 256 px -> 31x31 heatmaps
     heatmap_net: {backbone_depth: 18}
-    # the lr decays to 1e-5 over the 400 steps (cosine): at a constant 1e-3 the validation PCK swung from one
-    # evaluation to the next (steps 299 / 349 / 399: 0.34 / 0.80 / 0.75 in one demo run), so best.ckpt was a
-    # lucky swing that any further training (end to end) moved away from
-    optim: {lr: 1.0e-3, scheduler: cosine, gamma: 0.01}
+    optim: {lr: 1.0e-3}
 data:
   image_size: 256
   sigma: 2.0               # heatmap px; the coarse 31x31 grid learns much faster than with 1.5
