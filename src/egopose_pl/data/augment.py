@@ -26,9 +26,9 @@ as a (3, H, W) channels-last view and normalisation happens on the device.
 from __future__ import annotations
 
 import math
-from collections.abc import Callable
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
-from typing import Literal
+from typing import Any, Literal
 
 import cv2
 import numpy as np
@@ -90,9 +90,68 @@ class PhotometricAugment:
 
 @dataclass(frozen=True)
 class AugmentConfig:
+    """Each profile's settings, and `albumentations`: pixel-level albumentations transforms applied after the
+    built-in photometric set (`pixel_transforms`; refused at construction when one is geometric)."""
+
     fisheye: FisheyeAugment = field(default_factory=FisheyeAugment)
     topdown: TopdownAugment = field(default_factory=TopdownAugment)
     photometric: PhotometricAugment = field(default_factory=PhotometricAugment)
+    albumentations: tuple[dict[str, Any], ...] = ()
+
+    def __post_init__(self):
+        object.__setattr__(self, "albumentations", tuple(self.albumentations))
+        pixel_transforms(self.albumentations)  # a wrong or geometric transform fails here, at configuration time
+
+
+ALBUMENTATIONS_KEY = "data.augment.albumentations"
+
+
+def pixel_transforms(specs: Sequence[Mapping[str, Any]]) -> list:
+    """albumentations transforms from config entries, each `{class_path: albumentations.CLAHE, init_args:
+    {p: 0.2}}` or albumentations' own serialised form (`A.to_dict(t)`, or its inner `{__class_fullname__: ...}`).
+    Only pixel-level ones (ImageOnlyTransform, also inside Compose / OneOf / SomeOf): a geometric transform
+    would move the pixels without moving the 2D / 3D labels and the lens. ValueError naming the entry."""
+    if not specs:
+        return []
+    import importlib
+    import os
+
+    os.environ.setdefault("NO_ALBUMENTATIONS_UPDATE", "1")  # no PyPI query at import, in every worker
+    import albumentations as A
+
+    out = []
+    for i, spec in enumerate(specs):
+        where = f"{ALBUMENTATIONS_KEY}[{i}]"
+        if not isinstance(spec, Mapping):
+            raise ValueError(f"{where}: expected a mapping (class_path / init_args, or albumentations' serialised "
+                             f"form), got {spec!r}")
+        try:
+            if "class_path" in spec:
+                module, _, name = str(spec["class_path"]).rpartition(".")
+                cls = getattr(importlib.import_module(module or "albumentations"), name)
+                if not (isinstance(cls, type) and issubclass(cls, A.BasicTransform)):
+                    raise ValueError(f"{spec['class_path']} is not an albumentations transform")
+                transform = cls(**dict(spec.get("init_args") or {}))
+            else:
+                transform = A.from_dict(dict(spec) if "transform" in spec else {"transform": dict(spec)})
+        except (ImportError, AttributeError, TypeError, ValueError, KeyError) as e:
+            raise ValueError(f"{where}: cannot build {dict(spec)}: {e}") from None
+        for leaf in _leaves(transform):
+            if not isinstance(leaf, A.ImageOnlyTransform):
+                kind = "a geometric (DualTransform)" if isinstance(leaf, A.DualTransform) else "not a pixel-level"
+                raise ValueError(
+                    f"{where}: {type(leaf).__name__} is {kind} transform: it would move the pixels without moving "
+                    "the 2D / 3D labels and the lens (camera), so a fisheye sample's 3D would no longer project onto "
+                    "its 2D; only pixel-level transforms (albumentations.ImageOnlyTransform) apply here. Lens-"
+                    "consistent geometry is data.augment.fisheye / data.augment.topdown")
+        out.append(transform)
+    return out
+
+
+def _leaves(transform) -> list:
+    """The transforms inside an albumentations Compose / OneOf / SomeOf (the transform itself otherwise)."""
+    inner = getattr(transform, "transforms", None)
+    return [transform] if inner is None else [leaf for t in inner for leaf in _leaves(t)]
 
 
 _MIRROR_X = np.diag([-1.0, 1.0, 1.0])  # x -> -x in camera-frame 3D
@@ -290,14 +349,24 @@ def tint_matrix(gains: np.ndarray, hue_rad: float, saturation: float) -> np.ndar
 
 class Photometric:
     """Photometric augmentation in OpenCV: which parts happen comes from the Generator given to each
-    call, the parts' own parameters from a Generator seeded by `seed`.
+    call, the parts' own parameters from a Generator seeded by `seed`. Then the configured albumentations
+    transforms (`albumentations`: AugmentConfig.albumentations entries), one albumentations Compose seeded
+    by `seed` that draws their probabilities and parameters itself.
 
     __call__(image (H, W, 3) uint8 RGB, rng, keep_black) changes the image in place.
     """
 
-    def __init__(self, cfg: PhotometricAugment, seed: int | None = None):
+    def __init__(self, cfg: PhotometricAugment, seed: int | None = None,
+                 albumentations: Sequence[Mapping[str, Any]] = ()):
         self.cfg = cfg
         self.params = np.random.default_rng(seed)
+        extra = pixel_transforms(albumentations)
+        if extra:
+            import albumentations as A
+
+            self.extra = A.Compose(extra, seed=seed, strict=True)
+        else:
+            self.extra = None
         # (probability, part, whether it can lift black pixels: then the black area is re-applied)
         self.parts = [(p, f, lifts) for p, f, lifts in (
             (cfg.color_prob, self._tone, False), (cfg.tint_prob, self._tint, False),
@@ -352,13 +421,21 @@ class Photometric:
 
     def __call__(self, image: np.ndarray, rng: np.random.Generator, keep_black: bool = False) -> np.ndarray:
         """Change the (H, W, 3) uint8 image in place (and return it). keep_black: pixels black before
-        (every channel <= 3: the area outside a fisheye image circle, warp borders) are black after."""
+        (every channel <= 3: the area outside a fisheye image circle, warp borders) are black after, also
+        after the albumentations transforms."""
         chosen = [(part, lifts) for p, part, lifts in self.parts if _chance(rng, p)]
         black = None
-        if keep_black and self.cfg.keep_black_mask and any(lifts for _, lifts in chosen):
+        if keep_black and self.cfg.keep_black_mask and (self.extra or any(lifts for _, lifts in chosen)):
             black = cv2.inRange(image, (0, 0, 0), (3, 3, 3))
         for part, _ in chosen:
             part(image)
+        if self.extra is not None:
+            out = self.extra(image=image)["image"]
+            if out.shape != image.shape or out.dtype != image.dtype:
+                raise ValueError(f"{ALBUMENTATIONS_KEY} made {out.dtype} {out.shape} of a uint8 {image.shape} image: "
+                                 "only transforms that keep a uint8 image's size apply")
+            if out is not image:
+                image[...] = out
         if black is not None:  # 255 where every channel was <= 3: those pixels go back to 0 (saturating)
             cv2.subtract(image, (255, 255, 255, 0), dst=image, mask=black)
         return image

@@ -17,14 +17,17 @@ import io
 import json
 import multiprocessing
 import os
+import re
 import signal
+import subprocess
 import tarfile
 from collections import Counter
 from concurrent.futures import ProcessPoolExecutor, as_completed
 from concurrent.futures.process import BrokenProcessPool
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Callable, Iterable, Iterator, Mapping, Sequence
+from typing import Any, BinaryIO, Callable, Iterable, Iterator, Mapping, Sequence
+from urllib.parse import urlparse
 
 import braceexpand
 from tqdm import tqdm
@@ -286,13 +289,32 @@ def print_summary(summary: RecipeSummary, out_dir) -> None:
 
 
 # -- reading and checking --------------------------------------------------------------------------
+# Shards are local paths or URLs. A URL (any scheme but a one-letter one) is read through webdataset's gopen
+# scheme table: `pipe:CMD` (the command's standard output, e.g. `pipe:aws s3 cp s3://b/x/train-000000.tar -`),
+# http(s):// (curl), gs://, sftp://, ... Local paths, directories and globs expand on the disk; a URL list
+# expands by brace pattern only (nothing can list a remote folder).
+def is_url(shard: str) -> bool:
+    """Whether a shard name is a URL (read through webdataset's gopen) rather than a local path."""
+    return len(urlparse(shard).scheme) > 1
+
+
 def expand_paths(paths: Iterable[str], suffix: str = ".tar") -> list[str]:
-    """Files, directories (all *.tar below, sorted), brace patterns ({000..009}), globs and '::' joins."""
+    """Files, directories (all *.tar below, sorted), brace patterns ({000..009}), globs and '::' joins;
+    URLs by brace pattern only. FileNotFoundError naming a local path or glob that matches nothing, or a URL
+    of a scheme nothing reads."""
+    from webdataset.gopen import gopen_schemes
+
     out: list[str] = []
     for path in paths:
         for part in str(path).split("::"):
             for p in braceexpand.braceexpand(part):
-                if os.path.isdir(p):
+                if is_url(p):
+                    scheme = urlparse(p).scheme
+                    if scheme not in gopen_schemes and scheme != "file":
+                        raise FileNotFoundError(f"shard URL {p!r}: no reader for the scheme '{scheme}:' (known: "
+                                                f"{', '.join(s for s in gopen_schemes if s != '__default__')}, file)")
+                    out.append(p)
+                elif os.path.isdir(p):
                     out.extend(sorted(str(f) for f in Path(p).rglob(f"*{suffix}")))
                 elif any(c in p for c in "*?["):
                     matches = sorted(glob.glob(p))
@@ -304,6 +326,92 @@ def expand_paths(paths: Iterable[str], suffix: str = ".tar") -> list[str]:
                         raise FileNotFoundError(f"shard not found: {p}")
                     out.append(p)
     return out
+
+
+_TAR_NAME = re.compile(r"[^/\s'\"]+\.tar(?![\w.])")  # a shard's file name inside a URL or a pipe: command
+
+
+def shard_name(shard: str) -> str:
+    """The shard's file name: of a local path, or the last `*.tar` path component of a URL."""
+    if not is_url(shard):
+        return Path(shard).name
+    names = _TAR_NAME.findall(shard)
+    return names[-1] if names else shard
+
+
+def index_location(shard: str) -> str | None:
+    """Where the index.json beside a shard would be: its folder's for a local path; for a URL the same URL
+    with the shard's file name replaced (`pipe:aws s3 cp s3://b/x/index.json -`); None when a URL names no
+    `*.tar`."""
+    if not is_url(shard):
+        return str(Path(shard).parent / INDEX_FILE)
+    found = list(_TAR_NAME.finditer(shard))
+    return None if not found else shard[:found[-1].start()] + INDEX_FILE + shard[found[-1].end():]
+
+
+_STREAM_PIECE = 1 << 24  # bytes read at a time from a stream of unknown length
+_MAX_INDEX_BYTES = 1 << 26
+
+
+def open_shard(shard: str) -> BinaryIO:
+    """A binary stream of a shard: a local file opened directly, a URL through webdataset's gopen (a
+    `webdataset.gopen.Pipe` for pipe: and curl URLs). Raises OSError / ValueError when it cannot open."""
+    if not is_url(shard):
+        return open(shard, "rb")
+    from webdataset.gopen import gopen
+
+    return gopen(shard, "rb", bufsize=1 << 20)
+
+
+def _command_failure(stream, wait: float) -> str | None:
+    """For a webdataset Pipe whose command ended with an error within `wait` seconds: 'CMD exited with
+    status N'; else None (not a command, it succeeded, or it still runs)."""
+    from webdataset.gopen import Pipe
+
+    if not isinstance(stream, Pipe):
+        return None
+    try:
+        status = stream.proc.wait(wait)
+    except subprocess.TimeoutExpired:
+        return None
+    if status in stream.ignore_status:
+        return None
+    args = stream.args[0][0]
+    return f"{args if isinstance(args, str) else args[0]} exited with status {status}"
+
+
+def _finish(stream) -> None:
+    """Close a stream read to its end of archive: the rest is drained first, so that a command's exit status
+    is checked (OSError naming the command when it failed)."""
+    try:
+        while stream.read(1 << 16):
+            pass
+        stream.close()
+    except OSError as e:
+        raise OSError(_command_failure(stream, 30) or str(e)) from None
+
+
+def _abandon(stream) -> None:
+    """Close a stream not read to its end (a reader that stopped early, an error): a command still
+    writing is killed instead of waited for, and its exit status not checked."""
+    from webdataset.gopen import Pipe
+
+    if isinstance(stream, Pipe):
+        stream.ignore_errors = True
+        if stream.proc.poll() is None:
+            stream.proc.kill()
+    try:
+        stream.close()
+    except OSError:
+        pass
+
+
+def _known_size(stream) -> int | None:
+    """Bytes of a regular file, None for a pipe or a network stream."""
+    try:
+        return os.fstat(stream.fileno()).st_size if stream.seekable() else None
+    except (AttributeError, OSError, ValueError):
+        return None
 
 
 _ZERO_BLOCK = bytes(512)
@@ -334,13 +442,15 @@ def _pax_records(data: bytes) -> dict[str, str]:
     return out
 
 
-def _tar_files(f) -> Iterator[tuple[str, bytes]]:
+def _tar_files(f, file_size: int | None = None) -> Iterator[tuple[str, bytes]]:
     """(name, bytes) of each regular file of an uncompressed tar stream, in order, with far fewer calls
     than tarfile: ustar / GNU / pax headers (long names from GNU 'L' or pax 'path', pax 'size'), header
     checksums checked, other member types skipped. A short read, a bad checksum or a missing
-    end-of-archive block raises tarfile.ReadError (tarfile's stream mode stops silently on some)."""
+    end-of-archive block raises tarfile.ReadError (tarfile's stream mode stops silently on some).
+    `file_size`: the bytes of a regular file (a member declaring more than follow is refused before any
+    read); None for a stream (pipe, network), read in pieces of at most _STREAM_PIECE bytes so that a
+    header declaring more than arrives allocates at most that much beyond what arrived."""
     long_name, pax = None, {}
-    file_size = os.fstat(f.fileno()).st_size
     while True:
         header = f.read(512)
         if header == _ZERO_BLOCK:
@@ -352,14 +462,22 @@ def _tar_files(f) -> Iterator[tuple[str, bytes]]:
             raise tarfile.ReadError("bad checksum in a header")
         kind = header[156:157]
         size = int(pax["size"]) if "size" in pax else _tar_number(header[124:136])
-        if not 0 <= size <= file_size - f.tell():  # checked before reading: nothing beyond the file is allocated
-            raise tarfile.ReadError(f"a member header declares {size} bytes, the file holds "
-                                    f"{file_size - f.tell()} more")
-        data = f.read(size)
+        padding = -size % 512
+        if file_size is not None:
+            if not 0 <= size <= file_size - f.tell():  # checked before reading: nothing beyond the file is allocated
+                raise tarfile.ReadError(f"a member header declares {size} bytes, the file holds "
+                                        f"{file_size - f.tell()} more")
+            data = f.read(size)
+            if padding:
+                f.seek(padding, 1)
+        elif size < 0:
+            raise tarfile.ReadError(f"a member header declares {size} bytes")
+        else:
+            data = f.read(size) if size <= _STREAM_PIECE else _read_pieces(f, size)
+            if len(data) == size and padding and len(f.read(padding)) < padding:
+                raise tarfile.ReadError("unexpected end of data")
         if len(data) < size:
             raise tarfile.ReadError("unexpected end of data")
-        if size % 512:
-            f.seek(512 - size % 512, 1)
         if kind == b"L":
             long_name = data.rstrip(b"\0").decode("utf-8", "surrogateescape")
         elif kind == b"x":
@@ -373,22 +491,44 @@ def _tar_files(f) -> Iterator[tuple[str, bytes]]:
                 yield name, data
 
 
-def iter_raw_samples(path: str) -> Iterator[dict[str, Any]]:
-    """Raw samples (member bytes grouped by key) of one tar, in order. A damaged tar raises SampleError
-    naming the shard and the last key read."""
+def _read_pieces(f, size: int) -> bytes:
+    """Up to `size` bytes of a stream, read _STREAM_PIECE at a time (fewer when it ends)."""
+    pieces, left = [], size
+    while left:
+        piece = f.read(min(left, _STREAM_PIECE))
+        if not piece:
+            break
+        pieces.append(piece)
+        left -= len(piece)
+    return b"".join(pieces)
+
+
+def iter_raw_samples(shard: str) -> Iterator[dict[str, Any]]:
+    """Raw samples (member bytes grouped by key) of one tar (a path or URL, `open_shard`), in order. A damaged
+    tar, a stream that ends early or a command that fails raises SampleError naming the shard and the last
+    key read. A reader that stops early kills a command still writing."""
     current: dict[str, Any] = {}
+    stream = None
     try:
-        with open(path, "rb") as f:
-            for member, data in _tar_files(f):
-                key, _, ext = os.path.basename(member).partition(".")
-                if current and current["__key__"] != key:
-                    yield current
-                    current = {}
-                if not current:
-                    current = {"__key__": key, "__url__": path}
-                current[ext] = data
+        stream = open_shard(shard)
+        reader = getattr(stream, "stream", stream)  # a Pipe's own pipe: its status is checked once, at the end
+        for member, data in _tar_files(reader, _known_size(reader)):
+            key, _, ext = os.path.basename(member).partition(".")
+            if current and current["__key__"] != key:
+                yield current
+                current = {}
+            if not current:
+                current = {"__key__": key, "__url__": shard}
+            current[ext] = data
+        stream, finished = None, stream
+        _finish(finished)
     except (tarfile.TarError, EOFError, OSError, ValueError) as e:
-        raise SampleError(path, current.get("__key__", "<start>"), f"damaged tar: {e}") from None
+        failure = None if stream is None else _command_failure(stream, 2)  # a stream that ended: its command too
+        reason = failure if failure and isinstance(e, OSError) else f"{e} ({failure})" if failure else str(e)
+        raise SampleError(shard, current.get("__key__", "<start>"), f"damaged tar: {reason}") from None
+    finally:
+        if stream is not None:
+            _abandon(stream)
     if current:
         yield current
 
@@ -414,12 +554,12 @@ def check_shards(paths: Sequence[str], progress: bool = True) -> CheckReport:
     shards = expand_paths(paths)
     if not shards:
         raise FileNotFoundError(f"no shards in {' '.join(map(str, paths))}")
-    indexes: dict[Path, dict[str, int]] = {}
-    for folder in dict.fromkeys(Path(s).parent for s in shards):
-        index = read_index(folder)
+    indexes: dict[str | None, dict[str, int]] = {None: {}}
+    for location in dict.fromkeys(index_location(s) for s in shards):
+        index = {} if location is None else read_index(location)
         if isinstance(index, str):
-            report.errors.append({"shard": str(folder / INDEX_FILE), "key": "<index>", "reason": index})
-        indexes[folder] = {} if isinstance(index, str) else index
+            report.errors.append({"shard": location, "key": "<index>", "reason": index})
+        indexes[location] = {} if isinstance(index, str) else index
     for shard in tqdm(shards, desc="check", unit="shard", disable=not progress):
         seen = 0
         try:
@@ -436,20 +576,21 @@ def check_shards(paths: Sequence[str], progress: bool = True) -> CheckReport:
                 report.by_category[category_name(sample.meta.get("action_category")) or "none"] += 1
         except SampleError as e:
             report.errors.append({"shard": e.shard, "key": e.key, "reason": e.reason})
-        expected = indexes[Path(shard).parent].get(Path(shard).name)
+        expected = indexes[index_location(shard)].get(shard_name(shard))
         if expected is not None and expected != seen:
             report.errors.append({"shard": shard, "key": "<index>",
                                   "reason": f"index.json says {expected} samples, found {seen}"})
     return report
 
 
-def read_index(folder: str | os.PathLike) -> dict[str, int] | str:
-    """{shard name: samples} of folder/index.json ({} when there is none), or why it is malformed."""
-    path = Path(folder) / INDEX_FILE
-    if not path.exists():
-        return {}
+def read_index(location: str | os.PathLike) -> dict[str, int] | str:
+    """{shard name: samples} of the index.json at `location` (a path or URL, `index_location`; {} when there is
+    none or it cannot be reached), or why it is malformed."""
     try:
-        shards = json.loads(path.read_text()).get("shards", {})
+        text = _fetch(str(location))
+        if text is None:
+            return {}
+        shards = json.loads(text).get("shards", {})
     except (OSError, UnicodeDecodeError, json.JSONDecodeError, AttributeError) as e:
         return f"not a readable index.json: {e}"
     if not isinstance(shards, dict) or not all(isinstance(n, int) and not isinstance(n, bool) for n in shards.values()):
@@ -457,14 +598,37 @@ def read_index(folder: str | os.PathLike) -> dict[str, int] | str:
     return shards
 
 
+def _fetch(location: str) -> bytes | None:
+    """The bytes of a small file at a path or URL (at most _MAX_INDEX_BYTES), None when it is not there: a
+    missing file, a command that fails (its stderr kept quiet) or a URL that does not answer."""
+    if not is_url(location):  # an unreadable local file is an OSError
+        return Path(location).read_bytes() if os.path.exists(location) else None
+    if location.startswith("pipe:"):
+        done = subprocess.run(location[5:], shell=True, capture_output=True)
+        return done.stdout[:_MAX_INDEX_BYTES] if done.returncode == 0 and done.stdout else None
+    stream = None
+    try:
+        stream = open_shard(location)
+        data = stream.read(_MAX_INDEX_BYTES)
+        stream, finished = None, stream
+        _finish(finished)
+        return data or None
+    except (OSError, ValueError):
+        return None
+    finally:
+        if stream is not None:
+            _abandon(stream)
+
+
 def indexed_counts(shards: Sequence[str]) -> dict[str, int | None]:
-    """Samples of each shard as the index.json beside it lists them (None where it has no entry); InputError
-    naming a malformed index.json."""
-    indexes = {folder: read_index(folder) for folder in dict.fromkeys(Path(s).parent for s in shards)}
-    for folder, index in indexes.items():
-        if isinstance(index, str):
-            raise InputError(f"{folder / INDEX_FILE}: {index}")
-    return {shard: indexes[Path(shard).parent].get(Path(shard).name) for shard in shards}
+    """Samples of each shard as the index.json beside it lists them (None where it has none or none can be
+    reached: count them in one pass); InputError naming a malformed index.json."""
+    indexes: dict[str | None, dict[str, int] | str] = {None: {}}
+    for location in dict.fromkeys(index_location(s) for s in shards):
+        indexes[location] = {} if location is None else read_index(location)
+        if isinstance(indexes[location], str):
+            raise InputError(f"{location}: {indexes[location]}")
+    return {shard: indexes[index_location(shard)].get(shard_name(shard)) for shard in shards}
 
 
 def holds_samples(urls: Sequence[str]) -> bool:

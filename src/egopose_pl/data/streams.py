@@ -148,7 +148,8 @@ class MixedTrainStream(IterableDataset):
         mix_seq, aug_seq, photo_seq, *source_seqs = root.spawn(3 + len(self.sources))
         mix_rng, aug_rng = np.random.default_rng(mix_seq), np.random.default_rng(aug_seq)
         photometric = None if self.transform.pose_only else \
-            Photometric(self.transform.augment.photometric, seed=int(photo_seq.generate_state(1)[0]))
+            Photometric(self.transform.augment.photometric, int(photo_seq.generate_state(1)[0]),
+                        self.transform.augment.albumentations)
         streams = [self._raw_stream(urls, cfg.name, index, np.random.default_rng(seq))
                    for (index, (_, cfg, urls)), seq in zip(enumerate(self.sources), source_seqs)]
         bad_in_a_row = [0] * len(self.sources)

@@ -128,7 +128,8 @@ class EgoPoseStage(L.LightningModule):
         if o.scheduler == "cosine":
             steps = self.trainer.estimated_stepping_batches
             if not 0 < steps < float("inf"):
-                raise ValueError(f"scheduler 'cosine' needs a finite number of steps (max_steps or max_epochs), got {steps}")
+                raise ValueError("scheduler 'cosine' needs a finite number of steps (max_steps or max_epochs), "
+                                 f"got {steps}")
             sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, T_max=int(steps), eta_min=o.lr * o.gamma)
             return {"optimizer": opt, "lr_scheduler": {"scheduler": sched, "interval": "step"}}
         raise ValueError(f"scheduler must be 'none', 'step' or 'cosine', got {o.scheduler!r}")
