@@ -15,7 +15,8 @@ def data_main(argv: list[str]) -> int:
     parser = argparse.ArgumentParser(prog="egopose data", description="Inspect shard sets.")
     sub = parser.add_subparsers(dest="command", required=True)
     check = sub.add_parser("check", help="validate every sample; exit 1 when any is bad or none is found")
-    check.add_argument("paths", nargs="+", help="shard files, directories or brace patterns")
+    check.add_argument("paths", nargs="+", help="shard files, directories, brace patterns or globs, or webdataset "
+                                                "URLs (pipe:CMD, http(s)://...; brace patterns only)")
     check.add_argument("--json", action="store_true", help="print one JSON object instead of a table")
     args = parser.parse_args(argv)
 

@@ -69,7 +69,8 @@ def main(argv: list[str]) -> int:
         "Test any stage checkpoint (class read from the checkpoint) on any shard set, no YAML needed; writes "
         "results.json, results.md (the paper's Table 2 layout) and results.csv."))
     parser.add_argument("checkpoint", help="a HeatmapStage, LiftingStage or EndToEnd checkpoint (.ckpt)")
-    parser.add_argument("shards", nargs="+", help="shard files, directories, brace patterns or globs")
+    parser.add_argument("shards", nargs="+", help="shard files, directories, brace patterns or globs, or webdataset "
+                                                  "URLs (pipe:CMD, http(s)://...; brace patterns only)")
     parser.add_argument("--out", help="output folder (default: <checkpoint folder>/eval_<checkpoint name>)")
     parser.add_argument("--batch-size", type=int, default=16)
     parser.add_argument("--num-workers", type=int, default=0, help="DataLoader workers")

@@ -45,8 +45,10 @@ from .data.shards import (
     TarWriter,
     expand_paths,
     indexed_counts,
+    is_url,
     iter_raw_samples,
     print_summary,
+    shard_name,
     write_index,
     write_json,
 )
@@ -109,17 +111,18 @@ def write_heatmaps(checkpoint: str | os.PathLike, shards: list[str], out: str | 
     if not urls:
         raise FileNotFoundError(f"no shards in {shards}")
     out = Path(out)
-    names = [Path(u).name for u in urls]
+    names = [shard_name(u) for u in urls]
     if len(set(names)) != len(names):
         clash = sorted({n for n in names if names.count(n) > 1})
         raise ValueError(f"input shards from different folders share the file names {clash[:5]}; one output "
                          "folder cannot hold them all")
-    if any(Path(u).resolve().parent == out.resolve() for u in urls):
+    if any(not is_url(u) and Path(u).resolve().parent == out.resolve() for u in urls):
         raise ValueError(f"--out {out} holds input shards: the outputs would replace them")
     codec = HeatmapCodec(saved.image_size)
     check_options(out, "heatmaps", argparse.Namespace(
         checkpoint={"path": str(Path(checkpoint).resolve()), "sha256": file_sha256(checkpoint)},
-        image_size=codec.image_size, heatmap_size=codec.heatmap_size, shards=[str(Path(u).resolve()) for u in urls],
+        image_size=codec.image_size, heatmap_size=codec.heatmap_size,
+        shards=[u if is_url(u) else str(Path(u).resolve()) for u in urls],
         batch_size=batch_size, device=device))
     rank, world = dist_info()
     mine = [(i, u) for i, u in enumerate(urls) if i % world == rank]
@@ -172,7 +175,8 @@ def main(argv: list[str]) -> int:
         "heatmaps.npy added (the lifter's input at pose-only speed: data source lifter_input: stored)."))
     parser.add_argument("checkpoint", help="a checkpoint holding a heatmap network (HeatmapStage, EndToEnd, "
                                            "stage-1-input LiftingStage)")
-    parser.add_argument("shards", nargs="+", help="input shard files, directories, brace patterns or globs")
+    parser.add_argument("shards", nargs="+", help="input shard files, directories, brace patterns or globs, or "
+                                                  "webdataset URLs (pipe:CMD, http(s)://...; brace patterns only)")
     parser.add_argument("--out", required=True, help="output folder (resumable; one shard per input shard)")
     parser.add_argument("--batch-size", type=int, default=16)
     parser.add_argument("--workers", type=int, default=1, help="DataLoader processes decoding the images "

@@ -44,7 +44,8 @@ MAX_CONSECUTIVE_BAD = 1000
 
 @dataclass
 class SourceConfig:
-    """One shard set. `shards`: files, directories, brace patterns or globs (shards.expand_paths);
+    """One shard set. `shards`: files, directories, brace patterns or globs, or webdataset URLs (`pipe:CMD`,
+    http(s)://, ...: brace patterns only) (shards.expand_paths);
     `weight`: its share of the training mix; `augmentation`: its training profile (augment.PROFILES);
     `use_3d`: whether its 3D labels are used; `lifter_input` (pose-only mode): "rendered" (detector-like
     maps from the 2D labels, corruption.py) or "stored" (the samples' heatmaps.npy, e.g. from

@@ -1,0 +1,156 @@
+"""Shards read from webdataset URLs (`pipe:CMD`, http:// from a loopback server) equal the same shards read
+from the disk, in training, validation and `egopose data check`; a URL that fails is named."""
+
+from __future__ import annotations
+
+import functools
+import http.server
+import io
+import json
+import tarfile
+import threading
+
+import pytest
+import torch
+
+from egopose_pl.cli import data_main
+from egopose_pl.data.datamodule import EgoPoseDataModule, SourceConfig
+from egopose_pl.data.sample import SampleError
+from egopose_pl.data.shards import check_shards, expand_paths, index_location, indexed_counts, iter_raw_samples
+from egopose_pl.errors import InputError
+
+SMALL = dict(batch_size=3, num_workers=0, image_size=64, batches_per_epoch=4, shuffle_buffer=4)
+
+
+class _QuietHandler(http.server.SimpleHTTPRequestHandler):
+    def log_message(self, *args):
+        pass
+
+
+@pytest.fixture
+def shards(make_fisheye_shards, tmp_path):
+    """3 train and 2 val shards under tmp_path/{train,val}, an http server on 127.0.0.1 (a free port) serving
+    tmp_path, stopped at the end. Yields {"root": tmp_path, "http": base URL}."""
+    make_fisheye_shards("train", n_shards=3, per_shard=4, prefix="train")
+    make_fisheye_shards("val", n_shards=2, per_shard=3, prefix="val", seed=1)
+    server = http.server.ThreadingHTTPServer(("127.0.0.1", 0),
+                                             functools.partial(_QuietHandler, directory=str(tmp_path)))
+    thread = threading.Thread(target=server.serve_forever, daemon=True)
+    thread.start()
+    try:
+        yield {"root": tmp_path, "http": f"http://127.0.0.1:{server.server_address[1]}"}
+    finally:
+        server.shutdown()
+        server.server_close()
+        thread.join()
+
+
+def _patterns(shards, scheme: str, split: str, n: int) -> str:
+    """The brace pattern of a split's shards: a local path, a `pipe:cat` command or an http URL."""
+    names = f"{split}/{split}-{{000000..{n - 1:06d}}}.tar"
+    root = shards["root"]
+    return {"local": f"{root}/{names}", "pipe": f"pipe:cat {root}/{names}", "http": f"{shards['http']}/{names}"}[scheme]
+
+
+def _datamodule(shards, scheme: str, **kw) -> EgoPoseDataModule:
+    train = SourceConfig("ego", [_patterns(shards, scheme, "train", 3)])
+    val = SourceConfig("ego", [_patterns(shards, scheme, "val", 2)], augmentation="none")
+    return EgoPoseDataModule(train_sources=[train], val_sources=[val], **{**SMALL, **kw})
+
+
+def _assert_batches_equal(got: list[dict], want: list[dict]) -> None:
+    assert len(got) == len(want) and len(want) > 0
+    for a, b in zip(got, want):
+        assert a["key"] == b["key"]
+        for name, value in b.items():
+            if isinstance(value, torch.Tensor):
+                assert torch.equal(a[name], value), name
+
+
+@pytest.mark.parametrize("scheme", ["pipe", "http"])
+def test_training_and_validation_over_urls_equal_local_reads(shards, scheme):
+    def train_batches(dm):
+        stream = iter(dm.train_dataset(rank=0))
+        return [next(stream) for _ in range(6)]  # 18 samples: more than the 12 stored, shards drawn again
+
+    local, remote = _datamodule(shards, "local"), _datamodule(shards, scheme)
+    _assert_batches_equal(train_batches(remote), train_batches(local))
+    assert remote.skipped == {"ego": 0}
+    # validation in a DataLoader worker (the command runs there), every sample once, in order
+    _assert_batches_equal(list(_datamodule(shards, scheme, num_workers=1).val_dataloader()),
+                          list(local.val_dataloader()))
+
+
+@pytest.mark.parametrize("scheme", ["pipe", "http"])
+def test_data_check_over_urls_equals_local(shards, scheme, capsys):
+    (shards["root"] / "train" / "index.json").write_text(json.dumps(
+        {"shards": {"train-000000.tar": 4, "train-000001.tar": 4, "train-000002.tar": 5}}))
+    outputs = []
+    for s in ("local", scheme):
+        assert data_main(["check", _patterns(shards, s, "train", 3), "--json"]) == 1  # the wrong count
+        outputs.append(json.loads(capsys.readouterr().out.strip().splitlines()[-1]))
+    local, remote = outputs
+    assert remote["samples"] == local["samples"] == 12 and remote["by_source"] == local["by_source"]
+    # the index.json beside the shards was reached through the same scheme: the same count flagged
+    [error] = remote["errors"]
+    assert error["reason"] == "index.json says 5 samples, found 4" and error["key"] == "<index>"
+    assert error["shard"] == expand_paths([_patterns(shards, scheme, "train", 3)])[2]
+    # no index.json beside the shards (pipe: its command fails quietly, http: a 404): counts from the one pass
+    val = expand_paths([_patterns(shards, scheme, "val", 2)])
+    assert indexed_counts(val) == {url: None for url in val}
+    assert index_location(val[0]) == val[0].replace("val-000000.tar", "index.json")
+    assert check_shards(val, progress=False).errors == []
+
+
+@pytest.mark.parametrize("scheme", ["pipe", "http"])
+def test_a_failing_url_is_named(shards, scheme, capsys):
+    missing = {"pipe": f"pipe:cat {shards['root']}/val/nope.tar", "http": f"{shards['http']}/val/nope.tar"}[scheme]
+    status = {"pipe": missing.removeprefix("pipe:"), "http": "curl"}[scheme]
+    failed = f"{missing}: sample '<start>': damaged tar: .*\\({status} exited with status"
+    with pytest.raises(SampleError, match=failed):
+        list(iter_raw_samples(missing))
+    val = SourceConfig("ego", [_patterns(shards, scheme, "val", 2), missing], augmentation="none")
+    with pytest.raises(SampleError) as raised:  # validation: an error naming the URL
+        list(EgoPoseDataModule(val_sources=[val], **SMALL).val_dataloader())
+    assert raised.value.shard == missing
+    with pytest.raises(InputError, match=f"source 'ego': no samples in its 1 shard\\(s\\) \\({missing}\\)"):
+        EgoPoseDataModule(val_sources=[SourceConfig("ego", [missing])], **SMALL).val_dataloader()
+    assert data_main(["check", missing]) == 1
+    assert f"BAD {missing} <start>: damaged tar" in capsys.readouterr().out
+
+
+def test_a_stream_that_ends_early_is_a_damaged_shard(shards, recwarn):
+    """`head -c` cuts the stream inside a sample: validation stops naming the URL, training skips and counts it
+    as it does a truncated local shard; a header declaring 2^50 bytes over a stream allocates nothing large."""
+    root = shards["root"]
+    cut = f"pipe:head -c 5000 {root}/train/train-000000.tar"
+    with pytest.raises(SampleError, match=f"^{cut}: sample 'train00x0000': damaged tar: unexpected end of data$"):
+        list(iter_raw_samples(cut))
+    whole = f"{root}/train/train-00000{{1..2}}.tar"
+    dm = EgoPoseDataModule(train_sources=[SourceConfig("ego", [cut, whole])], **SMALL)
+    stream = iter(dm.train_dataset(rank=0))
+    keys = [k for _ in range(8) for k in next(stream)["key"]]
+    assert dm.skipped["ego"] > 0 and not any(k.startswith("train00x") for k in keys)
+    assert any("damaged tar" in str(w.message) and cut in str(w.message) for w in recwarn)
+    info = tarfile.TarInfo("huge.jpg")
+    info.size = 2**50
+    header = info.tobuf(tarfile.GNU_FORMAT)
+    (root / "huge.tar").write_bytes(header + bytes(4096))
+    with pytest.raises(SampleError, match="unexpected end of data"):
+        list(iter_raw_samples(f"pipe:cat {root}/huge.tar"))
+
+
+def test_url_patterns_expand_by_braces_only(tmp_path):
+    urls = expand_paths(["pipe:aws s3 cp s3://bucket/xr/train-{000000..000002}.tar -", "https://h/x/*.tar"])
+    assert urls == [f"pipe:aws s3 cp s3://bucket/xr/train-00000{i}.tar -" for i in range(3)] + ["https://h/x/*.tar"]
+    assert index_location(urls[0]) == "pipe:aws s3 cp s3://bucket/xr/index.json -"
+    with pytest.raises(FileNotFoundError, match="shard URL 'nosuch://h/x.tar': no reader for the scheme 'nosuch:'"):
+        expand_paths(["nosuch://h/x.tar"])
+    buf = io.BytesIO()
+    with tarfile.open(fileobj=buf, mode="w") as tar:
+        info = tarfile.TarInfo("k.json")
+        info.size = 2
+        tar.addfile(info, io.BytesIO(b"{}"))
+    (tmp_path / "one.tar").write_bytes(buf.getvalue())
+    raw = list(iter_raw_samples(f"pipe:cat {tmp_path}/one.tar"))
+    assert raw == [{"__key__": "k", "__url__": f"pipe:cat {tmp_path}/one.tar", "json": b"{}"}]
