@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import math
 from typing import get_args
 
@@ -22,6 +23,7 @@ from egopose_pl.data.augment import (
     ProfileName,
     TopdownAugment,
     fisheye_geometry,
+    pixel_transforms,
     tint_matrix,
     topdown_geometry,
 )
@@ -283,3 +285,80 @@ def test_a_lens_with_tangential_distortion_is_not_rotated_but_still_scaled_and_f
         kp, pose_aug, _ = geo.labels()
         assert np.abs(geo.camera.project(pose_aug.astype(np.float64)[HEATMAP_TO_POSE]) - kp[:, :2]).max() < 0.05
     assert scaled > 10
+
+
+# -- albumentations pixel transforms from the config ------------------------------------------------
+ALBU_YAML = """
+data:
+  train_sources: [{name: ego, shards: ["%s"]}]
+  batch_size: 4
+  num_workers: 0
+  image_size: 64
+  shuffle_buffer: 4
+  augment:
+    photometric: {color_prob: 0, tint_prob: 0, noise_prob: 0, blur_prob: 0, jpeg_prob: 0}
+    albumentations:
+      - {class_path: albumentations.CLAHE, init_args: {p: 1.0}}
+      - {__class_fullname__: GaussNoise, p: 1.0, std_range: [0.1, 0.2]}
+"""
+
+
+def _datamodule_from_yaml(text: str):
+    from jsonargparse import ArgumentParser
+
+    from egopose_pl.data.datamodule import EgoPoseDataModule
+
+    parser = ArgumentParser(exit_on_error=False)
+    parser.add_class_arguments(EgoPoseDataModule, "data")
+    return parser.instantiate(parser.parse_string(text)).data
+
+
+def test_albumentations_from_yaml_change_pixels_only_inside_the_image_circle(make_fisheye_shards):
+    """CLAHE (class_path form) and GaussNoise (albumentations' serialised form) after the lens-aware warp (the
+    built-in set off, so the batch without them is the warped image): the same batch, labels and geometry, except
+    for pixels inside the image circle; the black outside stays black although the noise would lift it (shown
+    without the mask)."""
+    import dataclasses
+
+    paths, _ = make_fisheye_shards(n_shards=2, per_shard=4)
+    pattern = paths[0].replace("000000", "{000000..000001}")
+    dm = _datamodule_from_yaml(ALBU_YAML % pattern)
+    assert [type(t).__name__ for t in pixel_transforms(dm.augment.albumentations)] == ["CLAHE", "GaussNoise"]
+    plain = _datamodule_from_yaml(ALBU_YAML.split("    albumentations:")[0] % pattern)
+    got, want = next(iter(dm.train_dataset(rank=0))), next(iter(plain.train_dataset(rank=0)))
+    assert got["key"] == want["key"] and torch.equal(got["kp2d"], want["kp2d"])
+    image, base = got["image"].numpy(), want["image"].numpy()
+    outside = (base <= 3).all(axis=1, keepdims=True).repeat(3, axis=1)  # (B, 3, S, S): the black area
+    assert outside.mean() > 0.1 and (image[outside] == 0).all()
+    assert np.abs(image[~outside].astype(int) - base[~outside]).mean() > 2.0
+    again = next(iter(dm.train_dataset(rank=0)))["image"]
+    assert torch.equal(again, got["image"])  # seeded: the same pass gives the same pixels
+    circle, inside = circle_image()
+    cfg = dataclasses.replace(PhotometricAugment(), color_prob=0, tint_prob=0, noise_prob=0, blur_prob=0, jpeg_prob=0)
+    free = Photometric(cfg, 0, dm.augment.albumentations)(circle.copy(), np.random.default_rng(0), keep_black=False)
+    assert (free[~inside] > 0).any()  # without the mask the noise reaches the outside
+
+
+@pytest.mark.parametrize("spec,name", [
+    ({"class_path": "albumentations.HorizontalFlip"}, "HorizontalFlip"),
+    ({"__class_fullname__": "Rotate", "p": 0.5, "limit": [-10, 10]}, "Rotate"),
+    ({"__version__": "2.0.8", "transform": {"__class_fullname__": "OneOf", "p": 1.0, "transforms": [
+        {"__class_fullname__": "CLAHE", "p": 1.0}, {"__class_fullname__": "Affine", "p": 1.0}]}}, "Affine"),
+], ids=["class_path", "serialised", "inside_OneOf"])
+def test_a_geometric_albumentations_transform_is_refused_at_configuration_time(spec, name, tmp_path):
+    with pytest.raises(ValueError, match=rf"data\.augment\.albumentations\[0\]: {name} is a geometric "
+                                         r"\(DualTransform\) transform: it would move the pixels without moving the "
+                                         r"2D / 3D labels and the lens"):
+        AugmentConfig(albumentations=[spec])
+    yaml_spec = json.dumps(spec)
+    with pytest.raises(ValueError, match=rf"{name} is a geometric \(DualTransform\) transform"):
+        _datamodule_from_yaml(ALBU_YAML.split("    albumentations:")[0] % f"{tmp_path}/x.tar"
+                              + f"    albumentations: [{yaml_spec}]\n")
+
+
+def test_albumentations_entries_that_are_no_transform_are_named():
+    with pytest.raises(ValueError, match=r"albumentations\[1\]: cannot build .*NoSuchTransform"):
+        AugmentConfig(albumentations=[{"class_path": "albumentations.CLAHE"},
+                                      {"class_path": "albumentations.NoSuchTransform"}])
+    with pytest.raises(ValueError, match=r"albumentations\[0\]: cannot build .*os.path is not an albumentations"):
+        AugmentConfig(albumentations=[{"class_path": "os.path"}])
