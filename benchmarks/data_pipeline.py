@@ -12,11 +12,16 @@ then measures in ONE process (what one DataLoader worker does, 1 thread):
   ratio                 samples_per_s / decode_samples_per_s (target >= 0.5); also without photometric
   photometric_part_ms   with --parts: what each photometric part adds at its default probability
                         (the path with all parts minus the path without that one), ms/sample
+  albumentations_ms     with --parts and --albumentations: the same for each configured albumentations
+                        transform (entry i of the list), at its configured probability
   peak_rss_mb           peak resident memory of a fresh process streaming the same number of batches
                         from 10 shards and from 100 shards (same samples, x10 shard count): flat is good
 Last line: one JSON object.
 
     python benchmarks/data_pipeline.py [--samples 600] [--per-shard 40] [--repeats 3] [--parts]
+        [--albumentations "[{class_path: albumentations.CLAHE, init_args: {p: 0.2}}]" | FILE.yaml]
+The albumentations list is `data.augment.albumentations` of a data config (inline YAML or a file holding it);
+when given, every timed training path applies it after the built-in set ("without photometric": neither).
 """
 
 from __future__ import annotations
@@ -35,9 +40,10 @@ from pathlib import Path
 import cv2
 import numpy as np
 import torch
+import yaml
 
 from egopose_pl.camera import xr_egopose_camera
-from egopose_pl.data.augment import AugmentConfig, PhotometricAugment
+from egopose_pl.data.augment import AugmentConfig, PhotometricAugment, pixel_transforms
 from egopose_pl.data.datamodule import EgoPoseDataModule, SourceConfig
 from egopose_pl.data.sample import Sample, decode_image, make_meta
 from egopose_pl.data.shards import ShardWriter, iter_raw_samples
@@ -83,6 +89,14 @@ def generate(directory: Path, n_shards: int, per_shard: int, seed: int = 0) -> l
 
 PARTS = ("color_prob", "tint_prob", "noise_prob", "blur_prob", "jpeg_prob")  # PhotometricAugment probabilities
 NO_PHOTOMETRIC = AugmentConfig(photometric=PhotometricAugment(**{part: 0.0 for part in PARTS}))
+
+
+def load_albumentations(text: str) -> list[dict]:
+    """The --albumentations list: inline YAML, or a YAML file holding the list."""
+    specs = yaml.safe_load(Path(text).read_text() if Path(text).is_file() else text) or []
+    if not isinstance(specs, list):
+        raise SystemExit(f"--albumentations: expected a YAML list of transforms, got {specs!r}")
+    return specs
 
 
 def make_datamodule(shards: list[str], batch_size: int = 16, augment: AugmentConfig | None = None) -> EgoPoseDataModule:
@@ -136,6 +150,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--shards", type=int, default=10, help="shards of the small set (the large one has x10)")
     ap.add_argument("--parts", action="store_true",
                     help="also time the training path without each photometric part in turn (its cost, ms/sample)")
+    ap.add_argument("--albumentations", default="[]",
+                    help="data.augment.albumentations: a YAML list inline or a file holding one (default: none)")
     ap.add_argument("--probe", help=argparse.SUPPRESS)
     ap.add_argument("--probe-batches", type=int, default=40, help=argparse.SUPPRESS)
     args = ap.parse_args(argv)
@@ -155,12 +171,18 @@ def main(argv: list[str] | None = None) -> int:
                 shutil.copy(shard, large_dir / f"c{copy}-{Path(shard).name}")
         print(f"generated {len(small)} shards x {args.per_shard} samples in {time.perf_counter() - t:.1f} s; "
               f"{sum(Path(s).stat().st_size for s in small) / len(small) / args.per_shard / 1e3:.1f} kB/sample")
-        without = {part: AugmentConfig(photometric=PhotometricAugment(**{part: 0.0})) for part in PARTS} \
-            if args.parts else {}
+        albu = load_albumentations(args.albumentations)
+        names = [f"{i}:{type(t).__name__}" for i, t in enumerate(pixel_transforms(albu))]
+        base = AugmentConfig(albumentations=albu)
+        without = {part: AugmentConfig(photometric=PhotometricAugment(**{part: 0.0}), albumentations=albu)
+                   for part in PARTS} if args.parts else {}
+        if args.parts:
+            without.update({name: AugmentConfig(albumentations=albu[:i] + albu[i + 1:])
+                            for i, name in enumerate(names)})
         rates, decs, plains = [], [], []
         part_rates: dict[str, list[float]] = {part: [] for part in without}
         for _ in range(args.repeats):  # interleaved, best of each: robust to other load on the machine
-            rates.append(pipeline_rate(small, args.samples))
+            rates.append(pipeline_rate(small, args.samples, augment=base))
             decs.append(decode_rate(small, args.samples))
             plains.append(pipeline_rate(small, args.samples, augment=NO_PHOTOMETRIC))
             for part, augment in without.items():
@@ -170,7 +192,8 @@ def main(argv: list[str] | None = None) -> int:
               f"bare JPEG decode: {dec:.1f} samples/s; ratio {rate / dec:.2f} ({plain / dec:.2f})")
         part_ms = {part: round(1e3 / rate - 1e3 / max(r), 3) for part, r in part_rates.items()}
         for part, ms in part_ms.items():
-            print(f"  {part} at its default probability costs {ms:+.3f} ms/sample")
+            what = f"albumentations[{part}] at its configured" if part in names else f"{part} at its default"
+            print(f"  {what} probability costs {ms:+.3f} ms/sample")
         memory = {}
         for name in ("small", "large"):
             out = subprocess.run([sys.executable, __file__, "--probe", str(work / name),
@@ -186,7 +209,9 @@ def main(argv: list[str] | None = None) -> int:
                       "ratio": round(rate / dec, 3), "samples_per_s_no_photometric": round(plain, 1),
                       "ratio_no_photometric": round(plain / dec, 3), "peak_rss_mb": memory, "image_size": SIZE,
                       "samples": args.samples, "repeats": args.repeats, "threads": 1,
-                      **({"photometric_part_ms": part_ms} if part_ms else {})}))
+                      **({"photometric_part_ms": {p: part_ms[p] for p in PARTS}} if part_ms else {}),
+                      **({"albumentations_ms": {p: part_ms[p] for p in names}} if part_ms and names else {}),
+                      "albumentations": albu}))
     return 0
 
 
