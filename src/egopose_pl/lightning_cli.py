@@ -24,13 +24,12 @@ import sys
 from pathlib import Path
 
 import torch
-from lightning.fabric.loggers.logger import rank_zero_experiment
 from lightning.pytorch import LightningModule, Trainer
 from lightning.pytorch.callbacks import ModelCheckpoint
 from lightning.pytorch.cli import LightningArgumentParser, LightningCLI
-from lightning.pytorch.loggers import CSVLogger, TensorBoardLogger
-from lightning.pytorch.loggers.csv_logs import ExperimentWriter
+from lightning.pytorch.loggers import Logger, TensorBoardLogger
 from lightning.pytorch.plugins.io import TorchCheckpointIO
+from lightning.pytorch.utilities import rank_zero_only
 from lightning.pytorch.utilities.exceptions import SIGTERMException
 
 from .checkpoints import STAGE_KEY, check_stage, load_checkpoint
@@ -39,47 +38,62 @@ from .errors import InputError
 
 
 class BestCheckpoint(ModelCheckpoint):
-    """`best.ckpt` by the stage's validation metric (`pl_module.monitor`: (name, "min" | "max"))."""
+    """`best.ckpt` by the stage's validation metric (`monitor`, `mode`: the stage's `monitor` attribute, read by
+    EgoPoseCLI when it builds the trainer)."""
 
-    def __init__(self, dirpath: str | None = None):
-        super().__init__(dirpath=dirpath, filename="best", monitor="val/loss", mode="min", save_top_k=1,
+    def __init__(self, monitor: str = "val/loss", mode: str = "min", dirpath: str | None = None):
+        super().__init__(dirpath=dirpath, filename="best", monitor=monitor, mode=mode, save_top_k=1,
                          auto_insert_metric_name=False, enable_version_counter=False)
-
-    def setup(self, trainer: Trainer, pl_module: LightningModule, stage: str) -> None:
-        monitor, mode = getattr(pl_module, "monitor", ("val/loss", "min"))
-        self.monitor, self.mode = monitor, mode
-        self.kth_value = torch.tensor(float("inf") if mode == "min" else float("-inf"))
-        super().setup(trainer, pl_module, stage)
 
 
 class PeriodicCheckpoint(ModelCheckpoint):
     """`last.ckpt` every `every_n_train_steps` steps, at the end of each epoch and where `max_steps` stops a run
-    mid-epoch (for --ckpt_path last).
+    mid-epoch (for --ckpt_path last); where no save happened, at the end of training.
 
     An epoch-end checkpoint is saved as a finished epoch (epoch counted complete, no batch of the next one run):
     Lightning reads the state of its on_train_epoch_end hook as an epoch to replay when the resumed run sets
     max_steps, and counted an extra empty epoch (Lightning-AI/pytorch-lightning#19617). A max_steps stop
-    mid-epoch is saved at its last batch (as a SIGTERM stop is), not as a finished epoch."""
+    mid-epoch is saved at its last batch (as a SIGTERM stop is), not as a finished epoch.
+
+    Every save is `trainer.save_checkpoint` here: the ModelCheckpoint base (save_top_k=0, save_last=False) saves
+    nothing itself; it names the file, keeps `last_model_path` in the callback state, lets `--ckpt_path last`
+    find the file, and keys its state by every_n_train_steps (state_key) as before."""
 
     def __init__(self, every_n_train_steps: int = 500, dirpath: str | None = None):
-        super().__init__(dirpath=dirpath, every_n_train_steps=every_n_train_steps, save_top_k=0, save_last=True,
+        super().__init__(dirpath=dirpath, every_n_train_steps=every_n_train_steps, save_top_k=0, save_last=False,
                          enable_version_counter=False)
+        self.every = every_n_train_steps
+        self._saved_step = 0  # global step of the last save (none at step 0, as ModelCheckpoint)
+        self._saved = False  # whether this run saved at all
         self._epoch_end = False
 
+    def _save(self, trainer: Trainer) -> None:
+        self.last_model_path = self.format_checkpoint_name({}, self.CHECKPOINT_NAME_LAST)  # before: it is saved state
+        trainer.save_checkpoint(self.last_model_path)
+        self._saved_step, self._saved = trainer.global_step, True
+        if trainer.is_global_zero:
+            for logger in trainer.loggers:
+                logger.after_save_checkpoint(self)
+
     def on_train_batch_end(self, trainer: Trainer, pl_module: LightningModule, *args) -> None:
-        super().on_train_batch_end(trainer, pl_module, *args)
-        stopping_mid_epoch = (trainer.global_step == trainer.max_steps
-                              and not trainer.fit_loop.epoch_loop.batch_progress.is_last_batch)
-        if stopping_mid_epoch and self._last_global_step_saved != trainer.global_step:
-            self._save_last_checkpoint(trainer, self._monitor_candidates(trainer))
+        step = trainer.global_step
+        if step == self._saved_step or trainer.fast_dev_run or trainer.sanity_checking:
+            return
+        stopping_mid_epoch = step == trainer.max_steps and not trainer.fit_loop.epoch_loop.batch_progress.is_last_batch
+        if (self.every > 0 and step % self.every == 0) or stopping_mid_epoch:
+            self._save(trainer)
 
     def on_train_epoch_end(self, trainer: Trainer, pl_module: LightningModule) -> None:
         if trainer.fit_loop.epoch_loop.batch_progress.is_last_batch:
             self._epoch_end = True
             try:
-                self._save_last_checkpoint(trainer, self._monitor_candidates(trainer))
+                self._save(trainer)
             finally:
                 self._epoch_end = False
+
+    def on_train_end(self, trainer: Trainer, pl_module: LightningModule) -> None:
+        if not self._saved:
+            self._save(trainer)
 
     def on_save_checkpoint(self, trainer: Trainer, pl_module: LightningModule, checkpoint: dict) -> None:
         if self._epoch_end:
@@ -91,29 +105,71 @@ class PeriodicCheckpoint(ModelCheckpoint):
             batches["is_last_batch"] = False
 
 
-class _AppendingWriter(ExperimentWriter):
-    """CSV writer that keeps an existing metrics.csv (a resumed / requeued run or a later validate/test
-    appends to it) instead of deleting it; the header grows when new metric names appear."""
+class RunCSVLogger(Logger):
+    """`<root>/metrics.csv`: a row per logged step (its metrics and `step`), appended to across runs in the same
+    directory (a resumed or requeued run, a later validate / test; Lightning's CSVLogger deletes the file), the
+    header (sorted names) rewritten when new names appear. Rows are written every `flush_every_n_steps` steps and
+    at the end. Hyper-parameters are left to the TensorBoardLogger beside it (hparams.yaml in the same folder)."""
 
-    def _check_log_dir_exists(self) -> None:
-        if self._fs.isfile(self.metrics_file_path):
-            with self._fs.open(self.metrics_file_path, "r", newline="") as f:
-                self.metrics_keys = list(csv.DictReader(f).fieldnames or [])
-
-
-class RunCSVLogger(CSVLogger):
-    """CSVLogger writing `<root>/metrics.csv` and appending to it across runs in the same directory."""
-
-    def __init__(self, root: str | Path):
-        super().__init__(root, name="", version="")
+    def __init__(self, root: str | Path, flush_every_n_steps: int = 100):
+        super().__init__()
+        self.root, self.flush_every_n_steps = Path(root), flush_every_n_steps
+        self.rows: list[dict] = []
 
     @property
-    @rank_zero_experiment
-    def experiment(self) -> ExperimentWriter:
-        if self._experiment is None:
-            self._fs.makedirs(self.root_dir, exist_ok=True)
-            self._experiment = _AppendingWriter(log_dir=self.log_dir)
-        return self._experiment
+    def name(self) -> str:
+        return ""
+
+    @property
+    def version(self) -> str:
+        return ""
+
+    @property
+    def save_dir(self) -> str:
+        return str(self.root)
+
+    @property
+    def log_dir(self) -> str:
+        return str(self.root)
+
+    @rank_zero_only
+    def log_hyperparams(self, params, *args, **kwargs) -> None:
+        pass
+
+    @rank_zero_only
+    def log_metrics(self, metrics: dict, step: int | None = None) -> None:
+        step = len(self.rows) if step is None else step
+        self.rows.append({**{k: v.item() if isinstance(v, torch.Tensor) else v for k, v in metrics.items()},
+                          "step": step})
+        if (step + 1) % self.flush_every_n_steps == 0:
+            self.save()
+
+    @rank_zero_only
+    def save(self) -> None:
+        if not self.rows:
+            return
+        path = self.root / "metrics.csv"
+        old_names: list[str] = []
+        if path.is_file():
+            with path.open(newline="") as f:
+                old_names = list(csv.DictReader(f).fieldnames or [])
+        names = sorted(set(old_names).union(*self.rows))
+        rewrite, old_rows = not path.is_file() or names != old_names, []
+        if rewrite and path.is_file():  # new names: the header grows, the rows so far are written again under it
+            with path.open(newline="") as f:
+                old_rows = list(csv.DictReader(f))
+        self.root.mkdir(parents=True, exist_ok=True)
+        with path.open("w" if rewrite else "a", newline="") as f:
+            writer = csv.DictWriter(f, fieldnames=names)
+            if rewrite:
+                writer.writeheader()
+                writer.writerows(old_rows)
+            writer.writerows(self.rows)
+        self.rows = []
+
+    @rank_zero_only
+    def finalize(self, status: str) -> None:
+        self.save()
 
 
 class ShortErrorParser(LightningArgumentParser):
@@ -157,7 +213,8 @@ class EgoPoseCLI(LightningCLI):
             # fixed log dir (no version_N): a resumed or requeued run keeps writing into the same place
             config["logger"] = [TensorBoardLogger(root, name="", version=""), RunCSVLogger(root)]
         every = self.config[self.subcommand]["checkpoint_every_n_steps"] if self.subcommand else 500
-        callbacks = [*callbacks, BestCheckpoint(), PeriodicCheckpoint(every)]
+        monitor, mode = getattr(self.model, "monitor", ("val/loss", "min"))  # the stage's own (instantiated first)
+        callbacks = [*callbacks, BestCheckpoint(monitor, mode), PeriodicCheckpoint(every)]
         plugins = config.get("plugins")
         config["plugins"] = [*(plugins if isinstance(plugins, list) else [plugins] if plugins else []),
                              WeightsOnlyCheckpointIO()]
@@ -180,16 +237,14 @@ class EgoPoseCLI(LightningCLI):
         print(f"checkpoints: {', '.join(saved) or 'none saved'}")
         print(f"logs: {Path(root) / 'metrics.csv'}, {Path(root) / 'config.yaml'}, tensorboard --logdir {root}")
 
-    def _parse_ckpt_path(self) -> None:
-        """A --ckpt_path file is read weights-only first and must hold the configured stage: LightningCLI would
-        otherwise switch the run to the checkpoint's class. A private LightningCLI hook: no public one runs
-        between parsing and that switch; tests/test_bad_input.py (the wrong-stage --ckpt_path case) fails
-        when it changes."""
+    def parse_arguments(self, parser: LightningArgumentParser, args) -> None:
+        """After parsing, a --ckpt_path file is read weights-only and must hold the configured stage: LightningCLI
+        would next switch the run to the checkpoint's class (tests/test_bad_input.py, the wrong-stage case)."""
+        super().parse_arguments(parser, args)
         config = self.config.get(self.config.get("subcommand") or "", {})
         path, model = config.get("ckpt_path"), config.get("model")
         if path and Path(path).is_file() and model is not None and model.get("class_path"):
             check_stage(path, load_checkpoint(path).get(STAGE_KEY), [model.class_path.rsplit(".", 1)[-1]])
-        super()._parse_ckpt_path()
 
 
 def run_lightning_cli(argv: list[str]) -> EgoPoseCLI:
