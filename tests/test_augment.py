@@ -362,3 +362,18 @@ def test_albumentations_entries_that_are_no_transform_are_named():
                                       {"class_path": "albumentations.NoSuchTransform"}])
     with pytest.raises(ValueError, match=r"albumentations\[0\]: cannot build .*os.path is not an albumentations"):
         AugmentConfig(albumentations=[{"class_path": "os.path"}])
+
+
+def test_egopose_fit_refuses_a_geometric_albumentations_transform_in_one_line(tmp_path):
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    conf = Path(__file__).resolve().parents[1] / "conf"
+    proc = subprocess.run([sys.executable, "-m", "egopose_pl", "fit", "--config", str(conf / "lifting_cpu.yaml"),
+                           "--config", str(conf / "data" / "synthetic_pose.yaml"), "--shards_root", str(tmp_path),
+                           "--data.augment.albumentations", "[{class_path: albumentations.HorizontalFlip}]"],
+                          cwd=tmp_path, capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 2 and "Traceback" not in proc.stderr, proc.stderr[-3000:]
+    assert proc.stderr.rstrip().splitlines()[-1].startswith(
+        "egopose: error: data.augment.albumentations[0]: HorizontalFlip is a geometric (DualTransform) transform")

@@ -269,21 +269,31 @@ def run_lightning_cli(argv: list[str]) -> EgoPoseCLI:
         sys.exit(2)
 
 
+def _frames(error: BaseException) -> list[str]:
+    """Files of the frames of `error`'s traceback, outermost first."""
+    files, tb = [], error.__traceback__
+    while tb is not None:
+        files.append(tb.tb_frame.f_code.co_filename)
+        tb = tb.tb_next
+    return files
+
+
 def _raised_in(error: BaseException) -> str:
     """File of the frame that raised `error`."""
-    tb = error.__traceback__
-    while tb is not None and tb.tb_next is not None:
-        tb = tb.tb_next
-    return "" if tb is None else tb.tb_frame.f_code.co_filename
+    return (_frames(error) or [""])[-1]
 
 
 def _configuration_error(error: ValueError) -> ValueError | None:
     """When jsonargparse failed to build a class because this package's code rejected its arguments (a
-    checkpoint of the wrong stage, sizes that do not match, ...), that ValueError; else None. jsonargparse
-    wraps it in its own ValueError listing every Union subtype it tried."""
+    checkpoint of the wrong stage, sizes that do not match, a geometric albumentations transform, ...), that
+    ValueError; else None. jsonargparse wraps it in its own ValueError listing every Union subtype it tried, or
+    lets it through as it is (a dataclass argument group)."""
+    package = str(Path(__file__).parent)
+    if _raised_in(error).startswith(package) and any("jsonargparse" in f for f in _frames(error)):
+        return error
     if "jsonargparse" not in _raised_in(error):
         return None
-    package, seen, cause = str(Path(__file__).parent), set(), error.__cause__ or error.__context__
+    seen, cause = set(), error.__cause__ or error.__context__
     while cause is not None and id(cause) not in seen:
         seen.add(id(cause))
         if isinstance(cause, ValueError) and _raised_in(cause).startswith(package):

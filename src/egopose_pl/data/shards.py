@@ -20,6 +20,7 @@ import os
 import re
 import signal
 import subprocess
+import sys
 import tarfile
 from collections import Counter
 from concurrent.futures import ProcessPoolExecutor, as_completed
@@ -302,13 +303,13 @@ def expand_paths(paths: Iterable[str], suffix: str = ".tar") -> list[str]:
     """Files, directories (all *.tar below, sorted), brace patterns ({000..009}), globs and '::' joins;
     URLs by brace pattern only. FileNotFoundError naming a local path or glob that matches nothing, or a URL
     of a scheme nothing reads."""
-    from webdataset.gopen import gopen_schemes
-
     out: list[str] = []
     for path in paths:
         for part in str(path).split("::"):
             for p in braceexpand.braceexpand(part):
                 if is_url(p):
+                    from webdataset.gopen import gopen_schemes
+
                     scheme = urlparse(p).scheme
                     if scheme not in gopen_schemes and scheme != "file":
                         raise FileNotFoundError(f"shard URL {p!r}: no reader for the scheme '{scheme}:' (known: "
@@ -363,12 +364,16 @@ def open_shard(shard: str) -> BinaryIO:
     return gopen(shard, "rb", bufsize=1 << 20)
 
 
+def _pipe(stream):
+    """`stream` when it is a webdataset Pipe (a pipe: or curl URL's command), else None."""
+    gopen = sys.modules.get("webdataset.gopen")  # not imported: no stream can be one
+    return stream if gopen is not None and isinstance(stream, gopen.Pipe) else None
+
+
 def _command_failure(stream, wait: float) -> str | None:
     """For a webdataset Pipe whose command ended with an error within `wait` seconds: 'CMD exited with
     status N'; else None (not a command, it succeeded, or it still runs)."""
-    from webdataset.gopen import Pipe
-
-    if not isinstance(stream, Pipe):
+    if _pipe(stream) is None:
         return None
     try:
         status = stream.proc.wait(wait)
@@ -381,10 +386,10 @@ def _command_failure(stream, wait: float) -> str | None:
 
 
 def _finish(stream) -> None:
-    """Close a stream read to its end of archive: the rest is drained first, so that a command's exit status
-    is checked (OSError naming the command when it failed)."""
+    """Close a stream read to its end of archive; a command's output is drained first, so that its exit
+    status is checked (OSError naming the command when it failed)."""
     try:
-        while stream.read(1 << 16):
+        while _pipe(stream) is not None and stream.read(1 << 16):
             pass
         stream.close()
     except OSError as e:
@@ -394,9 +399,7 @@ def _finish(stream) -> None:
 def _abandon(stream) -> None:
     """Close a stream not read to its end (a reader that stopped early, an error): a command still
     writing is killed instead of waited for, and its exit status not checked."""
-    from webdataset.gopen import Pipe
-
-    if isinstance(stream, Pipe):
+    if _pipe(stream) is not None:
         stream.ignore_errors = True
         if stream.proc.poll() is None:
             stream.proc.kill()
