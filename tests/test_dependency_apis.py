@@ -1,9 +1,9 @@
 """The dependency internals the package still relies on, checked directly so that a torch or Lightning release
 that changes them fails here, by name, rather than in a resume or a DataLoader worker: torch's shared-memory
-storage call (data/batching.py shared_empty) and the loop state PeriodicCheckpoint edits in the checkpoints it
-saves (lightning_cli.py). The rest goes through public APIs: RunCSVLogger (Logger), BestCheckpoint /
-PeriodicCheckpoint (ModelCheckpoint arguments, format_checkpoint_name, trainer.save_checkpoint) and the
---ckpt_path stage check (LightningCLI.parse_arguments)."""
+storage call (data/batching.py shared_empty), the loop state PeriodicCheckpoint edits in the checkpoints it
+saves and LightningCLI's _instantiate_trainer hook (lightning_cli.py). The rest goes through public APIs:
+RunCSVLogger (Logger), BestCheckpoint / PeriodicCheckpoint (ModelCheckpoint arguments, format_checkpoint_name,
+trainer.save_checkpoint) and the --ckpt_path stage check (LightningCLI.parse_arguments)."""
 
 from __future__ import annotations
 
@@ -89,3 +89,14 @@ def test_model_checkpoint_arguments_and_hooks_used_are_public():
         assert name in params, name
     assert "filename" in inspect.signature(ModelCheckpoint.format_checkpoint_name).parameters
     assert ModelCheckpoint.CHECKPOINT_NAME_LAST == "last"
+
+
+def test_lightning_cli_instantiate_trainer_hook_keeps_its_signature_and_role():
+    """EgoPoseCLI overrides LightningCLI._instantiate_trainer(config, callbacks) to add its loggers, checkpoint
+    callbacks and checkpoint IO; the public instantiate_trainer must still hand the configured trainer arguments
+    and callbacks to it."""
+    from lightning.pytorch.cli import LightningCLI
+
+    assert list(inspect.signature(LightningCLI._instantiate_trainer).parameters) == ["self", "config", "callbacks"]
+    assert "self._instantiate_trainer(trainer_config, extra_callbacks)" in inspect.getsource(
+        LightningCLI.instantiate_trainer)

@@ -206,6 +206,8 @@ class EgoPoseCLI(LightningCLI):
         parser.add_argument("--shards_root", type=str, default="data",
                             help="folder holding one shard folder per source; conf/data/*.yaml use ${shards_root}")
 
+    # A private LightningCLI hook (tests/test_dependency_apis.py checks it): the public instantiate_trainer(**kwargs)
+    # replaces the configured callbacks / plugins instead of adding to them, and the stage's monitor is known only here.
     def _instantiate_trainer(self, config: dict, callbacks: list) -> Trainer:
         root = Path(config.get("default_root_dir") or "runs/default")
         config["default_root_dir"] = str(root)
