@@ -44,7 +44,8 @@ MAX_CONSECUTIVE_BAD = 1000
 
 @dataclass
 class SourceConfig:
-    """One shard set. `shards`: files, directories, brace patterns or globs (shards.expand_paths);
+    """One shard set. `shards`: files, directories, brace patterns or globs, or webdataset URLs (`pipe:CMD`,
+    http(s)://, ...: brace patterns only) (shards.expand_paths);
     `weight`: its share of the training mix; `augmentation`: its training profile (augment.PROFILES);
     `use_3d`: whether its 3D labels are used; `lifter_input` (pose-only mode): "rendered" (detector-like
     maps from the 2D labels, corruption.py) or "stored" (the samples' heatmaps.npy, e.g. from
@@ -148,7 +149,8 @@ class MixedTrainStream(IterableDataset):
         mix_seq, aug_seq, photo_seq, *source_seqs = root.spawn(3 + len(self.sources))
         mix_rng, aug_rng = np.random.default_rng(mix_seq), np.random.default_rng(aug_seq)
         photometric = None if self.transform.pose_only else \
-            Photometric(self.transform.augment.photometric, seed=int(photo_seq.generate_state(1)[0]))
+            Photometric(self.transform.augment.photometric, int(photo_seq.generate_state(1)[0]),
+                        self.transform.augment.albumentations)
         streams = [self._raw_stream(urls, cfg.name, index, np.random.default_rng(seq))
                    for (index, (_, cfg, urls)), seq in zip(enumerate(self.sources), source_seqs)]
         bad_in_a_row = [0] * len(self.sources)
