@@ -1,5 +1,6 @@
-"""A callback for the SLURM requeue test: at one training step it sends the process the signal SLURM
-sends before a job's time limit (`#SBATCH --signal=SIGUSR1@90`)."""
+"""A callback for the SLURM requeue tests: after one training step it sends the signal SLURM sends before a job's
+time limit (`#SBATCH --signal=SIGUSR1@90`): to this process, or with group=True from rank 0 to the whole process
+group (every rank and DataLoader worker of the job, as SLURM does)."""
 
 from __future__ import annotations
 
@@ -10,10 +11,13 @@ import lightning as L
 
 
 class SignalAtStep(L.Callback):
-    def __init__(self, step: int, signal_name: str = "SIGUSR1"):
-        self.step, self.signum, self.sent = step, signal.Signals[signal_name], False
+    def __init__(self, step: int, signal_name: str = "SIGUSR1", group: bool = False):
+        self.step, self.signum, self.group, self.sent = step, signal.Signals[signal_name], group, False
 
     def on_train_batch_end(self, trainer, pl_module, outputs, batch, batch_idx) -> None:
         if trainer.global_step == self.step and not self.sent:
             self.sent = True
-            os.kill(os.getpid(), self.signum)
+            if not self.group:
+                os.kill(os.getpid(), self.signum)
+            elif trainer.is_global_zero:
+                os.killpg(os.getpgrp(), self.signum)

@@ -218,10 +218,12 @@ def test_ddp_cpu_two_processes(shards, tmp_path):
     and predict with 2 ranks vs 1 on the same checkpoint."""
     val = ["--data.eval_batch_size", "10"]
     fit_dir = tmp_path / "ddp_fit"
-    ok(egopose("fit", *lifting_args(shards, fit_dir, "--data.batches_per_epoch", "2", "--trainer.max_epochs", "1",
+    ok(egopose("fit", *lifting_args(shards, fit_dir, "--data.batches_per_epoch", "4", "--trainer.max_epochs", "1",
                                     *val), *ddp_args(2), cwd=tmp_path, timeout=DDP_TIMEOUT))
     best = fit_dir / "checkpoints/best.ckpt"
-    assert ckpt(best)["global_step"] == 2  # both ranks stepped together (2 steps, not drifting)
+    saved = ckpt(best)
+    assert saved["global_step"] == 2  # 4 batches per epoch split over 2 ranks, stepping together (not drifting)
+    assert saved["optimizer_states"][0]["param_groups"][0]["lr"] == pytest.approx(1e-3 * math.sqrt(2))
     fit_rows = read_metrics(fit_dir / "metrics.csv")
     assert last_value(fit_rows, "val/samples") == 41  # 21 + 20, reduced over ranks at epoch end
 
@@ -355,6 +357,75 @@ def test_slurm_signal_saves_hpc_checkpoint_requeues_and_resumes(shards, tmp_path
     assert final["global_step"] == 16 and final["EgoPoseDataModule"]["batches_drawn"] == 16
 
 
+def free_port() -> int:
+    import socket
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def srun_like(args: list[str], cwd: Path, env: dict, tasks: int = 2, timeout: float = DDP_TIMEOUT) -> list:
+    """`args` run as `srun` starts one task per rank: SLURM_PROCID / SLURM_LOCALID 0..tasks-1, all in one process
+    group (so a signal to the group reaches every rank and every DataLoader worker, as SLURM's does). After
+    `timeout` s the group is killed with SIGKILL (a hang fails the test). Returns each task's CompletedProcess."""
+    cmd = [sys.executable, "-m", "egopose_pl", *args]
+    common = {**os.environ, "PYTHONWARNINGS": "ignore", "OMP_NUM_THREADS": "1", "SLURM_NTASKS": str(tasks),
+              "SLURM_NTASKS_PER_NODE": str(tasks), "SLURM_NNODES": "1", "SLURM_NODEID": "0",
+              "SLURM_NODELIST": "127.0.0.1", "MASTER_ADDR": "127.0.0.1", "MASTER_PORT": str(free_port()), **env}
+    procs: list[subprocess.Popen] = []
+    for rank in range(tasks):
+        task = {**common, "SLURM_PROCID": str(rank), "SLURM_LOCALID": str(rank)}
+        procs.append(subprocess.Popen(cmd, cwd=cwd, env=task, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                                      process_group=procs[0].pid if procs else 0))
+    deadline, done = time.time() + timeout, []
+    for proc in procs:
+        try:
+            out, err = proc.communicate(timeout=max(1.0, deadline - time.time()))
+        except subprocess.TimeoutExpired:
+            os.killpg(procs[0].pid, signal.SIGKILL)
+            out, err = proc.communicate()
+            err += f"\n[killed after {timeout} s: hung]"
+        done.append(subprocess.CompletedProcess(cmd, proc.returncode, out, err))
+    return done
+
+
+@pytest.mark.slow
+def test_slurm_requeue_under_ddp_with_workers(shards, tmp_path):
+    """2 ranks started as srun starts them (gloo), 2 DataLoader workers each; after step 3 rank 0 sends SIGUSR1
+    to the job's whole process group, ranks and workers (what `--signal=SIGUSR1@90` does). The ranks agree at the
+    batch boundary, save hpc_ckpt_1.ckpt at step 3 and stop together (exit 0, no hang); the fake scontrol records
+    one `requeue <job id>` from rank 0. The same two tasks again (the requeued job) resume from it by themselves
+    and end at the uninterrupted run's step: 2 epochs x 12 / 2 batches per rank."""
+    bin_dir, calls = tmp_path / "bin", tmp_path / "scontrol.calls"
+    bin_dir.mkdir()
+    (bin_dir / "scontrol").write_text(f'#!/bin/bash\necho "$@" >> {calls}\n')
+    (bin_dir / "scontrol").chmod(0o755)
+    env = {"PATH": f"{bin_dir}:{os.environ['PATH']}", "SLURM_JOB_ID": "4243", "SLURM_JOB_NAME": "egopose",
+           "PYTHONPATH": os.pathsep.join([str(Path(__file__).parent), os.environ.get("PYTHONPATH", "")])}
+    run = tmp_path / "run"
+    args = ["fit", *lifting_args(shards, run, "--data.batches_per_epoch", "12", "--trainer.max_epochs", "2",
+                                 "--data.num_workers", "2", "--data.eval_batch_size", "41",
+                                 "--checkpoint_every_n_steps", "100"), *ddp_args(2)]
+    first = srun_like([*args, "--trainer.callbacks+=cluster_signal.SignalAtStep", "--trainer.callbacks.step", "3",
+                       "--trainer.callbacks.group", "true"], tmp_path, env)
+    hpc = run / "hpc_ckpt_1.ckpt"
+    for rank, proc in enumerate(first):
+        assert proc.returncode == 0, f"rank {rank}: rc={proc.returncode}\n{proc.stderr[-4000:]}"
+        assert f"egopose: requeued after saving {hpc}" in proc.stderr, proc.stderr[-3000:]
+    assert calls.read_text().splitlines() == ["requeue 4243"]
+    saved = ckpt(hpc)
+    assert saved["global_step"] == 3 and saved["EgoPoseDataModule"]["batches_drawn"] == 3
+    assert not (run / "checkpoints/last.ckpt").exists()  # stopped before any epoch end or validation
+    second = srun_like(args, tmp_path, env)
+    for rank, proc in enumerate(second):
+        assert proc.returncode == 0, f"rank {rank}: rc={proc.returncode}\n{proc.stderr[-4000:]}"
+    assert f"Restored all states from the checkpoint at {hpc}" in second[0].stdout + second[0].stderr
+    final = ckpt(run / "checkpoints/last.ckpt")
+    assert final["global_step"] == 12 and final["EgoPoseDataModule"]["batches_drawn"] == 12
+    assert calls.read_text().splitlines() == ["requeue 4243"]
+
+
 def test_sbatch_syntax():
     subprocess.run(["bash", "-n", str(SBATCH)], check=True)
 
@@ -469,7 +540,7 @@ def test_readme_ddp_command_writes_only_its_own_run_dir(shards, tmp_path):
     args = readme_command("conf/trainer/ddp.yaml")
     assert args[args.index("--trainer.devices") + 1] == "2"
     scale = ["--data.image_size", "64", "--data.batch_size", "8", "--data.num_workers", "0",
-             "--data.batches_per_epoch", "2", "--trainer.max_epochs", "1", "--data.eval_batch_size", "10",
+             "--data.batches_per_epoch", "4", "--trainer.max_epochs", "1", "--data.eval_batch_size", "10",
              "--trainer.enable_progress_bar", "false"]
     proc = ok(egopose(*args, *scale, cwd=tmp_path, timeout=DDP_TIMEOUT, env={"PYTHONWARNINGS": ""}))
     assert sorted(p.name for p in (tmp_path / "runs").iterdir()) == ["lifting_cpu", "lifting_ddp"]

@@ -8,7 +8,9 @@
 - A missing shard pattern or checkpoint file, a wrong config key or a bad value, or bad input
   (errors.InputError: a bad sample, a source with no samples, an unreadable checkpoint or one of another
   stage) ends the command with one line on stderr (a config error adds a hint) and exit code 2. SIGTERM
-  saves nothing beyond the periodic checkpoints and exits with 143. `fit` ends by printing where its
+  saves nothing beyond the periodic checkpoints and exits with 143. Under SLURM (srun, not torchrun), SIGUSR1
+  (`#SBATCH --signal=SIGUSR1@90`) stops every rank at the same training step after an hpc checkpoint and
+  `scontrol requeue` (SlurmRequeue); the requeued job resumes from it by itself. `fit` ends by printing where its
   checkpoints and logs are.
 - Checkpoints are read with `weights_only=True` (checkpoints.load_checkpoint, whatever the environment
   says); `--ckpt_path last` resumes model, optimiser, scheduler, loop counters and the data stream of the
@@ -19,14 +21,19 @@
 from __future__ import annotations
 
 import csv
+import os
+import re
 import signal
+import subprocess
 import sys
+import threading
 from pathlib import Path
 
 import torch
 from lightning.fabric.loggers.logger import rank_zero_experiment
-from lightning.pytorch import LightningModule, Trainer
-from lightning.pytorch.callbacks import ModelCheckpoint
+from lightning.fabric.plugins.environments import SLURMEnvironment, TorchElasticEnvironment
+from lightning.pytorch import Callback, LightningModule, Trainer
+from lightning.pytorch.callbacks import ModelCheckpoint, TQDMProgressBar
 from lightning.pytorch.cli import LightningArgumentParser, LightningCLI
 from lightning.pytorch.loggers import CSVLogger, TensorBoardLogger
 from lightning.pytorch.loggers.csv_logs import ExperimentWriter
@@ -91,6 +98,73 @@ class PeriodicCheckpoint(ModelCheckpoint):
             batches["is_last_batch"] = False
 
 
+class Requeued(Exception):
+    """Raised on every rank at the same training step once the hpc checkpoint is saved and the job requeued."""
+
+
+HPC_CHECKPOINT = re.compile(r"hpc_ckpt_(\d+)\.ckpt")  # the names Lightning's SLURM restore looks for (newest N)
+
+
+class SlurmRequeue(Callback):
+    """SLURM's requeue signal (`#SBATCH --signal=SIGUSR1@90`) -> hpc checkpoint, `scontrol requeue`, all ranks stop.
+
+    The signal handler only sets a flag: SLURM signals every process of the job at once, and a rank may be
+    inside a collective (the backward all-reduce) when it arrives, so nothing that talks to other ranks may run
+    in it (Lightning's own handler saves a checkpoint there and hangs under DDP, Lightning-AI/pytorch-lightning
+    #21406). After each training batch the ranks reduce the flags (any signalled rank stops them all, at the
+    same step); then every rank saves `<default_root_dir>/hpc_ckpt_<N+1>.ckpt` (trainer.save_checkpoint, rank 0
+    writes), rank 0 removes the older hpc checkpoints and runs `scontrol requeue <job id>`, and every rank raises
+    Requeued (no validation or epoch-end work after it). The requeued job resumes from the newest hpc checkpoint
+    (Lightning's SLURM restore, when no --ckpt_path is given). DataLoader workers ignore the signal
+    (datamodule.init_loader_worker). The CLI installs this with SLURMEnvironment(auto_requeue=False)."""
+
+    def __init__(self, signum: int = signal.SIGUSR1):
+        self.signum, self.requested, self._previous = signum, False, None
+
+    def _flag(self, signum, frame) -> None:
+        self.requested = True
+
+    def on_train_start(self, trainer: Trainer, pl_module: LightningModule) -> None:
+        if threading.current_thread() is threading.main_thread():
+            self._previous = signal.signal(self.signum, self._flag)
+
+    def teardown(self, trainer: Trainer, pl_module: LightningModule, stage: str) -> None:
+        if self._previous is not None:
+            signal.signal(self.signum, self._previous)
+            self._previous = None
+
+    def on_train_batch_end(self, trainer: Trainer, pl_module: LightningModule, *args) -> None:
+        if not trainer.strategy.reduce_boolean_decision(self.requested, all=False):
+            return
+        root = Path(trainer.default_root_dir)
+        older = sorted(root.glob("hpc_ckpt_*.ckpt")) if root.is_dir() else []
+        numbers = [int(m[1]) for p in older if (m := HPC_CHECKPOINT.fullmatch(p.name))]
+        path = root / f"hpc_ckpt_{max(numbers, default=0) + 1}.ckpt"
+        trainer.save_checkpoint(path)
+        if trainer.is_global_zero:
+            for old in older:
+                old.unlink(missing_ok=True)
+            requeue_slurm_job()
+        raise Requeued(str(path))
+
+
+def requeue_slurm_job() -> None:
+    """`scontrol requeue` this job (an array task as <array job>_<task>); a failure is printed, not raised."""
+    array = os.environ.get("SLURM_ARRAY_JOB_ID")
+    job = f"{array}_{os.environ['SLURM_ARRAY_TASK_ID']}" if array else os.environ["SLURM_JOB_ID"]
+    try:
+        done = subprocess.run(["scontrol", "requeue", job], check=False).returncode == 0
+    except OSError:
+        done = False
+    if not done:
+        print(f"egopose: scontrol requeue {job} failed; resume by submitting the same job again", file=sys.stderr)
+
+
+def under_slurm() -> bool:
+    """True when Lightning would take its cluster environment from SLURM (srun; torchrun inside SLURM wins)."""
+    return SLURMEnvironment.detect() and not TorchElasticEnvironment.detect()
+
+
 class _AppendingWriter(ExperimentWriter):
     """CSV writer that keeps an existing metrics.csv (a resumed / requeued run or a later validate/test
     appends to it) instead of deleting it; the header grows when new metric names appear."""
@@ -149,6 +223,9 @@ class EgoPoseCLI(LightningCLI):
                             help="steps between two saves of checkpoints/last.ckpt")
         parser.add_argument("--shards_root", type=str, default="data",
                             help="folder holding one shard folder per source; conf/data/*.yaml use ${shards_root}")
+        parser.add_argument("--progress_bar_refresh_rate", type=int | None, default=None,
+                            help="steps between progress-bar refreshes; 0: no bar (the default under SLURM), "
+                                 "None: 1 elsewhere")
 
     def _instantiate_trainer(self, config: dict, callbacks: list) -> Trainer:
         root = Path(config.get("default_root_dir") or "runs/default")
@@ -156,11 +233,20 @@ class EgoPoseCLI(LightningCLI):
         if config.get("logger") in (None, True):
             # fixed log dir (no version_N): a resumed or requeued run keeps writing into the same place
             config["logger"] = [TensorBoardLogger(root, name="", version=""), RunCSVLogger(root)]
-        every = self.config[self.subcommand]["checkpoint_every_n_steps"] if self.subcommand else 500
-        callbacks = [*callbacks, BestCheckpoint(), PeriodicCheckpoint(every)]
+        own = self.config[self.subcommand] if self.subcommand else {}
+        callbacks = [*callbacks, BestCheckpoint(), PeriodicCheckpoint(own.get("checkpoint_every_n_steps", 500))]
         plugins = config.get("plugins")
-        config["plugins"] = [*(plugins if isinstance(plugins, list) else [plugins] if plugins else []),
-                             WeightsOnlyCheckpointIO()]
+        plugins = [*(plugins if isinstance(plugins, list) else [plugins] if plugins else []), WeightsOnlyCheckpointIO()]
+        if under_slurm() and not any(isinstance(p, SLURMEnvironment) for p in plugins):
+            plugins.append(SLURMEnvironment(auto_requeue=False))  # SlurmRequeue replaces Lightning's handler
+            callbacks.append(SlurmRequeue())
+        config["plugins"] = plugins
+        refresh = own.get("progress_bar_refresh_rate")
+        refresh = (0 if under_slurm() else 1) if refresh is None else refresh
+        if refresh == 0:
+            config["enable_progress_bar"] = False
+        elif config.get("enable_progress_bar") is not False:
+            callbacks.append(TQDMProgressBar(refresh_rate=refresh))
         return super()._instantiate_trainer(config, callbacks)
 
     def after_fit(self) -> None:
@@ -200,6 +286,9 @@ def run_lightning_cli(argv: list[str]) -> EgoPoseCLI:
 
     try:
         return _make_cli(argv)
+    except Requeued as e:  # every rank, at the same step; SLURM restarts the job, which resumes from it
+        print(f"egopose: requeued after saving {e}", file=sys.stderr)
+        sys.exit(0)
     except SIGTERMException:  # Lightning stops at the next step and would exit 0: a scheduler must see it stopped
         print("egopose: stopped by SIGTERM (resume with --ckpt_path last)", file=sys.stderr)
         sys.exit(128 + signal.SIGTERM)

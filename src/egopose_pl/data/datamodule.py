@@ -6,14 +6,22 @@ batches drawn is the seed of the next pass and is saved by Lightning in the chec
 sample exactly once over ranks and workers (streams.OrderedSamples). The datasets yield whole batches
 (batching.py), so the DataLoaders run with batch_size=None. The heatmap side follows from the model
 input side (heatmaps.HeatmapCodec).
+
+Under DDP `batches_per_epoch` counts global steps' worth of one device's batches: each of the N ranks draws
+ceil(batches_per_epoch / N) batches per epoch, so an epoch covers the same number of samples at any world size
+(the stages scale the learning rate for the N-times larger global batch, stages/base.py).
 """
 
 from __future__ import annotations
 
+import math
 import multiprocessing
+import signal
 from typing import Any
 
+import cv2
 import lightning as L
+from lightning.pytorch.utilities import rank_zero_warn
 from torch.utils.data import DataLoader
 
 from .augment import AugmentConfig
@@ -33,12 +41,14 @@ class EgoPoseDataModule(L.LightningDataModule):
         image_size: model input side in px (stored images are resized, camera and 2D with them); the
             heatmap side follows from it (heatmaps.heatmap_size_for: 368 -> 47).
         sigma: heatmap Gaussian sigma in heatmap pixels.
-        batches_per_epoch: training batches per epoch (per rank).
+        batches_per_epoch: training batches per epoch on one device; under DDP each of N ranks draws
+            ceil(batches_per_epoch / N) (rank_batches_per_epoch).
         pose_only: no images; `input_heatmaps` rendered from 2D with `corruption`, or the stored
             heatmaps.npy of a source with lifter_input "stored".
         augment / corruption: probabilities and ranges of each part.
         shuffle_buffer: raw samples held per training source and worker for shuffling.
         seed: base seed of every training random choice.
+        pin_memory: pinned host batches; None (default): on when the trainer's device is a CUDA GPU.
     """
 
     def __init__(self, train_sources: list[SourceConfig] | None = None, val_sources: list[SourceConfig] | None = None,
@@ -47,7 +57,7 @@ class EgoPoseDataModule(L.LightningDataModule):
                  pose_only: bool = False,
                  augment: AugmentConfig = AugmentConfig(), corruption: CorruptionConfig = CorruptionConfig(),
                  shuffle_buffer: int = 1000, seed: int = 0, eval_batch_size: int | None = None,
-                 pin_memory: bool = False):
+                 pin_memory: bool | None = None):
         super().__init__()
         self.train_sources = list(train_sources or [])
         self.val_sources = list(val_sources or [])
@@ -88,8 +98,21 @@ class EgoPoseDataModule(L.LightningDataModule):
 
     def _loader_kwargs(self) -> dict[str, Any]:
         """The datasets yield whole batches (BatchBuilder), so the loaders do no batching."""
-        return dict(batch_size=None, num_workers=self.num_workers, pin_memory=self.pin_memory,
-                    persistent_workers=False)
+        pin = self.pin_memory
+        if pin is None:
+            pin = self.trainer is not None and self.trainer.strategy.root_device.type == "cuda"
+        if self.num_workers > 0:
+            # one OpenCV thread in the workers (they are the parallelism), set before they fork: cv2.setNumThreads
+            # inside a forked worker waits for the parent's OpenCV pool threads, which fork does not copy (a hang
+            # seen in a resumed DDP run); the main process does no OpenCV work of its own when workers load
+            cv2.setNumThreads(1)
+        return dict(batch_size=None, num_workers=self.num_workers, pin_memory=pin, persistent_workers=False,
+                    worker_init_fn=init_loader_worker if self.num_workers > 0 else None)
+
+    @property
+    def rank_batches_per_epoch(self) -> int:
+        """Training batches per epoch on this rank: ceil(batches_per_epoch / world size)."""
+        return math.ceil(self.batches_per_epoch / dist_info()[1])
 
     @property
     def skipped(self) -> dict[str, int]:
@@ -117,12 +140,21 @@ class EgoPoseDataModule(L.LightningDataModule):
 
     # -- Lightning hooks -------------------------------------------------------------------------
     def train_dataloader(self) -> TrainLoader:
-        self._train_loader = TrainLoader(self.train_dataset(), self.batches_per_epoch,
+        self._train_loader = TrainLoader(self.train_dataset(), self.rank_batches_per_epoch,
                                          self.state_dict()["batches_drawn"], **self._loader_kwargs())
         return self._train_loader
 
     def _eval_loader(self, sources: list[SourceConfig]) -> DataLoader:
-        return DataLoader(self.eval_dataset(sources), **self._loader_kwargs())
+        """A warning when the shards do not split evenly over the ranks x workers that read them."""
+        dataset = self.eval_dataset(sources)
+        shards, readers = len(dataset.shards), dataset.world_size * max(1, self.num_workers)
+        if shards % readers:
+            why = ("fewer shards than readers: every reader reads every shard's bytes" if shards < readers
+                   else "some readers get one shard more than others")
+            rank_zero_warn(f"{shards} evaluation shards over {dataset.world_size} rank(s) x {max(1, self.num_workers)}"
+                           f" worker(s) = {readers} readers: {why}; a multiple of {readers} shards (or fewer "
+                           "workers) splits evenly")
+        return DataLoader(dataset, **self._loader_kwargs())
 
     def val_dataloader(self) -> DataLoader:
         if not self.val_sources:
@@ -147,3 +179,9 @@ class EgoPoseDataModule(L.LightningDataModule):
         self._batches_drawn = int(state.get("batches_drawn", 0))
         if self._train_loader is not None:
             self._train_loader.drawn = self._batches_drawn
+
+
+def init_loader_worker(worker_id: int) -> None:
+    """Every DataLoader worker ignores SIGUSR1: SLURM signals every process of the job, the rank handles the
+    requeue (lightning_cli.SlurmRequeue), and a worker started by spawn / forkserver would die of it."""
+    signal.signal(signal.SIGUSR1, signal.SIG_IGN)

@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import dataclasses
 import inspect
+import math
 from dataclasses import dataclass
 from typing import Any, Literal
 
@@ -31,7 +32,9 @@ from ..models.losses import LOSS_NAMES
 class OptimConfig:
     """Adam(lr, weight_decay); scheduler "step": StepLR(step_size epochs, gamma); "cosine": per step from lr down
     to lr x gamma over the run's steps (Trainer.estimated_stepping_batches: max_steps, or max_epochs x
-    batches_per_epoch); "none": constant lr."""
+    batches_per_epoch); "none": constant lr. `lr` is for one device's batch (data.batch_size); under DDP with N
+    ranks (global batch N x batch_size, data.batches_per_epoch split over them) Adam runs at lr x sqrt(N), the
+    square-root rule for adaptive optimisers (Malladi et al. 2022), gamma's floor with it."""
 
     lr: float = 1e-3
     weight_decay: float = 0.0
@@ -114,12 +117,22 @@ class EgoPoseStage(L.LightningModule):
     def heatmap_size(self) -> int:
         return self.codec.heatmap_size
 
+    @property
+    def world_size(self) -> int:
+        """Processes training together: the trainer's world size, 1 outside a Trainer."""
+        try:
+            return self.trainer.world_size
+        except RuntimeError:  # not attached to a Trainer
+            return 1
+
     # -- optimisation ---------------------------------------------------------------------------
     def configure_optimizers(self):
-        """Adam(lr, weight_decay) over trainable parameters, with the scheduler OptimConfig names."""
+        """Adam(lr x sqrt(world size), weight_decay) over trainable parameters, with the scheduler OptimConfig
+        names."""
         o = self.optim
+        lr = o.lr * math.sqrt(self.world_size)
         params = [p for p in self.parameters() if p.requires_grad]
-        opt = torch.optim.Adam(params, lr=o.lr, weight_decay=o.weight_decay)
+        opt = torch.optim.Adam(params, lr=lr, weight_decay=o.weight_decay)
         if o.scheduler == "none":
             return opt
         if o.scheduler == "step":
@@ -128,8 +141,9 @@ class EgoPoseStage(L.LightningModule):
         if o.scheduler == "cosine":
             steps = self.trainer.estimated_stepping_batches
             if not 0 < steps < float("inf"):
-                raise ValueError(f"scheduler 'cosine' needs a finite number of steps (max_steps or max_epochs), got {steps}")
-            sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, T_max=int(steps), eta_min=o.lr * o.gamma)
+                raise ValueError("scheduler 'cosine' needs a finite number of steps (max_steps or max_epochs), "
+                                 f"got {steps}")
+            sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, T_max=int(steps), eta_min=lr * o.gamma)
             return {"optimizer": opt, "lr_scheduler": {"scheduler": sched, "interval": "step"}}
         raise ValueError(f"scheduler must be 'none', 'step' or 'cosine', got {o.scheduler!r}")
 
@@ -189,11 +203,14 @@ class EgoPoseStage(L.LightningModule):
         self.last_test_results = self._epoch_metrics("test")
 
     def _log_losses(self, prefix: str, loss: torch.Tensor, parts: dict[str, torch.Tensor], batch_size: int) -> None:
-        """train: logged per step; val / test: accumulated in `<prefix>_losses`, logged at epoch end."""
+        """train: logged per step; val / test: accumulated in `<prefix>_losses`, logged at epoch end. train/loss
+        goes to the progress bar only when there is one: Lightning turns progress-bar values into Python numbers
+        after every step (a host-device sync), whatever the bar's refresh rate."""
         if prefix != "train":
             getattr(self, f"{prefix}_losses").update({"loss": loss, **parts}, batch_size)
             return
-        self.log("train/loss", loss.detach(), prog_bar=True, batch_size=batch_size)
+        self.log("train/loss", loss.detach(), prog_bar=self.trainer.progress_bar_callback is not None,
+                 batch_size=batch_size)
         for name, value in parts.items():
             self.log(f"train/{name}", value, batch_size=batch_size)
 
