@@ -4,12 +4,19 @@
 #     --model.init_args.heatmap_checkpoint runs/heatmap/checkpoints/best.ckpt \
 #     --model.init_args.lifter_checkpoint runs/lifting/checkpoints/best.ckpt
 seed_everything: 0
+# Checkpoints: last.ckpt (weights + Adam moments, ~570 MB for ResNet-101) every 5000 steps. Every rank waits while
+# rank 0 writes it: at an estimated 20-30 steps/s on an H100 (batch 16, bf16; not measured here) and 0.5-1 s per
+# save on a network file system, every 500 steps cost 3-7% of the run, every 5000 steps < 1%; a crash then loses
+# at most ~4 minutes, and a preemption nothing (the SLURM requeue saves an hpc checkpoint at the signal).
+checkpoint_every_n_steps: 5000
 trainer:
   default_root_dir: runs/end_to_end
+  benchmark: true          # cudnn autotuning: fixed input sizes
+  precision: bf16-mixed    # no loss scaler (A100 / H100); the lifter's pose decoder runs in float32
   max_epochs: 1
-  precision: 16-mixed
   log_every_n_steps: 50
   callbacks:
+    - class_path: egopose_pl.callbacks.ChannelsLast   # NHWC weights for the channels-last images
     - class_path: egopose_pl.callbacks.HeatmapReconstructionLogger
       init_args: {every_n_steps: 2000, num_samples: 2}
     - class_path: egopose_pl.callbacks.PoseFigureLogger

@@ -2,8 +2,12 @@
 # heatmaps rendered from 2D labels with detector-like corruption (pose-only: no images are decoded).
 # Stack a data config:  egopose fit --config conf/lifting.yaml --config conf/data/xr_egopose.yaml
 seed_everything: 0
+# Checkpoints every 5000 steps as the other paper stages (small here: no ResNet unless heatmap_source is stage1).
+checkpoint_every_n_steps: 5000
 trainer:
   default_root_dir: runs/lifting
+  benchmark: true          # cudnn autotuning: fixed input sizes
+  precision: bf16-mixed    # no loss scaler (A100 / H100); the lifter's pose decoder runs in float32
   max_epochs: 3
   log_every_n_steps: 50
   callbacks:

@@ -426,23 +426,45 @@ def test_slurm_requeue_under_ddp_with_workers(shards, tmp_path):
     assert calls.read_text().splitlines() == ["requeue 4243"]
 
 
-def test_sbatch_syntax():
+def test_sbatch_syntax_and_directives():
+    """bash -n (and shellcheck where it is on PATH); the directives a requeued multi-GPU job needs: a log in the
+    submit directory (SLURM opens it before the script runs, so no folder the script would create), the requeue
+    signal, requeue, appending to the log, and CPUs per task for the workers plus the rank."""
+    import shutil
+
     subprocess.run(["bash", "-n", str(SBATCH)], check=True)
+    if shutil.which("shellcheck"):
+        subprocess.run(["shellcheck", "-s", "bash", str(SBATCH)], check=True)
+    lines = SBATCH.read_text().splitlines()
+    flags = [line.removeprefix("#SBATCH --") for line in lines if line.startswith("#SBATCH --")]
+    directives = dict(flag.split("=", 1) for flag in flags if "=" in flag)
+    assert "/" not in directives["output"] and "%j" in directives["output"]
+    assert directives["signal"].startswith("SIGUSR1@") and int(directives["signal"].split("@")[1]) >= 60
+    assert "requeue" in flags and directives["open-mode"] == "append"
+    assert int(directives["cpus-per-task"]) >= 2
+    assert any(line.startswith("export SRUN_CPUS_PER_TASK=") for line in lines)
 
 
-def test_sbatch_command_line(tmp_path):
-    """Run the script with a fake `srun` that records its arguments and a fake egopose."""
+def fake_srun(tmp_path: Path) -> tuple[dict, Path, Path]:
+    """A fake `srun` that records its arguments and SRUN_CPUS_PER_TASK; (env, args file, submit dir)."""
     bin_dir = tmp_path / "bin"
     bin_dir.mkdir()
     log = tmp_path / "srun.args"
     srun = bin_dir / "srun"
-    srun.write_text(f'#!/bin/bash\nprintf "%s\\n" "$@" > {log}\n')
+    srun.write_text(f'#!/bin/bash\necho "$SRUN_CPUS_PER_TASK" > {log}.cpus\nprintf "%s\\n" "$@" > {log}\n')
     srun.chmod(0o755)
     submit = tmp_path / "submit"
     (submit / ".venv/bin").mkdir(parents=True)
     env = {**os.environ, "PATH": f"{bin_dir}:{os.environ['PATH']}", "SLURM_SUBMIT_DIR": str(submit),
-           "SLURM_JOB_ID": "4242", "SLURM_NNODES": "2", "SLURM_NTASKS_PER_NODE": "4"}
-    env.pop("RUN_DIR", None)
+           "SLURM_JOB_ID": "4242", "SLURM_NNODES": "2", "SLURM_NTASKS_PER_NODE": "4", "SLURM_CPUS_PER_TASK": "9"}
+    for name in ("RUN_DIR", "HEATMAP_CKPT", "LIFTER_CKPT"):
+        env.pop(name, None)
+    return env, log, submit
+
+
+def test_sbatch_command_line(tmp_path):
+    """Run the script with a fake `srun`: one srun per job step with the CPUs exported, workers = CPUs - 1."""
+    env, log, submit = fake_srun(tmp_path)
     subprocess.run(["bash", str(SBATCH), "conf/heatmap.yaml", "--trainer.max_epochs", "5"], env=env, check=True,
                    cwd=tmp_path, timeout=30)
     args = log.read_text().splitlines()
@@ -450,11 +472,29 @@ def test_sbatch_command_line(tmp_path):
     pairs = dict(zip(args[3::2], args[4::2]))
     assert args.count("--config") == 2 and "conf/heatmap.yaml" in args and "conf/trainer/ddp.yaml" in args
     assert pairs["--trainer.num_nodes"] == "2" and pairs["--trainer.devices"] == "4"
-    assert pairs["--trainer.default_root_dir"] == "runs/heatmap-4242"
+    assert pairs["--trainer.default_root_dir"] == "runs/heatmap-4242" and pairs["--data.num_workers"] == "8"
     assert args[-2:] == ["--trainer.max_epochs", "5"] and "--ckpt_path" not in args
-    assert (submit / "runs/slurm").is_dir()
+    assert Path(f"{log}.cpus").read_text().strip() == "9"
     missing = subprocess.run(["bash", str(SBATCH)], env=env, cwd=tmp_path, capture_output=True, text=True)
     assert missing.returncode != 0 and "usage" in missing.stderr
+
+
+def test_sbatch_end_to_end_needs_both_stage_checkpoints(tmp_path):
+    """conf/end_to_end.yaml's default stage paths are not where sbatch runs write: without HEATMAP_CKPT /
+    LIFTER_CKPT (or the init args) the script stops before srun, naming what is missing; given, they are passed."""
+    env, log, submit = fake_srun(tmp_path)
+    for name in ("hm.ckpt", "lift.ckpt"):
+        (submit / name).write_bytes(b"x")
+    no = subprocess.run(["bash", str(SBATCH), "conf/end_to_end.yaml"], env={**env, "HEATMAP_CKPT": "hm.ckpt"},
+                        cwd=tmp_path, capture_output=True, text=True, timeout=30)
+    assert no.returncode == 2 and "LIFTER_CKPT" in no.stderr and not log.exists()
+    subprocess.run(["bash", str(SBATCH), "conf/end_to_end.yaml", "--model.init_args.lifter_checkpoint", "lift.ckpt"],
+                   env={**env, "HEATMAP_CKPT": "hm.ckpt"}, cwd=tmp_path, check=True, timeout=30)
+    args = log.read_text().splitlines()
+    pairs = dict(zip(args[3::2], args[4::2]))
+    assert pairs["--model.init_args.heatmap_checkpoint"] == "hm.ckpt"
+    assert pairs["--model.init_args.lifter_checkpoint"] == "lift.ckpt"
+    assert args.count("--model.init_args.lifter_checkpoint") == 1
 
 
 # -- 6. the demo ----------------------------------------------------------------------------------------

@@ -173,6 +173,15 @@ class PoseFigureLogger(_FigureLogger):
         return images
 
 
+class ChannelsLast(pl.Callback):
+    """The model's 4-D weights in channels-last memory, set at setup (before the optimiser and DDP see them): the
+    loaders' images are channels-last (data/batch.py), so cuDNN runs NHWC convolutions (tensor cores under
+    bf16) without a layout conversion at every layer. The GPU configs list it; results do not depend on it."""
+
+    def setup(self, trainer: pl.Trainer, pl_module: pl.LightningModule, stage: str) -> None:
+        pl_module.to(memory_format=torch.channels_last)
+
+
 class ResultsReport(pl.Callback):
     """After `trainer.test`: write results.json / .md / .csv from `pl_module.last_test_results` into
     the log directory (or `out_dir`); their paths are the run's last line."""

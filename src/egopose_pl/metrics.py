@@ -123,7 +123,9 @@ def _div(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
 class PoseMetrics(Metric):
     """MPJPE breakdowns in millimetres for Neck-relative 3D poses.
 
-    update(pred (B, J, 3) m, target (B, J, 3) m, mask (B, J), action (B,) int64 category or -1).
+    update(pred (B, J, 3) m, target (B, J, 3) m, mask (B, J), action (B,) int64 category or -1; the range is
+    checked on CPU tensors only: on a GPU the check would wait for the device at every batch, and the samples'
+    categories are checked when they are read, data/sample.py).
     compute() -> dict of tensors: mpjpe_mm, upper_mm, lower_mm, per_joint_mm (J,), per_action_mm (9,)
     (NaN where a category has no samples), per_action_upper_mm / per_action_lower_mm (9,), samples, and with
     pa=True pa_mpjpe_mm, pa_per_joint_mm (J,), pa_per_action_mm (9,).
@@ -158,7 +160,7 @@ class PoseMetrics(Metric):
         action = action.long().to(self.err.device)
         if m.shape != pred.shape[:2] or action.shape != pred.shape[:1]:
             raise ValueError(f"mask {tuple(mask.shape)} must be (B, J) and action {tuple(action.shape)} (B,)")
-        if ((action < -1) | (action >= NUM_CATEGORIES)).any():
+        if action.device.type == "cpu" and ((action < -1) | (action >= NUM_CATEGORIES)).any():
             raise ValueError(f"action ids must be -1 or 0..{NUM_CATEGORIES - 1}, got {action.unique().tolist()}")
         pred, target = pred.detach().double(), target.detach().double()
         if self.recenter:
@@ -171,7 +173,7 @@ class PoseMetrics(Metric):
         self.cnt += (weight[:, None] * m).sum(0)
         self.action_err += onehot.T @ err
         self.action_cnt += onehot.T @ m
-        self.samples += int((m.sum(1) > 0).sum())
+        self.samples += (m.sum(1) > 0).sum()
         if self.pa:
             pa_err = joint_errors(procrustes_align(pred, target, m), target) * m
             self.pa_err += (weight[:, None] * pa_err).sum(0)
@@ -229,7 +231,7 @@ class PCK(Metric):
         hits, valid = pck_hits(pred_xy.detach(), kp2d, weight, self.threshold_px)
         self.hits += hits.double().sum(0)
         self.cnt += valid.double().sum(0)
-        self.samples_2d += int(valid.any(1).sum())
+        self.samples_2d += valid.any(1).sum()
 
     def compute(self) -> dict[str, torch.Tensor]:
         return {"pck": _div(self.hits.sum(), self.cnt.sum()), "per_joint": _div(self.hits, self.cnt),

@@ -12,6 +12,8 @@ from typing import TypedDict
 
 import torch
 
+from ..constants import device_constant
+
 # Camera parameters in one fixed-width vector so fisheye and pinhole samples collate together.
 CAMERA_MODEL_IDS = {"kannala_brandt": 0, "equidistant": 1, "pinhole": 2}
 # kannala_brandt / equidistant: fx fy cx cy k1 k2 k3 k4; pinhole: fx fy cx cy k0 k1 k2 p0 p1 (last slot).
@@ -51,6 +53,6 @@ def normalise_images(image: torch.Tensor) -> torch.Tensor:
         return image
     if image.dtype != torch.uint8 or image.ndim < 3 or image.shape[-3] != 3:
         raise ValueError(f"expected a (..., 3, H, W) uint8 image, got {image.dtype} {tuple(image.shape)}")
-    mean = torch.tensor(IMAGENET_MEAN, dtype=torch.float32, device=image.device)[:, None, None]
-    std = torch.tensor(IMAGENET_STD, dtype=torch.float32, device=image.device)[:, None, None]
+    mean = device_constant(IMAGENET_MEAN, torch.float32, image.device)[:, None, None]
+    std = device_constant(IMAGENET_STD, torch.float32, image.device)[:, None, None]
     return (image.to(torch.float32) / 255.0 - mean) / std

@@ -76,9 +76,17 @@ class DualBranchLifter(nn.Module):
         """(B, K, h, h) -> (B, latent_dim)."""
         return self.encoder(heatmaps)
 
+    def decode_pose(self, z: torch.Tensor) -> torch.Tensor:
+        """(B, latent_dim) -> (B, J, 3), in float32 also under autocast: at 1-2 m a bfloat16 coordinate is
+        quantised to 7.8 mm (8 bits of mantissa), a float16 one to 1 mm."""
+        if torch.is_autocast_enabled(z.device.type):
+            with torch.autocast(z.device.type, enabled=False):
+                return self.pose_decoder(z.float()).view(-1, self.num_joints, 3)
+        return self.pose_decoder(z).view(-1, self.num_joints, 3)
+
     def forward(self, heatmaps: torch.Tensor, reconstruct: bool = True) -> tuple[torch.Tensor, torch.Tensor | None]:
         """Returns pose (B, J, 3) and the reconstruction (B, K, h, h), or None when not built / not asked."""
         z = self.encode(heatmaps)
-        pose = self.pose_decoder(z).view(-1, self.num_joints, 3)
+        pose = self.decode_pose(z)
         recon = self.heatmap_decoder(z) if reconstruct and self.heatmap_decoder is not None else None
         return pose, recon

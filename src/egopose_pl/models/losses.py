@@ -17,9 +17,11 @@ from dataclasses import dataclass
 import torch
 import torch.nn.functional as F
 
+from ..constants import device_constant
 from ..skeleton import BONES
 
 _EPS = 1e-12
+_BONES = tuple(map(tuple, BONES.tolist()))  # (parent, child) joint indices, hashable for device_constant
 
 
 @dataclass(frozen=True)
@@ -65,7 +67,7 @@ def _masked_sample_mean(values: torch.Tensor, mask: torch.Tensor, sample_weight:
 
 def bone_vectors(pose: torch.Tensor) -> torch.Tensor:
     """(B, J, 3) -> (B, n_bones, 3) child - parent over the skeleton's bones."""
-    bones = torch.as_tensor(BONES, device=pose.device)
+    bones = device_constant(_BONES, torch.long, pose.device)
     return pose[:, bones[:, 1]] - pose[:, bones[:, 0]]
 
 
@@ -76,7 +78,7 @@ def pose_terms(pred: torch.Tensor, target: torch.Tensor, mask: torch.Tensor, has
     mask = mask.to(pred.dtype)
     w = has_3d.to(pred.dtype)
     sq = ((pred - target) ** 2).sum(-1)
-    bones = torch.as_tensor(BONES, device=pred.device)
+    bones = device_constant(_BONES, torch.long, pred.device)
     bone_mask = mask[:, bones[:, 0]] * mask[:, bones[:, 1]]
     bp, bt = bone_vectors(pred), bone_vectors(target)
     cos = F.cosine_similarity(bp, bt, dim=-1, eps=1e-8)

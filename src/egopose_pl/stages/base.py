@@ -71,6 +71,21 @@ class StageOutput:
         return StageOutput(*(None if t is None else t.detach().float().to(device) for t in self.tensors()))
 
 
+def broadcast_buffers(module: torch.nn.Module, src: int = 0) -> None:
+    """The module's buffers from rank `src` to every rank, one broadcast per dtype (no-op outside DDP)."""
+    if not (torch.distributed.is_available() and torch.distributed.is_initialized()):
+        return
+    if torch.distributed.get_world_size() == 1:
+        return
+    buffers = list(module.buffers())
+    for dtype in sorted({b.dtype for b in buffers}, key=str):
+        group = [b for b in buffers if b.dtype == dtype]
+        flat = torch.cat([b.reshape(-1) for b in group])
+        torch.distributed.broadcast(flat, src)
+        for b, value in zip(group, flat.split([b.numel() for b in group])):
+            b.copy_(value.view_as(b))
+
+
 def plain(value: Any) -> Any:
     """An init argument as a checkpoint may hold it: an argument group (dataclass) as a dict, else itself."""
     if dataclasses.is_dataclass(value) and not isinstance(value, type):
@@ -152,6 +167,12 @@ class EgoPoseStage(L.LightningModule):
         if isinstance(batch, dict) and torch.is_tensor(batch.get("image")) and batch["image"].dtype == torch.uint8:
             batch = {**batch, "image": normalise_images(batch["image"])}
         return batch
+
+    def on_validation_start(self) -> None:
+        """Every buffer (BatchNorm running statistics) from rank 0 to the other ranks: conf/trainer/ddp.yaml turns
+        off DDP's broadcast before each forward, so each rank's statistics drift on its own batches. Every rank
+        enters validation, so this collective is safe with unequal validation batch counts."""
+        broadcast_buffers(self)
 
     def on_save_checkpoint(self, checkpoint: dict) -> None:
         checkpoint[STAGE_KEY] = type(self).__name__

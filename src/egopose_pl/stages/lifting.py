@@ -72,10 +72,12 @@ class LiftingStage(EgoPoseStage):
         return self
 
     def lifter_input(self, batch: dict) -> torch.Tensor:
-        """(B, 15, h, h): batch["input_heatmaps"] (pose_only) or the frozen net's output on batch["image"]."""
+        """(B, 15, h, h): batch["input_heatmaps"] (pose_only) or the frozen net's output on batch["image"] (on a
+        CUDA device under bfloat16 autocast whatever the trainer's precision: it is not trained, float32 maps)."""
         if self.heatmap_net is not None:
-            with torch.no_grad():
-                return self.heatmap_net(batch["image"])
+            image = batch["image"]
+            with torch.no_grad(), torch.autocast("cuda", torch.bfloat16, enabled=image.device.type == "cuda"):
+                return self.heatmap_net(image).float()
         if "input_heatmaps" not in batch:
             raise KeyError("LiftingStage(heatmap_source='pose_only') needs batch['input_heatmaps'] (keys: "
                            f"{sorted(batch)})")
