@@ -31,12 +31,27 @@ def test_data_pipeline_benchmark_reports_ratio_and_memory(capsys):
 def test_training_benchmark_runs_model_only_and_fit(capsys):
     bench = load("training")
     assert bench.main(["--size", "64", "--batch", "2", "--steps", "2", "--warmup", "1", "--frames", "4", "--fit",
-                       "--workers", "0", "--precision", "32", "bf16-mixed", "--device", "cpu"]) == 0
+                       "--workers", "0", "--precision", "32", "bf16-mixed", "--device", "cpu",
+                       "--peak-tflops", "2"]) == 0
     out = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
     assert out["image_size"] == 64 and out["batch_size"] == 2 and set(out["results"]) == {"32", "bf16-mixed"}
     for r in out["results"].values():
         assert r["model_images_per_s"] > 0 and r["fit_images_per_s"] > 0
+        assert r["mfu"] == pytest.approx(out["gflops_per_image"] * 1e9 * r["model_images_per_s"] / 2e12, rel=0.02)
     assert out["results"]["32"]["speedup_vs_32"] == 1.0
+    assert 0.5 < out["gflops_per_image"] < 1.0  # ResNet-18 at 64 px: ~0.15 GFLOP forward, x ~3 with backward
+
+
+def test_training_benchmark_runs_exactly_a_config(capsys):
+    """--config: `egopose fit` of the job config itself (here the CPU lifting config, shrunk by arguments after --)."""
+    bench = load("training")
+    conf = BENCHMARKS.parent / "conf/lifting_cpu.yaml"
+    assert bench.main(["--config", str(conf), "--steps", "3", "--warmup", "1", "--frames", "8", "--",
+                       "--data.image_size", "64", "--data.batch_size", "4", "--data.num_workers", "0",
+                       "--data.shuffle_buffer", "4", "--trainer.enable_progress_bar", "false"]) == 0
+    out = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    assert out["timed_steps"] == 3 and out["batch_size"] == 4 and out["precision"] == "32-true"
+    assert out["fit_images_per_s"] > 0 and out["gflops_per_image"] > 0 and out["mfu"] is None
 
 
 def test_loss_balance_measures_both_end_to_end_terms(tmp_path, capsys):

@@ -8,6 +8,7 @@ and set `last_test_results` in `on_test_epoch_end`.
 
 from __future__ import annotations
 
+import time
 from pathlib import Path
 from typing import Any
 
@@ -171,6 +172,30 @@ class PoseFigureLogger(_FigureLogger):
                           if gt is not None else viz.pose3d_image([pred[i].numpy()], colors=(viz.PRED_COLOR,),
                                                                  size=self.size))
         return images
+
+
+class StepTimer(pl.Callback):
+    """Wall time of the training steps after the first `warmup` up to `max_steps` (`seconds`, `steps`), the
+    device synchronised at both ends; stopped before the checkpoint callbacks' save at max_steps
+    (benchmarks/training.py)."""
+
+    def __init__(self, warmup: int = 0):
+        self.warmup, self.start, self.seconds, self.steps = warmup, None, None, 0
+
+    @staticmethod
+    def _now(device: torch.device) -> float:
+        if device.type == "cuda":
+            torch.cuda.synchronize(device)
+        return time.perf_counter()
+
+    def on_train_batch_start(self, trainer: pl.Trainer, pl_module: pl.LightningModule, batch, batch_idx) -> None:
+        if self.start is None and trainer.global_step == self.warmup:
+            self.start = self._now(pl_module.device)
+
+    def on_train_batch_end(self, trainer: pl.Trainer, pl_module: pl.LightningModule, *args) -> None:
+        if self.start is not None and self.seconds is None and trainer.global_step == trainer.max_steps:
+            self.seconds = self._now(pl_module.device) - self.start
+            self.steps = trainer.global_step - self.warmup
 
 
 class ChannelsLast(pl.Callback):
