@@ -124,8 +124,9 @@ class SlurmRequeue(Callback):
     def _flag(self, signum, frame) -> None:
         self.requested = True
 
-    def on_train_start(self, trainer: Trainer, pl_module: LightningModule) -> None:
-        if threading.current_thread() is threading.main_thread():
+    def setup(self, trainer: Trainer, pl_module: LightningModule, stage: str) -> None:
+        """From the start of `fit` (sanity check included: SIGUSR1's default action ends the process)."""
+        if stage == "fit" and threading.current_thread() is threading.main_thread():
             self._previous = signal.signal(self.signum, self._flag)
 
     def teardown(self, trainer: Trainer, pl_module: LightningModule, stage: str) -> None:
