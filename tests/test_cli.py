@@ -218,10 +218,12 @@ def test_ddp_cpu_two_processes(shards, tmp_path):
     and predict with 2 ranks vs 1 on the same checkpoint."""
     val = ["--data.eval_batch_size", "10"]
     fit_dir = tmp_path / "ddp_fit"
-    ok(egopose("fit", *lifting_args(shards, fit_dir, "--data.batches_per_epoch", "2", "--trainer.max_epochs", "1",
+    ok(egopose("fit", *lifting_args(shards, fit_dir, "--data.batches_per_epoch", "4", "--trainer.max_epochs", "1",
                                     *val), *ddp_args(2), cwd=tmp_path, timeout=DDP_TIMEOUT))
     best = fit_dir / "checkpoints/best.ckpt"
-    assert ckpt(best)["global_step"] == 2  # both ranks stepped together (2 steps, not drifting)
+    saved = ckpt(best)
+    assert saved["global_step"] == 2  # 4 batches per epoch split over 2 ranks, stepping together (not drifting)
+    assert saved["optimizer_states"][0]["param_groups"][0]["lr"] == pytest.approx(1e-3 * math.sqrt(2))
     fit_rows = read_metrics(fit_dir / "metrics.csv")
     assert last_value(fit_rows, "val/samples") == 41  # 21 + 20, reduced over ranks at epoch end
 
@@ -355,23 +357,114 @@ def test_slurm_signal_saves_hpc_checkpoint_requeues_and_resumes(shards, tmp_path
     assert final["global_step"] == 16 and final["EgoPoseDataModule"]["batches_drawn"] == 16
 
 
-def test_sbatch_syntax():
+def free_port() -> int:
+    import socket
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def srun_like(args: list[str], cwd: Path, env: dict, tasks: int = 2, timeout: float = DDP_TIMEOUT) -> list:
+    """`args` run as `srun` starts one task per rank: SLURM_PROCID / SLURM_LOCALID 0..tasks-1, all in one process
+    group (so a signal to the group reaches every rank and every DataLoader worker, as SLURM's does). After
+    `timeout` s the group is killed with SIGKILL (a hang fails the test). Returns each task's CompletedProcess."""
+    cmd = [sys.executable, "-m", "egopose_pl", *args]
+    common = {**os.environ, "PYTHONWARNINGS": "ignore", "OMP_NUM_THREADS": "1", "SLURM_NTASKS": str(tasks),
+              "SLURM_NTASKS_PER_NODE": str(tasks), "SLURM_NNODES": "1", "SLURM_NODEID": "0",
+              "SLURM_NODELIST": "127.0.0.1", "MASTER_ADDR": "127.0.0.1", "MASTER_PORT": str(free_port()), **env}
+    procs: list[subprocess.Popen] = []
+    for rank in range(tasks):
+        task = {**common, "SLURM_PROCID": str(rank), "SLURM_LOCALID": str(rank)}
+        procs.append(subprocess.Popen(cmd, cwd=cwd, env=task, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                                      process_group=procs[0].pid if procs else 0))
+    deadline, done = time.time() + timeout, []
+    for proc in procs:
+        try:
+            out, err = proc.communicate(timeout=max(1.0, deadline - time.time()))
+        except subprocess.TimeoutExpired:
+            os.killpg(procs[0].pid, signal.SIGKILL)
+            out, err = proc.communicate()
+            err += f"\n[killed after {timeout} s: hung]"
+        done.append(subprocess.CompletedProcess(cmd, proc.returncode, out, err))
+    return done
+
+
+@pytest.mark.slow
+def test_slurm_requeue_under_ddp_with_workers(shards, tmp_path):
+    """2 ranks started as srun starts them (gloo), 2 DataLoader workers each; after step 3 rank 0 sends SIGUSR1
+    to the job's whole process group, ranks and workers (what `--signal=SIGUSR1@90` does). The ranks agree at the
+    batch boundary, save hpc_ckpt_1.ckpt at step 3 and stop together (exit 0, no hang); the fake scontrol records
+    one `requeue <job id>` from rank 0. The same two tasks again (the requeued job) resume from it by themselves
+    and end at the uninterrupted run's step: 2 epochs x 12 / 2 batches per rank."""
+    bin_dir, calls = tmp_path / "bin", tmp_path / "scontrol.calls"
+    bin_dir.mkdir()
+    (bin_dir / "scontrol").write_text(f'#!/bin/bash\necho "$@" >> {calls}\n')
+    (bin_dir / "scontrol").chmod(0o755)
+    env = {"PATH": f"{bin_dir}:{os.environ['PATH']}", "SLURM_JOB_ID": "4243", "SLURM_JOB_NAME": "egopose",
+           "PYTHONPATH": os.pathsep.join([str(Path(__file__).parent), os.environ.get("PYTHONPATH", "")])}
+    run = tmp_path / "run"
+    args = ["fit", *lifting_args(shards, run, "--data.batches_per_epoch", "12", "--trainer.max_epochs", "2",
+                                 "--data.num_workers", "2", "--data.eval_batch_size", "41",
+                                 "--checkpoint_every_n_steps", "100"), *ddp_args(2)]
+    first = srun_like([*args, "--trainer.callbacks+=cluster_signal.SignalAtStep", "--trainer.callbacks.step", "3",
+                       "--trainer.callbacks.group", "true"], tmp_path, env)
+    hpc = run / "hpc_ckpt_1.ckpt"
+    for rank, proc in enumerate(first):
+        assert proc.returncode == 0, f"rank {rank}: rc={proc.returncode}\n{proc.stderr[-4000:]}"
+        assert f"egopose: requeued after saving {hpc}" in proc.stderr, proc.stderr[-3000:]
+    assert calls.read_text().splitlines() == ["requeue 4243"]
+    saved = ckpt(hpc)
+    assert saved["global_step"] == 3 and saved["EgoPoseDataModule"]["batches_drawn"] == 3
+    assert not (run / "checkpoints/last.ckpt").exists()  # stopped before any epoch end or validation
+    second = srun_like(args, tmp_path, env)
+    for rank, proc in enumerate(second):
+        assert proc.returncode == 0, f"rank {rank}: rc={proc.returncode}\n{proc.stderr[-4000:]}"
+    assert f"Restored all states from the checkpoint at {hpc}" in second[0].stdout + second[0].stderr
+    final = ckpt(run / "checkpoints/last.ckpt")
+    assert final["global_step"] == 12 and final["EgoPoseDataModule"]["batches_drawn"] == 12
+    assert calls.read_text().splitlines() == ["requeue 4243"]
+
+
+def test_sbatch_syntax_and_directives():
+    """bash -n (and shellcheck where it is on PATH); the directives a requeued multi-GPU job needs: a log in the
+    submit directory (SLURM opens it before the script runs, so no folder the script would create), the requeue
+    signal, requeue, appending to the log, and CPUs per task for the workers plus the rank."""
+    import shutil
+
     subprocess.run(["bash", "-n", str(SBATCH)], check=True)
+    if shutil.which("shellcheck"):
+        subprocess.run(["shellcheck", "-s", "bash", str(SBATCH)], check=True)
+    lines = SBATCH.read_text().splitlines()
+    flags = [line.removeprefix("#SBATCH --") for line in lines if line.startswith("#SBATCH --")]
+    directives = dict(flag.split("=", 1) for flag in flags if "=" in flag)
+    assert "/" not in directives["output"] and "%j" in directives["output"]
+    assert directives["signal"].startswith("SIGUSR1@") and int(directives["signal"].split("@")[1]) >= 60
+    assert "requeue" in flags and directives["open-mode"] == "append"
+    assert int(directives["cpus-per-task"]) >= 2
+    assert any(line.startswith("export SRUN_CPUS_PER_TASK=") for line in lines)
 
 
-def test_sbatch_command_line(tmp_path):
-    """Run the script with a fake `srun` that records its arguments and a fake egopose."""
+def fake_srun(tmp_path: Path) -> tuple[dict, Path, Path]:
+    """A fake `srun` that records its arguments and SRUN_CPUS_PER_TASK; (env, args file, submit dir)."""
     bin_dir = tmp_path / "bin"
     bin_dir.mkdir()
     log = tmp_path / "srun.args"
     srun = bin_dir / "srun"
-    srun.write_text(f'#!/bin/bash\nprintf "%s\\n" "$@" > {log}\n')
+    srun.write_text(f'#!/bin/bash\necho "$SRUN_CPUS_PER_TASK" > {log}.cpus\nprintf "%s\\n" "$@" > {log}\n')
     srun.chmod(0o755)
     submit = tmp_path / "submit"
     (submit / ".venv/bin").mkdir(parents=True)
     env = {**os.environ, "PATH": f"{bin_dir}:{os.environ['PATH']}", "SLURM_SUBMIT_DIR": str(submit),
-           "SLURM_JOB_ID": "4242", "SLURM_NNODES": "2", "SLURM_NTASKS_PER_NODE": "4"}
-    env.pop("RUN_DIR", None)
+           "SLURM_JOB_ID": "4242", "SLURM_NNODES": "2", "SLURM_NTASKS_PER_NODE": "4", "SLURM_CPUS_PER_TASK": "9"}
+    for name in ("RUN_DIR", "HEATMAP_CKPT", "LIFTER_CKPT"):
+        env.pop(name, None)
+    return env, log, submit
+
+
+def test_sbatch_command_line(tmp_path):
+    """Run the script with a fake `srun`: one srun per job step with the CPUs exported, workers = CPUs - 1."""
+    env, log, submit = fake_srun(tmp_path)
     subprocess.run(["bash", str(SBATCH), "conf/heatmap.yaml", "--trainer.max_epochs", "5"], env=env, check=True,
                    cwd=tmp_path, timeout=30)
     args = log.read_text().splitlines()
@@ -379,11 +472,29 @@ def test_sbatch_command_line(tmp_path):
     pairs = dict(zip(args[3::2], args[4::2]))
     assert args.count("--config") == 2 and "conf/heatmap.yaml" in args and "conf/trainer/ddp.yaml" in args
     assert pairs["--trainer.num_nodes"] == "2" and pairs["--trainer.devices"] == "4"
-    assert pairs["--trainer.default_root_dir"] == "runs/heatmap-4242"
+    assert pairs["--trainer.default_root_dir"] == "runs/heatmap-4242" and pairs["--data.num_workers"] == "8"
     assert args[-2:] == ["--trainer.max_epochs", "5"] and "--ckpt_path" not in args
-    assert (submit / "runs/slurm").is_dir()
+    assert Path(f"{log}.cpus").read_text().strip() == "9"
     missing = subprocess.run(["bash", str(SBATCH)], env=env, cwd=tmp_path, capture_output=True, text=True)
     assert missing.returncode != 0 and "usage" in missing.stderr
+
+
+def test_sbatch_end_to_end_needs_both_stage_checkpoints(tmp_path):
+    """conf/end_to_end.yaml's default stage paths are not where sbatch runs write: without HEATMAP_CKPT /
+    LIFTER_CKPT (or the init args) the script stops before srun, naming what is missing; given, they are passed."""
+    env, log, submit = fake_srun(tmp_path)
+    for name in ("hm.ckpt", "lift.ckpt"):
+        (submit / name).write_bytes(b"x")
+    no = subprocess.run(["bash", str(SBATCH), "conf/end_to_end.yaml"], env={**env, "HEATMAP_CKPT": "hm.ckpt"},
+                        cwd=tmp_path, capture_output=True, text=True, timeout=30)
+    assert no.returncode == 2 and "LIFTER_CKPT" in no.stderr and not log.exists()
+    subprocess.run(["bash", str(SBATCH), "conf/end_to_end.yaml", "--model.init_args.lifter_checkpoint", "lift.ckpt"],
+                   env={**env, "HEATMAP_CKPT": "hm.ckpt"}, cwd=tmp_path, check=True, timeout=30)
+    args = log.read_text().splitlines()
+    pairs = dict(zip(args[3::2], args[4::2]))
+    assert pairs["--model.init_args.heatmap_checkpoint"] == "hm.ckpt"
+    assert pairs["--model.init_args.lifter_checkpoint"] == "lift.ckpt"
+    assert args.count("--model.init_args.lifter_checkpoint") == 1
 
 
 # -- 6. the demo ----------------------------------------------------------------------------------------
@@ -469,7 +580,7 @@ def test_readme_ddp_command_writes_only_its_own_run_dir(shards, tmp_path):
     args = readme_command("conf/trainer/ddp.yaml")
     assert args[args.index("--trainer.devices") + 1] == "2"
     scale = ["--data.image_size", "64", "--data.batch_size", "8", "--data.num_workers", "0",
-             "--data.batches_per_epoch", "2", "--trainer.max_epochs", "1", "--data.eval_batch_size", "10",
+             "--data.batches_per_epoch", "4", "--trainer.max_epochs", "1", "--data.eval_batch_size", "10",
              "--trainer.enable_progress_bar", "false"]
     proc = ok(egopose(*args, *scale, cwd=tmp_path, timeout=DDP_TIMEOUT, env={"PYTHONWARNINGS": ""}))
     assert sorted(p.name for p in (tmp_path / "runs").iterdir()) == ["lifting_cpu", "lifting_ddp"]

@@ -33,7 +33,9 @@ from ..models.losses import LOSS_NAMES
 class OptimConfig:
     """Adam(lr, weight_decay); scheduler "step": StepLR(step_size epochs, gamma); "cosine": per step from lr down
     to lr x gamma over the run's steps (Trainer.estimated_stepping_batches: max_steps, or max_epochs x
-    batches_per_epoch); "none": constant lr."""
+    batches_per_epoch); "none": constant lr. `lr` is for one device's batch (data.batch_size); under DDP with N
+    ranks (global batch N x batch_size, data.batches_per_epoch split over them) Adam runs at lr x sqrt(N), the
+    square-root rule for adaptive optimisers (Malladi et al. 2022), gamma's floor with it."""
 
     lr: float = 1e-3
     weight_decay: float = 0.0
@@ -73,6 +75,21 @@ class StageOutput:
 def cosine_factor(step: int, steps: int, floor: float) -> float:
     """The learning-rate multiplier at `step` of a cosine decay from 1 to `floor` over `steps` (floor after)."""
     return floor + (1.0 - floor) * 0.5 * (1.0 + math.cos(math.pi * min(step, steps) / steps))
+
+
+def broadcast_buffers(module: torch.nn.Module, src: int = 0) -> None:
+    """The module's buffers from rank `src` to every rank, one broadcast per dtype (no-op outside DDP)."""
+    if not (torch.distributed.is_available() and torch.distributed.is_initialized()):
+        return
+    if torch.distributed.get_world_size() == 1:
+        return
+    buffers = list(module.buffers())
+    for dtype in sorted({b.dtype for b in buffers}, key=str):
+        group = [b for b in buffers if b.dtype == dtype]
+        flat = torch.cat([b.reshape(-1) for b in group])
+        torch.distributed.broadcast(flat, src)
+        for b, value in zip(group, flat.split([b.numel() for b in group])):
+            b.copy_(value.view_as(b))
 
 
 def plain(value: Any) -> Any:
@@ -121,15 +138,27 @@ class EgoPoseStage(L.LightningModule):
     def heatmap_size(self) -> int:
         return self.codec.heatmap_size
 
+    @property
+    def world_size(self) -> int:
+        """Processes training together: the trainer's world size, 1 outside a Trainer."""
+        try:
+            return self.trainer.world_size
+        except RuntimeError:  # not attached to a Trainer
+            return 1
+
     # -- optimisation ---------------------------------------------------------------------------
     def parameter_groups(self) -> list[dict]:
-        """Adam's parameter groups: every trainable parameter at optim.lr (EndToEnd gives stage 1 its own rate)."""
+        """Adam's parameter groups, {"params", optional "lr_scale" (x the lr)}: every trainable parameter at the lr
+        (EndToEnd gives stage 1 its own rate)."""
         return [{"params": [p for p in self.parameters() if p.requires_grad]}]
 
     def configure_optimizers(self):
-        """Adam(lr, weight_decay) over parameter_groups(), with the scheduler OptimConfig names."""
+        """Adam(lr x sqrt(world size) x each group's lr_scale, weight_decay) over parameter_groups(), with the
+        scheduler OptimConfig names."""
         o = self.optim
-        opt = torch.optim.Adam(self.parameter_groups(), lr=o.lr, weight_decay=o.weight_decay)
+        lr = o.lr * math.sqrt(self.world_size)
+        groups = [{"params": g["params"], "lr": lr * g.get("lr_scale", 1.0)} for g in self.parameter_groups()]
+        opt = torch.optim.Adam(groups, lr=lr, weight_decay=o.weight_decay)
         if o.scheduler == "none":
             return opt
         if o.scheduler == "step":
@@ -150,6 +179,12 @@ class EgoPoseStage(L.LightningModule):
         if isinstance(batch, dict) and torch.is_tensor(batch.get("image")) and batch["image"].dtype == torch.uint8:
             batch = {**batch, "image": normalise_images(batch["image"])}
         return batch
+
+    def on_validation_start(self) -> None:
+        """Every buffer (BatchNorm running statistics) from rank 0 to the other ranks: conf/trainer/ddp.yaml turns
+        off DDP's broadcast before each forward, so each rank's statistics drift on its own batches. Every rank
+        enters validation, so this collective is safe with unequal validation batch counts."""
+        broadcast_buffers(self)
 
     def on_save_checkpoint(self, checkpoint: dict) -> None:
         checkpoint[STAGE_KEY] = type(self).__name__
@@ -201,11 +236,14 @@ class EgoPoseStage(L.LightningModule):
         self.last_test_results = self._epoch_metrics("test")
 
     def _log_losses(self, prefix: str, loss: torch.Tensor, parts: dict[str, torch.Tensor], batch_size: int) -> None:
-        """train: logged per step; val / test: accumulated in `<prefix>_losses`, logged at epoch end."""
+        """train: logged per step; val / test: accumulated in `<prefix>_losses`, logged at epoch end. train/loss
+        goes to the progress bar only when there is one: Lightning turns progress-bar values into Python numbers
+        after every step (a host-device sync), whatever the bar's refresh rate."""
         if prefix != "train":
             getattr(self, f"{prefix}_losses").update({"loss": loss, **parts}, batch_size)
             return
-        self.log("train/loss", loss.detach(), prog_bar=True, batch_size=batch_size)
+        self.log("train/loss", loss.detach(), prog_bar=self.trainer.progress_bar_callback is not None,
+                 batch_size=batch_size)
         for name, value in parts.items():
             self.log(f"train/{name}", value, batch_size=batch_size)
 

@@ -61,9 +61,9 @@ class EndToEnd(EgoPoseStage):
                     m.eval()
 
     def parameter_groups(self) -> list[dict]:
-        """The lifter at optim.lr, the heatmap network at heatmap_lr_scale x optim.lr."""
+        """The lifter at the lr, the heatmap network at heatmap_lr_scale x the lr."""
         lifter, stage1 = ([p for p in net.parameters() if p.requires_grad] for net in (self.lifter, self.heatmap_net))
-        return [{"params": lifter}, {"params": stage1, "lr": self.optim.lr * self.heatmap_lr_scale}]
+        return [{"params": lifter}, {"params": stage1, "lr_scale": self.heatmap_lr_scale}]
 
     def forward(self, batch: dict, reconstruct: bool = True) -> StageOutput:
         heatmaps = self.heatmap_net(batch["image"])
