@@ -408,7 +408,7 @@ def test_slurm_requeue_under_ddp_with_workers(shards, tmp_path):
                                  "--data.num_workers", "2", "--data.eval_batch_size", "41",
                                  "--checkpoint_every_n_steps", "100"), *ddp_args(2)]
     first = srun_like([*args, "--trainer.callbacks+=cluster_signal.SignalAtStep", "--trainer.callbacks.step", "3",
-                       "--trainer.callbacks.group", "true"], tmp_path, env)
+                       "--trainer.callbacks.group", "true"], tmp_path, env, timeout=2 * DDP_TIMEOUT)
     hpc = run / "hpc_ckpt_1.ckpt"
     for rank, proc in enumerate(first):
         assert proc.returncode == 0, f"rank {rank}: rc={proc.returncode}\n{proc.stderr[-4000:]}"
@@ -417,7 +417,7 @@ def test_slurm_requeue_under_ddp_with_workers(shards, tmp_path):
     saved = ckpt(hpc)
     assert saved["global_step"] == 3 and saved["EgoPoseDataModule"]["batches_drawn"] == 3
     assert not (run / "checkpoints/last.ckpt").exists()  # stopped before any epoch end or validation
-    second = srun_like(args, tmp_path, env)
+    second = srun_like(args, tmp_path, env, timeout=2 * DDP_TIMEOUT)  # two ranks importing on a shared CPU
     for rank, proc in enumerate(second):
         assert proc.returncode == 0, f"rank {rank}: rc={proc.returncode}\n{proc.stderr[-4000:]}"
     assert f"Restored all states from the checkpoint at {hpc}" in second[0].stdout + second[0].stderr
