@@ -8,6 +8,7 @@ from typing import get_args
 import numpy as np
 import pytest
 import torch
+from ocam_calibrations import MPI, ocam
 
 from egopose_pl.camera import Pinhole, synthetic_equidistant_camera, xr_egopose_camera
 from egopose_pl.data.augment import (
@@ -44,8 +45,9 @@ def labels_for(camera, pose):
     return np.concatenate([uv, np.full((15, 1), 2.0)], -1).astype(np.float32)
 
 
-@pytest.mark.parametrize("camera", [xr_egopose_camera(800, 368), synthetic_equidistant_camera(256)],
-                         ids=["kannala_brandt_368", "equidistant_256"])
+@pytest.mark.parametrize("camera", [xr_egopose_camera(800, 368), synthetic_equidistant_camera(256),
+                                    ocam(MPI).crop(128, 0, 1024, 1024).resize(256, 256)],
+                         ids=["kannala_brandt_368", "equidistant_256", "ocam_mpi_256"])
 def test_fisheye_augmented_3d_projects_to_augmented_2d(camera):
     rng = np.random.default_rng(0)
     flips = 0

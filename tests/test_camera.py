@@ -1,9 +1,11 @@
+import json
 import math
 
 import cv2
 import numpy as np
 import pytest
 import torch
+from ocam_calibrations import MPI, UNREALEGO, ocam
 
 from egopose_pl import camera as C
 
@@ -13,7 +15,11 @@ CAMERAS = {
     "equidistant": C.synthetic_equidistant_camera(1024, 190),
     "pinhole_h36m": C.Pinhole(fx=1145.0, fy=1144.0, cx=512.5, cy=515.4, width=1000, height=1002,
                               k=(-0.207, 0.247, -0.003), p=(-0.0009, -0.0001)),
+    "ocam_mpi": ocam(MPI),
+    "ocam_unrealego": ocam(UNREALEGO),
+    "ocam_mpi_256": ocam(MPI).crop(128, 0, 1024, 1024).resize(256, 256),  # the MPI image pipeline
 }
+OCAM_FOV_DEG = {"ocam_mpi": 100, "ocam_unrealego": 90}  # MPI: 95 deg at the 512 px circle; UnrealEgo: ~82
 
 
 def rays(max_deg, n=500, seed=0):
@@ -91,11 +97,13 @@ def test_pinhole_matches_h36m_formula_and_rejects_points_behind():
     assert np.isnan(cam.project(np.array([0.0, 0.0, -1.0]))).all()
 
 
-@pytest.mark.parametrize("name", ["kb_crop368", "equidistant"])
+@pytest.mark.parametrize("name", ["kb_crop368", "equidistant", "ocam_mpi_256", "ocam_unrealego"])
 def test_rotation_about_principal_point_equals_rotating_3d(name):
     cam = CAMERAS[name]
     pts = rays(85)
-    for deg in (-40.0, 12.5, 30.0):  # augmentation range; fx != fy by 0.03% adds 0.06 px at 90 deg
+    # augmentation range; fx != fy by 0.03% adds 0.06 px at 90 deg; MPI's affine (c = 0.99975) 0.08 px on the
+    # raw 1280 x 1024 frame, 0.02 on its 256 px crop
+    for deg in (-40.0, 12.5, 30.0):
         alpha = math.radians(deg)
         new_cam, R = cam.rotate(alpha)
         A = cam.rotate_affine(alpha)
@@ -166,6 +174,12 @@ def test_bad_camera_dict_is_named():
         C.camera_from_dict({"params": {}, "width": 1, "height": 1})
     with pytest.raises(ValueError, match="bad camera parameters"):
         C.camera_from_dict({"model": "pinhole", "params": {"fx": 1.0}, "width": 1, "height": 1})
+    d = CAMERAS["ocam_mpi"].to_dict()
+    for name, value in (("w2c", []), ("c2w", [1.0, "x"]), ("affine", [1.0, 0.0])):
+        with pytest.raises(ValueError, match=f"bad camera parameters: {name}"):
+            C.camera_from_dict({**d, "params": {**d["params"], name: value}})
+    with pytest.raises(ValueError, match="c2w"):  # a polynomial too short
+        C.camera_from_dict({**d, "params": {**d["params"], "c2w": [-292.0]}})
 
 
 def test_xr_egopose_world_to_camera():
@@ -177,3 +191,127 @@ def test_xr_egopose_world_to_camera():
     M = C.xr_egopose_world_to_camera([0, 170, 0], [-90, 0, 0])
     feet = C.transform_points(M, np.array([[0.0, 0.0, 0.0]]))
     assert np.allclose(feet, [[0, 0, 170]], atol=1e-9)
+
+
+# -- ocam (Scaramuzza / OCamCalib) -------------------------------------------------------------------------
+def _angle(a, b):
+    """Angles (radians) between (..., 3) directions."""
+    return np.arctan2(np.linalg.norm(np.cross(a, b), axis=-1), (a * b).sum(-1))
+
+
+@pytest.mark.parametrize("name", list(OCAM_FOV_DEG))
+def test_ocam_round_trip_over_the_field_of_view(name):
+    cam = CAMERAS[name]
+    pts = np.concatenate([rays(OCAM_FOV_DEG[name], 2000), [[0.0, 0.0, 1.0]]])  # the axis too
+    r, valid = cam.unproject(cam.project(pts))
+    assert valid.all() and _angle(r, pts).max() < 1e-4
+    # and from pixels: every pixel inside the image circle comes back to itself
+    rng = np.random.default_rng(1)
+    rad, phi = 512 * np.sqrt(rng.uniform(0, 1, 2000)), rng.uniform(-math.pi, math.pi, 2000)
+    uv = np.stack([cam.cx + rad * np.cos(phi), cam.cy + rad * np.sin(phi)], -1)
+    r, valid = cam.unproject(uv)
+    assert valid.all() and np.abs(cam.project(r) - uv).max() < 0.05
+
+
+def test_ocam_matches_hand_computed_points():
+    """The published formula, evaluated here term by term from the MPI calibration's numbers."""
+    cam = CAMERAS["ocam_mpi"]
+    c, d, e = MPI["affine"]
+    cx, cy = MPI["intrinsic"][0][2], MPI["intrinsic"][1][2]
+    for x, y, z in ((0.3, -0.2, 1.0), (-0.5, 0.4, 0.1), (0.7, 0.1, -0.25)):  # ~20, ~81 and ~109 deg off-axis
+        r = math.sqrt(x * x + y * y)
+        theta = math.atan(-z / r)
+        rho = sum(a * theta**i for i, a in enumerate(MPI["polynomialW2C"]))
+        xs, ys = x * rho / r, y * rho / r
+        u, v = cx + c * xs + d * ys, cy + e * xs + ys
+        assert np.allclose(cam.project(np.array([x, y, z])), (u, v), atol=1e-9)
+        # unprojection of that pixel by the C2W formula
+        det = c - d * e
+        xs2, ys2 = ((u - cx) - d * (v - cy)) / det, (-e * (u - cx) + c * (v - cy)) / det
+        rho2 = math.hypot(xs2, ys2)
+        zoc = sum(a * rho2**i for i, a in enumerate(MPI["polynomialC2W"]))
+        ray = np.array([xs2, ys2, -zoc]) / math.sqrt(xs2**2 + ys2**2 + zoc**2)
+        got, valid = cam.unproject(np.array([u, v]))
+        assert valid and np.allclose(got, ray, atol=1e-12)
+        assert _angle(ray, np.array([x, y, z])) < 1e-4
+    assert np.allclose(cam.project(np.array([0.0, 0.0, 2.0])), (cx, cy))  # r = 0: the principal point
+    assert np.isnan(cam.project(np.array([0.0, 0.0, -2.0]))).all()      # straight behind: nothing
+    # 90 deg off-axis: theta = 0, rho = W2C[0] = 478.6 px (the reference's number)
+    assert abs(cam.project(np.array([1.0, 0.0, 0.0]))[0] - cx - c * MPI["polynomialW2C"][0]) < 1e-9
+
+
+def test_ocam_torch_equals_numpy():
+    cam = CAMERAS["ocam_mpi"].crop(128, 0, 1024, 1024).resize(256, 256)
+    pts = np.concatenate([rays(100), [[0.0, 0.0, 1.0]]])
+    out = cam.project(torch.tensor(pts))
+    assert isinstance(out, torch.Tensor) and np.allclose(out.numpy(), cam.project(pts), atol=1e-9)
+    r, valid = cam.unproject(out)
+    r_np, valid_np = cam.unproject(out.numpy())
+    assert isinstance(r, torch.Tensor) and np.allclose(r.numpy(), r_np, atol=1e-12) and valid.all() and valid_np.all()
+    p = torch.tensor(pts[:5], requires_grad=True)
+    cam.project(p).sum().backward()
+    assert torch.isfinite(p.grad).all()
+
+
+@pytest.mark.parametrize("calib,centre", [(MPI, (614.93216999, 527.53465649)),
+                                          (UNREALEGO, (511.1183388444314, 510.8730105600536))],
+                         ids=["mpi_intrinsic", "unrealego_image_center"])
+def test_ocam_from_json_key_sets(tmp_path, calib, centre):
+    path = tmp_path / "calib.json"
+    path.write_text(json.dumps(calib))
+    cam = C.ocam_from_json(path)
+    assert (cam.cx, cam.cy) == centre and (cam.width, cam.height) == tuple(calib["size"])
+    assert cam.c2w == tuple(calib["polynomialC2W"]) and cam.w2c == tuple(calib["polynomialW2C"])
+    assert cam.affine == tuple(calib["affine"]) and cam.fx == cam.fy == -calib["polynomialC2W"][0]
+    assert cam == ocam(calib)
+    back = C.camera_from_dict(json.loads(json.dumps(cam.to_dict())))  # the Sample schema's camera field
+    assert back == cam
+    from egopose_pl.infer import load_camera
+
+    assert load_camera(str(path))[0] == cam  # `egopose infer --camera calib.json`
+
+
+def test_ocam_affine_terms_are_honoured():
+    plain = ocam({**MPI, "affine": [1.0, 0.0, 0.0]})
+    cam = CAMERAS["ocam_mpi"]
+    p = np.array([0.6, 0.5, 0.2])
+    du, dv = plain.project(p) - (plain.cx, plain.cy)
+    c, d, e = MPI["affine"]
+    assert np.allclose(cam.project(p) - (cam.cx, cam.cy), (c * du + d * dv, e * du + dv), atol=1e-9)
+    assert np.abs(cam.project(p) - plain.project(p)).max() > 0.05  # the terms do move the point
+
+
+def test_ocam_bad_calibration_names_file_and_key(tmp_path):
+    path = tmp_path / "bad.json"
+    for broken, key in (({k: v for k, v in MPI.items() if k != "polynomialW2C"}, "polynomialW2C"),
+                        ({k: v for k, v in MPI.items() if k != "intrinsic"}, "image_center"),
+                        ({**MPI, "affine": [1.0, 0.0]}, "affine"),
+                        ({**UNREALEGO, "image_center": [1.0, "x"]}, "image_center"),
+                        ({**MPI, "polynomialC2W": [292.4, 0.0, 1e-3]}, "polynomialC2W"),
+                        ({**MPI, "size": [1280.5, 1024]}, "size")):
+        path.write_text(json.dumps(broken))
+        with pytest.raises(ValueError, match=rf"bad\.json.*'{key}'"):
+            C.ocam_from_json(path)
+    path.write_text("{not json")
+    with pytest.raises(ValueError, match=r"bad\.json"):
+        C.ocam_from_json(path)
+
+
+def test_ocam_rotation_refused_for_anisotropic_affine():
+    with pytest.raises(ValueError, match="isotropic"):
+        ocam({**MPI, "affine": [1.05, 0.0, 0.0]}).rotate(0.1)
+
+
+def test_ocam_pixel_density_follows_the_polynomial():
+    """Radial density = (d rho / d theta) / distance, tangential = (rho / sin angle) / distance (affine = I)."""
+    cam = ocam({**MPI, "affine": [1.0, 0.0, 0.0]})
+    w2c = MPI["polynomialW2C"]
+    for deg, dist in ((20.0, 0.5), (70.0, 1.2), (100.0, 0.8)):
+        a = math.radians(deg)
+        p = dist * np.array([math.sin(a), 0.0, math.cos(a)])
+        theta = a - math.pi / 2
+        rho = sum(k * theta**i for i, k in enumerate(w2c))
+        drho = sum(i * k * theta ** (i - 1) for i, k in enumerate(w2c) if i)
+        radial, tangential = C.pixel_density(cam, p)
+        assert radial == pytest.approx(drho / (dist * 100), rel=1e-5)
+        assert tangential == pytest.approx(rho / math.sin(a) / (dist * 100), rel=1e-5)

@@ -1,4 +1,5 @@
-"""Camera models: Kannala-Brandt and equidistant fisheye, pinhole with Human3.6M distortion.
+"""Camera models: Kannala-Brandt and equidistant fisheye, OCamCalib omnidirectional, pinhole with Human3.6M
+distortion.
 
 OpenCV camera frame (x right, y down, z forward), metres, pixel centres at integer coordinates.
 `project` works on numpy arrays and torch tensors alike (same formula, array namespace picked from the
@@ -11,8 +12,10 @@ from __future__ import annotations
 
 import dataclasses
 import functools
+import json
 import math
 from dataclasses import dataclass
+from pathlib import Path
 from typing import Any, ClassVar
 
 import numpy as np
@@ -229,7 +232,92 @@ class Pinhole(Camera):
         return super().rotate(angle)
 
 
-CAMERA_MODELS: dict[str, type[Camera]] = {c.model: c for c in (KannalaBrandt, Equidistant, Pinhole)}
+def _polyval(coeffs, x):
+    """sum_i coeffs[i] x^i (Horner; numpy or torch x)."""
+    out = x * 0.0 + coeffs[-1]
+    for c in coeffs[-2::-1]:
+        out = out * x + c
+    return out
+
+
+@dataclass(frozen=True)
+class OCam(Camera):
+    """Scaramuzza / OCamCalib omnidirectional polynomial lens (MPI's EgoPW / SceneEgo / Mo2Cap2 rigs, UnrealEgo).
+
+    Projection of X = (x, y, z), r = hypot(x, y): theta = atan(-z / r) (-pi/2 on the axis, 0 at 90 degrees
+    off-axis, valid past it), rho = sum w2c[i] theta^i (calibration pixels), (x', y') = (x, y) rho / r,
+    u = cx + sx (c x' + d y'), v = cy + sy (e x' + y') with (c, d, e) = `affine` and sx = fx / f0,
+    sy = fy / f0, f0 = -c2w[0]. fx, fy are the focal lengths at the optical axis (px / rad): f0 as calibrated,
+    scaled by resize and zoom. Unprojection: (x', y') from the inverse affine, rho = hypot(x', y'),
+    ray = normalise(x', y', -sum c2w[i] rho^i).
+    """
+
+    c2w: tuple[float, ...] = ()
+    w2c: tuple[float, ...] = ()
+    affine: tuple[float, float, float] = (1.0, 0.0, 0.0)
+    model: ClassVar[str] = "ocam"
+
+    def __post_init__(self):
+        for name in ("c2w", "w2c", "affine"):
+            object.__setattr__(self, name, tuple(float(v) for v in getattr(self, name)))
+        if len(self.c2w) < 2 or len(self.w2c) < 2 or len(self.affine) != 3:
+            raise ValueError(f"ocam needs c2w and w2c polynomials and 3 affine terms, got {len(self.c2w)}, "
+                             f"{len(self.w2c)}, {len(self.affine)}")
+        if not self.c2w[0] < 0:
+            raise ValueError(f"ocam c2w[0] must be negative (z of the optical axis ray), got {self.c2w[0]}")
+
+    @property
+    def _matrix(self) -> np.ndarray:
+        """(2, 2) calibration-pixel offsets (x', y') -> image pixel offsets."""
+        c, d, e = self.affine
+        f0 = -self.c2w[0]
+        return np.array([[self.fx / f0 * c, self.fx / f0 * d], [self.fy / f0 * e, self.fy / f0]])
+
+    def project(self, points):
+        xp = _xp(points)
+        x, y, z = points[..., 0], points[..., 1], points[..., 2]
+        r = xp.hypot(x, y)
+        on_axis = r <= 1e-12
+        safe_r = xp.where(on_axis, xp.ones_like(r), r)
+        scale = _polyval(self.w2c, xp.arctan2(-z, safe_r)) / safe_r
+        # on the axis: the principal point in front, NaN behind
+        scale = xp.where(on_axis, xp.where(z > 0, xp.zeros_like(z), xp.full_like(z, float("nan"))), scale)
+        xd, yd = x * scale, y * scale
+        m = self._matrix.tolist()
+        return xp.stack([self.cx + m[0][0] * xd + m[0][1] * yd, self.cy + m[1][0] * xd + m[1][1] * yd], -1)
+
+    @functools.cached_property
+    def rho_max(self) -> float:
+        """Largest calibration-pixel radius up to which the unprojected angle keeps growing (below pi)."""
+        rho = np.linspace(0, 20 * -self.c2w[0], 200001)
+        angle = np.arctan2(rho, -_polyval(self.c2w, rho))
+        grows = np.diff(angle) > 0
+        return float(rho[-1] if grows.all() else rho[np.argmin(grows)])
+
+    def unproject(self, uv):
+        xp = _xp(uv)
+        uv = uv if xp is not np else np.asarray(uv, np.float64)
+        m_inv = np.linalg.inv(self._matrix).tolist()
+        du, dv = uv[..., 0] - self.cx, uv[..., 1] - self.cy
+        xd, yd = m_inv[0][0] * du + m_inv[0][1] * dv, m_inv[1][0] * du + m_inv[1][1] * dv
+        rho = xp.hypot(xd, yd)
+        rays = xp.stack([xd, yd, -_polyval(self.c2w, rho)], -1)
+        rays = rays / xp.sqrt((rays * rays).sum(-1, keepdims=True))
+        return rays, rho <= self.rho_max
+
+    def flip(self) -> "OCam":
+        c, d, e = self.affine
+        return dataclasses.replace(self, cx=self.width - 1 - self.cx, affine=(c, -d, -e))
+
+    def rotate(self, angle: float):
+        m = self._matrix
+        s = (m[0, 0] + m[1, 1]) / 2
+        if np.abs(m - s * np.eye(2)).max() > 1e-2 * s:
+            raise ValueError(f"rotation about the principal point needs a near-isotropic affine, got {m.tolist()}")
+        return super().rotate(angle)
+
+
+CAMERA_MODELS: dict[str, type[Camera]] = {c.model: c for c in (KannalaBrandt, Equidistant, Pinhole, OCam)}
 
 
 @functools.cache
@@ -253,12 +341,14 @@ def camera_from_dict(d: Any) -> Camera:
     for name, value in d["params"].items():
         if name not in fields:
             raise ValueError(f"bad camera parameters: {model} has no parameter {name!r}")
-        n = len(fields[name]) if type(fields[name]) is tuple else 0
-        values = (value if type(value) in (list, tuple) and len(value) == n else None) if n else (value,)
+        is_tuple = type(fields[name]) is tuple
+        n = len(fields[name]) if is_tuple else 0  # 0 for a tuple: any length (ocam polynomials)
+        values = (value if type(value) in (list, tuple) and len(value) == (n or len(value)) and value else None) \
+            if is_tuple else (value,)
         if values is None or not all(type(v) in (int, float) and v - v == 0 for v in values):  # finite, not bool
-            raise ValueError(f"bad camera parameters: {name} must be {f'{n} finite numbers' if n else 'finite'}, "
-                             f"got {value!r}")
-        params[name] = tuple(map(float, values)) if n else float(value)
+            want = f"{n or 'some'} finite numbers" if is_tuple else "finite"
+            raise ValueError(f"bad camera parameters: {name} must be {want}, got {value!r}")
+        params[name] = tuple(map(float, values)) if is_tuple else float(value)
     width, height = d.get("width"), d.get("height")
     if not all(isinstance(v, int) and not isinstance(v, bool) and v > 0 for v in (width, height)):
         raise ValueError(f"camera width and height must be positive integers, got {width!r} x {height!r}")
@@ -268,6 +358,49 @@ def camera_from_dict(d: Any) -> Camera:
         return cls(**params, width=width, height=height)
     except TypeError as e:  # a required parameter missing
         raise ValueError(f"bad camera parameters: {e}") from None
+
+
+def ocam_from_json(path: str | Path) -> OCam:
+    """An OCamCalib calibration JSON -> OCam at the calibrated size. Keys: `size` [w, h], the principal point
+    as `image_center` [cx, cy] (UnrealEgo) or `intrinsic[0][2]`, `intrinsic[1][2]` (MPI), `polynomialC2W`,
+    `polynomialW2C` (ascending powers), `affine` [c, d, e]. ValueError naming the file and the key."""
+    path = Path(path)
+    try:
+        d = json.loads(path.read_text())
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as e:
+        raise ValueError(f"{path}: not a readable calibration JSON: {e}") from None
+
+    def numbers(key, value, n=None):
+        ok = isinstance(value, list) and value and (n is None or len(value) == n) \
+            and all(type(v) in (int, float) and v - v == 0 for v in value)
+        if not ok:
+            raise ValueError(f"{path}: key {key!r} must be {n or 'a list of'} finite numbers, got {value!r}")
+        return [float(v) for v in value]
+
+    if not isinstance(d, dict):
+        raise ValueError(f"{path}: a calibration JSON is an object")
+    for key in ("size", "polynomialC2W", "polynomialW2C", "affine"):
+        if key not in d:
+            raise ValueError(f"{path}: calibration lacks key {key!r}")
+    if "image_center" in d:
+        cx, cy = numbers("image_center", d["image_center"], 2)
+    elif "intrinsic" in d:
+        rows = d["intrinsic"]
+        if not (isinstance(rows, list) and len(rows) >= 2
+                and all(isinstance(r, list) and len(r) >= 3 for r in rows[:2])):
+            raise ValueError(f"{path}: key 'intrinsic' must be a matrix of at least 2 rows of 3, got {rows!r}")
+        cx, cy = numbers("intrinsic", [rows[0][2], rows[1][2]], 2)
+    else:
+        raise ValueError(f"{path}: calibration lacks the principal point: key 'image_center' or 'intrinsic'")
+    width, height = numbers("size", d["size"], 2)
+    if not (width == int(width) > 0 and height == int(height) > 0):
+        raise ValueError(f"{path}: key 'size' must be two positive integers, got {d['size']!r}")
+    c2w, w2c = numbers("polynomialC2W", d["polynomialC2W"]), numbers("polynomialW2C", d["polynomialW2C"])
+    if not c2w[0] < 0:
+        raise ValueError(f"{path}: key 'polynomialC2W' must start negative (the optical axis), got {c2w[0]}")
+    f0 = -c2w[0]
+    return OCam(fx=f0, fy=f0, cx=cx, cy=cy, width=int(width), height=int(height), c2w=tuple(c2w), w2c=tuple(w2c),
+                affine=tuple(numbers("affine", d["affine"], 3)))
 
 
 # -- presets ---------------------------------------------------------------------------------------

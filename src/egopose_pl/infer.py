@@ -30,7 +30,7 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
-from .camera import CAMERA_PRESETS, Camera, camera_from_dict, centered_crop_box
+from .camera import CAMERA_PRESETS, Camera, camera_from_dict, centered_crop_box, ocam_from_json
 from .data.batch import normalise_images
 from .images import crop_and_resize, read_image
 from .networks import InferenceModel, inference_model
@@ -54,14 +54,18 @@ class Frame:
 
 
 def load_camera(spec: str) -> tuple[Camera, str]:
-    """A preset name or a JSON file (Camera.to_dict form) -> (camera, description)."""
+    """A preset name, a JSON file (Camera.to_dict form) or an OCamCalib calibration JSON (camera.ocam_from_json)
+    -> (camera, description)."""
     if spec in CAMERA_PRESETS:
         return CAMERA_PRESETS[spec](), f"preset {spec!r}"
     path = Path(spec)
     if not path.is_file():
         raise InferError(f"--camera {spec!r}: neither a preset ({', '.join(sorted(CAMERA_PRESETS))}) nor a file")
     try:
-        return camera_from_dict(json.loads(path.read_text())), f"file {path}"
+        d = json.loads(path.read_text())
+        if isinstance(d, dict) and "polynomialW2C" in d:
+            return ocam_from_json(path), f"OCamCalib calibration {path}"
+        return camera_from_dict(d), f"file {path}"
     except (json.JSONDecodeError, ValueError, TypeError) as e:
         raise InferError(f"{path}: not a camera JSON (Camera.to_dict form): {e}") from None
 

@@ -13,8 +13,9 @@ from typing import TypedDict
 import torch
 
 # Camera parameters in one fixed-width vector so fisheye and pinhole samples collate together.
-CAMERA_MODEL_IDS = {"kannala_brandt": 0, "equidistant": 1, "pinhole": 2}
-# kannala_brandt / equidistant: fx fy cx cy k1 k2 k3 k4; pinhole: fx fy cx cy k0 k1 k2 p0 p1 (last slot).
+CAMERA_MODEL_IDS = {"kannala_brandt": 0, "equidistant": 1, "pinhole": 2, "ocam": 3}
+# kannala_brandt / equidistant: fx fy cx cy k1 k2 k3 k4; pinhole: fx fy cx cy k0 k1 k2 p0 p1 (last slot);
+# ocam: fx fy cx cy c d e (its polynomials are not in the vector).
 CAMERA_PARAMS = 9
 
 

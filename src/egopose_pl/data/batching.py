@@ -22,7 +22,7 @@ import numpy as np
 import torch
 from torch.utils.data import get_worker_info
 
-from ..camera import Camera, KannalaBrandt, Pinhole
+from ..camera import Camera, KannalaBrandt, OCam, Pinhole
 from ..skeleton import NUM_HEATMAP_JOINTS, NUM_JOINTS, ROOT_IDX
 from .augment import PROFILES, AugmentConfig, Geometry, Photometric
 from .batch import CAMERA_MODEL_IDS, CAMERA_PARAMS
@@ -43,6 +43,8 @@ def camera_vector(camera: Camera, out: np.ndarray) -> int:
         out[4:8] = camera.k
     elif isinstance(camera, Pinhole):
         out[4:7], out[7:9] = camera.k, camera.p
+    elif isinstance(camera, OCam):
+        out[4:7] = camera.affine
     return CAMERA_MODEL_IDS[camera.model]
 
 
