@@ -63,11 +63,12 @@ def mpjpe(pred, target, mask=None):
     return _back(is_np, (err * m).sum() / m.sum())
 
 
-def procrustes_align(pred, target, mask=None):
+def procrustes_align(pred, target, mask=None, scale: bool = True):
     """Similarity-align each predicted pose to its target (Umeyama: scale, rotation, translation).
 
     pred, target: (B, J, 3); mask: (B, J) weights (joints with 0 are ignored in the fit). Rotations have
-    det +1 (no reflection). Returns the aligned prediction (B, J, 3) in the input's dtype.
+    det +1 (no reflection); scale=False fits rotation and translation only. Returns the aligned prediction
+    (B, J, 3) in the input's dtype.
     """
     is_np, (p, t) = _to_torch(pred, target)
     x, y = p.double(), t.double()
@@ -82,15 +83,15 @@ def procrustes_align(pred, target, mask=None):
     d[:, -1] = torch.where(d[:, -1] == 0, torch.ones_like(d[:, -1]), d[:, -1])
     rot = u @ torch.diag_embed(d) @ vh  # (B, 3, 3)
     var_x = (w * x0 * x0).sum((1, 2)) / n[:, 0, 0]
-    scale = (s * d).sum(-1) / var_x.clamp_min(1e-12)
-    aligned = scale[:, None, None] * x0 @ rot.transpose(1, 2) + mu_y
+    c = (s * d).sum(-1) / var_x.clamp_min(1e-12) if scale else torch.ones_like(var_x)
+    aligned = c[:, None, None] * x0 @ rot.transpose(1, 2) + mu_y
     return _back(is_np, aligned.to(p.dtype))
 
 
-def pa_mpjpe(pred, target, mask=None):
+def pa_mpjpe(pred, target, mask=None, scale: bool = True):
     """MPJPE after `procrustes_align` (Human3.6M protocol 2). Shapes and unit as `mpjpe`."""
     is_np, (p, t) = _to_torch(pred, target)
-    aligned = procrustes_align(p.double(), t.double(), mask)
+    aligned = procrustes_align(p.double(), t.double(), mask, scale)
     return _back(is_np, mpjpe(aligned, t.double(), mask))
 
 

@@ -129,6 +129,22 @@ H36M_MAP: dict[str, JointSource] = {
     **_limb_map("{s}_shoulder", "{s}_elbow", "{s}_wrist", "{s}_hip", "{s}_knee", "{s}_foot", "L", "R"),
 }
 
+# Mo2Cap2 / EgoPW / SceneEgo 15 joints (egowholemocap keypoints_mapping/mo2cap2.py): no Head, no pelvis;
+# index 1 is the wearer's right shoulder (image right). Parents index this order (the root is its own).
+MO2CAP2_JOINTS: tuple[str, ...] = (
+    "neck", "right_shoulder", "right_elbow", "right_wrist", "left_shoulder", "left_elbow", "left_wrist",
+    "right_hip", "right_knee", "right_ankle", "right_toe", "left_hip", "left_knee", "left_ankle", "left_toe",
+)
+MO2CAP2_PARENTS: tuple[int, ...] = (0, 0, 1, 2, 0, 4, 5, 1, 7, 8, 9, 4, 11, 12, 13)
+MO2CAP2_UPPER: tuple[str, ...] = MO2CAP2_JOINTS[:7]   # the protocol's upper body: 0-6
+MO2CAP2_LOWER: tuple[str, ...] = MO2CAP2_JOINTS[7:]   # lower body: 7-14
+MO2CAP2_MAP: dict[str, JointSource] = {
+    "Neck": "neck", "LeftToeBase": "left_toe", "RightToeBase": "right_toe",
+    **_limb_map("{s}_shoulder", "{s}_elbow", "{s}_wrist", "{s}_hip", "{s}_knee", "{s}_ankle", "left", "right"),
+}
+# Our pose index of each Mo2Cap2 joint, by name: a 16-joint pose -> the 15 Mo2Cap2 joints.
+OURS_OF_MO2CAP2 = indices([next(o for o, t in MO2CAP2_MAP.items() if t == n) for n in MO2CAP2_JOINTS])
+
 
 def map_joints(
     values: np.ndarray,

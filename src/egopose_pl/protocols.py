@@ -1,0 +1,88 @@
+"""Other datasets' evaluation protocols on our 16-joint poses, joints taken by name.
+
+Mo2Cap2 (Xu et al. 2019; the authors' Python ports: egowholemocap pose3d_eval, SceneEgo
+utils/calculate_errors.py): the 15 Mo2Cap2 joints (skeleton.MO2CAP2_JOINTS, no Head), errors in mm on all of
+them, each frame aligned on its own:
+- MPJPE: no alignment (both poses as given, Neck-relative in this framework);
+- PA-MPJPE: Procrustes of the prediction onto the ground truth, no reflection; with scale (the authors'
+  default, `align_skeleton(scale=True)`) or rigid only (`scale=False`: rotation and translation);
+- BA-MPJPE: both poses' bones first set to reference lengths along the parent chain (the root kept, each
+  bone's direction kept), then the same Procrustes.
+Reported overall, upper body (joints 0-6), lower body (7-14) and per action (the dataset's own labels).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import numpy as np
+
+from .metrics import joint_errors, procrustes_align
+from .skeleton import MO2CAP2_JOINTS, MO2CAP2_LOWER, MO2CAP2_PARENTS, MO2CAP2_UPPER, OURS_OF_MO2CAP2, indices
+
+
+def to_mo2cap2(poses: np.ndarray) -> np.ndarray:
+    """(N, 16, 3) poses in our joint order -> (N, 15, 3) in the Mo2Cap2 order, by name."""
+    return np.asarray(poses)[:, OURS_OF_MO2CAP2]
+
+
+def reference_bone_lengths(reference) -> np.ndarray:
+    """A reference Mo2Cap2 pose (15, 3) (e.g. the authors' mean3D) or its 14 bone lengths -> (15,) lengths of
+    the bone ending at each joint (0 at the root), in the reference's unit."""
+    ref = np.asarray(reference, np.float64)
+    if ref.shape == (15, 3):
+        return np.linalg.norm(ref - ref[list(MO2CAP2_PARENTS)], axis=-1)
+    if ref.shape == (14,):
+        return np.concatenate([[0.0], ref])
+    raise ValueError(f"reference bone lengths must be a (15, 3) Mo2Cap2 pose or 14 lengths, got shape {ref.shape}")
+
+
+def rescale_bones(poses: np.ndarray, lengths: np.ndarray) -> np.ndarray:
+    """(N, 15, 3) Mo2Cap2 poses with every bone set to `lengths` (15,) along the parent chain: the root
+    stays, each child = its (already moved) parent + the bone's direction x its reference length."""
+    poses = np.asarray(poses, np.float64)
+    out = poses.copy()
+    for j, p in enumerate(MO2CAP2_PARENTS):  # parents precede their children
+        if j == p:
+            continue
+        bone = poses[:, j] - poses[:, p]
+        out[:, j] = out[:, p] + bone / np.maximum(np.linalg.norm(bone, axis=-1, keepdims=True), 1e-12) * lengths[j]
+    return out
+
+
+def mo2cap2_errors(pred: np.ndarray, target: np.ndarray, actions: Sequence[str | None] | None = None,
+                   bone_lengths=None, scale: bool = True) -> dict:
+    """The Mo2Cap2 protocol on (N, 15, 3) Mo2Cap2-order poses in metres -> errors in mm.
+
+    actions: (N,) labels (None: no action; counted in the totals only). bone_lengths: anything
+    `reference_bone_lengths` takes (metres); BA-MPJPE is left out without it. Returns {"samples",
+    "mpjpe_mm", "pa_mpjpe_mm", ["ba_mpjpe_mm"], each also as "<metric>_upper" / "<metric>_lower", and
+    "per_action": {action: {the same keys}}}.
+    """
+    pred, target = np.asarray(pred, np.float64), np.asarray(target, np.float64)
+    if pred.shape != target.shape or pred.shape[1:] != (len(MO2CAP2_JOINTS), 3):
+        raise ValueError(f"pred {pred.shape} and target {target.shape} must both be (N, 15, 3)")
+    errors = {"mpjpe_mm": joint_errors(pred, target),
+              "pa_mpjpe_mm": joint_errors(procrustes_align(pred, target, scale=scale), target)}
+    if bone_lengths is not None:
+        lengths = reference_bone_lengths(bone_lengths)
+        p, t = rescale_bones(pred, lengths), rescale_bones(target, lengths)
+        errors["ba_mpjpe_mm"] = joint_errors(procrustes_align(p, t, scale=scale), t)
+    up, lo = indices(MO2CAP2_UPPER, MO2CAP2_JOINTS), indices(MO2CAP2_LOWER, MO2CAP2_JOINTS)
+
+    def summary(rows: np.ndarray) -> dict:
+        out: dict = {"samples": int(rows.sum())}
+        for name, e in errors.items():
+            e = e[rows] * 1000.0
+            out[name] = float(e.mean()) if len(e) else float("nan")
+            base = name.removesuffix("_mm")
+            out[f"{base}_upper_mm"] = float(e[:, up].mean()) if len(e) else float("nan")
+            out[f"{base}_lower_mm"] = float(e[:, lo].mean()) if len(e) else float("nan")
+        return out
+
+    result = summary(np.ones(len(pred), bool))
+    labels = np.array([a if a is not None else "" for a in actions] if actions is not None else [""] * len(pred))
+    if len(labels) != len(pred):
+        raise ValueError(f"{len(labels)} action labels for {len(pred)} poses")
+    result["per_action"] = {a: summary(labels == a) for a in sorted(set(labels.tolist()) - {""})}
+    return result

@@ -1,0 +1,91 @@
+"""The Mo2Cap2 protocol (protocols.py) on hand-checkable poses."""
+
+import numpy as np
+import pytest
+
+from egopose_pl import protocols as P
+from egopose_pl import skeleton as sk
+
+RNG = np.random.default_rng(0)
+POSE = RNG.uniform(-0.5, 0.5, (15, 3))  # a Mo2Cap2-order pose in metres, no three joints collinear
+
+
+def test_mo2cap2_joints_map_onto_ours_by_name():
+    ours = np.arange(16, dtype=float)[None, :, None].repeat(3, -1)  # joint i holds i
+    got = [sk.JOINTS[int(i)] for i in P.to_mo2cap2(ours)[0, :, 0]]
+    assert got == ["Neck", "RightArm", "RightForeArm", "RightHand", "LeftArm", "LeftForeArm", "LeftHand",
+                   "RightUpLeg", "RightLeg", "RightFoot", "RightToeBase", "LeftUpLeg", "LeftLeg", "LeftFoot",
+                   "LeftToeBase"]
+    assert "Head" not in sk.MO2CAP2_MAP  # no Head in Mo2Cap2: a Mo2Cap2 sample marks it unknown
+    pose16, known = sk.map_joints(POSE, sk.MO2CAP2_JOINTS, sk.MO2CAP2_MAP, sk.JOINTS)
+    assert known.tolist() == [n != "Head" for n in sk.JOINTS]
+    assert np.allclose(P.to_mo2cap2(pose16[None])[0], POSE, atol=1e-7)
+    # the parents are the same tree as ours, by name (our Arm / UpLeg hang from Neck, theirs hips from shoulders)
+    names = sk.MO2CAP2_JOINTS
+    assert names[sk.MO2CAP2_PARENTS[names.index("left_elbow")]] == "left_shoulder"
+    assert names[sk.MO2CAP2_PARENTS[names.index("right_toe")]] == "right_ankle"
+
+
+def test_translation_counts_in_mpjpe_not_in_pa():
+    pred = POSE + [0.01, 0.0, 0.0]  # every joint 10 mm off
+    r = P.mo2cap2_errors(pred[None], POSE[None])
+    assert r["mpjpe_mm"] == pytest.approx(10.0) and r["mpjpe_upper_mm"] == pytest.approx(10.0)
+    assert r["pa_mpjpe_mm"] == pytest.approx(0.0, abs=1e-6) and r["samples"] == 1
+
+
+def test_upper_is_joints_0_to_6_lower_7_to_14():
+    pred = POSE.copy()
+    pred[7:] += [0.0, 0.015, 0.0]  # the legs 15 mm down
+    r = P.mo2cap2_errors(pred[None], POSE[None])
+    assert r["mpjpe_upper_mm"] == pytest.approx(0.0) and r["mpjpe_lower_mm"] == pytest.approx(15.0)
+    assert r["mpjpe_mm"] == pytest.approx(15.0 * 8 / 15)
+
+
+def test_procrustes_scale_is_an_option():
+    target = POSE - POSE.mean(0)  # centroid at the origin
+    pred = 2.0 * target
+    with_scale = P.mo2cap2_errors(pred[None], target[None])
+    rigid = P.mo2cap2_errors(pred[None], target[None], scale=False)
+    assert with_scale["pa_mpjpe_mm"] == pytest.approx(0.0, abs=1e-6)  # the authors' default: scale fitted
+    # rigid: R = I, t = 0 (both centred, covariance 2 X^T X is symmetric), error_j = |2 x_j - x_j| = |x_j|
+    assert rigid["pa_mpjpe_mm"] == pytest.approx(1000 * np.linalg.norm(target, axis=-1).mean())
+
+
+def test_rescale_bones_keeps_directions_and_sets_lengths():
+    lengths = np.arange(15) * 0.01  # bone ending at joint j: j cm
+    out = P.rescale_bones(POSE[None], lengths)[0]
+    assert np.allclose(out[0], POSE[0])
+    for j, p in enumerate(sk.MO2CAP2_PARENTS[1:], start=1):
+        bone, ref = out[j] - out[p], POSE[j] - POSE[p]
+        assert np.linalg.norm(bone) == pytest.approx(j * 0.01)
+        assert np.allclose(bone / np.linalg.norm(bone), ref / np.linalg.norm(ref))
+
+
+def test_ba_mpjpe_ignores_bone_lengths_pa_does_not():
+    pred = POSE.copy()
+    wrist, elbow = sk.MO2CAP2_JOINTS.index("right_wrist"), sk.MO2CAP2_JOINTS.index("right_elbow")
+    pred[wrist] = pred[elbow] + 2.0 * (POSE[wrist] - POSE[elbow])  # a forearm twice as long
+    r = P.mo2cap2_errors(pred[None], POSE[None], bone_lengths=POSE)  # reference: the ground truth's own bones
+    assert r["pa_mpjpe_mm"] > 1.0 and r["ba_mpjpe_mm"] == pytest.approx(0.0, abs=1e-6)
+    assert "ba_mpjpe_mm" not in P.mo2cap2_errors(pred[None], POSE[None])
+
+
+def test_per_action_and_frames_without_one():
+    target = np.stack([POSE, POSE, POSE])
+    pred = target + np.array([[0.01, 0, 0], [0.03, 0, 0], [0.05, 0, 0]])[:, None]
+    r = P.mo2cap2_errors(pred, target, ["walking", "sitting", None])
+    assert r["mpjpe_mm"] == pytest.approx(30.0) and r["samples"] == 3
+    assert set(r["per_action"]) == {"walking", "sitting"}
+    assert r["per_action"]["walking"]["mpjpe_mm"] == pytest.approx(10.0)
+    assert r["per_action"]["sitting"]["mpjpe_mm"] == pytest.approx(30.0)
+    assert r["per_action"]["sitting"]["samples"] == 1
+
+
+def test_reference_bone_lengths_forms():
+    lengths = P.reference_bone_lengths(POSE)
+    assert lengths[0] == 0 and lengths[2] == pytest.approx(np.linalg.norm(POSE[2] - POSE[1]))
+    assert np.allclose(P.reference_bone_lengths(lengths[1:]), lengths)
+    with pytest.raises(ValueError, match="shape"):
+        P.reference_bone_lengths(np.zeros((16, 3)))
+    with pytest.raises(ValueError, match=r"\(N, 15, 3\)"):
+        P.mo2cap2_errors(np.zeros((1, 16, 3)), np.zeros((1, 16, 3)))
