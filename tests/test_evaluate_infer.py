@@ -216,3 +216,44 @@ def test_infer_raw_xr_egopose_frame_default_camera(work, tmp_path):
     kp = np.array(doc["frames"][0]["kp2d"])
     assert (kp[:, 0] >= 255 - 0.5).all() and (kp[:, 0] <= 255 + 800).all() and (kp[:, 1] <= 800).all()
     assert cv2.imread(str(out / "figures" / "raw.png")).shape[0] == 360
+
+
+def test_evaluate_mo2cap2_protocol(work, tmp_path, capsys):
+    """--protocol mo2cap2 on the end-to-end checkpoint: the 15 joints by name, numbers equal to the functional
+    metrics on predictions.npz against the shards' own 3D; the options are checked."""
+    from egopose_pl.data.sample import decode
+    from egopose_pl.data.shards import expand_paths, iter_raw_samples
+    from egopose_pl.metrics import pa_mpjpe
+    from egopose_pl.skeleton import MO2CAP2_JOINTS, MO2CAP2_MAP
+
+    ref = tmp_path / "bones.json"
+    ref.write_text(json.dumps([0.1] * 14))
+    out = tmp_path / "m2c"
+    args = [str(work["ckpt"]["e2e"]), str(work["shards"]), "--out", str(out), "--protocol", "mo2cap2"]
+    assert evaluate.main([*args, "--bone-lengths", str(ref)]) == 0
+    assert "6 samples" in capsys.readouterr().out
+    data = json.loads((out / "mo2cap2.json").read_text())
+    assert data["samples"] == 6 and set(data["per_action"]) == {"Talking"} and data["procrustes_scale"] is True
+    assert "| Talking | 6 |" in (out / "mo2cap2.md").read_text()
+    with np.load(out / "predictions.npz") as f:
+        pred = dict(zip(f["keys"].tolist(), f["pose3d"]))
+    samples = [decode(r, decode_images=False) for u in expand_paths([str(work["shards"])]) for r in iter_raw_samples(u)]
+    ours = [JOINTS.index(next(o for o, t in MO2CAP2_MAP.items() if t == n)) for n in MO2CAP2_JOINTS]
+    p = np.stack([pred[s.key] for s in samples])[:, ours]
+    t = np.stack([s.pose3d - s.pose3d[0] for s in samples])[:, ours]  # Neck-relative, Neck is joint 0
+    assert data["mpjpe_mm"] == pytest.approx(1000 * float(mpjpe(p, t)), rel=1e-5)
+    assert data["pa_mpjpe_mm"] == pytest.approx(1000 * float(pa_mpjpe(p, t)), rel=1e-5)
+    assert data["per_action"]["Talking"]["mpjpe_mm"] == pytest.approx(data["mpjpe_mm"])
+    assert data["ba_mpjpe_mm"] > 0 and data["pa_mpjpe_mm"] < data["mpjpe_mm"]
+    assert evaluate.main([*args, "--no-procrustes-scale"]) == 0
+    rigid = json.loads((out / "mo2cap2.json").read_text())
+    assert rigid["procrustes_scale"] is False and "ba_mpjpe_mm" not in rigid
+    assert rigid["pa_mpjpe_mm"] == pytest.approx(1000 * float(pa_mpjpe(p, t, scale=False)), rel=1e-5)
+    capsys.readouterr()
+    assert evaluate.main([str(work["ckpt"]["hm"]), str(work["shards"]), "--protocol", "mo2cap2"]) == 2
+    assert "predicts no 3D" in capsys.readouterr().err
+    assert evaluate.main([str(work["ckpt"]["e2e"]), str(work["shards"]), "--bone-lengths", str(ref)]) == 2
+    assert "belong to --protocol mo2cap2" in capsys.readouterr().err
+    ref.write_text(json.dumps([0.1] * 3))
+    assert evaluate.main([*args, "--bone-lengths", str(ref)]) == 2
+    assert "bones.json: not a reference pose or bone lengths" in capsys.readouterr().err

@@ -6,29 +6,88 @@ heatmaps rendered from the 2D labels, or with --lifter-input stored the samples'
 heatmaps`). Every sample of the shards is used once, without augmentation. Writes results.json / results.md /
 results.csv (report.write_report) into DIR (default: `<checkpoint folder>/eval_<checkpoint name>`). The
 prediction is scored as output against the Neck-relative ground truth; --recenter moves it onto its own Neck.
+
+`--protocol mo2cap2` scores a 3D stage by the Mo2Cap2 protocol instead (protocols.py: the 15 Mo2Cap2 joints taken
+from our 16 by name, MPJPE / PA-MPJPE / BA-MPJPE per action and upper / lower), writing predictions.npz,
+mo2cap2.json and mo2cap2.md; samples without 3D or with any of the 15 joints unknown are counted and left out.
 """
 
 from __future__ import annotations
 
 import argparse
+import json
 import sys
 from pathlib import Path
 
+import numpy as np
+
 from .data.heatmaps import DEFAULT_SIGMA
+
+
+def load_reference(path: str | Path):
+    """--bone-lengths FILE: a (15, 3) Mo2Cap2 reference pose or 14 bone lengths, metres, as .npy or JSON."""
+    path = Path(path)
+    try:
+        ref = np.load(path, allow_pickle=False) if path.suffix == ".npy" else np.asarray(json.loads(path.read_text()),
+                                                                                           np.float64)
+        from .protocols import reference_bone_lengths
+
+        reference_bone_lengths(ref)
+    except (OSError, ValueError, TypeError) as e:
+        raise ValueError(f"{path}: not a reference pose or bone lengths: {e}") from None
+    return ref
+
+
+def mo2cap2_protocol(model, checkpoint: Path, urls: list[str], dm, trainer, writer, out_dir: Path,
+                     bone_lengths=None, scale: bool = True) -> tuple[dict, dict[str, Path]]:
+    """Predict every sample of `urls` (`writer`: the trainer's PosePredictionWriter), score the Mo2Cap2 protocol
+    against the samples' own 3D (Neck-relative), per the samples' `action`; write the report into `out_dir`."""
+    from .data.sample import decode
+    from .data.shards import iter_raw_samples
+    from .protocols import mo2cap2_errors, to_mo2cap2, write_mo2cap2_report
+    from .skeleton import OURS_OF_MO2CAP2, ROOT_IDX
+
+    trainer.predict(model, datamodule=dm, return_predictions=False)
+    with np.load(writer.path) as f:
+        predicted = dict(zip(f["keys"].tolist(), f["pose3d"]))
+    pred, target, actions, skipped = [], [], [], {"no 3D": 0, "a Mo2Cap2 joint unknown": 0}
+    for url in urls:
+        for raw in iter_raw_samples(url):
+            sample = decode(raw, url, decode_images=False)
+            if sample.pose3d is None:
+                skipped["no 3D"] += 1
+                continue
+            if sample.pose3d_mask is not None and not sample.pose3d_mask[OURS_OF_MO2CAP2].all():
+                skipped["a Mo2Cap2 joint unknown"] += 1
+                continue
+            pred.append(predicted[sample.key])
+            target.append(sample.pose3d - sample.pose3d[ROOT_IDX])
+            actions.append(sample.meta.get("action"))
+    if not pred:
+        raise ValueError(f"no sample in {' '.join(urls)} has the 15 Mo2Cap2 joints' 3D ({skipped})")
+    result = mo2cap2_errors(to_mo2cap2(np.stack(pred)), to_mo2cap2(np.stack(target)), actions, bone_lengths, scale)
+    result = {**result, "skipped": skipped, "procrustes_scale": scale, "bone_lengths": bone_lengths is not None,
+              "checkpoint": str(checkpoint), "stage": type(model).__name__}
+    paths = write_mo2cap2_report(result, out_dir, f"{type(model).__name__} {checkpoint.name}")
+    return result, {"predictions": writer.path, **paths}
 
 
 def evaluate(checkpoint: str | Path, shards: list[str], out_dir: str | Path | None = None, batch_size: int = 16,
              num_workers: int = 0, sigma: float = DEFAULT_SIGMA, official_counting: bool = False,
              accelerator: str = "auto", limit_batches: int | None = None,
-             lifter_input: str = "rendered", recenter: bool = False) -> tuple[dict, dict[str, Path]]:
+             lifter_input: str = "rendered", recenter: bool = False, protocol: str = "xr_egopose",
+             bone_lengths=None, procrustes_scale: bool = True) -> tuple[dict, dict[str, Path]]:
     """Test the stage saved in `checkpoint` on `shards`; returns (normalised results, written paths).
     `recenter`: score each predicted pose moved onto its own Neck (default: as predicted, the Neck's error kept).
+    `protocol="mo2cap2"`: `mo2cap2_protocol` with `bone_lengths` (a reference pose or lengths; None: no BA-MPJPE)
+    and `procrustes_scale`; returns its result dict.
 
     Raises FileNotFoundError (a missing checkpoint or shard) and InputError (a bad checkpoint, shards holding no
     sample, a bad sample: SampleError); nothing is written then.
     """
     import lightning.pytorch as pl
 
+    from .callbacks import PosePredictionWriter
     from .data.datamodule import EgoPoseDataModule, SourceConfig
     from .data.shards import expand_paths
     from .metrics import PoseMetrics
@@ -49,9 +108,16 @@ def evaluate(checkpoint: str | Path, shards: list[str], out_dir: str | Path | No
     dm = EgoPoseDataModule(test_sources=[source], batch_size=batch_size, num_workers=num_workers,
                            image_size=model.image_size, sigma=sigma, pose_only=not model.reads_images)
     out_dir = Path(out_dir) if out_dir else checkpoint.parent / f"eval_{checkpoint.stem}"
+    writer = PosePredictionWriter(str(out_dir))
+    if protocol == "mo2cap2" and not hasattr(model, "test_pose_metrics"):
+        raise ValueError(f"{checkpoint}: {type(model).__name__} predicts no 3D; --protocol mo2cap2 does not apply")
     trainer = pl.Trainer(accelerator=accelerator, devices=1, logger=False, enable_checkpointing=False,
+                         callbacks=[writer] if protocol == "mo2cap2" else [],
                          enable_model_summary=False, enable_progress_bar=sys.stderr.isatty(),
-                         default_root_dir=out_dir, limit_test_batches=limit_batches)
+                         default_root_dir=out_dir, limit_test_batches=limit_batches,
+                         limit_predict_batches=limit_batches)
+    if protocol == "mo2cap2":
+        return mo2cap2_protocol(model, checkpoint, urls, dm, trainer, writer, out_dir, bone_lengths, procrustes_scale)
     logged = trainer.test(model, datamodule=dm, verbose=False)
     losses = {k.replace("/", "_"): float(v) for k, v in (logged[0] if logged else {}).items()
               if "loss" in k or "mse" in k}
@@ -84,20 +150,32 @@ def main(argv: list[str]) -> int:
     parser.add_argument("--recenter", action="store_true",
                         help="move each predicted pose onto its own Neck before scoring (Neck error 0); default: the "
                              "prediction as output against the Neck-relative ground truth, as the paper's table")
+    parser.add_argument("--protocol", choices=("xr_egopose", "mo2cap2"), default="xr_egopose",
+                        help="mo2cap2: the 15 Mo2Cap2 joints by name, MPJPE / PA-MPJPE / BA-MPJPE per action, upper "
+                             "0-6 / lower 7-14 (mo2cap2.json, mo2cap2.md)")
+    parser.add_argument("--bone-lengths", help="mo2cap2: reference for BA-MPJPE, a (15, 3) Mo2Cap2 pose or 14 bone "
+                                               "lengths in metres (.npy or JSON); without it no BA-MPJPE")
+    parser.add_argument("--no-procrustes-scale", action="store_true",
+                        help="mo2cap2: rigid Procrustes (rotation + translation); default: with scale, as the "
+                             "authors' Python code")
     args = parser.parse_args(argv)
 
     from .data.sample import SampleError
 
     try:
+        if args.protocol != "mo2cap2" and (args.bone_lengths or args.no_procrustes_scale):
+            raise ValueError("--bone-lengths and --no-procrustes-scale belong to --protocol mo2cap2")
+        reference = load_reference(args.bone_lengths) if args.bone_lengths else None
         results, paths = evaluate(args.checkpoint, args.shards, args.out, args.batch_size, args.num_workers,
                                   args.sigma, args.official_counting, args.accelerator, args.limit_batches,
-                                  args.lifter_input, args.recenter)
+                                  args.lifter_input, args.recenter, args.protocol, reference,
+                                  not args.no_procrustes_scale)
     except (FileNotFoundError, ValueError, SampleError) as e:  # SampleError is a ValueError: named shard/key
         print(f"egopose evaluate: {e}", file=sys.stderr)
         return 2
     parts = [f"{results['samples']} samples"]
     for key, unit, scale in (("mpjpe_mm", "mm", 1), ("upper_mm", "mm", 1), ("lower_mm", "mm", 1),
-                             ("pa_mpjpe_mm", "mm", 1), ("pck", "%", 100)):
+                             ("pa_mpjpe_mm", "mm", 1), ("ba_mpjpe_mm", "mm", 1), ("pck", "%", 100)):
         if results.get(key) is not None:
             parts.append(f"{key.removesuffix('_mm')} {scale * results[key]:.1f} {unit}")
     print(", ".join(parts))

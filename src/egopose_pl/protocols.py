@@ -13,7 +13,9 @@ Reported overall, upper body (joints 0-6), lower body (7-14) and per action (the
 
 from __future__ import annotations
 
+import json
 from collections.abc import Sequence
+from pathlib import Path
 
 import numpy as np
 
@@ -86,3 +88,20 @@ def mo2cap2_errors(pred: np.ndarray, target: np.ndarray, actions: Sequence[str |
         raise ValueError(f"{len(labels)} action labels for {len(pred)} poses")
     result["per_action"] = {a: summary(labels == a) for a in sorted(set(labels.tolist()) - {""})}
     return result
+
+
+def write_mo2cap2_report(result: dict, out_dir, title: str) -> dict[str, Path]:
+    """`mo2cap2_errors` output -> mo2cap2.json and mo2cap2.md (one row per action, then All) in `out_dir`."""
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    paths = {"json": out_dir / "mo2cap2.json", "md": out_dir / "mo2cap2.md"}
+    paths["json"].write_text(json.dumps({"title": title, **result}, indent=2) + "\n")
+    metrics = [m for m in ("mpjpe", "pa_mpjpe", "ba_mpjpe") if f"{m}_mm" in result]
+    cols = [f"{m}{part}" for m in metrics for part in ("", "_upper", "_lower")]
+    lines = [f"# {title}", "", "Mo2Cap2 protocol, 15 joints, mm (upper: joints 0-6, lower: 7-14).", "",
+             "| action | samples | " + " | ".join(c.replace("_", " ") for c in cols) + " |",
+             "|---" * (len(cols) + 2) + "|"]
+    for name, row in [*result["per_action"].items(), ("All", result)]:
+        lines.append(f"| {name} | {row['samples']} | " + " | ".join(f"{row[c + '_mm']:.1f}" for c in cols) + " |")
+    paths["md"].write_text("\n".join(lines) + "\n")
+    return paths
