@@ -202,3 +202,17 @@ def test_callbacks_with_real_stages(tmp_path, stage):
     assert list(saved["keys"]) == [k for b in batches for k in b["key"]]
     np.testing.assert_allclose(saved["pose3d"], torch.cat([r.pose3d for r in returned]).numpy())
     assert saved["kp2d"].shape == (4, 15, 3)
+
+
+def test_warmup_ema_step_follows_the_warmed_up_decay():
+    """Averaging a constant sequence 0, 1, 1, ...: after the first copy each update moves the average by
+    (1 - d_n) towards 1 with d_n = min(decay, (1 + n) / (10 + n)), so 1 - average is the product of the d_n."""
+    from egopose_pl.callbacks import warmup_ema_step
+    average, remaining = torch.zeros(3), 1.0
+    for n in range(1, 400):
+        average = warmup_ema_step(average, torch.ones(3), torch.tensor(n), decay=0.99)
+        remaining *= min(0.99, (1 + n) / (10 + n))
+        torch.testing.assert_close(1 - average, torch.full((3,), remaining))
+    assert remaining < 1e-3  # the initial value has faded after 400 steps
+    buffer = warmup_ema_step(torch.tensor([10]), torch.tensor([20]), torch.tensor(1), decay=0.99)
+    assert buffer.item() == pytest.approx(10 + 10 * 9 / 11)  # integer buffers (num_batches_tracked) average too

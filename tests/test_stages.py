@@ -291,10 +291,33 @@ def test_end_to_end_stage1_rate_and_frozen_batchnorm(tmp_path):
     assert len(lifter_group["params"]) + len(heatmap_group["params"]) == len(list(model.parameters()))
     bn = next(m for m in model.heatmap_net.modules() if isinstance(m, torch.nn.BatchNorm2d))
     stats, weight = bn.running_mean.clone(), bn.weight.detach().clone()
-    trainer(tmp_path, 2, limit_val_batches=0).fit(model, loader(data))
+    # a validation after every step: Lightning's mode restore afterwards must keep the layers in eval
+    trainer(tmp_path, 2, val_check_interval=1, limit_val_batches=1).fit(model, loader(data), loader(data[:1]))
     assert torch.equal(bn.running_mean, stats) and not torch.equal(bn.weight, weight)
+    assert model.train().training and not bn.training
     moving = small(EndToEnd).train()
     bn = next(m for m in moving.heatmap_net.modules() if isinstance(m, torch.nn.BatchNorm2d))
     stats = bn.running_mean.clone()
     moving(make_batch(4, S))
     assert not torch.equal(bn.running_mean, stats)
+
+
+def test_weight_average_is_what_the_checkpoint_serves(tmp_path):
+    """With WarmupEMA (conf/heatmap_cpu.yaml) a checkpoint saved during training holds the
+    averaged weights and BatchNorm statistics in state_dict, which load_heatmap_net (EndToEnd, `egopose heatmaps`)
+    reads; the raw weights sit under current_model_state, from which a resumed fit continues."""
+    from egopose_pl.callbacks import WarmupEMA
+    from egopose_pl.networks import load_heatmap_net
+    data = [make_batch(4, S, seed=i) for i in range(3)]
+    model = small(HeatmapStage)
+    every_2 = ModelCheckpoint(dirpath=tmp_path, filename="step{step}", every_n_train_steps=2, save_top_k=-1)
+    t = trainer(tmp_path, 3, enable_checkpointing=True, limit_val_batches=1,
+                callbacks=[WarmupEMA(decay=0.5), every_2])
+    t.fit(model, loader(data), loader(data[:1]))
+    path = next(tmp_path.glob("step*.ckpt"))
+    ckpt = torch.load(path, weights_only=True)
+    saved = load_heatmap_net(path).net.state_dict()
+    for name, value in saved.items():
+        torch.testing.assert_close(value, ckpt["state_dict"]["heatmap_net." + name])
+    moved = [k for k, v in ckpt["state_dict"].items() if not torch.equal(v, ckpt["current_model_state"][k])]
+    assert any(k.endswith("running_mean") for k in moved) and any(k.endswith("weight") for k in moved)

@@ -8,6 +8,7 @@ and set `last_test_results` in `on_test_epoch_end`.
 
 from __future__ import annotations
 
+import functools
 import time
 from pathlib import Path
 from typing import Any
@@ -15,7 +16,7 @@ from typing import Any
 import lightning.pytorch as pl
 import numpy as np
 import torch
-from lightning.pytorch.callbacks import BasePredictionWriter
+from lightning.pytorch.callbacks import BasePredictionWriter, WeightAveraging
 from lightning.pytorch.loggers import CSVLogger, TensorBoardLogger
 from lightning.pytorch.utilities import rank_zero_warn
 
@@ -196,6 +197,27 @@ class StepTimer(pl.Callback):
         if self.start is not None and self.seconds is None and trainer.global_step == trainer.max_steps:
             self.seconds = self._now(pl_module.device) - self.start
             self.steps = trainer.global_step - self.warmup
+
+
+def warmup_ema_step(averaged: torch.Tensor, current: torch.Tensor, num_averaged: torch.Tensor,
+                    decay: float) -> torch.Tensor:
+    """One exponential-moving-average update of a weight or buffer after `num_averaged` earlier updates, with
+    the decay warmed up as min(decay, (1 + n) / (10 + n)) (the num_updates rule of TensorFlow's
+    ExponentialMovingAverage): early weights fade fast and a short run stays near its current weights. Tensor
+    arithmetic only (no host sync)."""
+    d = torch.clamp((1.0 + num_averaged) / (10.0 + num_averaged), max=decay)
+    return averaged + (current - averaged) * (1.0 - d)
+
+
+class WarmupEMA(WeightAveraging):
+    """Lightning's weight averaging with warmup_ema_step after every optimiser step, BatchNorm statistics
+    included: validation, the checkpoints' state_dict (what EndToEnd and `egopose heatmaps` read; the raw
+    weights sit under current_model_state, from which a resumed fit continues) and the end of training use
+    the average. Lightning's EMAWeightAveraging has no warmup: from step 0 its average keeps the
+    initialisation for ~1 / (1 - decay) steps, and started later a shorter run keeps the initial weights."""
+
+    def __init__(self, decay: float = 0.999):
+        super().__init__(avg_fn=functools.partial(warmup_ema_step, decay=decay))
 
 
 class ChannelsLast(pl.Callback):

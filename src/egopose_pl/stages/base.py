@@ -146,6 +146,24 @@ class EgoPoseStage(L.LightningModule):
         except RuntimeError:  # not attached to a Trainer
             return 1
 
+    def frozen_modules(self) -> list[torch.nn.Module]:
+        """Submodules that stay in eval mode while the stage trains (none here; LiftingStage: its frozen
+        stage-1 network, EndToEnd: stage 1's BatchNorm layers with freeze_batchnorm)."""
+        return []
+
+    def train(self, mode: bool = True):
+        """nn.Module.train, then frozen_modules() back to eval."""
+        super().train(mode)
+        for module in self.frozen_modules():
+            module.eval()
+        return self
+
+    def on_train_start(self) -> None:
+        """Apply the frozen_modules() rule once training starts: Lightning does not call train() at fit start
+        (a module is built in train mode), and after each validation it restores every submodule's captured mode,
+        which keeps them as set here."""
+        self.train(self.training)
+
     # -- optimisation ---------------------------------------------------------------------------
     def parameter_groups(self) -> list[dict]:
         """Adam's parameter groups, {"params", optional "lr_scale" (x the lr)}: every trainable parameter at the lr

@@ -52,13 +52,11 @@ class EndToEnd(EgoPoseStage):
         self.val_pck, self.test_pck = PCK(pck_threshold, image_size), PCK(pck_threshold, image_size)
         self.val_pose_metrics, self.test_pose_metrics = PoseMetrics(), PoseMetrics(pa=True)
 
-    def on_train_batch_start(self, batch: dict, batch_idx: int) -> None:
-        """freeze_batchnorm: the heatmap network's BatchNorm layers in eval mode for every training step
-        (Lightning puts modules back into the modes it captured before each validation, so once per step)."""
-        if self.freeze_batchnorm:
-            for m in self.heatmap_net.modules():
-                if isinstance(m, torch.nn.BatchNorm2d):
-                    m.eval()
+    def frozen_modules(self) -> list[torch.nn.Module]:
+        """freeze_batchnorm: the heatmap network's BatchNorm layers (running statistics kept)."""
+        if not self.freeze_batchnorm:
+            return []
+        return [m for m in self.heatmap_net.modules() if isinstance(m, torch.nn.BatchNorm2d)]
 
     def parameter_groups(self) -> list[dict]:
         """The lifter at the lr, the heatmap network at heatmap_lr_scale x the lr."""

@@ -65,11 +65,9 @@ class LiftingStage(EgoPoseStage):
         self.hparams["heatmap_net"] = dataclasses.asdict(saved.config)
         return saved.net
 
-    def train(self, mode: bool = True):
-        super().train(mode)
-        if self.heatmap_net is not None:
-            self.heatmap_net.eval()
-        return self
+    def frozen_modules(self) -> list[torch.nn.Module]:
+        """The stage-1 network (heatmap_source 'stage1') is never trained: eval mode throughout."""
+        return [] if self.heatmap_net is None else [self.heatmap_net]
 
     def lifter_input(self, batch: dict) -> torch.Tensor:
         """(B, 15, h, h): batch["input_heatmaps"] (pose_only) or the frozen net's output on batch["image"] (on a
