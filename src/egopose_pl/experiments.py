@@ -23,6 +23,7 @@ from typing import Sequence
 
 from .recipes.synthetic import generate
 from .report import PAPER_TABLE2, format_table2, normalize_results
+from .seed_stats import bar_figure, fmt_mean_std, paired
 
 CONF = Path(__file__).resolve().parents[2] / "conf"
 
@@ -70,7 +71,9 @@ def demo(out: Path, subjects: int = 10, frames: int = 100, pose_subjects: int = 
     heatmaps written over the rendered frames (`egopose heatmaps`) -> the lifter fine-tuned on them -> end to
     end. Four 3D figures on the same rendered test frames (the lifter on label heatmaps, on stage-1 heatmaps
     before and after fine-tuning, end to end) and PCK before / after end-to-end training. Returns the paths
-    of the report and the checkpoints. `extra`: CLI arguments appended to every `egopose fit` / `test`."""
+    of the report and the checkpoints. `extra`: CLI arguments appended to every `egopose fit` / `test`.
+    Rerunning into the same `out` skips the steps that finished (their results.json; delete `out` to start
+    over)."""
     start = time.time()
     shards = out / "data"
     print(f"[demo] generating synthetic data under {shards}", flush=True)
@@ -80,22 +83,21 @@ def demo(out: Path, subjects: int = 10, frames: int = 100, pose_subjects: int = 
     lifting_ckpt = out / "lifting" / "checkpoints" / "best.ckpt"
     heatmap_ckpt = out / "heatmap" / "checkpoints" / "best.ckpt"
     finetuned_ckpt = out / "lifting_finetuned" / "checkpoints" / "best.ckpt"
-    fit_and_test("lifting_cpu.yaml", "data/synthetic_pose.yaml", out / "lifting", shards,
-                 "--trainer.max_epochs", str(lifting_epochs), *extra)
-    heatmap = fit_and_test("heatmap_cpu.yaml", "data/synthetic.yaml", out / "heatmap", shards,
-                           "--trainer.max_epochs", str(heatmap_epochs), *extra)
+    cached(out / "lifting", fit_and_test, "lifting_cpu.yaml", "data/synthetic_pose.yaml", out / "lifting", shards,
+           "--trainer.max_epochs", str(lifting_epochs), *extra)
+    heatmap = cached(out / "heatmap", fit_and_test, "heatmap_cpu.yaml", "data/synthetic.yaml", out / "heatmap", shards,
+                     "--trainer.max_epochs", str(heatmap_epochs), *extra)
     egopose("heatmaps", str(heatmap_ckpt), str(shards / "synthetic"), "--out", str(shards / "synthetic_stage1"))
-    on_labels = test_only("lifting_cpu.yaml", "data/synthetic.yaml", out / "lifting_on_labels", shards,
-                          lifting_ckpt, *extra)
-    on_stage1 = test_only("lifting_cpu.yaml", "data/synthetic_stage1.yaml", out / "lifting_on_stage1", shards,
-                          lifting_ckpt, *extra)
-    finetuned = fit_and_test("lifting_cpu.yaml", "data/synthetic_stage1.yaml", out / "lifting_finetuned", shards,
-                             "--model.init_args.lifter_checkpoint", str(lifting_ckpt),
-                             "--trainer.max_epochs", str(finetune_epochs), *extra)
-    e2e = fit_and_test("end_to_end_cpu.yaml", "data/synthetic.yaml", out / "end_to_end", shards,
-                       "--trainer.max_epochs", str(e2e_epochs),
-                       "--model.init_args.heatmap_checkpoint", str(heatmap_ckpt),
-                       "--model.init_args.lifter_checkpoint", str(finetuned_ckpt), *extra)
+    on_labels = cached(out / "lifting_on_labels", test_only, "lifting_cpu.yaml", "data/synthetic.yaml",
+                       out / "lifting_on_labels", shards, lifting_ckpt, *extra)
+    on_stage1 = cached(out / "lifting_on_stage1", test_only, "lifting_cpu.yaml", "data/synthetic_stage1.yaml",
+                       out / "lifting_on_stage1", shards, lifting_ckpt, *extra)
+    finetuned = cached(out / "lifting_finetuned", fit_and_test, "lifting_cpu.yaml", "data/synthetic_stage1.yaml",
+                       out / "lifting_finetuned", shards, "--model.init_args.lifter_checkpoint", str(lifting_ckpt),
+                       "--trainer.max_epochs", str(finetune_epochs), *extra)
+    e2e = cached(out / "end_to_end", fit_and_test, "end_to_end_cpu.yaml", "data/synthetic.yaml", out / "end_to_end",
+                 shards, "--trainer.max_epochs", str(e2e_epochs), "--model.init_args.heatmap_checkpoint",
+                 str(heatmap_ckpt), "--model.init_args.lifter_checkpoint", str(finetuned_ckpt), *extra)
     shutil.copy(out / "end_to_end" / "results.json", out / "results.json")
     rows = {"lifter (pose-only) on label heatmaps": on_labels,
             "lifter (pose-only) on stage-1 heatmaps": on_stage1,
@@ -127,26 +129,134 @@ def demo(out: Path, subjects: int = 10, frames: int = 100, pose_subjects: int = 
             "end-to-end checkpoint": out / "end_to_end" / "checkpoints" / "best.ckpt"}
 
 
-def table2(out: Path, subjects: int = 24, frames: int = 1000, epochs: int = 6, batches: int = 200,
-           workers: int = 2, quiet: bool = True) -> Path:
-    """Coordinate (Martinez-style), single- and dual-branch lifters, same data and budget."""
+def cached(root: Path, run, *args) -> dict:
+    """`root`/results.json when an earlier run of the experiment finished this step (a rerun skips it), else
+    run(*args)'s results."""
+    done = root / "results.json"
+    return json.loads(done.read_text()) if done.exists() else run(*args)
+
+
+class RunLog:
+    """One progress line per run: `[name] i/total what: MPJPE mm or PCK (seconds)`."""
+
+    def __init__(self, name: str, total: int):
+        self.name, self.total, self.done = name, total, 0
+
+    def __call__(self, what: str, run, *args) -> dict:
+        """run(*args) (fit_and_test or test_only, their third argument the run folder) unless cached."""
+        start = time.time()
+        results = normalize_results(cached(args[2], run, *args))
+        self.done += 1
+        value = results.get("mpjpe_mm") if results.get("mpjpe_mm") is not None else results.get("pck")
+        print(f"[{self.name}] {self.done}/{self.total} {what}: {value:.3f} ({time.time() - start:.0f} s)",
+              flush=True)
+        return results
+
+
+def _sources(name: str, root: Path, split: str, **kw) -> list[dict]:
+    return [{"name": name, "shards": [str(root / f"{split}-*.tar")], **kw}]
+
+
+LIFTER_NAMES = {"coordinate": "Martinez-style (2D coords)", "single": "single-branch", "dual": "dual-branch"}
+LAMBDA_HM_SWEEP = (0.0, 1e-4, 1e-2)  # besides the default 1e-3 (models.losses.LossWeights)
+
+
+def table2(out: Path, seeds: int = 3, detector_subjects: int = 8, subjects: int = 10, frames: int = 100,
+           pose_subjects: int = 20, pose_frames: int = 1000, workers: int = 2, quiet: bool = True,
+           extra: Sequence[str] = ()) -> Path:
+    """The paper's Table 2 on stage-1 heatmaps. A heatmap stage (conf/heatmap_cpu.yaml, seed 0, the arms'
+    common detector) trained on `detector_subjects` rendered subjects; its heatmaps written over `subjects`
+    other rendered subjects; per seed and lifter kind (coordinate / single / dual): pose-only pre-training
+    (conf/lifting_cpu.yaml, detector-like maps without a depth cue), then fine-tuning on the stage-1 maps of
+    those subjects' training frames (conf/data/synthetic_stage1.yaml), tested on the stage-1 maps of their test
+    subjects; the dual branch's lambda_hm swept in that fine-tuning. Controls: each kind pose-only with the old
+    depth-driven sigma (density_prob 1) against the new corruption, on pose-only test frames, so the depth
+    leak's size is measured; and each pose-only lifter on stage-1 test maps without fine-tuning. Same data,
+    steps and batch for every arm; seeds 0..seeds-1 vary initialisation and data order. Writes report.md,
+    results.json (every arm, every seed) and figures/ under `out`; rerunning skips finished runs."""
+    start = time.time()
     shards = out / "data"
-    generate(shards / "synthetic_pose", subjects, frames, seed=2, pose_only=True, workers=workers)
-    rows = {}
-    for name, lifter in (("Martinez-style (2D coords)", "coordinate"), ("single-branch", "single"),
-                         ("dual-branch", "dual")):
-        rows[name] = fit_and_test("lifting.yaml", "data/synthetic_pose.yaml", out / lifter, shards,
-                                  "--model.init_args.lifter.kind", lifter, "--trainer.max_epochs", str(epochs),
-                                  "--data.batches_per_epoch", str(batches), "--data.batch_size", "32",
-                                  "--data.num_workers", "1", "--trainer.accelerator", "cpu",
-                                  "--trainer.precision", "32", *_no_progress_bar(quiet))
-    table = out / "table2.md"
-    table.write_text("# Table 2 on synthetic data (mm)\n\n"
-                     f"`egopose experiment table2 --out {out}`: {subjects} subjects x {frames} frames, "
-                     f"{epochs} x {batches} steps of batch 32 per model, 368 px / 47x47 heatmaps.\n\n"
-                     + format_table2(rows) + "\n\nThe paper (xR-EgoPose test set):\n\n"
-                     + format_table2(PAPER_TABLE2) + "\n")
-    return table
+    print(f"[table2] generating synthetic data under {shards}", flush=True)
+    generate(shards / "detector", detector_subjects, frames, seed=20, workers=workers)
+    generate(shards / "synthetic", subjects, frames, seed=21, workers=workers)
+    generate(shards / "synthetic_pose", pose_subjects, pose_frames, seed=22, pose_only=True, workers=workers)
+    extra = [*_no_progress_bar(quiet), *extra]
+    kinds = list(LIFTER_NAMES)
+    log = RunLog("table2", 2 + seeds * (4 * len(kinds) + len(LAMBDA_HM_SWEEP)))
+    detector = out / "detector"
+    detector_ckpt = detector / "checkpoints" / "best.ckpt"
+    pck = log("heatmap stage (test PCK on the lifters' test subjects)", fit_and_test,
+              "heatmap_cpu.yaml", "data/synthetic.yaml", detector, shards,
+              "--data.train_sources", json.dumps(_sources("detector", shards / "detector", "train", weight=1.0,
+                                                          augmentation="fisheye", use_3d=True)),
+              "--data.val_sources", json.dumps(_sources("detector", shards / "detector", "val", augmentation="none")),
+              *extra)["pck"]
+    egopose("heatmaps", str(detector_ckpt), str(shards / "synthetic"), "--out", str(shards / "synthetic_stage1"))
+    arms: dict[str, dict[int, float]] = {}
+    results: dict[str, dict[str, dict]] = {}
+
+    def record(arm: str, seed: int, res: dict) -> None:
+        arms.setdefault(arm, {})[seed] = res["mpjpe_mm"]
+        results.setdefault(arm, {})[str(seed)] = res
+
+    for seed in range(seeds):
+        seeded = ["--seed_everything", str(seed), "--data.seed", str(seed), *extra]
+        for kind in kinds:
+            name, runs = LIFTER_NAMES[kind], out / f"seed{seed}" / kind
+            lifter = ["--model.init_args.lifter.kind", kind, *seeded]
+            for density, tag in ((1.0, "old depth-driven sigma"), (0.0, "new corruption")):
+                record(f"{name}: pose-only, {tag}", seed, log(
+                    f"seed {seed} {name} pose-only, {tag}", fit_and_test, "lifting_cpu.yaml",
+                    "data/synthetic_pose.yaml", runs / f"pose_only_density{density:g}", shards, *lifter,
+                    "--data.corruption.density_prob", str(density)))
+            pretrained = runs / "pose_only_density0" / "checkpoints" / "best.ckpt"
+            record(f"{name}: pose-only, on stage-1 heatmaps", seed, log(
+                f"seed {seed} {name} pose-only on stage-1 heatmaps", test_only, "lifting_cpu.yaml",
+                "data/synthetic_stage1.yaml", runs / "pose_only_on_stage1", shards, pretrained, *lifter))
+            for lambda_hm in (1e-3, *LAMBDA_HM_SWEEP) if kind == "dual" else (None,):
+                suffix = "" if lambda_hm in (None, 1e-3) else f", lambda_hm {lambda_hm:g}"
+                weight = [] if lambda_hm is None else ["--model.init_args.loss.lambda_hm", str(lambda_hm)]
+                record(f"{name}: fine-tuned on stage-1 heatmaps{suffix}", seed, log(
+                    f"seed {seed} {name} fine-tuned on stage-1 heatmaps{suffix}", fit_and_test, "lifting_cpu.yaml",
+                    "data/synthetic_stage1.yaml", runs / f"finetuned{suffix.replace(', lambda_hm ', '_lambda_hm')}",
+                    shards, *lifter, *weight, "--model.init_args.lifter_checkpoint", str(pretrained),
+                    "--trainer.max_epochs", "2"))
+    return _table2_report(out, arms, results, pck, seeds, time.time() - start)
+
+
+def _table2_report(out: Path, arms: dict, results: dict, pck: float, seeds: int, seconds: float) -> Path:
+    main = {LIFTER_NAMES[k]: f"{LIFTER_NAMES[k]}: fine-tuned on stage-1 heatmaps" for k in LIFTER_NAMES}
+    coord, single, dual = main.values()
+    claims = [paired(dual, single, arms), paired(dual, coord, arms), paired(single, coord, arms)]
+    for name in LIFTER_NAMES.values():
+        claims.append(paired(f"{name}: pose-only, old depth-driven sigma", f"{name}: pose-only, new corruption", arms))
+        claims.append(paired(f"{name}: fine-tuned on stage-1 heatmaps", f"{name}: pose-only, on stage-1 heatmaps",
+                             arms))
+    claims += [paired(f"{dual}, lambda_hm {v:g}", dual, arms) for v in LAMBDA_HM_SWEEP]
+    figure = bar_figure(out / "figures" / "table2.png", arms, "Table 2 on synthetic data: MPJPE per arm "
+                        f"(bar: mean over {seeds} seeds, whisker: std, dots: seeds)")
+
+    def mean_of(arm: str, key: str) -> str:
+        return fmt_mean_std([results[arm][s][key] for s in results[arm]])
+
+    head = "| arm | MPJPE per seed | MPJPE | upper | lower | PA-MPJPE |\n|---|---|---|---|---|---|\n"
+    rows = "".join(f"| {arm} | {' / '.join(f'{v:.1f}' for v in arms[arm].values())} | {mean_of(arm, 'mpjpe_mm')} | "
+                   f"{mean_of(arm, 'upper_mm')} | {mean_of(arm, 'lower_mm')} | {mean_of(arm, 'pa_mpjpe_mm')} |\n"
+                   for arm in arms)
+    report = out / "report.md"
+    report.write_text(
+        "# Table 2 on stage-1 heatmaps (synthetic data, CPU-sized models, mm, Neck-relative)\n\n"
+        f"`egopose experiment table2 --out {out} --seeds {seeds}` in {seconds / 60:.1f} min. Heatmap stage "
+        f"(the common detector) test PCK@0.1 on the lifters' test subjects: {pck:.3f}. Mean +- std over seeds "
+        f"0..{seeds - 1}.\n\n" + head + rows + "\n## Paired differences (per seed, a - b)\n\n"
+        "A difference counts when every seed moves the same way and the mean exceeds its std; else no "
+        "difference.\n\n" + "".join(f"- {c.line()}\n" for c in claims)
+        + f"\n![table2]({figure.relative_to(out)})\n\nThe paper (xR-EgoPose test set):\n\n"
+        + format_table2(PAPER_TABLE2))
+    (out / "results.json").write_text(json.dumps({
+        "seeds": seeds, "minutes": seconds / 60, "detector_pck": pck, "arms": results,
+        "claims": [c.as_dict() for c in claims]}, indent=1) + "\n")
+    return report
 
 
 def mixing(out: Path, subjects: int = 24, frames: int = 1000, epochs: int = 6, batches: int = 200,
@@ -214,24 +324,45 @@ def demo_main(argv: list[str]) -> int:
     return 0
 
 
+QUICK_EXTRA = ["--data.image_size", "64", "--data.batches_per_epoch", "2", "--trainer.limit_val_batches", "2"]
+
+
 def experiment_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="egopose experiment", description="the paper's experiments on synthetic data",
-                                     formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+                                     formatter_class=argparse.ArgumentDefaultsHelpFormatter, epilog=(
+                                         "Arguments after -- go to every egopose fit / test (table2)."))
     parser.add_argument("name", choices=["table2", "mixing"],
-                        help="table2: coordinate / single / dual lifter; mixing: 3D alone vs 3D + 2D-only samples")
+                        help="table2: coordinate / single / dual lifter on stage-1 heatmaps, lambda_hm sweep, "
+                             "depth-leak controls; mixing: 3D alone vs 3D + 2D-only samples")
     parser.add_argument("--out", default=None, help="output folder, runs/<name> when None")
-    parser.add_argument("--subjects", type=int, default=24, help="pose-only subjects generated")
-    parser.add_argument("--frames", type=int, default=1000, help="frames per subject")
-    parser.add_argument("--epochs", type=int, default=6, help="training epochs per model")
-    parser.add_argument("--batches", type=int, default=200, help="training batches per epoch")
+    parser.add_argument("--seeds", type=int, default=3, help="seeds per arm (table2)")
+    parser.add_argument("--quick", action="store_true", help="a tiny size (64 px, a few steps, 2 seeds) for tests")
+    parser.add_argument("--detector-subjects", type=int, default=8,
+                        help="table2: rendered subjects the heatmap stage trains on")
+    parser.add_argument("--subjects", type=int, default=None,
+                        help="table2: rendered subjects for the lifters (10); mixing: pose-only subjects (24)")
+    parser.add_argument("--frames", type=int, default=None, help="frames per subject (table2: 100, mixing: 1000)")
+    parser.add_argument("--pose-subjects", type=int, default=20, help="table2: pose-only pre-training subjects")
+    parser.add_argument("--pose-frames", type=int, default=1000, help="table2: frames per pose-only subject")
+    parser.add_argument("--epochs", type=int, default=6, help="mixing: training epochs per model")
+    parser.add_argument("--batches", type=int, default=200, help="mixing: training batches per epoch")
     return parser
 
 
 def experiment_main(argv: list[str]) -> int:
     parser = experiment_parser()
-    a = parser.parse_args(argv)
-    run = {"table2": table2, "mixing": mixing}[a.name]
-    table = run(Path(a.out or f"runs/{a.name}"), a.subjects, a.frames, a.epochs, a.batches)
+    cut = argv.index("--") if "--" in argv else len(argv)
+    a, extra = parser.parse_args(argv[:cut]), argv[cut + 1:]
+    out = Path(a.out or f"runs/{a.name}")
+    if a.name == "table2":
+        size = dict(seeds=a.seeds, detector_subjects=a.detector_subjects, subjects=a.subjects or 10,
+                    frames=a.frames or 100, pose_subjects=a.pose_subjects, pose_frames=a.pose_frames)
+        if a.quick:
+            size = dict(seeds=2, detector_subjects=3, subjects=3, frames=4, pose_subjects=3, pose_frames=16)
+            extra = [*QUICK_EXTRA, *extra]
+        table = table2(out, **size, extra=extra)
+    else:
+        table = mixing(out, a.subjects or 24, a.frames or 1000, a.epochs, a.batches)
     print(table.read_text())
-    print(f"[experiment] table: {table}")
+    print(f"[experiment] report: {table}")
     return 0

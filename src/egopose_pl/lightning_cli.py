@@ -76,7 +76,7 @@ class PeriodicCheckpoint(ModelCheckpoint):
 
     def _save(self, trainer: Trainer) -> None:
         self.last_model_path = self.format_checkpoint_name({}, self.CHECKPOINT_NAME_LAST)  # before: it is saved state
-        trainer.save_checkpoint(self.last_model_path)
+        trainer.save_checkpoint(self.last_model_path, weights_only=False)  # full: optimiser and loops, to resume
         self._saved_step, self._saved = trainer.global_step, True
         if trainer.is_global_zero:
             for logger in trainer.loggers:
@@ -155,7 +155,7 @@ class SlurmRequeue(Callback):
         older = sorted(root.glob("hpc_ckpt_*.ckpt")) if root.is_dir() else []
         numbers = [int(m[1]) for p in older if (m := HPC_CHECKPOINT.fullmatch(p.name))]
         path = root / f"hpc_ckpt_{max(numbers, default=0) + 1}.ckpt"
-        trainer.save_checkpoint(path)
+        trainer.save_checkpoint(path, weights_only=False)  # full: the requeued job resumes from it
         if trainer.is_global_zero:
             for old in older:
                 old.unlink(missing_ok=True)

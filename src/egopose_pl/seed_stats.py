@@ -1,0 +1,87 @@
+"""Statistics over seeds for the experiments: per-arm mean +- std, paired per-seed differences with a verdict,
+and a bar figure. An arm's values are one number per seed, {seed: value}; two arms compared are paired by seed.
+
+A difference counts only when every seed moves the same way and the mean difference exceeds its standard
+deviation over seeds; otherwise it is reported as no difference (inside the spread).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import Mapping, Sequence
+
+
+def mean_std(values: Sequence[float]) -> tuple[float, float]:
+    """Mean and sample standard deviation (ddof 1; 0 for one value)."""
+    n = len(values)
+    if n == 0:
+        raise ValueError("no values")
+    mean = sum(values) / n
+    std = math.sqrt(sum((v - mean) ** 2 for v in values) / (n - 1)) if n > 1 else 0.0
+    return mean, std
+
+
+def fmt_mean_std(values: Sequence[float]) -> str:
+    mean, std = mean_std(values)
+    return f"{mean:.1f} +- {std:.1f}"
+
+
+@dataclass
+class Paired:
+    """`a` - `b` per seed (mm: negative means `a` has the lower error)."""
+
+    a: str
+    b: str
+    differences: dict[int, float]
+    mean: float
+    std: float
+    verdict: str  # "lower", "higher" (a's error against b's) or "no difference"
+
+    def line(self) -> str:
+        per_seed = " / ".join(f"{d:+.1f}" for d in self.differences.values())
+        what = {"lower": f"{self.a} lower than {self.b}", "higher": f"{self.a} higher than {self.b}",
+                "no difference": f"no difference between {self.a} and {self.b}"}[self.verdict]
+        return f"{what}: {self.mean:+.1f} +- {self.std:.1f} mm (per seed {per_seed})"
+
+    def as_dict(self) -> dict:
+        return {**asdict(self), "differences": {str(k): v for k, v in self.differences.items()}}
+
+
+def paired(a: str, b: str, arms: Mapping[str, Mapping[int, float]]) -> Paired:
+    """Per-seed differences arms[a] - arms[b] over the seeds both have, and the verdict (module docstring)."""
+    seeds = sorted(set(arms[a]) & set(arms[b]))
+    if not seeds:
+        raise ValueError(f"arms {a!r} and {b!r} share no seed")
+    diffs = {s: arms[a][s] - arms[b][s] for s in seeds}
+    mean, std = mean_std(list(diffs.values()))
+    same_sign = all(d < 0 for d in diffs.values()) or all(d > 0 for d in diffs.values())
+    verdict = "no difference"
+    if len(seeds) > 1 and same_sign and abs(mean) > std:
+        verdict = "lower" if mean < 0 else "higher"
+    return Paired(a, b, diffs, mean, std, verdict)
+
+
+def bar_figure(path: Path, arms: Mapping[str, Mapping[int, float]], title: str, ylabel: str = "MPJPE (mm)") -> Path:
+    """Horizontal bars (mean, +- std whiskers) with each seed's value as a dot, one row per arm; a PNG."""
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    names = list(arms)
+    fig, ax = plt.subplots(figsize=(8, 0.45 * len(names) + 1.2))
+    for i, name in enumerate(names):
+        values = list(arms[name].values())
+        mean, std = mean_std(values)
+        ax.barh(i, mean, xerr=std, color="#8fb3d9", capsize=3)
+        ax.plot(values, [i] * len(values), "k.", markersize=5)
+    ax.set_yticks(range(len(names)), names, fontsize=8)
+    ax.invert_yaxis()
+    ax.set_xlabel(ylabel)
+    ax.set_title(title, fontsize=9)
+    fig.tight_layout()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
