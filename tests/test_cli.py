@@ -527,6 +527,10 @@ def test_demo_runs_the_chain_and_writes_the_report(tmp_path):
     figures = [line for line in report.splitlines() if line.startswith("![")]
     assert "end to end (image -> 3D)" in report and "lifter fine-tuned on stage-1 heatmaps" in report and figures
     assert all((out / line.split("(")[1].rstrip(")")).is_file() for line in figures)
+    again = ok(egopose("demo", "--out", str(out), "--subjects", "3", "--frames", "2", "--pose-subjects", "3",
+                       "--pose-frames", "8", "--workers", "1", "--quiet", cwd=tmp_path, timeout=300))
+    assert "$ egopose fit" not in again.stdout and "$ egopose test" not in again.stdout  # every step was done
+    assert json.loads((out / "chain.json").read_text()) == chain
 
 
 # -- 7. what a newcomer meets: help, the README's DDP command, resume after max_steps, quiet logs ---------------

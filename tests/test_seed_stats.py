@@ -19,7 +19,7 @@ def test_paired_verdicts():
             "mixed": {0: 9.0, 1: 14.0, 2: 11.5}, "one seed": {0: 1.0}}
     lower = paired("a", "b", arms)
     assert lower.differences == {0: -3.0, 1: -2.0, 2: -4.0} and lower.mean == pytest.approx(-3.0)
-    assert lower.verdict == "lower" and "a lower than b: -3.0 +- 1.0 mm" in lower.line()
+    assert lower.verdict == "lower" and lower.line().startswith("MPJPE: a lower than b: -3.0 +- 1.0 mm")
     assert paired("b", "a", arms).verdict == "higher"
     # signs disagree across seeds: inside the spread
     assert paired("a", "mixed", arms).verdict == "no difference"
@@ -29,6 +29,8 @@ def test_paired_verdicts():
     arms["close"] = {0: 10.1, 1: 12.1, 2: 16.0}
     assert paired("a", "close", arms).verdict == "no difference"
     assert paired("a", "b", arms).as_dict()["differences"] == {"0": -3.0, "1": -2.0, "2": -4.0}
+    pck = paired("b", "a", {"a": {0: 0.5, 1: 0.6}, "b": {0: 0.55, 1: 0.66}}, metric="PCK", unit="", digits=3)
+    assert pck.verdict == "higher" and pck.line().startswith("PCK: b higher than a: +0.055 +- 0.007 ")
     with pytest.raises(ValueError, match="share no seed"):
         paired("a", "b", {"a": {0: 1.0}, "b": {1: 2.0}})
 

@@ -23,7 +23,7 @@ from typing import Sequence
 
 from .recipes.synthetic import generate
 from .report import PAPER_TABLE2, format_table2, normalize_results
-from .seed_stats import bar_figure, fmt_mean_std, paired
+from .seed_stats import bar_figure, fmt_mean_std, mean_std, paired
 
 CONF = Path(__file__).resolve().parents[2] / "conf"
 
@@ -259,31 +259,95 @@ def _table2_report(out: Path, arms: dict, results: dict, pck: float, seeds: int,
     return report
 
 
-def mixing(out: Path, subjects: int = 24, frames: int = 1000, epochs: int = 6, batches: int = 200,
-           workers: int = 2, quiet: bool = True) -> Path:
-    """Dual-branch lifter on 3D subjects alone vs the same plus as many 2D-only subjects."""
+MIXING_ARMS = {
+    "3D half": ("3d_half", 1),
+    "3D half + 2D-only half": ("mixed", 2),
+    "3D half, the mixed arm's steps": ("3d_half_long", 2),
+}  # arm -> (run folder, step multiple of the base budget)
+
+
+def mixing(out: Path, seeds: int = 3, subjects: int = 10, subjects_2d: int = 8, frames: int = 100,
+           pose_subjects: int = 20, pose_frames: int = 1000, heatmap_epochs: int = 6, e2e_epochs: int = 1,
+           workers: int = 2, quiet: bool = True, extra: Sequence[str] = ()) -> Path:
+    """2D-only samples through the images, the paper's egocentric protocol on synthetic data. The training
+    subjects with 3D (`subjects` rendered, ~70% of them train) and as many other rendered training subjects
+    with their 2D labels only (`subjects_2d`, their train split; use_3d false, so lambda_p is 0 for them).
+    Per seed: a pose-only dual lifter (conf/lifting_cpu.yaml), then per arm a heatmap stage
+    (conf/heatmap_cpu.yaml) and end to end (conf/end_to_end_cpu.yaml) from it and the lifter:
+    - "3D half": both stages on the 3D subjects alone (`heatmap_epochs` x 50 and `e2e_epochs` x 40 steps);
+    - "3D half + 2D-only half": both stages on both halves at weight 0.5 each and twice the steps, so the 3D
+      samples seen (and the 3D half's images) equal the first arm's in expectation;
+    - "3D half, the mixed arm's steps": the 3D subjects alone with the doubled steps, the control that
+      separates more steps from more 2D labels.
+    Tested on the 3D subjects' test split: end-to-end MPJPE, the heatmap stage's and the end-to-end PCK.
+    Writes report.md, results.json (every arm, every seed) and figures/; rerunning skips finished runs."""
+    start = time.time()
     shards = out / "data"
-    generate(shards / "with_3d", subjects // 2, frames, seed=3, pose_only=True, workers=workers)
-    generate(shards / "only_2d", subjects // 2, frames, seed=4, pose_only=True, workers=workers)
-    common = ["--trainer.max_epochs", str(epochs), "--data.batches_per_epoch", str(batches),
-              "--data.batch_size", "32", "--data.num_workers", "1", "--trainer.accelerator", "cpu",
-              "--trainer.precision", "32", *_no_progress_bar(quiet)]
-    three_d = {"name": "with_3d", "shards": [str(shards / "with_3d" / "train-*.tar")], "use_3d": True}
-    two_d = {"name": "only_2d", "shards": [str(shards / "only_2d" / "train-*.tar")], "use_3d": False}
-    evaluation = ["--data.val_sources", json.dumps([{"name": "with_3d", "augmentation": "none",
-                                                     "shards": [str(shards / "with_3d" / "val-*.tar")]}]),
-                  "--data.test_sources", json.dumps([{"name": "with_3d", "augmentation": "none",
-                                                      "shards": [str(shards / "with_3d" / "test-*.tar")]}])]
-    rows = {}
-    for name, sources in (("50% 3D", [three_d]),
-                          ("50% 3D + 50% 2D-only", [dict(three_d, weight=0.5), dict(two_d, weight=0.5)])):
-        tag = "mixed" if len(sources) > 1 else "3d_only"
-        rows[name] = fit_and_test("lifting.yaml", "data/synthetic_pose.yaml", out / tag, shards,
-                                  "--data.train_sources", json.dumps(sources), *evaluation, *common)
-    table = out / "mixing.md"
-    table.write_text("# Mixing 2D-only samples (dual-branch lifter, synthetic data, mm)\n\n"
-                     f"`egopose experiment mixing --out {out}`\n\n" + format_table2(rows) + "\n")
-    return table
+    print(f"[mixing] generating synthetic data under {shards}", flush=True)
+    generate(shards / "synthetic", subjects, frames, seed=30, workers=workers)
+    generate(shards / "only_2d", subjects_2d, frames, seed=31, workers=workers)
+    generate(shards / "synthetic_pose", pose_subjects, pose_frames, seed=32, pose_only=True, workers=workers)
+    extra = [*_no_progress_bar(quiet), *extra]
+    with_3d = _sources("synthetic", shards / "synthetic", "train", augmentation="fisheye", use_3d=True)
+    only_2d = _sources("only_2d", shards / "only_2d", "train", augmentation="fisheye", use_3d=False)
+    train = {"3d_half": with_3d, "3d_half_long": with_3d,
+             "mixed": [dict(with_3d[0], weight=0.5), dict(only_2d[0], weight=0.5)]}
+    log = RunLog("mixing", seeds * (1 + 2 * len(MIXING_ARMS)))
+    mpjpe: dict[str, dict[int, float]] = {}
+    pck: dict[str, dict[int, float]] = {}
+    results: dict[str, dict[str, dict]] = {}
+    for seed in range(seeds):
+        seeded = ["--seed_everything", str(seed), "--data.seed", str(seed), *extra]
+        lifter = out / f"seed{seed}" / "lifter"
+        log(f"seed {seed} pose-only lifter", fit_and_test, "lifting_cpu.yaml", "data/synthetic_pose.yaml", lifter,
+            shards, *seeded)
+        for arm, (folder, times) in MIXING_ARMS.items():
+            runs = out / f"seed{seed}" / folder
+            sources = ["--data.train_sources", json.dumps(train[folder])]
+            stage1 = log(f"seed {seed} {arm}: heatmap stage", fit_and_test, "heatmap_cpu.yaml", "data/synthetic.yaml",
+                         runs / "heatmap", shards, *sources, "--trainer.max_epochs", str(heatmap_epochs * times),
+                         *seeded)
+            e2e = log(f"seed {seed} {arm}: end to end", fit_and_test, "end_to_end_cpu.yaml", "data/synthetic.yaml",
+                      runs / "end_to_end", shards, *sources, "--trainer.max_epochs", str(e2e_epochs * times),
+                      "--model.init_args.heatmap_checkpoint", str(runs / "heatmap" / "checkpoints" / "best.ckpt"),
+                      "--model.init_args.lifter_checkpoint", str(lifter / "checkpoints" / "best.ckpt"), *seeded)
+            mpjpe.setdefault(arm, {})[seed] = e2e["mpjpe_mm"]
+            pck.setdefault(f"{arm}: heatmap stage", {})[seed] = stage1["pck"]
+            pck.setdefault(f"{arm}: end to end", {})[seed] = e2e["pck"]
+            results.setdefault(arm, {})[str(seed)] = {"heatmap stage": stage1, "end to end": e2e}
+    return _mixing_report(out, mpjpe, pck, results, seeds, time.time() - start)
+
+
+def _mixing_report(out: Path, mpjpe: dict, pck: dict, results: dict, seeds: int, seconds: float) -> Path:
+    base, mixed, long = MIXING_ARMS
+    as_pck = {"metric": "PCK@0.1", "unit": "", "digits": 3}
+    claims = [paired(mixed, base, mpjpe), paired(mixed, long, mpjpe), paired(long, base, mpjpe)]
+    for part in ("heatmap stage", "end to end"):
+        claims += [paired(f"{a}: {part}", f"{b}: {part}", pck, **as_pck) for a, b in ((mixed, base), (mixed, long))]
+    figures = [bar_figure(out / "figures" / "mixing_mpjpe.png", mpjpe, f"End-to-end MPJPE ({seeds} seeds)"),
+               bar_figure(out / "figures" / "mixing_pck.png", pck, f"PCK@0.1 ({seeds} seeds)", ylabel="PCK@0.1")]
+
+    def cells(values: dict[int, float], digits: int) -> str:
+        mean, std = mean_std(list(values.values()))
+        return f"{' / '.join(f'{v:.{digits}f}' for v in values.values())} | {mean:.{digits}f} +- {std:.{digits}f}"
+
+    rows = "".join(f"| {arm} | {cells(mpjpe[arm], 1)} | {cells(pck[f'{arm}: heatmap stage'], 3)} | "
+                   f"{cells(pck[f'{arm}: end to end'], 3)} |\n" for arm in mpjpe)
+    report = out / "report.md"
+    report.write_text(
+        "# 2D-only samples through the images (synthetic data, CPU-sized models)\n\n"
+        f"`egopose experiment mixing --out {out} --seeds {seeds}` in {seconds / 60:.1f} min. End-to-end MPJPE (mm, "
+        "Neck-relative) and PCK@0.1 on the 3D subjects' test frames, per seed and mean +- std.\n\n"
+        "| arm | MPJPE per seed | MPJPE | heatmap-stage PCK per seed | PCK | end-to-end PCK per seed | PCK |\n"
+        "|---|---|---|---|---|---|---|\n" + rows + "\n## Paired differences (per seed, a - b)\n\n"
+        "A difference counts when every seed moves the same way and the mean exceeds its std; else no "
+        "difference.\n\n" + "".join(f"- {c.line()}\n" for c in claims) + "\n"
+        + "".join(f"![{f.stem}]({f.relative_to(out)})\n" for f in figures)
+        + "\nThe paper (Table 4, xR-EgoPose test set): 68.0 mm without, 64.0 mm with the extra 2D data.\n")
+    (out / "results.json").write_text(json.dumps({
+        "seeds": seeds, "minutes": seconds / 60, "arms": results, "claims": [c.as_dict() for c in claims]},
+        indent=1) + "\n")
+    return report
 
 
 def demo_parser() -> argparse.ArgumentParser:
@@ -324,28 +388,31 @@ def demo_main(argv: list[str]) -> int:
     return 0
 
 
-QUICK_EXTRA = ["--data.image_size", "64", "--data.batches_per_epoch", "2", "--trainer.limit_val_batches", "2"]
+QUICK_EXTRA = ["--data.image_size", "64", "--data.batch_size", "4", "--data.batches_per_epoch", "2",
+               "--data.num_workers", "0", "--trainer.limit_val_batches", "2"]
 
 
 def experiment_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="egopose experiment", description="the paper's experiments on synthetic data",
                                      formatter_class=argparse.ArgumentDefaultsHelpFormatter, epilog=(
-                                         "Arguments after -- go to every egopose fit / test (table2)."))
+                                         "Arguments after -- go to every egopose fit / test."))
     parser.add_argument("name", choices=["table2", "mixing"],
                         help="table2: coordinate / single / dual lifter on stage-1 heatmaps, lambda_hm sweep, "
                              "depth-leak controls; mixing: 3D alone vs 3D + 2D-only samples")
     parser.add_argument("--out", default=None, help="output folder, runs/<name> when None")
-    parser.add_argument("--seeds", type=int, default=3, help="seeds per arm (table2)")
+    parser.add_argument("--seeds", type=int, default=3, help="seeds per arm")
     parser.add_argument("--quick", action="store_true", help="a tiny size (64 px, a few steps, 2 seeds) for tests")
     parser.add_argument("--detector-subjects", type=int, default=8,
                         help="table2: rendered subjects the heatmap stage trains on")
-    parser.add_argument("--subjects", type=int, default=None,
-                        help="table2: rendered subjects for the lifters (10); mixing: pose-only subjects (24)")
-    parser.add_argument("--frames", type=int, default=None, help="frames per subject (table2: 100, mixing: 1000)")
-    parser.add_argument("--pose-subjects", type=int, default=20, help="table2: pose-only pre-training subjects")
-    parser.add_argument("--pose-frames", type=int, default=1000, help="table2: frames per pose-only subject")
-    parser.add_argument("--epochs", type=int, default=6, help="mixing: training epochs per model")
-    parser.add_argument("--batches", type=int, default=200, help="mixing: training batches per epoch")
+    parser.add_argument("--subjects", type=int, default=10,
+                        help="rendered subjects with 3D (table2: the lifters'; mixing: about 70 percent of them train)")
+    parser.add_argument("--subjects-2d", type=int, default=8,
+                        help="mixing: rendered subjects whose training split gives the 2D-only samples")
+    parser.add_argument("--frames", type=int, default=100, help="frames per rendered subject")
+    parser.add_argument("--pose-subjects", type=int, default=20, help="pose-only subjects for the lifters")
+    parser.add_argument("--pose-frames", type=int, default=1000, help="frames per pose-only subject")
+    parser.add_argument("--heatmap-epochs", type=int, default=6,
+                        help="mixing: heatmap-stage epochs (x 50 steps) of the base arm, doubled in the others")
     return parser
 
 
@@ -355,14 +422,20 @@ def experiment_main(argv: list[str]) -> int:
     a, extra = parser.parse_args(argv[:cut]), argv[cut + 1:]
     out = Path(a.out or f"runs/{a.name}")
     if a.name == "table2":
-        size = dict(seeds=a.seeds, detector_subjects=a.detector_subjects, subjects=a.subjects or 10,
-                    frames=a.frames or 100, pose_subjects=a.pose_subjects, pose_frames=a.pose_frames)
+        size = dict(seeds=a.seeds, detector_subjects=a.detector_subjects, subjects=a.subjects, frames=a.frames,
+                    pose_subjects=a.pose_subjects, pose_frames=a.pose_frames)
         if a.quick:
             size = dict(seeds=2, detector_subjects=3, subjects=3, frames=4, pose_subjects=3, pose_frames=16)
             extra = [*QUICK_EXTRA, *extra]
         table = table2(out, **size, extra=extra)
     else:
-        table = mixing(out, a.subjects or 24, a.frames or 1000, a.epochs, a.batches)
+        size = dict(seeds=a.seeds, subjects=a.subjects, subjects_2d=a.subjects_2d, frames=a.frames,
+                    pose_subjects=a.pose_subjects, pose_frames=a.pose_frames, heatmap_epochs=a.heatmap_epochs)
+        if a.quick:
+            size = dict(seeds=2, subjects=3, subjects_2d=3, frames=4, pose_subjects=3, pose_frames=16,
+                        heatmap_epochs=1)
+            extra = [*QUICK_EXTRA, *extra]
+        table = mixing(out, **size, extra=extra)
     print(table.read_text())
     print(f"[experiment] report: {table}")
     return 0

@@ -30,27 +30,32 @@ def fmt_mean_std(values: Sequence[float]) -> str:
 
 @dataclass
 class Paired:
-    """`a` - `b` per seed (mm: negative means `a` has the lower error)."""
+    """`a` - `b` per seed of one metric (MPJPE in mm: negative means `a` has the lower error)."""
 
     a: str
     b: str
     differences: dict[int, float]
     mean: float
     std: float
-    verdict: str  # "lower", "higher" (a's error against b's) or "no difference"
+    verdict: str  # "lower", "higher" (a's value against b's) or "no difference"
+    metric: str = "MPJPE"
+    unit: str = "mm"
+    digits: int = 1
 
     def line(self) -> str:
-        per_seed = " / ".join(f"{d:+.1f}" for d in self.differences.values())
+        f = self.digits
+        per_seed = " / ".join(f"{d:+.{f}f}" for d in self.differences.values())
         what = {"lower": f"{self.a} lower than {self.b}", "higher": f"{self.a} higher than {self.b}",
                 "no difference": f"no difference between {self.a} and {self.b}"}[self.verdict]
-        return f"{what}: {self.mean:+.1f} +- {self.std:.1f} mm (per seed {per_seed})"
+        return f"{self.metric}: {what}: {self.mean:+.{f}f} +- {self.std:.{f}f} {self.unit} (per seed {per_seed})"
 
     def as_dict(self) -> dict:
         return {**asdict(self), "differences": {str(k): v for k, v in self.differences.items()}}
 
 
-def paired(a: str, b: str, arms: Mapping[str, Mapping[int, float]]) -> Paired:
-    """Per-seed differences arms[a] - arms[b] over the seeds both have, and the verdict (module docstring)."""
+def paired(a: str, b: str, arms: Mapping[str, Mapping[int, float]], **metric) -> Paired:
+    """Per-seed differences arms[a] - arms[b] over the seeds both have, and the verdict (module docstring).
+    `metric`: Paired's metric / unit / digits for another measure than MPJPE in mm."""
     seeds = sorted(set(arms[a]) & set(arms[b]))
     if not seeds:
         raise ValueError(f"arms {a!r} and {b!r} share no seed")
@@ -60,7 +65,7 @@ def paired(a: str, b: str, arms: Mapping[str, Mapping[int, float]]) -> Paired:
     verdict = "no difference"
     if len(seeds) > 1 and same_sign and abs(mean) > std:
         verdict = "lower" if mean < 0 else "higher"
-    return Paired(a, b, diffs, mean, std, verdict)
+    return Paired(a, b, diffs, mean, std, verdict, **metric)
 
 
 def bar_figure(path: Path, arms: Mapping[str, Mapping[int, float]], title: str, ylabel: str = "MPJPE (mm)") -> Path:

@@ -1,0 +1,39 @@
+"""`egopose experiment table2 --quick` end to end through the real CLI: every arm over every seed in
+results.json, the report with its paired claims and figure, and a rerun that skips every finished run."""
+
+import json
+import math
+
+import pytest
+from test_cli import egopose, ok
+
+from egopose_pl.experiments import LAMBDA_HM_SWEEP, LIFTER_NAMES
+
+
+@pytest.mark.slow
+def test_table2_quick_writes_every_arm_and_seed_and_resumes(tmp_path):
+    out = tmp_path / "table2"
+    proc = ok(egopose("experiment", "table2", "--quick", "--out", str(out), cwd=tmp_path, timeout=1200))
+    runs = 2 + 2 * (4 * len(LIFTER_NAMES) + len(LAMBDA_HM_SWEEP))
+    assert f"[table2] {runs}/{runs} " in proc.stdout
+    results = json.loads((out / "results.json").read_text())
+    assert results["seeds"] == 2 and 0 <= results["detector_pck"] <= 1
+    arms = results["arms"]
+    assert len(arms) == 4 * len(LIFTER_NAMES) + len(LAMBDA_HM_SWEEP)
+    for arm, per_seed in arms.items():
+        assert sorted(per_seed) == ["0", "1"], arm
+        assert all(math.isfinite(r["mpjpe_mm"]) and r["samples"] > 0 for r in per_seed.values()), arm
+    # the fine-tuned and the pose-only-on-stage-1 arms are tested on the same stage-1 test frames
+    dual = LIFTER_NAMES["dual"]
+    assert arms[f"{dual}: fine-tuned on stage-1 heatmaps"]["0"]["samples"] == \
+        arms[f"{dual}: pose-only, on stage-1 heatmaps"]["0"]["samples"]
+    claims = results["claims"]
+    assert {c["verdict"] for c in claims} <= {"lower", "higher", "no difference"}
+    assert {(c["a"], c["b"]) for c in claims} >= {(f"{dual}: fine-tuned on stage-1 heatmaps",
+                                                  f"{LIFTER_NAMES['single']}: fine-tuned on stage-1 heatmaps")}
+    report = (out / "report.md").read_text()
+    assert "## Paired differences" in report and "The paper (xR-EgoPose test set)" in report
+    assert (out / "figures" / "table2.png").is_file() and "![table2](figures/table2.png)" in report
+    again = ok(egopose("experiment", "table2", "--quick", "--out", str(out), cwd=tmp_path, timeout=600))
+    assert "$ egopose fit" not in again.stdout and "$ egopose test" not in again.stdout
+    assert json.loads((out / "results.json").read_text())["arms"] == arms
