@@ -1,0 +1,3 @@
+from egopose_pl.recipes.egopw import main
+
+raise SystemExit(main())

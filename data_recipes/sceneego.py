@@ -1,0 +1,3 @@
+from egopose_pl.recipes.sceneego import main
+
+raise SystemExit(main())
