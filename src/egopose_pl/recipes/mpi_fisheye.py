@@ -20,6 +20,7 @@ from typing import Any
 
 import numpy as np
 
+from .. import safe_pickle
 from ..camera import OCam, ocam_from_json
 from ..data.sample import Sample, make_meta
 from ..data.shards import Skip
@@ -62,6 +63,18 @@ def read_json_ints(path: Path, keys: tuple[str, ...]) -> dict[str, int]:
         if type(d.get(k)) is not int:
             raise InputError(f"{path}: key {k!r} must be an integer, got {d.get(k)!r}")
     return {k: d[k] for k in keys}
+
+
+def load_entries(path: Path) -> list[dict]:
+    """A label pickle (SceneEgo, EgoPW) as a list of dicts, read with the restricted
+    unpickler; InputError naming the file and the entry."""
+    entries = safe_pickle.load(path)
+    if not isinstance(entries, list):
+        raise InputError(f"{path}: expected a list of per-frame dicts, got {type(entries).__name__}")
+    for i, e in enumerate(entries):
+        if not isinstance(e, dict):
+            raise InputError(f"{path}: entry {i} is a {type(e).__name__}, not a dict")
+    return entries
 
 
 def pose15(value: Any, scale: float = 1.0) -> np.ndarray | None:
