@@ -67,3 +67,14 @@ def one_thread():
     torch.set_num_threads(1)
     yield
     torch.set_num_threads(n)
+
+
+def save_stage(model, path, batch):
+    """`model` after one real training step on `batch` on the CPU, saved (weights only) to `path`; returns path."""
+    import lightning.pytorch as pl
+
+    trainer = pl.Trainer(max_steps=1, logger=False, enable_checkpointing=False, enable_progress_bar=False,
+                         enable_model_summary=False, accelerator="cpu", default_root_dir=path.parent)
+    trainer.fit(model, loader([batch]))
+    trainer.save_checkpoint(path, weights_only=True)
+    return path

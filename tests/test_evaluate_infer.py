@@ -3,12 +3,11 @@
 import json
 
 import cv2
-import lightning.pytorch as pl
 import numpy as np
 import pytest
 import torch
 from conftest import write_fisheye_shards
-from stage_batches import loader, make_batch
+from stage_batches import make_batch, save_stage
 
 from egopose_pl import evaluate, infer
 from egopose_pl.camera import synthetic_equidistant_camera
@@ -21,14 +20,6 @@ from egopose_pl.stages import EndToEnd, HeatmapStage, LiftingStage, load_stage
 S = 64  # tiny input: 7x7 heatmaps
 
 
-def _save(model, path, batch):
-    trainer = pl.Trainer(max_steps=1, logger=False, enable_checkpointing=False, enable_progress_bar=False,
-                         enable_model_summary=False, accelerator="cpu", default_root_dir=path.parent)
-    trainer.fit(model, loader([batch]))
-    trainer.save_checkpoint(path, weights_only=True)
-    return path
-
-
 @pytest.fixture(scope="module")
 def work(tmp_path_factory):
     torch.manual_seed(0)
@@ -36,10 +27,10 @@ def work(tmp_path_factory):
     shards, keys = write_fisheye_shards(d / "shards", n_shards=2, per_shard=3, size=S)
     batch = make_batch(2, image_size=S)
     ck = {
-        "lift": _save(LiftingStage(image_size=S, lifter=LifterConfig(hidden=32)), d / "lift.ckpt", batch),
-        "e2e": _save(EndToEnd(image_size=S, heatmap_net=HeatmapNetConfig(18, 16), lifter=LifterConfig(hidden=32)),
+        "lift": save_stage(LiftingStage(image_size=S, lifter=LifterConfig(hidden=32)), d / "lift.ckpt", batch),
+        "e2e": save_stage(EndToEnd(image_size=S, heatmap_net=HeatmapNetConfig(18, 16), lifter=LifterConfig(hidden=32)),
                      d / "e2e.ckpt", batch),
-        "hm": _save(HeatmapStage(image_size=S, heatmap_net=HeatmapNetConfig(18, 16)), d / "hm.ckpt", batch),
+        "hm": save_stage(HeatmapStage(image_size=S, heatmap_net=HeatmapNetConfig(18, 16)), d / "hm.ckpt", batch),
     }
     camera = synthetic_equidistant_camera(S, 190.0)
     (d / "camera.json").write_text(json.dumps(camera.to_dict()))

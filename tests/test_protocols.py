@@ -89,3 +89,15 @@ def test_reference_bone_lengths_forms():
         P.reference_bone_lengths(np.zeros((16, 3)))
     with pytest.raises(ValueError, match=r"\(N, 15, 3\)"):
         P.mo2cap2_errors(np.zeros((1, 16, 3)), np.zeros((1, 16, 3)))
+
+
+def test_sceneego_groups_by_sequence_with_the_same_metrics(tmp_path):
+    target = np.stack([POSE, POSE])
+    pred = target + np.array([[0.01, 0, 0], [0.03, 0, 0]])[:, None]
+    r = P.mo2cap2_errors(pred, target, ["new_jian1", "new_diogo1"], group=P.PROTOCOL_GROUPS["sceneego"])
+    assert "per_action" not in r and set(r["per_sequence"]) == {"new_jian1", "new_diogo1"}
+    assert r["per_sequence"]["new_diogo1"]["mpjpe_mm"] == pytest.approx(30.0)
+    assert r["mpjpe_mm"] == pytest.approx(P.mo2cap2_errors(pred, target)["mpjpe_mm"])
+    paths = P.write_protocol_report(r, tmp_path, "t", "sceneego")
+    assert paths["md"].name == "sceneego.md" and "| sequence | samples |" in paths["md"].read_text()
+    assert "| new_diogo1 | 1 | 30.0 |" in paths["md"].read_text()

@@ -105,3 +105,36 @@ def test_bad_inputs_name_file_and_key(dataset, tmp_path, capsys):
     broken.write_text(json.dumps({"size": [1280, 1024]}))
     assert main(["--root", str(root), "--calibration", str(broken), "--out", str(tmp_path / "o2")]) == 2
     assert "calib.json: calibration lacks key 'polynomialC2W'" in capsys.readouterr().err
+
+
+def test_evaluate_mo2cap2_and_sceneego_protocols_on_the_miniature(dataset, tmp_path, capsys):
+    """`egopose evaluate --protocol mo2cap2` (and sceneego) with a tiny end-to-end checkpoint on the recipe's
+    shards: the ocam samples go through the datamodule; the number is meaningless, the path is what is tested."""
+    import torch
+    from stage_batches import make_batch, save_stage
+
+    from egopose_pl import evaluate
+    from egopose_pl.models import HeatmapNetConfig, LifterConfig
+    from egopose_pl.stages import EndToEnd
+
+    root, calib, expected = dataset
+    shards = tmp_path / "shards"
+    assert main(["--root", str(root), "--calibration", str(calib), "--out", str(shards)]) == 0
+    torch.manual_seed(0)
+    ckpt = save_stage(EndToEnd(image_size=64, heatmap_net=HeatmapNetConfig(18, 16), lifter=LifterConfig(hidden=32)),
+                      tmp_path / "e2e.ckpt", make_batch(2, image_size=64))
+    out = tmp_path / "eval"
+    capsys.readouterr()
+    assert evaluate.main([str(ckpt), str(shards), "--out", str(out), "--protocol", "mo2cap2"]) == 0
+    assert f"{len(expected)} samples" in capsys.readouterr().out
+    data = json.loads((out / "mo2cap2.json").read_text())
+    assert data["samples"] == len(expected) and data["skipped"] == {"no 3D": 0, "a Mo2Cap2 joint unknown": 0}
+    assert set(data["per_action"]) == {"walking", "crawling"}  # the two frames without an action: in All only
+    assert data["per_action"]["walking"]["samples"] == 4 and data["per_action"]["crawling"]["samples"] == 2
+    assert np.isfinite(data["mpjpe_mm"]) and data["pa_mpjpe_mm"] < data["mpjpe_mm"]
+    assert "| crawling | 2 |" in (out / "mo2cap2.md").read_text()
+    assert evaluate.main([str(ckpt), str(shards), "--out", str(out), "--protocol", "sceneego"]) == 0
+    scene = json.loads((out / "sceneego.json").read_text())
+    assert {k: v["samples"] for k, v in scene["per_sequence"].items()} == {"weipeng_studio": 4, "olek_outdoor": 4}
+    assert scene["mpjpe_mm"] == pytest.approx(data["mpjpe_mm"])  # the same metric, other groups
+    assert "| olek_outdoor | 4 |" in (out / "sceneego.md").read_text()

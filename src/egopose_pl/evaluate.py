@@ -10,6 +10,7 @@ prediction is scored as output against the Neck-relative ground truth; --recente
 `--protocol mo2cap2` scores a 3D stage by the Mo2Cap2 protocol instead (protocols.py: the 15 Mo2Cap2 joints taken
 from our 16 by name, MPJPE / PA-MPJPE / BA-MPJPE per action and upper / lower), writing predictions.npz,
 mo2cap2.json and mo2cap2.md; samples without 3D or with any of the 15 joints unknown are counted and left out.
+`--protocol sceneego` is the same on the same 15 joints, per sequence (sceneego.json, sceneego.md).
 """
 
 from __future__ import annotations
@@ -39,12 +40,13 @@ def load_reference(path: str | Path):
 
 
 def mo2cap2_protocol(model, checkpoint: Path, urls: list[str], dm, trainer, writer, out_dir: Path,
-                     bone_lengths=None, scale: bool = True) -> tuple[dict, dict[str, Path]]:
-    """Predict every sample of `urls` (`writer`: the trainer's PosePredictionWriter), score the Mo2Cap2 protocol
-    against the samples' own 3D (Neck-relative), per the samples' `action`; write the report into `out_dir`."""
+                     bone_lengths=None, scale: bool = True, protocol: str = "mo2cap2") -> tuple[dict, dict[str, Path]]:
+    """Predict every sample of `urls` (`writer`: the trainer's PosePredictionWriter), score the Mo2Cap2 (or
+    SceneEgo) protocol against the samples' own 3D (Neck-relative), per the samples' `action` (`sequence`);
+    write the report into `out_dir`."""
     from .data.sample import decode
     from .data.shards import iter_raw_samples
-    from .protocols import mo2cap2_errors, to_mo2cap2, write_mo2cap2_report
+    from .protocols import PROTOCOL_GROUPS, mo2cap2_errors, to_mo2cap2, write_protocol_report
     from .skeleton import OURS_OF_MO2CAP2, ROOT_IDX
 
     trainer.predict(model, datamodule=dm, return_predictions=False)
@@ -62,13 +64,15 @@ def mo2cap2_protocol(model, checkpoint: Path, urls: list[str], dm, trainer, writ
                 continue
             pred.append(predicted[sample.key])
             target.append(sample.pose3d - sample.pose3d[ROOT_IDX])
-            actions.append(sample.meta.get("action"))
+            actions.append(sample.meta.get(PROTOCOL_GROUPS[protocol]))
     if not pred:
         raise ValueError(f"no sample in {' '.join(urls)} has the 15 Mo2Cap2 joints' 3D ({skipped})")
-    result = mo2cap2_errors(to_mo2cap2(np.stack(pred)), to_mo2cap2(np.stack(target)), actions, bone_lengths, scale)
-    result = {**result, "skipped": skipped, "procrustes_scale": scale, "bone_lengths": bone_lengths is not None,
+    result = mo2cap2_errors(to_mo2cap2(np.stack(pred)), to_mo2cap2(np.stack(target)), actions, bone_lengths, scale,
+                            PROTOCOL_GROUPS[protocol])
+    result = {**result, "protocol": protocol, "skipped": skipped, "procrustes_scale": scale,
+              "bone_lengths": bone_lengths is not None,
               "checkpoint": str(checkpoint), "stage": type(model).__name__}
-    paths = write_mo2cap2_report(result, out_dir, f"{type(model).__name__} {checkpoint.name}")
+    paths = write_protocol_report(result, out_dir, f"{type(model).__name__} {checkpoint.name}", protocol)
     return result, {"predictions": writer.path, **paths}
 
 
@@ -79,8 +83,8 @@ def evaluate(checkpoint: str | Path, shards: list[str], out_dir: str | Path | No
              bone_lengths=None, procrustes_scale: bool = True) -> tuple[dict, dict[str, Path]]:
     """Test the stage saved in `checkpoint` on `shards`; returns (normalised results, written paths).
     `recenter`: score each predicted pose moved onto its own Neck (default: as predicted, the Neck's error kept).
-    `protocol="mo2cap2"`: `mo2cap2_protocol` with `bone_lengths` (a reference pose or lengths; None: no BA-MPJPE)
-    and `procrustes_scale`; returns its result dict.
+    `protocol="mo2cap2"` / `"sceneego"`: `mo2cap2_protocol` with `bone_lengths` (a reference pose or lengths;
+    None: no BA-MPJPE) and `procrustes_scale`; returns its result dict.
 
     Raises FileNotFoundError (a missing checkpoint or shard) and InputError (a bad checkpoint, shards holding no
     sample, a bad sample: SampleError); nothing is written then.
@@ -109,15 +113,17 @@ def evaluate(checkpoint: str | Path, shards: list[str], out_dir: str | Path | No
                            image_size=model.image_size, sigma=sigma, pose_only=not model.reads_images)
     out_dir = Path(out_dir) if out_dir else checkpoint.parent / f"eval_{checkpoint.stem}"
     writer = PosePredictionWriter(str(out_dir))
-    if protocol == "mo2cap2" and not hasattr(model, "test_pose_metrics"):
-        raise ValueError(f"{checkpoint}: {type(model).__name__} predicts no 3D; --protocol mo2cap2 does not apply")
+    fifteen = protocol in ("mo2cap2", "sceneego")
+    if fifteen and not hasattr(model, "test_pose_metrics"):
+        raise ValueError(f"{checkpoint}: {type(model).__name__} predicts no 3D; --protocol {protocol} does not apply")
     trainer = pl.Trainer(accelerator=accelerator, devices=1, logger=False, enable_checkpointing=False,
-                         callbacks=[writer] if protocol == "mo2cap2" else [],
+                         callbacks=[writer] if fifteen else [],
                          enable_model_summary=False, enable_progress_bar=sys.stderr.isatty(),
                          default_root_dir=out_dir, limit_test_batches=limit_batches,
                          limit_predict_batches=limit_batches)
-    if protocol == "mo2cap2":
-        return mo2cap2_protocol(model, checkpoint, urls, dm, trainer, writer, out_dir, bone_lengths, procrustes_scale)
+    if fifteen:
+        return mo2cap2_protocol(model, checkpoint, urls, dm, trainer, writer, out_dir, bone_lengths, procrustes_scale,
+                                protocol)
     logged = trainer.test(model, datamodule=dm, verbose=False)
     losses = {k.replace("/", "_"): float(v) for k, v in (logged[0] if logged else {}).items()
               if "loss" in k or "mse" in k}
@@ -151,21 +157,22 @@ def main(argv: list[str]) -> int:
     parser.add_argument("--recenter", action="store_true",
                         help="move each predicted pose onto its own Neck before scoring (Neck error 0); default: the "
                              "prediction as output against the Neck-relative ground truth, as the paper's table")
-    parser.add_argument("--protocol", choices=("xr_egopose", "mo2cap2"), default="xr_egopose",
+    parser.add_argument("--protocol", choices=("xr_egopose", "mo2cap2", "sceneego"), default="xr_egopose",
                         help="mo2cap2: the 15 Mo2Cap2 joints by name, MPJPE / PA-MPJPE / BA-MPJPE per action, upper "
-                             "0-6 / lower 7-14 (mo2cap2.json, mo2cap2.md)")
-    parser.add_argument("--bone-lengths", help="mo2cap2: reference for BA-MPJPE, a (15, 3) Mo2Cap2 pose or 14 bone "
-                                               "lengths in metres (.npy or JSON); without it no BA-MPJPE")
+                             "0-6 / lower 7-14 (mo2cap2.json, mo2cap2.md); sceneego: the same per sequence "
+                             "(sceneego.json, sceneego.md)")
+    parser.add_argument("--bone-lengths", help="mo2cap2 / sceneego: reference for BA-MPJPE, a (15, 3) Mo2Cap2 pose "
+                                               "or 14 bone lengths in metres (.npy or JSON); without it no BA-MPJPE")
     parser.add_argument("--no-procrustes-scale", action="store_true",
-                        help="mo2cap2: rigid Procrustes (rotation + translation); default: with scale, as the "
-                             "authors' Python code")
+                        help="mo2cap2 / sceneego: rigid Procrustes (rotation + translation); default: with scale, "
+                             "as the authors' Python code")
     args = parser.parse_args(argv)
 
     from .data.sample import SampleError
 
     try:
-        if args.protocol != "mo2cap2" and (args.bone_lengths or args.no_procrustes_scale):
-            raise ValueError("--bone-lengths and --no-procrustes-scale belong to --protocol mo2cap2")
+        if args.protocol == "xr_egopose" and (args.bone_lengths or args.no_procrustes_scale):
+            raise ValueError("--bone-lengths and --no-procrustes-scale belong to --protocol mo2cap2 or sceneego")
         reference = load_reference(args.bone_lengths) if args.bone_lengths else None
         results, paths = evaluate(args.checkpoint, args.shards, args.out, args.batch_size, args.num_workers,
                                   args.sigma, args.official_counting, args.accelerator, args.limit_batches,

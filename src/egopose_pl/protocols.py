@@ -9,6 +9,9 @@ them, each frame aligned on its own:
 - BA-MPJPE: both poses' bones first set to reference lengths along the parent chain (the root kept, each
   bone's direction kept), then the same Procrustes.
 Reported overall, upper body (joints 0-6), lower body (7-14) and per action (the dataset's own labels).
+
+SceneEgo (Wang et al. 2023, utils/calculate_errors.py): the same 15 joints and the same three metrics (MPJPE
+without alignment, PA-MPJPE, BA-MPJPE), reported per sequence (SceneEgo has no action labels).
 """
 
 from __future__ import annotations
@@ -21,6 +24,9 @@ import numpy as np
 
 from .metrics import joint_errors, procrustes_align
 from .skeleton import MO2CAP2_JOINTS, MO2CAP2_LOWER, MO2CAP2_PARENTS, MO2CAP2_UPPER, OURS_OF_MO2CAP2, indices
+
+# protocol -> the Sample json field its per-group rows are keyed by
+PROTOCOL_GROUPS: dict[str, str] = {"mo2cap2": "action", "sceneego": "sequence"}
 
 
 def to_mo2cap2(poses: np.ndarray) -> np.ndarray:
@@ -53,13 +59,13 @@ def rescale_bones(poses: np.ndarray, lengths: np.ndarray) -> np.ndarray:
 
 
 def mo2cap2_errors(pred: np.ndarray, target: np.ndarray, actions: Sequence[str | None] | None = None,
-                   bone_lengths=None, scale: bool = True) -> dict:
-    """The Mo2Cap2 protocol on (N, 15, 3) Mo2Cap2-order poses in metres -> errors in mm.
+                   bone_lengths=None, scale: bool = True, group: str = "action") -> dict:
+    """The Mo2Cap2 (and SceneEgo) protocol on (N, 15, 3) Mo2Cap2-order poses in metres -> errors in mm.
 
-    actions: (N,) labels (None: no action; counted in the totals only). bone_lengths: anything
-    `reference_bone_lengths` takes (metres); BA-MPJPE is left out without it. Returns {"samples",
+    actions: (N,) labels of the `group` field (None: no label; counted in the totals only). bone_lengths:
+    anything `reference_bone_lengths` takes (metres); BA-MPJPE is left out without it. Returns {"samples",
     "mpjpe_mm", "pa_mpjpe_mm", ["ba_mpjpe_mm"], each also as "<metric>_upper" / "<metric>_lower", and
-    "per_action": {action: {the same keys}}}.
+    "per_<group>": {label: {the same keys}}}.
     """
     pred, target = np.asarray(pred, np.float64), np.asarray(target, np.float64)
     if pred.shape != target.shape or pred.shape[1:] != (len(MO2CAP2_JOINTS), 3):
@@ -86,22 +92,24 @@ def mo2cap2_errors(pred: np.ndarray, target: np.ndarray, actions: Sequence[str |
     labels = np.array([a if a is not None else "" for a in actions] if actions is not None else [""] * len(pred))
     if len(labels) != len(pred):
         raise ValueError(f"{len(labels)} action labels for {len(pred)} poses")
-    result["per_action"] = {a: summary(labels == a) for a in sorted(set(labels.tolist()) - {""})}
+    result[f"per_{group}"] = {a: summary(labels == a) for a in sorted(set(labels.tolist()) - {""})}
     return result
 
 
-def write_mo2cap2_report(result: dict, out_dir, title: str) -> dict[str, Path]:
-    """`mo2cap2_errors` output -> mo2cap2.json and mo2cap2.md (one row per action, then All) in `out_dir`."""
+def write_protocol_report(result: dict, out_dir, title: str, protocol: str = "mo2cap2") -> dict[str, Path]:
+    """`mo2cap2_errors` output of `protocol` (PROTOCOL_GROUPS) -> <protocol>.json and <protocol>.md (one row per
+    action / sequence, then All) in `out_dir`."""
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
-    paths = {"json": out_dir / "mo2cap2.json", "md": out_dir / "mo2cap2.md"}
+    group = PROTOCOL_GROUPS[protocol]
+    paths = {"json": out_dir / f"{protocol}.json", "md": out_dir / f"{protocol}.md"}
     paths["json"].write_text(json.dumps({"title": title, **result}, indent=2) + "\n")
     metrics = [m for m in ("mpjpe", "pa_mpjpe", "ba_mpjpe") if f"{m}_mm" in result]
     cols = [f"{m}{part}" for m in metrics for part in ("", "_upper", "_lower")]
-    lines = [f"# {title}", "", "Mo2Cap2 protocol, 15 joints, mm (upper: joints 0-6, lower: 7-14).", "",
-             "| action | samples | " + " | ".join(c.replace("_", " ") for c in cols) + " |",
+    lines = [f"# {title}", "", f"{protocol} protocol, 15 Mo2Cap2 joints, mm (upper: joints 0-6, lower: 7-14).", "",
+             f"| {group} | samples | " + " | ".join(c.replace("_", " ") for c in cols) + " |",
              "|---" * (len(cols) + 2) + "|"]
-    for name, row in [*result["per_action"].items(), ("All", result)]:
+    for name, row in [*result[f"per_{group}"].items(), ("All", result)]:
         lines.append(f"| {name} | {row['samples']} | " + " | ".join(f"{row[c + '_mm']:.1f}" for c in cols) + " |")
     paths["md"].write_text("\n".join(lines) + "\n")
     return paths
