@@ -101,3 +101,32 @@ def test_sceneego_groups_by_sequence_with_the_same_metrics(tmp_path):
     paths = P.write_protocol_report(r, tmp_path, "t", "sceneego")
     assert paths["md"].name == "sceneego.md" and "| sequence | samples |" in paths["md"].read_text()
     assert "| new_diogo1 | 1 | 30.0 |" in paths["md"].read_text()
+
+
+def test_h36m_from_our_joints_by_name_pelvis_between_the_hips():
+    ours = RNG.uniform(-0.5, 0.5, (1, 16, 3))
+    h36m, known = P.to_h36m(ours)
+    assert [n for n, k in zip(sk.H36M_JOINTS, known) if not k] == ["spine", "neck_base"]
+    for mine, theirs in (("Neck", "thorax"), ("Head", "head"), ("LeftHand", "L_wrist"), ("RightFoot", "R_foot")):
+        assert np.allclose(h36m[0, sk.H36M_JOINTS.index(theirs)], ours[0, sk.JOINTS.index(mine)])
+    hips = ours[0, [sk.JOINTS.index("LeftUpLeg"), sk.JOINTS.index("RightUpLeg")]]
+    assert np.allclose(h36m[0, sk.H36M_JOINTS.index("pelvis")], hips.mean(0))
+
+
+def test_h36m_protocols_pelvis_relative_and_procrustes():
+    target = RNG.uniform(-0.5, 0.5, (2, 17, 3))
+    shifted = target + [0.3, -0.2, 1.0]  # a translation: nothing after moving onto the pelvis
+    r = P.h36m_errors(shifted, target, ["Walking", "Eating"])
+    assert r["mpjpe_mm"] == pytest.approx(0.0, abs=1e-9) and r["samples"] == 2
+    pred = target.copy()
+    pred[1, 5] += [0.0, 0.017, 0.0]  # one joint of the Eating frame 17 mm off
+    r = P.h36m_errors(pred, target, ["Walking", "Eating"])
+    assert r["per_action"]["Eating"]["mpjpe_mm"] == pytest.approx(1.0) and r["per_action"]["Walking"]["mpjpe_mm"] == 0
+    assert r["mean_over_actions"]["mpjpe_mm"] == pytest.approx(0.5)
+    scored = np.ones(17, bool)
+    scored[[7, 9]] = False  # spine, neck_base: averaged over the other 15
+    assert P.h36m_errors(pred, target, ["Walking", "Eating"], scored)["per_action"]["Eating"]["mpjpe_mm"] == \
+        pytest.approx(17.0 / 15)
+    scaled = 1.5 * (target - target[:, :1])  # a similarity: protocol 2 removes it, protocol 1 does not
+    r = P.h36m_errors(scaled, target, ["Walking", "Eating"])
+    assert r["pa_mpjpe_mm"] == pytest.approx(0.0, abs=1e-6) and r["mpjpe_mm"] > 10

@@ -103,6 +103,7 @@ def test_protocol1_samples_match(fixture, tmp_path):
             np.testing.assert_allclose(s.pose3d[JOINTS.index(ours)], t["xyz"][H36M_JOINTS.index(theirs)], atol=1e-6)
         assert not s.pose3d_mask[toes].any() and s.pose3d_mask.sum() == 14
         assert (s.pose3d[toes] == 0).all()
+        np.testing.assert_allclose(s.pose3d_h36m, t["xyz"], atol=1e-6)  # the 17 joints kept for the protocol
         # the stored 2D is the stored camera's projection of the stored 3D
         cam = s.camera
         assert cam.model == "pinhole" and cam.width == cam.height == 64
@@ -162,3 +163,37 @@ def test_test_stride_and_errors(fixture, tmp_path, capsys):
              scale=np.ones(2), S=np.zeros((2, 17, 4)))
     fails("obj.npz.*imgname.*pickled", "--npz", str(tmp_path / "obj.npz"), "--images", str(root), "--out",
           str(tmp_path / "b"), "--cameras", str(root / "cameras.json"))
+
+
+def test_evaluate_h36m_protocol_on_the_recipe_shards(fixture, tmp_path, capsys):
+    """`egopose evaluate --protocol h36m` with a tiny end-to-end checkpoint: protocol 1 and 2 per action against the
+    kept 17 joints, equal to h36m_errors on the written predictions (the number is meaningless, the path is tested)."""
+    import torch
+    from stage_batches import make_batch, save_stage
+
+    from egopose_pl import evaluate
+    from egopose_pl.models import HeatmapNetConfig, LifterConfig
+    from egopose_pl.protocols import h36m_errors, to_h36m
+    from egopose_pl.stages import EndToEnd
+
+    root, truth = fixture
+    shards = tmp_path / "p1"
+    assert run(root, shards, "--cameras", str(root / "cameras.json")) == 0
+    torch.manual_seed(0)
+    ckpt = save_stage(EndToEnd(image_size=64, heatmap_net=HeatmapNetConfig(18, 16), lifter=LifterConfig(hidden=32)),
+                      tmp_path / "e2e.ckpt", make_batch(2, image_size=64))
+    out = tmp_path / "eval"
+    assert evaluate.main([str(ckpt), str(shards / "test-*.tar"), "--out", str(out), "--protocol", "h36m"]) == 0
+    assert "3 samples" in capsys.readouterr().out
+    data = json.loads((out / "h36m.json").read_text())
+    assert set(data["per_action"]) == {"Eating", "Phoning"} and data["skipped"] == {"no pose3d_h36m": 0}
+    assert data["joints"] == [n for n in H36M_JOINTS if n not in ("spine", "neck_base")]
+    with np.load(out / "predictions.npz") as f:
+        pred = dict(zip(f["keys"].tolist(), f["pose3d"]))
+    samples = read_all(shards)
+    keys = [k for k in pred if samples[k].meta["split"] == "test"]
+    pred17, known = to_h36m(np.stack([pred[k] for k in keys]))
+    want = h36m_errors(pred17, np.stack([samples[k].pose3d_h36m for k in keys]),
+                       [samples[k].meta["action"] for k in keys], known)
+    assert data["mpjpe_mm"] == pytest.approx(want["mpjpe_mm"]) and data["pa_mpjpe_mm"] < data["mpjpe_mm"]
+    assert "| Mean over actions | 3 |" in (out / "h36m.md").read_text()

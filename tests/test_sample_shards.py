@@ -38,6 +38,9 @@ def test_round_trip_is_exact():
     maps = np.random.default_rng(0).random((15, 5, 5)).astype(np.float16)
     with_maps = S.decode(S.encode(make_sample(heatmaps=maps)))
     assert with_maps.heatmaps.dtype == np.float16 and np.array_equal(with_maps.heatmaps, maps)
+    h36m = make_sample()
+    h36m.pose3d_h36m = np.random.default_rng(1).normal(0, 0.3, (17, 3)).astype(np.float32)
+    assert np.array_equal(S.decode(S.encode(h36m)).pose3d_h36m, h36m.pose3d_h36m) and back.pose3d_h36m is None
 
 
 @pytest.mark.parametrize("mutate,message", [
@@ -52,6 +55,7 @@ def test_round_trip_is_exact():
     (lambda s: s.meta.__setitem__("camera", {"model": "nope"}), "json 'camera'"),
     (lambda s: setattr(s, "image", s.image[:, :32]), "but the camera says"),
     (lambda s: setattr(s, "pose3d_mask", np.ones(16, bool)[:5]), "pose3d_mask.npy must be bool"),
+    (lambda s: setattr(s, "pose3d_h36m", np.zeros((16, 3), np.float32)), r"pose3d_h36m.npy must be float32 \(17, 3\)"),
     (lambda s: setattr(s, "heatmaps", np.zeros((15, 7, 6), np.float16)), r"heatmaps.npy must be float16 \(15, h, h\)"),
     (lambda s: setattr(s, "heatmaps", np.zeros((14, 7, 7), np.float16)), "heatmaps.npy must be float16"),
     (lambda s: setattr(s, "heatmaps", np.zeros((15, 2, 2), np.float16)), "with h >= 3"),

@@ -11,6 +11,8 @@ prediction is scored as output against the Neck-relative ground truth; --recente
 from our 16 by name, MPJPE / PA-MPJPE / BA-MPJPE per action and upper / lower), writing predictions.npz,
 mo2cap2.json and mo2cap2.md; samples without 3D or with any of the 15 joints unknown are counted and left out.
 `--protocol sceneego` is the same on the same 15 joints, per sequence (sceneego.json, sceneego.md).
+`--protocol h36m` scores Human3.6M protocols 1 and 2 against the samples' own 17 joints (pose3d_h36m.npy), per
+action (h36m.json, h36m.md).
 """
 
 from __future__ import annotations
@@ -39,32 +41,39 @@ def load_reference(path: str | Path):
     return ref
 
 
-def mo2cap2_protocol(model, checkpoint: Path, urls: list[str], dm, trainer, writer, out_dir: Path,
-                     bone_lengths=None, scale: bool = True, protocol: str = "mo2cap2") -> tuple[dict, dict[str, Path]]:
-    """Predict every sample of `urls` (`writer`: the trainer's PosePredictionWriter), score the Mo2Cap2 (or
-    SceneEgo) protocol against the samples' own 3D (Neck-relative), per the samples' `action` (`sequence`);
-    write the report into `out_dir`."""
+def predicted_samples(model, urls: list[str], dm, trainer, writer):
+    """Predict every sample of `urls` (`writer`: the trainer's PosePredictionWriter); yields (predicted (16, 3)
+    pose, the decoded Sample without its image) per sample."""
     from .data.sample import decode
     from .data.shards import iter_raw_samples
-    from .protocols import PROTOCOL_GROUPS, mo2cap2_errors, to_mo2cap2, write_protocol_report
-    from .skeleton import OURS_OF_MO2CAP2, ROOT_IDX
 
     trainer.predict(model, datamodule=dm, return_predictions=False)
     with np.load(writer.path) as f:
         predicted = dict(zip(f["keys"].tolist(), f["pose3d"]))
-    pred, target, actions, skipped = [], [], [], {"no 3D": 0, "a Mo2Cap2 joint unknown": 0}
     for url in urls:
         for raw in iter_raw_samples(url):
             sample = decode(raw, url, decode_images=False)
-            if sample.pose3d is None:
-                skipped["no 3D"] += 1
-                continue
-            if sample.pose3d_mask is not None and not sample.pose3d_mask[OURS_OF_MO2CAP2].all():
-                skipped["a Mo2Cap2 joint unknown"] += 1
-                continue
-            pred.append(predicted[sample.key])
-            target.append(sample.pose3d - sample.pose3d[ROOT_IDX])
-            actions.append(sample.meta.get(PROTOCOL_GROUPS[protocol]))
+            yield predicted[sample.key], sample
+
+
+def mo2cap2_protocol(model, checkpoint: Path, urls: list[str], dm, trainer, writer, out_dir: Path,
+                     bone_lengths=None, scale: bool = True, protocol: str = "mo2cap2") -> tuple[dict, dict[str, Path]]:
+    """Score the Mo2Cap2 (or SceneEgo) protocol on every sample of `urls` against the samples' own 3D
+    (Neck-relative), per the samples' `action` (`sequence`); write the report into `out_dir`."""
+    from .protocols import PROTOCOL_GROUPS, mo2cap2_errors, to_mo2cap2, write_protocol_report
+    from .skeleton import OURS_OF_MO2CAP2, ROOT_IDX
+
+    pred, target, actions, skipped = [], [], [], {"no 3D": 0, "a Mo2Cap2 joint unknown": 0}
+    for predicted, sample in predicted_samples(model, urls, dm, trainer, writer):
+        if sample.pose3d is None:
+            skipped["no 3D"] += 1
+            continue
+        if sample.pose3d_mask is not None and not sample.pose3d_mask[OURS_OF_MO2CAP2].all():
+            skipped["a Mo2Cap2 joint unknown"] += 1
+            continue
+        pred.append(predicted)
+        target.append(sample.pose3d - sample.pose3d[ROOT_IDX])
+        actions.append(sample.meta.get(PROTOCOL_GROUPS[protocol]))
     if not pred:
         raise ValueError(f"no sample in {' '.join(urls)} has the 15 Mo2Cap2 joints' 3D ({skipped})")
     result = mo2cap2_errors(to_mo2cap2(np.stack(pred)), to_mo2cap2(np.stack(target)), actions, bone_lengths, scale,
@@ -76,6 +85,29 @@ def mo2cap2_protocol(model, checkpoint: Path, urls: list[str], dm, trainer, writ
     return result, {"predictions": writer.path, **paths}
 
 
+def h36m_protocol(model, checkpoint: Path, urls: list[str], dm, trainer, writer,
+                  out_dir: Path) -> tuple[dict, dict[str, Path]]:
+    """Score Human3.6M protocols 1 and 2 (protocols.h36m_errors) on every sample of `urls` holding
+    pose3d_h36m.npy (the others are counted), per the samples' `action`; write h36m.json / h36m.md."""
+    from .protocols import h36m_errors, to_h36m, write_protocol_report
+
+    pred, target, actions, skipped = [], [], [], {"no pose3d_h36m": 0}
+    for predicted, sample in predicted_samples(model, urls, dm, trainer, writer):
+        if sample.pose3d_h36m is None:
+            skipped["no pose3d_h36m"] += 1
+            continue
+        pred.append(predicted)
+        target.append(sample.pose3d_h36m)
+        actions.append(str(sample.meta.get("action")))
+    if not pred:
+        raise ValueError(f"no sample in {' '.join(urls)} holds pose3d_h36m.npy (data_recipes/h36m.py writes it)")
+    pred17, known = to_h36m(np.stack(pred))
+    result = {**h36m_errors(pred17, np.stack(target), actions, known), "protocol": "h36m", "skipped": skipped,
+              "checkpoint": str(checkpoint), "stage": type(model).__name__}
+    paths = write_protocol_report(result, out_dir, f"{type(model).__name__} {checkpoint.name}", "h36m")
+    return result, {"predictions": writer.path, **paths}
+
+
 def evaluate(checkpoint: str | Path, shards: list[str], out_dir: str | Path | None = None, batch_size: int = 16,
              num_workers: int = 0, sigma: float = DEFAULT_SIGMA, official_counting: bool = False,
              accelerator: str = "auto", limit_batches: int | None = None,
@@ -84,7 +116,7 @@ def evaluate(checkpoint: str | Path, shards: list[str], out_dir: str | Path | No
     """Test the stage saved in `checkpoint` on `shards`; returns (normalised results, written paths).
     `recenter`: score each predicted pose moved onto its own Neck (default: as predicted, the Neck's error kept).
     `protocol="mo2cap2"` / `"sceneego"`: `mo2cap2_protocol` with `bone_lengths` (a reference pose or lengths;
-    None: no BA-MPJPE) and `procrustes_scale`; returns its result dict.
+    None: no BA-MPJPE) and `procrustes_scale`; `"h36m"`: `h36m_protocol`; each returns its result dict.
 
     Raises FileNotFoundError (a missing checkpoint or shard) and InputError (a bad checkpoint, shards holding no
     sample, a bad sample: SampleError); nothing is written then.
@@ -113,15 +145,16 @@ def evaluate(checkpoint: str | Path, shards: list[str], out_dir: str | Path | No
                            image_size=model.image_size, sigma=sigma, pose_only=not model.reads_images)
     out_dir = Path(out_dir) if out_dir else checkpoint.parent / f"eval_{checkpoint.stem}"
     writer = PosePredictionWriter(str(out_dir))
-    fifteen = protocol in ("mo2cap2", "sceneego")
-    if fifteen and not hasattr(model, "test_pose_metrics"):
+    if protocol != "xr_egopose" and not hasattr(model, "test_pose_metrics"):
         raise ValueError(f"{checkpoint}: {type(model).__name__} predicts no 3D; --protocol {protocol} does not apply")
     trainer = pl.Trainer(accelerator=accelerator, devices=1, logger=False, enable_checkpointing=False,
-                         callbacks=[writer] if fifteen else [],
+                         callbacks=[writer] if protocol != "xr_egopose" else [],
                          enable_model_summary=False, enable_progress_bar=sys.stderr.isatty(),
                          default_root_dir=out_dir, limit_test_batches=limit_batches,
                          limit_predict_batches=limit_batches)
-    if fifteen:
+    if protocol == "h36m":
+        return h36m_protocol(model, checkpoint, urls, dm, trainer, writer, out_dir)
+    if protocol in ("mo2cap2", "sceneego"):
         return mo2cap2_protocol(model, checkpoint, urls, dm, trainer, writer, out_dir, bone_lengths, procrustes_scale,
                                 protocol)
     logged = trainer.test(model, datamodule=dm, verbose=False)
@@ -157,10 +190,11 @@ def main(argv: list[str]) -> int:
     parser.add_argument("--recenter", action="store_true",
                         help="move each predicted pose onto its own Neck before scoring (Neck error 0); default: the "
                              "prediction as output against the Neck-relative ground truth, as the paper's table")
-    parser.add_argument("--protocol", choices=("xr_egopose", "mo2cap2", "sceneego"), default="xr_egopose",
+    parser.add_argument("--protocol", choices=("xr_egopose", "mo2cap2", "sceneego", "h36m"), default="xr_egopose",
                         help="mo2cap2: the 15 Mo2Cap2 joints by name, MPJPE / PA-MPJPE / BA-MPJPE per action, upper "
                              "0-6 / lower 7-14 (mo2cap2.json, mo2cap2.md); sceneego: the same per sequence "
-                             "(sceneego.json, sceneego.md)")
+                             "(sceneego.json, sceneego.md); h36m: Human3.6M protocol 1 (pelvis-relative MPJPE) and 2 "
+                             "(PA-MPJPE) on its 17 joints (those the model predicts), per action (h36m.json, h36m.md)")
     parser.add_argument("--bone-lengths", help="mo2cap2 / sceneego: reference for BA-MPJPE, a (15, 3) Mo2Cap2 pose "
                                                "or 14 bone lengths in metres (.npy or JSON); without it no BA-MPJPE")
     parser.add_argument("--no-procrustes-scale", action="store_true",
@@ -171,7 +205,7 @@ def main(argv: list[str]) -> int:
     from .data.sample import SampleError
 
     try:
-        if args.protocol == "xr_egopose" and (args.bone_lengths or args.no_procrustes_scale):
+        if args.protocol in ("xr_egopose", "h36m") and (args.bone_lengths or args.no_procrustes_scale):
             raise ValueError("--bone-lengths and --no-procrustes-scale belong to --protocol mo2cap2 or sceneego")
         reference = load_reference(args.bone_lengths) if args.bone_lengths else None
         results, paths = evaluate(args.checkpoint, args.shards, args.out, args.batch_size, args.num_workers,

@@ -12,6 +12,13 @@ Reported overall, upper body (joints 0-6), lower body (7-14) and per action (the
 
 SceneEgo (Wang et al. 2023, utils/calculate_errors.py): the same 15 joints and the same three metrics (MPJPE
 without alignment, PA-MPJPE, BA-MPJPE), reported per sequence (SceneEgo has no action labels).
+
+Human3.6M in the literature's protocols (Martinez et al. 2017, VideoPose3D): the dataset's 17 joints
+(skeleton.H36M_JOINTS) in mm, both poses moved onto their own pelvis; protocol 1 = MPJPE, protocol 2 = PA-MPJPE
+(similarity Procrustes per frame), per action and as the mean over actions. A model on our 16 joints predicts 15
+of the 17 by name (spine and neck_base it has not: left out of both averages, `joints` in the result says which
+were scored), its pelvis being the midpoint of its hips (the H36M pelvis is that midpoint: the hips are opposite
+offsets of it).
 """
 
 from __future__ import annotations
@@ -23,10 +30,23 @@ from pathlib import Path
 import numpy as np
 
 from .metrics import joint_errors, procrustes_align
-from .skeleton import MO2CAP2_JOINTS, MO2CAP2_LOWER, MO2CAP2_PARENTS, MO2CAP2_UPPER, OURS_OF_MO2CAP2, indices
+from .skeleton import (
+    H36M_JOINTS,
+    H36M_MAP,
+    JOINTS,
+    MO2CAP2_JOINTS,
+    MO2CAP2_LOWER,
+    MO2CAP2_PARENTS,
+    MO2CAP2_UPPER,
+    OURS_OF_MO2CAP2,
+    indices,
+)
 
-# protocol -> the Sample json field its per-group rows are keyed by
-PROTOCOL_GROUPS: dict[str, str] = {"mo2cap2": "action", "sceneego": "sequence"}
+# protocol -> the Sample json field its per-group rows are keyed by, and its report's description
+PROTOCOL_GROUPS: dict[str, str] = {"mo2cap2": "action", "sceneego": "sequence", "h36m": "action"}
+PROTOCOL_TEXT = {"mo2cap2": "Mo2Cap2 protocol, 15 joints, mm (upper: joints 0-6, lower: 7-14).",
+                 "sceneego": "SceneEgo protocol, the 15 Mo2Cap2 joints, mm (upper: joints 0-6, lower: 7-14).",
+                 "h36m": "Human3.6M protocols, pelvis-relative, mm: MPJPE = protocol 1, PA-MPJPE = protocol 2."}
 
 
 def to_mo2cap2(poses: np.ndarray) -> np.ndarray:
@@ -97,19 +117,67 @@ def mo2cap2_errors(pred: np.ndarray, target: np.ndarray, actions: Sequence[str |
 
 
 def write_protocol_report(result: dict, out_dir, title: str, protocol: str = "mo2cap2") -> dict[str, Path]:
-    """`mo2cap2_errors` output of `protocol` (PROTOCOL_GROUPS) -> <protocol>.json and <protocol>.md (one row per
-    action / sequence, then All) in `out_dir`."""
+    """`mo2cap2_errors` (or `h36m_errors`) output of `protocol` (PROTOCOL_GROUPS) -> <protocol>.json and
+    <protocol>.md (one row per action / sequence, then All, and the mean over actions where given) in `out_dir`."""
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     group = PROTOCOL_GROUPS[protocol]
     paths = {"json": out_dir / f"{protocol}.json", "md": out_dir / f"{protocol}.md"}
     paths["json"].write_text(json.dumps({"title": title, **result}, indent=2) + "\n")
-    metrics = [m for m in ("mpjpe", "pa_mpjpe", "ba_mpjpe") if f"{m}_mm" in result]
-    cols = [f"{m}{part}" for m in metrics for part in ("", "_upper", "_lower")]
-    lines = [f"# {title}", "", f"{protocol} protocol, 15 Mo2Cap2 joints, mm (upper: joints 0-6, lower: 7-14).", "",
+    cols = [f"{m}{part}" for m in ("mpjpe", "pa_mpjpe", "ba_mpjpe") for part in ("", "_upper", "_lower")
+            if f"{m}{part}_mm" in result]
+    lines = [f"# {title}", "", PROTOCOL_TEXT[protocol], "",
              f"| {group} | samples | " + " | ".join(c.replace("_", " ") for c in cols) + " |",
              "|---" * (len(cols) + 2) + "|"]
-    for name, row in [*result[f"per_{group}"].items(), ("All", result)]:
+    rows = [*result[f"per_{group}"].items(), ("All", result)]
+    if "mean_over_actions" in result:
+        rows.append(("Mean over actions", {"samples": result["samples"], **result["mean_over_actions"]}))
+    for name, row in rows:
         lines.append(f"| {name} | {row['samples']} | " + " | ".join(f"{row[c + '_mm']:.1f}" for c in cols) + " |")
     paths["md"].write_text("\n".join(lines) + "\n")
     return paths
+
+H36M_PELVIS = H36M_JOINTS.index("pelvis")
+
+
+def to_h36m(poses: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(N, 16, 3) poses in our joint order -> (N, 17, 3) in the Human3.6M order (by name through H36M_MAP, the
+    pelvis the midpoint of the hips; zeros where we have no joint) and the (17,) bool joints filled."""
+    poses = np.asarray(poses, np.float64)
+    out = np.zeros((len(poses), len(H36M_JOINTS), 3))
+    known = np.zeros(len(H36M_JOINTS), bool)
+    for ours, theirs in H36M_MAP.items():
+        out[:, H36M_JOINTS.index(theirs)] = poses[:, JOINTS.index(ours)]
+        known[H36M_JOINTS.index(theirs)] = True
+    out[:, H36M_PELVIS] = poses[:, indices(["LeftUpLeg", "RightUpLeg"])].mean(1)
+    known[H36M_PELVIS] = True
+    return out, known
+
+
+def h36m_errors(pred: np.ndarray, target: np.ndarray, actions: Sequence[str], joints=None) -> dict:
+    """Protocols 1 and 2 on (N, 17, 3) Human3.6M-order poses in metres -> mm.
+
+    Both poses are moved onto their own pelvis; `joints` (17,) bool: the joints scored (default all). Returns
+    {"samples", "joints" (names scored), "mpjpe_mm" (protocol 1), "pa_mpjpe_mm" (protocol 2), both over all
+    frames, "mean_over_actions": {the two metrics averaged over the actions' means, as the literature's tables},
+    "per_action": {action: {"samples", "mpjpe_mm", "pa_mpjpe_mm"}}}.
+    """
+    pred, target = np.asarray(pred, np.float64), np.asarray(target, np.float64)
+    if pred.shape != target.shape or pred.shape[1:] != (len(H36M_JOINTS), 3):
+        raise ValueError(f"pred {pred.shape} and target {target.shape} must both be (N, 17, 3)")
+    if len(actions) != len(pred):
+        raise ValueError(f"{len(actions)} action labels for {len(pred)} poses")
+    scored = np.ones(len(H36M_JOINTS), bool) if joints is None else np.asarray(joints, bool)
+    p = (pred - pred[:, H36M_PELVIS:H36M_PELVIS + 1])[:, scored]
+    t = (target - target[:, H36M_PELVIS:H36M_PELVIS + 1])[:, scored]
+    errors = {"mpjpe_mm": joint_errors(p, t).mean(1) * 1000.0,
+              "pa_mpjpe_mm": joint_errors(procrustes_align(p, t, scale=True), t).mean(1) * 1000.0}
+    labels = np.asarray(actions, dtype=object)
+    per_action = {}
+    for a in sorted(set(labels.tolist())):
+        rows = labels == a
+        per_action[a] = {"samples": int(rows.sum()), **{k: float(e[rows].mean()) for k, e in errors.items()}}
+    return {"samples": len(pred), "joints": [n for n, s in zip(H36M_JOINTS, scored) if s],
+            **{k: float(e.mean()) for k, e in errors.items()},
+            "mean_over_actions": {k: float(np.mean([r[k] for r in per_action.values()])) for k in errors},
+            "per_action": per_action}

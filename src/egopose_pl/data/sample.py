@@ -8,6 +8,8 @@ Members of a sample `<key>` (keys contain no dots):
   <key>.pose3d.npy        float32 (16, 3), metres, camera frame, absolute (skeleton.JOINTS); absent
                           when the source has no 3D
   <key>.pose3d_mask.npy   bool (16,): which joints of pose3d are known (absent = all known)
+  <key>.pose3d_h36m.npy   float32 (17, 3), metres, camera frame, absolute: a Human3.6M sample's own 17 joints
+                          (skeleton.H36M_JOINTS, pelvis root) for the literature's protocol (optional)
   <key>.heatmaps.npy      float16 (15, h, h), h >= 3, finite: a 2D detector's heatmaps of the stored image
                           (optional; heatmap joint order). The grid covers the stored W x H image: cell
                           (i, j) is centred at stored pixel x = (j + 0.5) * W / h - 0.5, y = (i + 0.5) * H / h - 0.5
@@ -36,13 +38,13 @@ import numpy as np
 from ..actions import CATEGORIES
 from ..camera import Camera, camera_from_dict
 from ..errors import InputError
-from ..skeleton import NUM_HEATMAP_JOINTS, NUM_JOINTS
+from ..skeleton import H36M_JOINTS, NUM_HEATMAP_JOINTS, NUM_JOINTS
 
 KP2D_SHAPE = (NUM_HEATMAP_JOINTS, 3)
 POSE3D_SHAPE = (NUM_JOINTS, 3)
 IMAGE_EXTS = ("jpg", "png")
-MEMBER_EXTS = IMAGE_EXTS + ("kp2d.npy", "pose3d.npy", "pose3d_mask.npy", "heatmaps.npy", "json")
-ARRAY_MEMBERS = ("kp2d.npy", "pose3d.npy", "pose3d_mask.npy", "heatmaps.npy")
+MEMBER_EXTS = IMAGE_EXTS + ("kp2d.npy", "pose3d.npy", "pose3d_mask.npy", "pose3d_h36m.npy", "heatmaps.npy", "json")
+ARRAY_MEMBERS = ("kp2d.npy", "pose3d.npy", "pose3d_mask.npy", "pose3d_h36m.npy", "heatmaps.npy")
 # json field -> accepted types (bool is never accepted as an int)
 META_FIELDS: dict[str, tuple[type, ...]] = {
     "source": (str,), "split": (str,), "subject": (str,), "sequence": (str,), "frame": (int,),
@@ -51,6 +53,7 @@ META_FIELDS: dict[str, tuple[type, ...]] = {
 ARRAY_SPECS: dict[str, tuple[np.dtype, tuple[int, ...]]] = {
     "kp2d.npy": (np.dtype(np.float32), KP2D_SHAPE), "pose3d.npy": (np.dtype(np.float32), POSE3D_SHAPE),
     "pose3d_mask.npy": (np.dtype(np.bool_), (NUM_JOINTS,)),
+    "pose3d_h36m.npy": (np.dtype(np.float32), (len(H36M_JOINTS), 3)),
     "heatmaps.npy": (np.dtype(np.float16), (NUM_HEATMAP_JOINTS,))}
 MAX_IMAGE_SIDE = 8192  # px: a stored image's width / height at most (a decode allocates W x H x 3 bytes)
 JPEG_QUALITY = 95
@@ -80,7 +83,8 @@ _MESSAGE = re.compile(r"^(.*?): sample ('[^'\n]*'|\"[^\"\n]*\"): (.*)$")
 @dataclass
 class Sample:
     """One frame. Shapes: kp2d (15, 3), pose3d (16, 3) metres or None, image (H, W, 3) uint8 RGB or None,
-    heatmaps (15, h, h) float16 or None (a detector's maps on the stored image's grid)."""
+    heatmaps (15, h, h) float16 or None (a detector's maps on the stored image's grid), pose3d_h36m (17, 3)
+    metres or None (Human3.6M's own joints)."""
 
     key: str
     kp2d: np.ndarray
@@ -89,6 +93,7 @@ class Sample:
     pose3d: np.ndarray | None = None
     pose3d_mask: np.ndarray | None = None
     heatmaps: np.ndarray | None = None
+    pose3d_h36m: np.ndarray | None = None
     image_format: str = "jpg"
     extra: dict[str, Any] = field(default_factory=dict)  # decoded-only info (e.g. shard url)
     origin: str = ""  # what a recipe made it from (input file and entry), named by errors; not stored
@@ -234,7 +239,7 @@ def _validate_members(sample: Sample, shard: str) -> None:
     if sample.pose3d_mask is not None and sample.pose3d is None:
         fail("pose3d_mask.npy without pose3d.npy")
     for name, array in (("pose3d.npy", sample.pose3d), ("pose3d_mask.npy", sample.pose3d_mask),
-                        ("heatmaps.npy", sample.heatmaps)):
+                        ("pose3d_h36m.npy", sample.pose3d_h36m), ("heatmaps.npy", sample.heatmaps)):
         if array is not None and (reason := member_problem(name, array)):
             fail(reason)
     if sample.image is not None:
@@ -263,6 +268,8 @@ def encode(sample: Sample) -> dict[str, Any]:
         out["pose3d.npy"] = npy_bytes(sample.pose3d)
     if sample.pose3d_mask is not None:
         out["pose3d_mask.npy"] = npy_bytes(sample.pose3d_mask)
+    if sample.pose3d_h36m is not None:
+        out["pose3d_h36m.npy"] = npy_bytes(sample.pose3d_h36m)
     if sample.heatmaps is not None:
         out["heatmaps.npy"] = npy_bytes(sample.heatmaps)
     return out
@@ -325,7 +332,7 @@ def decode(raw: Mapping[str, Any], shard: str | None = None, decode_images: bool
             fail(f"{images[0]} does not decode")
     sample = Sample(key=key, kp2d=arrays["kp2d.npy"], meta=meta, image=image,
                     pose3d=arrays.get("pose3d.npy"), pose3d_mask=arrays.get("pose3d_mask.npy"),
-                    heatmaps=arrays.get("heatmaps.npy"),
+                    heatmaps=arrays.get("heatmaps.npy"), pose3d_h36m=arrays.get("pose3d_h36m.npy"),
                     image_format=images[0] if images else "jpg", extra={"shard": shard, "has_image": bool(images)})
     sample.__dict__["camera"] = camera  # the cached property, from the check above
     _validate_members(sample, shard)

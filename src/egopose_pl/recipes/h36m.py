@@ -20,7 +20,10 @@ with 3D.
   counted skips) mapped through the crop; visibility 2 inside the stored image, 1 outside it (labelled,
   coordinates kept: the heatmap loss trains an empty map there), 0 unlabelled.
 - 3D: the 17 H36M joints -> our 16 by name (skeleton.H36M_MAP: Neck <- thorax, Head <- head); H36M has
-  no toes: their pose3d rows are zeros and pose3d_mask is False there (kp2d visibility 0).
+  no toes: their pose3d rows are zeros and pose3d_mask is False there (kp2d visibility 0). The 17 joints
+  themselves (camera frame, metres, pelvis root) are kept as `pose3d_h36m.npy` for the literature's protocol
+  (`egopose evaluate --protocol h36m`); a frame with a joint of unknown 3D lacks that member (counted:
+  `counted.no_pose3d_h36m`).
 - splits by subject, --protocol 1: train S1 S5 S6 S7 S8, test S9 S11 (MPJPE); --protocol 2: train
   S1 S5 S6 S7 S8 S9, test S11 (PA-MPJPE). Other subjects are counted skips. --test-stride N keeps every
   Nth test frame (the paper's protocol 1 uses every 64th); the rest are counted as subsampled.
@@ -39,7 +42,7 @@ import numpy as np
 from .. import safe_pickle
 from ..camera import Pinhole
 from ..data.sample import Sample, make_meta
-from ..data.shards import Chunk, Skip, run_recipe
+from ..data.shards import Chunk, Count, Skip, run_recipe
 from ..errors import InputError
 from ..images import read_image
 from ..skeleton import H36M_JOINTS, H36M_MAP, HEATMAP_JOINTS, JOINTS, map_joints
@@ -170,7 +173,7 @@ def _split_of(subject: str, protocol: int) -> str | None:
 
 
 def produce(chunk: Chunk, images_dir: str, cameras: dict, size: int, box_scale: float, max_2d_error: float,
-            image_format: str, protocol: int) -> Iterator[Sample | Skip]:
+            image_format: str, protocol: int) -> Iterator[Sample | Skip | Count]:
     for reason, detail in chunk.payload["skips"]:
         yield Skip(reason, detail)
     arrays = chunk.payload["rows"]
@@ -228,8 +231,11 @@ def produce(chunk: Chunk, images_dir: str, cameras: dict, size: int, box_scale: 
         meta = make_meta(SOURCE, chunk.split, stored, subject=subject, sequence=f"{action}_{cam_id}", frame=frame,
                          action=re.sub(r"[_ ]\d+$", "", action), action_category=None, camera_id=cam_id,
                          protocol=protocol, image_file=name, crop_box=box)
+        if not known.all():
+            yield Count("no_pose3d_h36m", "a joint without 3D")
         yield Sample(key=sample_key(Path(name).stem), kp2d=kp2d, meta=meta, image=crop,
-                     pose3d=pose3d.astype(np.float32), pose3d_mask=mask, image_format=image_format, origin=where)
+                     pose3d=pose3d.astype(np.float32), pose3d_mask=mask, image_format=image_format, origin=where,
+                     pose3d_h36m=S[:, :3].astype(np.float32) if known.all() else None)
 
 
 def plan_chunks(npz_files: list[Path], protocol: int, test_stride: int, chunk_size: int,
