@@ -165,3 +165,25 @@ def test_egopw_every_sample_matches_the_miniature(wild, tmp_path):
         assert m["pseudo_gt"] is True and m["entry"] == entry
         assert m["image_file"] == f"{identity}/{seq}/imgs/img_{frame:06d}.jpg"
         check_sample(samples[key], pose, image)
+
+
+def test_ocam_samples_train_through_the_fisheye_augmentation(scene, wild, tmp_path):
+    """SceneEgo + EgoPW shards mixed in training batches with the fisheye profile: the ocam camera in the batch, the
+    Head (absent from the 15 joints) unknown in pose3d_mask and without a 2D target."""
+    from egopose_pl.data.batch import CAMERA_MODEL_IDS
+    from egopose_pl.data.datamodule import EgoPoseDataModule
+    from egopose_pl.data.streams import SourceConfig
+    from egopose_pl.skeleton import JOINTS
+
+    outs = {}
+    for name, recipe, (root, calib, _) in (("sceneego", sceneego, scene), ("egopw", egopw, wild)):
+        outs[name] = tmp_path / name
+        assert recipe.main(["--root", str(root), "--calibration", str(calib), "--out", str(outs[name])]) == 0
+    dm = EgoPoseDataModule(train_sources=[SourceConfig("sceneego", [f"{outs['sceneego']}/train-*.tar"], 0.5),
+                                          SourceConfig("egopw", [str(outs["egopw"])], 0.5)],
+                           batch_size=4, num_workers=0, image_size=64, batches_per_epoch=2, shuffle_buffer=4)
+    for batch in dm.train_dataloader():
+        assert (batch["camera_model"] == CAMERA_MODEL_IDS["ocam"]).all() and batch["has_3d"].all()
+        assert (batch["pose3d_mask"][:, JOINTS.index("Head")] == 0).all()
+        assert (batch["pose3d_mask"].sum(1) == 15).all() and batch["image"].isfinite().all()
+        assert batch["joint_weight"].shape == (4, 15)
