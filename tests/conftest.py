@@ -60,3 +60,17 @@ def make_fisheye_shards(tmp_path):
         return write_fisheye_shards(tmp_path / name, **kw)
 
     return make
+
+
+def read_all(out) -> dict:
+    """Every sample of the shards under `out` (a recipe's output folder), decoded, by key (each key once)."""
+    from egopose_pl.data.sample import decode
+    from egopose_pl.data.shards import expand_paths, iter_raw_samples
+
+    samples = {}
+    for shard in expand_paths([str(out)]):
+        for raw in iter_raw_samples(shard):
+            s = decode(raw, shard)
+            assert s.key not in samples
+            samples[s.key] = s
+    return samples

@@ -11,8 +11,6 @@ import cv2
 import numpy as np
 from ocam_calibrations import MPI, ocam
 
-from egopose_pl.data.sample import decode
-from egopose_pl.data.shards import expand_paths, iter_raw_samples
 from egopose_pl.skeleton import HEATMAP_JOINTS, JOINTS, MO2CAP2_JOINTS
 
 W, H = 1280, 1024
@@ -46,16 +44,6 @@ def write_frame(path: Path, rng) -> np.ndarray:
     path.parent.mkdir(parents=True, exist_ok=True)
     cv2.imwrite(str(path), bgr, [cv2.IMWRITE_JPEG_QUALITY, 98] if path.suffix == ".jpg" else [])
     return cv2.cvtColor(cv2.imread(str(path)), cv2.COLOR_BGR2RGB)
-
-
-def read_all(out: Path) -> dict:
-    samples = {}
-    for shard in expand_paths([str(out)]):
-        for raw in iter_raw_samples(shard):
-            s = decode(raw, shard)
-            assert s.key not in samples
-            samples[s.key] = s
-    return samples
 
 
 def check_sample(s, pose_mo2cap2: np.ndarray, frame_rgb: np.ndarray) -> None:

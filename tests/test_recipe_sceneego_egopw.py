@@ -9,7 +9,8 @@ import re
 
 import numpy as np
 import pytest
-from mpi_miniatures import check_sample, random_pose, read_all, write_calibration, write_frame
+from conftest import read_all
+from mpi_miniatures import check_sample, random_pose, write_calibration, write_frame
 
 from egopose_pl.recipes import egopw, sceneego
 

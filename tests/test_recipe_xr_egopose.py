@@ -9,6 +9,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 import pytest
+from conftest import read_all
 
 from egopose_pl.actions import action_category
 from egopose_pl.camera import (
@@ -18,8 +19,7 @@ from egopose_pl.camera import (
     xr_egopose_camera,
     xr_egopose_world_to_camera,
 )
-from egopose_pl.data.sample import decode
-from egopose_pl.data.shards import check_shards, expand_paths, iter_raw_samples
+from egopose_pl.data.shards import check_shards
 from egopose_pl.recipes.xr_egopose import main
 from egopose_pl.skeleton import HEATMAP_JOINTS, JOINTS
 
@@ -145,16 +145,6 @@ def build_fixture(root: Path) -> dict:
     # a stray file the recipe must ignore, and the rot/ symlink folder of the release
     (root / "TrainSet" / "female_003_a_a" / "env_001" / "cam_down" / "json" / "notes.txt").write_text("x")
     return expected
-
-
-def read_all(out: Path) -> dict:
-    samples = {}
-    for shard in expand_paths([str(out)]):
-        for raw in iter_raw_samples(shard):
-            s = decode(raw, shard)
-            assert s.key not in samples
-            samples[s.key] = s
-    return samples
 
 
 @pytest.fixture(scope="module")
