@@ -54,8 +54,6 @@ def test_every_sample_matches_the_miniature(dataset, tmp_path, capsys):
     assert summary["skipped"] == {"GT row without an image": 1 + len(OLEK_ROWS) - len(OLEK_IMAGES),
                                   "image without a GT row": 1, "non-finite 3D": 1}
     assert summary["counted"] == {"frames_without_action": {"olek_outdoor": 2}}
-    assert any("weipeng_studio_gt.mat: row 2 (frame 389)" in e for e in summary["skipped_examples"])
-    assert any("frame_c_0_f_0393.png: frame 393" in e for e in summary["skipped_examples"])
     samples = read_all(out)
     assert set(samples) == set(expected)
     actions = {"weipeng_studio": {387: "walking", 388: "walking", 390: "walking", 392: "walking"},
@@ -75,6 +73,9 @@ def test_without_action_skip_and_resume(dataset, tmp_path):
     assert main(args) == 0
     first = json.loads((out / "summary.json").read_text())
     assert first["written"] == {"test": 6} and first["skipped"]["frame outside every action range"] == 2
+    # one worker: the chunks in order, weipeng's unpaired rows and images among the first 50 examples
+    assert any("weipeng_studio_gt.mat: row 2 (frame 389)" in e for e in first["skipped_examples"])
+    assert any("frame_c_0_f_0393.png: frame 393" in e for e in first["skipped_examples"])
     assert main(args) == 0
     second = json.loads((out / "summary.json").read_text())
     assert second["resumed_chunks"] == len(list((out / ".done").glob("*.json")))
