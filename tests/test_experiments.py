@@ -1,13 +1,14 @@
-"""`egopose experiment table2 --quick` end to end through the real CLI: every arm over every seed in
-results.json, the report with its paired claims and figure, and a rerun that skips every finished run."""
+"""`egopose experiment table2 / mixing --quick` end to end through the real CLI: every arm over every seed in
+results.json, the report with its paired claims and figures, and a rerun that skips every finished run."""
 
 import json
 import math
 
 import pytest
+import torch
 from test_cli import egopose, ok
 
-from egopose_pl.experiments import LAMBDA_HM_SWEEP, LIFTER_NAMES
+from egopose_pl.experiments import LAMBDA_HM_SWEEP, LIFTER_NAMES, MIXING_ARMS
 
 
 @pytest.mark.slow
@@ -37,3 +38,27 @@ def test_table2_quick_writes_every_arm_and_seed_and_resumes(tmp_path):
     again = ok(egopose("experiment", "table2", "--quick", "--out", str(out), cwd=tmp_path, timeout=600))
     assert "$ egopose fit" not in again.stdout and "$ egopose test" not in again.stdout
     assert json.loads((out / "results.json").read_text())["arms"] == arms
+
+
+@pytest.mark.slow
+def test_mixing_quick_writes_every_arm_and_seed(tmp_path):
+    out = tmp_path / "mixing"
+    proc = ok(egopose("experiment", "mixing", "--quick", "--out", str(out), cwd=tmp_path, timeout=1200))
+    runs = 2 * (1 + 2 * len(MIXING_ARMS))
+    assert f"[mixing] {runs}/{runs} " in proc.stdout
+    results = json.loads((out / "results.json").read_text())
+    assert set(results["arms"]) == set(MIXING_ARMS) and results["seeds"] == 2
+    for arm, per_seed in results["arms"].items():
+        assert sorted(per_seed) == ["0", "1"], arm
+        for seed in per_seed.values():
+            assert 0 <= seed["heatmap stage"]["pck"] <= 1 and math.isfinite(seed["end to end"]["mpjpe_mm"])
+    # the doubled budget of the mixed arm and of its control: twice the heatmap-stage steps of the base arm
+    steps = {folder: torch.load(out / "seed0" / folder / "heatmap" / "checkpoints" / "last.ckpt",
+                                weights_only=True)["global_step"] for folder, _ in MIXING_ARMS.values()}
+    assert steps["mixed"] == steps["3d_half_long"] == 2 * steps["3d_half"] > 0
+    claims = {(c["metric"], c["a"], c["b"]) for c in results["claims"]}
+    assert ("MPJPE", "3D half + 2D-only half", "3D half") in claims
+    assert ("MPJPE", "3D half + 2D-only half", "3D half, the mixed arm's steps") in claims
+    report = (out / "report.md").read_text()
+    assert "## Paired differences" in report
+    assert (out / "figures" / "mixing_mpjpe.png").is_file() and (out / "figures" / "mixing_pck.png").is_file()

@@ -3,16 +3,18 @@
 - `egopose demo --out runs/demo`: the paper's chain on synthetic data: lifting stage (dual, pose-only) ->
   CPU heatmap stage -> its heatmaps over the rendered frames -> lifter fine-tuned on them -> end to end ->
   tests -> report (tables + figures).
-- `egopose experiment table2 --out runs/table2`: the paper's Table 2 ablation (coordinate / single /
-  dual lifter, same data and budget, heatmaps with detector-like uncertainty).
-- `egopose experiment mixing --out runs/mixing`: 50% of the subjects with 3D, then the same plus the other
-  50% as 2D-only samples (lambda_p = 0).
-Every training step goes through `python -m egopose_pl fit/test` in a subprocess, exactly as a user runs it.
+- `egopose experiment table2 --out runs/table2`: the paper's Table 2 on stage-1 heatmaps (coordinate /
+  single / dual lifter, a lambda_hm sweep, depth-leak controls), over seeds.
+- `egopose experiment mixing --out runs/mixing`: 2D-only samples through the images: the 3D half of the
+  training subjects alone, with the 2D-only half (equal 3D exposure), and a steps control, over seeds.
+Every training step is an `egopose fit` / `test` run: the demo's in a subprocess each, exactly as a user runs it;
+the experiments' (tens of short runs) through the same entry point in one interpreter.
 """
 
 from __future__ import annotations
 
 import argparse
+import functools
 import json
 import shutil
 import subprocess
@@ -35,23 +37,36 @@ def _conf(name: str) -> str:
     return str(path)
 
 
-def egopose(*args: str) -> None:
-    """Run one `egopose` command in a subprocess; raise with the command line when it fails."""
-    cmd = [sys.executable, "-m", "egopose_pl", *map(str, args)]
+def egopose(*args: str, in_process: bool = False) -> None:
+    """Run one `egopose` command, in a subprocess (as a user types it) or, with in_process, through the same
+    entry point (egopose_pl.cli.main) in this interpreter, which saves each run the ~10 s of imports (the
+    experiments' many short runs); raise with the command line when it fails."""
     print("\n$ egopose " + " ".join(map(str, args)), flush=True)
-    if subprocess.run(cmd).returncode != 0:
-        raise RuntimeError(f"command failed: {' '.join(cmd)}")
+    if in_process:
+        from .cli import main
+        try:
+            main(list(map(str, args)))
+            code = 0
+        except SystemExit as e:  # tool commands exit with their status, LightningCLI on a bad argument
+            code = e.code or 0
+    else:
+        code = subprocess.run([sys.executable, "-m", "egopose_pl", *map(str, args)]).returncode
+    if code != 0:
+        raise RuntimeError(f"command failed (exit {code}): egopose {' '.join(map(str, args))}")
 
 
-def fit_and_test(job: str, data: str, root: Path, shards_root: Path, *overrides: str) -> dict:
+def fit_and_test(job: str, data: str, root: Path, shards_root: Path, *overrides: str, in_process: bool = False) -> dict:
     """`egopose fit` then `egopose test` on the best checkpoint; returns the run's results.json."""
-    egopose("fit", *_job_args(job, data, root, shards_root, *overrides))
-    return test_only(job, data, root, shards_root, root / "checkpoints" / "best.ckpt", *overrides)
+    egopose("fit", *_job_args(job, data, root, shards_root, *overrides), in_process=in_process)
+    return test_only(job, data, root, shards_root, root / "checkpoints" / "best.ckpt", *overrides,
+                     in_process=in_process)
 
 
-def test_only(job: str, data: str, root: Path, shards_root: Path, checkpoint: Path, *overrides: str) -> dict:
+def test_only(job: str, data: str, root: Path, shards_root: Path, checkpoint: Path, *overrides: str,
+              in_process: bool = False) -> dict:
     """`egopose test` of `checkpoint` on the test sources of `data`, writing into `root`; its results.json."""
-    egopose("test", *_job_args(job, data, root, shards_root, *overrides), "--ckpt_path", str(checkpoint))
+    egopose("test", *_job_args(job, data, root, shards_root, *overrides), "--ckpt_path", str(checkpoint),
+            in_process=in_process)
     return json.loads((root / "results.json").read_text())
 
 
@@ -143,9 +158,10 @@ class RunLog:
         self.name, self.total, self.done = name, total, 0
 
     def __call__(self, what: str, run, *args) -> dict:
-        """run(*args) (fit_and_test or test_only, their third argument the run folder) unless cached."""
+        """run(*args, in_process=True) (fit_and_test or test_only, their third argument the run folder) unless
+        cached."""
         start = time.time()
-        results = normalize_results(cached(args[2], run, *args))
+        results = normalize_results(cached(args[2], functools.partial(run, in_process=True), *args))
         self.done += 1
         value = results.get("mpjpe_mm") if results.get("mpjpe_mm") is not None else results.get("pck")
         print(f"[{self.name}] {self.done}/{self.total} {what}: {value:.3f} ({time.time() - start:.0f} s)",
@@ -162,14 +178,15 @@ LAMBDA_HM_SWEEP = (0.0, 1e-4, 1e-2)  # besides the default 1e-3 (models.losses.L
 
 
 def table2(out: Path, seeds: int = 3, detector_subjects: int = 8, subjects: int = 10, frames: int = 100,
-           pose_subjects: int = 20, pose_frames: int = 1000, workers: int = 2, quiet: bool = True,
-           extra: Sequence[str] = ()) -> Path:
+           pose_subjects: int = 20, pose_frames: int = 1000, lifting_epochs: int = 2, finetune_epochs: int = 1,
+           workers: int = 2, quiet: bool = True, extra: Sequence[str] = ()) -> Path:
     """The paper's Table 2 on stage-1 heatmaps. A heatmap stage (conf/heatmap_cpu.yaml, seed 0, the arms'
     common detector) trained on `detector_subjects` rendered subjects; its heatmaps written over `subjects`
     other rendered subjects; per seed and lifter kind (coordinate / single / dual): pose-only pre-training
     (conf/lifting_cpu.yaml, detector-like maps without a depth cue), then fine-tuning on the stage-1 maps of
     those subjects' training frames (conf/data/synthetic_stage1.yaml), tested on the stage-1 maps of their test
-    subjects; the dual branch's lambda_hm swept in that fine-tuning. Controls: each kind pose-only with the old
+    subjects; the dual branch's lambda_hm swept in that fine-tuning. Lifter budgets: `lifting_epochs` and
+    `finetune_epochs` x 100 steps of batch 32. Controls: each kind pose-only with the old
     depth-driven sigma (density_prob 1) against the new corruption, on pose-only test frames, so the depth
     leak's size is measured; and each pose-only lifter on stage-1 test maps without fine-tuning. Same data,
     steps and batch for every arm; seeds 0..seeds-1 vary initialisation and data order. Writes report.md,
@@ -191,7 +208,8 @@ def table2(out: Path, seeds: int = 3, detector_subjects: int = 8, subjects: int 
                                                           augmentation="fisheye", use_3d=True)),
               "--data.val_sources", json.dumps(_sources("detector", shards / "detector", "val", augmentation="none")),
               *extra)["pck"]
-    egopose("heatmaps", str(detector_ckpt), str(shards / "synthetic"), "--out", str(shards / "synthetic_stage1"))
+    egopose("heatmaps", str(detector_ckpt), str(shards / "synthetic"), "--out", str(shards / "synthetic_stage1"),
+            in_process=True)
     arms: dict[str, dict[int, float]] = {}
     results: dict[str, dict[str, dict]] = {}
 
@@ -208,7 +226,7 @@ def table2(out: Path, seeds: int = 3, detector_subjects: int = 8, subjects: int 
                 record(f"{name}: pose-only, {tag}", seed, log(
                     f"seed {seed} {name} pose-only, {tag}", fit_and_test, "lifting_cpu.yaml",
                     "data/synthetic_pose.yaml", runs / f"pose_only_density{density:g}", shards, *lifter,
-                    "--data.corruption.density_prob", str(density)))
+                    "--data.corruption.density_prob", str(density), "--trainer.max_epochs", str(lifting_epochs)))
             pretrained = runs / "pose_only_density0" / "checkpoints" / "best.ckpt"
             record(f"{name}: pose-only, on stage-1 heatmaps", seed, log(
                 f"seed {seed} {name} pose-only on stage-1 heatmaps", test_only, "lifting_cpu.yaml",
@@ -220,7 +238,7 @@ def table2(out: Path, seeds: int = 3, detector_subjects: int = 8, subjects: int 
                     f"seed {seed} {name} fine-tuned on stage-1 heatmaps{suffix}", fit_and_test, "lifting_cpu.yaml",
                     "data/synthetic_stage1.yaml", runs / f"finetuned{suffix.replace(', lambda_hm ', '_lambda_hm')}",
                     shards, *lifter, *weight, "--model.init_args.lifter_checkpoint", str(pretrained),
-                    "--trainer.max_epochs", "2"))
+                    "--trainer.max_epochs", str(finetune_epochs)))
     return _table2_report(out, arms, results, pck, seeds, time.time() - start)
 
 
@@ -233,8 +251,8 @@ def _table2_report(out: Path, arms: dict, results: dict, pck: float, seeds: int,
         claims.append(paired(f"{name}: fine-tuned on stage-1 heatmaps", f"{name}: pose-only, on stage-1 heatmaps",
                              arms))
     claims += [paired(f"{dual}, lambda_hm {v:g}", dual, arms) for v in LAMBDA_HM_SWEEP]
-    figure = bar_figure(out / "figures" / "table2.png", arms, "Table 2 on synthetic data: MPJPE per arm "
-                        f"(bar: mean over {seeds} seeds, whisker: std, dots: seeds)")
+    figure = bar_figure(out / "figures" / "table2.png", arms, f"Table 2 on stage-1 heatmaps, synthetic data: bar "
+                        f"the mean over {seeds} seeds, whisker the std, dots the seeds")
 
     def mean_of(arm: str, key: str) -> str:
         return fmt_mean_std([results[arm][s][key] for s in results[arm]])
@@ -411,6 +429,9 @@ def experiment_parser() -> argparse.ArgumentParser:
     parser.add_argument("--frames", type=int, default=100, help="frames per rendered subject")
     parser.add_argument("--pose-subjects", type=int, default=20, help="pose-only subjects for the lifters")
     parser.add_argument("--pose-frames", type=int, default=1000, help="frames per pose-only subject")
+    parser.add_argument("--lifting-epochs", type=int, default=2, help="table2: pose-only lifter epochs (x 100 steps)")
+    parser.add_argument("--finetune-epochs", type=int, default=1,
+                        help="table2: lifter epochs (x 100 steps) on stage-1 heatmaps")
     parser.add_argument("--heatmap-epochs", type=int, default=6,
                         help="mixing: heatmap-stage epochs (x 50 steps) of the base arm, doubled in the others")
     return parser
@@ -423,9 +444,11 @@ def experiment_main(argv: list[str]) -> int:
     out = Path(a.out or f"runs/{a.name}")
     if a.name == "table2":
         size = dict(seeds=a.seeds, detector_subjects=a.detector_subjects, subjects=a.subjects, frames=a.frames,
-                    pose_subjects=a.pose_subjects, pose_frames=a.pose_frames)
+                    pose_subjects=a.pose_subjects, pose_frames=a.pose_frames, lifting_epochs=a.lifting_epochs,
+                    finetune_epochs=a.finetune_epochs)
         if a.quick:
-            size = dict(seeds=2, detector_subjects=3, subjects=3, frames=4, pose_subjects=3, pose_frames=16)
+            size = dict(seeds=2, detector_subjects=3, subjects=3, frames=4, pose_subjects=3, pose_frames=16,
+                        lifting_epochs=1, finetune_epochs=1)
             extra = [*QUICK_EXTRA, *extra]
         table = table2(out, **size, extra=extra)
     else:
