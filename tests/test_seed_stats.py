@@ -30,7 +30,7 @@ def test_paired_verdicts():
     assert paired("a", "close", arms).verdict == "no difference"
     assert paired("a", "b", arms).as_dict()["differences"] == {"0": -3.0, "1": -2.0, "2": -4.0}
     pck = paired("b", "a", {"a": {0: 0.5, 1: 0.6}, "b": {0: 0.55, 1: 0.66}}, metric="PCK", unit="", digits=3)
-    assert pck.verdict == "higher" and pck.line().startswith("PCK: b higher than a: +0.055 +- 0.007 ")
+    assert pck.verdict == "higher" and pck.line().startswith("PCK: b higher than a: +0.055 +- 0.007 (per seed")
     with pytest.raises(ValueError, match="share no seed"):
         paired("a", "b", {"a": {0: 1.0}, "b": {1: 2.0}})
 

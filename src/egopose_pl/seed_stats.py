@@ -48,7 +48,8 @@ class Paired:
         per_seed = " / ".join(f"{d:+.{f}f}" for d in self.differences.values())
         what = {"lower": f"{self.a} lower than {self.b}", "higher": f"{self.a} higher than {self.b}",
                 "no difference": f"no difference between {self.a} and {self.b}"}[self.verdict]
-        return f"{self.metric}: {what}: {self.mean:+.{f}f} +- {self.std:.{f}f} {self.unit} (per seed {per_seed})"
+        unit = f" {self.unit}" if self.unit else ""
+        return f"{self.metric}: {what}: {self.mean:+.{f}f} +- {self.std:.{f}f}{unit} (per seed {per_seed})"
 
     def as_dict(self) -> dict:
         return {**asdict(self), "differences": {str(k): v for k, v in self.differences.items()}}
