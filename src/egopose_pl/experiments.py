@@ -285,8 +285,8 @@ MIXING_ARMS = {
 
 
 def mixing(out: Path, seeds: int = 3, subjects: int = 10, subjects_2d: int = 8, frames: int = 100,
-           pose_subjects: int = 20, pose_frames: int = 1000, heatmap_epochs: int = 6, e2e_epochs: int = 1,
-           workers: int = 2, quiet: bool = True, extra: Sequence[str] = ()) -> Path:
+           pose_subjects: int = 20, pose_frames: int = 1000, heatmap_epochs: int = 4, e2e_epochs: int = 1,
+           image_size: int = 160, workers: int = 2, quiet: bool = True, extra: Sequence[str] = ()) -> Path:
     """2D-only samples through the images, the paper's egocentric protocol on synthetic data. The training
     subjects with 3D (`subjects` rendered, ~70% of them train) and as many other rendered training subjects
     with their 2D labels only (`subjects_2d`, their train split; use_3d false, so lambda_p is 0 for them).
@@ -297,7 +297,8 @@ def mixing(out: Path, seeds: int = 3, subjects: int = 10, subjects_2d: int = 8, 
       samples seen (and the 3D half's images) equal the first arm's in expectation;
     - "3D half, the mixed arm's steps": the 3D subjects alone with the doubled steps, the control that
       separates more steps from more 2D labels.
-    Tested on the 3D subjects' test split: end-to-end MPJPE, the heatmap stage's and the end-to-end PCK.
+    Every run at `image_size` px (the CPU configs' 256 costs ~2.5x the time). Tested on the 3D subjects' test
+    split: end-to-end MPJPE, the heatmap stage's and the end-to-end PCK.
     Writes report.md, results.json (every arm, every seed) and figures/; rerunning skips finished runs."""
     start = time.time()
     shards = out / "data"
@@ -305,7 +306,7 @@ def mixing(out: Path, seeds: int = 3, subjects: int = 10, subjects_2d: int = 8, 
     generate(shards / "synthetic", subjects, frames, seed=30, workers=workers)
     generate(shards / "only_2d", subjects_2d, frames, seed=31, workers=workers)
     generate(shards / "synthetic_pose", pose_subjects, pose_frames, seed=32, pose_only=True, workers=workers)
-    extra = [*_no_progress_bar(quiet), *extra]
+    extra = ["--data.image_size", str(image_size), *_no_progress_bar(quiet), *extra]
     with_3d = _sources("synthetic", shards / "synthetic", "train", augmentation="fisheye", use_3d=True)
     only_2d = _sources("only_2d", shards / "only_2d", "train", augmentation="fisheye", use_3d=False)
     train = {"3d_half": with_3d, "3d_half_long": with_3d,
@@ -432,8 +433,9 @@ def experiment_parser() -> argparse.ArgumentParser:
     parser.add_argument("--lifting-epochs", type=int, default=2, help="table2: pose-only lifter epochs (x 100 steps)")
     parser.add_argument("--finetune-epochs", type=int, default=1,
                         help="table2: lifter epochs (x 100 steps) on stage-1 heatmaps")
-    parser.add_argument("--heatmap-epochs", type=int, default=6,
+    parser.add_argument("--heatmap-epochs", type=int, default=4,
                         help="mixing: heatmap-stage epochs (x 50 steps) of the base arm, doubled in the others")
+    parser.add_argument("--image-size", type=int, default=160, help="mixing: model input side (px) of every run")
     return parser
 
 
@@ -453,7 +455,8 @@ def experiment_main(argv: list[str]) -> int:
         table = table2(out, **size, extra=extra)
     else:
         size = dict(seeds=a.seeds, subjects=a.subjects, subjects_2d=a.subjects_2d, frames=a.frames,
-                    pose_subjects=a.pose_subjects, pose_frames=a.pose_frames, heatmap_epochs=a.heatmap_epochs)
+                    pose_subjects=a.pose_subjects, pose_frames=a.pose_frames, heatmap_epochs=a.heatmap_epochs,
+                    image_size=a.image_size)
         if a.quick:
             size = dict(seeds=2, subjects=3, subjects_2d=3, frames=4, pose_subjects=3, pose_frames=16,
                         heatmap_epochs=1)
