@@ -15,7 +15,7 @@ from egopose_pl.experiments import LAMBDA_HM_SWEEP, LIFTER_NAMES, MIXING_ARMS
 def test_table2_quick_writes_every_arm_and_seed_and_resumes(tmp_path):
     out = tmp_path / "table2"
     proc = ok(egopose("experiment", "table2", "--quick", "--out", str(out), cwd=tmp_path, timeout=1200))
-    runs = 2 + 2 * (4 * len(LIFTER_NAMES) + len(LAMBDA_HM_SWEEP))
+    runs = 1 + 2 * (4 * len(LIFTER_NAMES) + len(LAMBDA_HM_SWEEP))
     assert f"[table2] {runs}/{runs} " in proc.stdout
     results = json.loads((out / "results.json").read_text())
     assert results["seeds"] == 2 and 0 <= results["detector_pck"] <= 1

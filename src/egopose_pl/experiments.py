@@ -199,7 +199,7 @@ def table2(out: Path, seeds: int = 3, detector_subjects: int = 8, subjects: int 
     generate(shards / "synthetic_pose", pose_subjects, pose_frames, seed=22, pose_only=True, workers=workers)
     extra = [*_no_progress_bar(quiet), *extra]
     kinds = list(LIFTER_NAMES)
-    log = RunLog("table2", 2 + seeds * (4 * len(kinds) + len(LAMBDA_HM_SWEEP)))
+    log = RunLog("table2", 1 + seeds * (4 * len(kinds) + len(LAMBDA_HM_SWEEP)))
     detector = out / "detector"
     detector_ckpt = detector / "checkpoints" / "best.ckpt"
     pck = log("heatmap stage (test PCK on the lifters' test subjects)", fit_and_test,
