@@ -112,6 +112,12 @@ def _limb_map(shoulder: str, elbow: str, wrist: str, hip: str, knee: str, ankle:
     return out
 
 
+# Bandai-Namco Research motion datasets (UpperArm_L = shoulder joint, LowerArm_L = elbow, UpperLeg_L = hip).
+BANDAI_MAP: dict[str, JointSource] = {
+    "Neck": "Neck", "Head": "Head", "LeftToeBase": "Toes_L", "RightToeBase": "Toes_R",
+    **_limb_map("UpperArm_{s}", "LowerArm_{s}", "Hand_{s}", "UpperLeg_{s}", "LowerLeg_{s}", "Foot_{s}", "L", "R"),
+}
+
 # COCO: Neck = midpoint of the shoulders; no toes; its head keypoints are face points, not our Head.
 COCO_MAP: dict[str, JointSource] = {
     "Neck": ("left_shoulder", "right_shoulder"),

@@ -1,0 +1,224 @@
+"""BVH import for every naming convention, units, joint maps, bad files; the shared corpora (skipped when
+../shared is absent). The small BVH rigs are written by the tests."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from egopose_pl.data.synthetic.body import head_frame_from_joints
+from egopose_pl.data.synthetic.motion_io import MotionError, bvh_clip_info, load_bvh, stature
+from egopose_pl.errors import InputError
+from egopose_pl.skeleton import BANDAI_MAP, CMU_3DSMAX_MAP, JOINTS
+
+SHARED = Path(__file__).resolve().parents[2] / "shared" / "data" / "mocap"
+J = {n: i for i, n in enumerate(JOINTS)}
+
+# A standing rig in metres (x left, y up, z forward): (our joint or an extra joint, parent, offset).
+RIG = [
+    ("Hips", None, (0, 0.95, 0)), ("Spine", "Hips", (0, 0.25, 0)), ("Neck", "Spine", (0, 0.25, 0)),
+    ("Head", "Neck", (0, 0.12, 0)),
+    ("LeftArm", "Neck", (0.18, -0.03, 0)), ("LeftForeArm", "LeftArm", (0.28, 0, 0)),
+    ("LeftHand", "LeftForeArm", (0.25, 0, 0)),
+    ("RightArm", "Neck", (-0.18, -0.03, 0)), ("RightForeArm", "RightArm", (-0.28, 0, 0)),
+    ("RightHand", "RightForeArm", (-0.25, 0, 0)),
+    ("LeftUpLeg", "Hips", (0.1, -0.05, 0)), ("LeftLeg", "LeftUpLeg", (0, -0.42, 0)),
+    ("LeftFoot", "LeftLeg", (0, -0.42, 0)), ("LeftToeBase", "LeftFoot", (0, -0.05, 0.13)),
+    ("RightUpLeg", "Hips", (-0.1, -0.05, 0)), ("RightLeg", "RightUpLeg", (0, -0.42, 0)),
+    ("RightFoot", "RightLeg", (0, -0.42, 0)), ("RightToeBase", "RightFoot", (0, -0.05, 0.13)),
+]
+NAMINGS = {
+    "motionbuilder": ({n: n for n in JOINTS}, ""),
+    "mixamo": ({n: n for n in JOINTS}, "mixamorig:"),
+    "3dsmax": (CMU_3DSMAX_MAP, ""),
+    "bandai": (BANDAI_MAP, ""),
+    "custom": ({n: f"jnt_{i}" for i, n in enumerate(JOINTS)}, ""),  # needs a joint map
+}
+KNEE_FLEX = 90.0  # degrees about x of LeftLeg in frame 1
+
+
+def rest_positions() -> dict[str, np.ndarray]:
+    """World positions (metres) of the rig's joints at rest, summed along its chains."""
+    pos: dict[str, np.ndarray] = {}
+    for name, parent, offset in RIG:
+        pos[name] = np.array(offset, float) + (pos[parent] if parent else 0.0)
+    return pos
+
+
+def write_bvh(path: Path, naming: str = "motionbuilder", scale: float = 1.0, six_channels: bool = False,
+              drop: str | None = None, frames: int = 3, motion_text: str | None = None) -> Path:
+    """The RIG under one naming, offsets times `scale` (file units per metre); frame 1 bends the left knee.
+    six_channels: every joint also has position channels holding its offset (like the Bandai-Namco files)."""
+    names, prefix = NAMINGS[naming]
+    rename = {ours: prefix + names[ours] for ours in JOINTS}
+    children: dict[str | None, list] = {}
+    for joint in RIG:
+        if joint[0] != drop:
+            children.setdefault(joint[1], []).append(joint)
+    lines, channels = ["HIERARCHY"], []
+
+    def emit(joint, depth):
+        name, parent, offset = joint
+        pad = "  " * depth
+        lines.append(f"{pad}{'ROOT' if parent is None else 'JOINT'} {rename.get(name, prefix + name)}")
+        lines.append(pad + "{")
+        lines.append(f"{pad}  OFFSET {' '.join(str(v * scale) for v in offset)}")
+        six = parent is None or six_channels
+        lines.append(f"{pad}  CHANNELS {6 if six else 3} "
+                     + ("Xposition Yposition Zposition " if six else "") + "Zrotation Xrotation Yrotation")
+        channels.append((name, six, offset))
+        kids = children.get(name, [])
+        for kid in kids:
+            emit(kid, depth + 1)
+        if not kids:
+            lines.extend([f"{pad}  End Site", pad + "  {", f"{pad}    OFFSET 0 {-0.05 * scale} 0", pad + "  }"])
+        lines.append(pad + "}")
+
+    emit(children[None][0], 0)
+    rows = []
+    for f in range(frames):
+        row = []
+        for name, six, offset in channels:
+            if six:
+                row += [v * scale for v in offset]
+            row += [0.0, KNEE_FLEX if (f == 1 and name == "LeftLeg") else 0.0, 0.0]
+        rows.append(" ".join(f"{v:g}" for v in row))
+    lines += ["MOTION", f"Frames: {frames}", "Frame Time: 0.0333333", motion_text or "\n".join(rows)]
+    path.write_text("\n".join(lines) + "\n")
+    return path
+
+
+def joint_map_file(path: Path, naming: str = "custom", **changes) -> str:
+    mapping = dict(NAMINGS[naming][0], **changes)
+    path.write_text(json.dumps({k: v for k, v in mapping.items() if v is not None}))
+    return str(path)
+
+
+@pytest.mark.parametrize("naming", sorted(NAMINGS))
+@pytest.mark.parametrize("six_channels", [False, True])
+def test_every_naming_convention(tmp_path, naming, six_channels):
+    path = write_bvh(tmp_path / f"{naming}.bvh", naming, scale=100.0, six_channels=six_channels)
+    joint_map = joint_map_file(tmp_path / "map.json") if naming == "custom" else None
+    m = load_bvh(path, units="cm", joint_map=joint_map)
+    rest = rest_positions()
+    want = np.stack([rest[n] for n in JOINTS])
+    assert m.fps == 30.0 and m.joints.shape == (3, 16, 3)
+    assert np.allclose(m.joints[0], want, atol=1e-6) and np.allclose(m.joints[2], want, atol=1e-6)
+    # forward kinematics: a 90 degree knee flexion swings the ankle and toe behind the knee
+    knee = m.joints[1, J["LeftLeg"]]
+    assert np.allclose(m.joints[1, J["LeftFoot"]] - knee, [0, 0, -0.42], atol=1e-6)
+    assert np.allclose(m.joints[1, J["LeftToeBase"]] - knee, [0, -0.13, -0.47], atol=1e-6)
+    assert np.allclose(m.joints[1, J["RightFoot"]], want[J["RightFoot"]], atol=1e-6)
+
+
+def test_units_given_or_detected(tmp_path, capsys):
+    rest = np.stack([rest_positions()[n] for n in JOINTS])
+    for unit, scale in (("m", 1.0), ("cm", 100.0), ("mm", 1000.0), ("inch", 1 / 0.0254)):
+        folder = tmp_path / unit
+        folder.mkdir()
+        path = write_bvh(folder / "rig.bvh", scale=scale)
+        assert np.allclose(load_bvh(path, units=unit).joints[0], rest, atol=1e-6)
+        assert "warning" not in capsys.readouterr().err
+        assert np.allclose(load_bvh(path).joints[0], rest, atol=1e-6)
+        err = capsys.readouterr().err
+        assert f"detected {unit!r}" in err and str(folder) in err and "rig.bvh" in err
+    with pytest.raises(InputError, match="unknown units 'furlong'"):
+        load_bvh(tmp_path / "m" / "rig.bvh", units="furlong")
+    with pytest.raises(MotionError, match="wrong units"):  # metres read as centimetres: a 1.5 cm person
+        load_bvh(tmp_path / "m" / "rig.bvh", units="cm")
+
+
+@pytest.mark.parametrize("naming, dropped, source", [
+    ("bandai", "LeftToeBase", "Toes_L"), ("3dsmax", "RightForeArm", "RightElbow"),
+    ("mixamo", "Head", "Head"),
+])
+def test_missing_joint_names_the_file_and_joint(tmp_path, naming, dropped, source):
+    path = write_bvh(tmp_path / "lacking.bvh", naming, drop=dropped)
+    with pytest.raises(MotionError, match="match no known BVH naming") as err:
+        load_bvh(path, units="m")
+    assert "lacking.bvh" in str(err.value) and f"closest: {'motionbuilder' if naming == 'mixamo' else naming}" \
+        in str(err.value) and source in str(err.value) and "--joint-map" in str(err.value)
+
+
+def test_joint_map_errors(tmp_path):
+    path = write_bvh(tmp_path / "custom.bvh", "custom")
+    with pytest.raises(MotionError, match="match no known BVH naming"):
+        load_bvh(path, units="m")
+    absent = joint_map_file(tmp_path / "absent.json", LeftHand="wrist_l")
+    with pytest.raises(MotionError, match=r"custom.bvh: joints of .*absent.json not in the file: \['wrist_l'\]"):
+        load_bvh(path, units="m", joint_map=absent)
+    lacking = joint_map_file(tmp_path / "lacking.json", Head=None)
+    with pytest.raises(InputError, match=r"lacking.json: .*missing \['Head'\]"):
+        load_bvh(path, units="m", joint_map=lacking)
+    bad = joint_map_file(tmp_path / "bad.json", Head=3)
+    with pytest.raises(InputError, match="bad.json: joint map key 'Head'"):
+        load_bvh(path, units="m", joint_map=bad)
+    # a midpoint: Neck between the two shoulders
+    mid = joint_map_file(tmp_path / "mid.json", Neck=[f"jnt_{J['LeftArm']}", f"jnt_{J['RightArm']}"])
+    m = load_bvh(path, units="m", joint_map=mid)
+    assert np.allclose(m.joints[0, J["Neck"]], rest_positions()["Neck"] + [0, -0.03, 0], atol=1e-6)
+
+
+def test_bad_motion_blocks(tmp_path):
+    good = write_bvh(tmp_path / "good.bvh").read_text()
+    rows = good.split("Frame Time: 0.0333333\n")[1].strip().split("\n")
+    truncated = write_bvh(tmp_path / "truncated.bvh", motion_text="\n".join(rows[:2] + [rows[2][:40]]))
+    with pytest.raises(MotionError, match=r"truncated.bvh: truncated or overlong MOTION: \d+ values, expected 3 "
+                                          r"frames x 57 channels"):
+        load_bvh(truncated, units="m")
+    values = rows[2].split()
+    values[10] = "12.5abc"
+    text = write_bvh(tmp_path / "text.bvh", motion_text="\n".join(rows[:2] + [" ".join(values)]))
+    with pytest.raises(MotionError, match=r"text.bvh: non-numeric value '12.5abc' at frame 2, channel "
+                                          r"Neck Xrotation"):
+        load_bvh(text, units="m")
+    (tmp_path / "channel.bvh").write_text(good.replace("CHANNELS 3 Zrotation", "CHANNELS 3 Wrotation", 1))
+    with pytest.raises(MotionError, match="channel.bvh: joint Spine: unknown channel 'Wrotation'"):
+        load_bvh(tmp_path / "channel.bvh", units="m")
+
+
+def test_clip_info_from_corpus_names():
+    assert bvh_clip_info("x/dataset-1_walk-back_not-confident_001.bvh") == (
+        "walk-back", "dataset-1_walk-back_not-confident_001")
+    assert bvh_clip_info("cmu/131_03.bvh") == (None, "cmu_subject_131")
+    assert bvh_clip_info("mine/take7.bvh") == (None, "take7")
+
+
+def _corpus(name: str) -> list[Path]:
+    files = sorted((SHARED / name).rglob("*.bvh"))
+    if not files:
+        pytest.skip(f"{SHARED / name} not available")
+    return files
+
+
+def test_bandai_corpus_imports_with_left_on_the_left():
+    files = _corpus("bandai1")
+    assert len(files) == 174
+    heights, actions = [], set()
+    for path in files:
+        m = load_bvh(path, units="cm")
+        j = m.joints
+        heights.append(stature(j))
+        actions.add(m.action)
+        assert m.fps == 30.0 and m.name == path.stem
+        # Y up: the head above the ankles; the left side on the body's left: walking goes forward in the
+        # hip frame (left = RightUpLeg -> LeftUpLeg, forward = left x up)
+        assert np.median(j[:, J["Head"], 1] - j[:, J["LeftFoot"], 1]) > 1.0
+        assert np.allclose(np.linalg.det(head_frame_from_joints(j)), 1.0, atol=1e-6)
+        if m.action == "walk":
+            forward = np.cross(j[:, J["LeftUpLeg"]] - j[:, J["RightUpLeg"]], [0.0, 1.0, 0.0])
+            velocity = np.diff(j[:, J["Neck"]], axis=0)
+            assert np.mean((velocity * forward[1:]).sum(-1) > 0) > 0.95, path.name
+    assert 1.2 < min(heights) and max(heights) < 1.4
+    assert actions == {"walk", "run", "dash", "walk-back", "walk-left", "walk-right", "bow", "bye", "guide",
+                       "byebye", "respond", "call", "punch", "kick", "slash", "dance-short"}
+
+
+def test_cmu_units_detected_as_cmu(capsys):
+    files = _corpus("cmu")
+    for path in files:
+        load_bvh(path)
+    assert "detected 'cmu'" in capsys.readouterr().err
