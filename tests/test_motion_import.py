@@ -9,9 +9,13 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from egopose_pl.data.sample import decode
+from egopose_pl.data.shards import expand_paths, iter_raw_samples
 from egopose_pl.data.synthetic.body import head_frame_from_joints
+from egopose_pl.data.synthetic.library import SPLITS, clip_group, expand_motion, load_clip, motion_library
 from egopose_pl.data.synthetic.motion_io import MotionError, bvh_clip_info, load_bvh, stature
 from egopose_pl.errors import InputError
+from egopose_pl.recipes.synthetic import generate
 from egopose_pl.skeleton import BANDAI_MAP, CMU_3DSMAX_MAP, JOINTS
 
 SHARED = Path(__file__).resolve().parents[2] / "shared" / "data" / "mocap"
@@ -222,3 +226,101 @@ def test_cmu_units_detected_as_cmu(capsys):
     for path in files:
         load_bvh(path)
     assert "detected 'cmu'" in capsys.readouterr().err
+
+
+# -- libraries ------------------------------------------------------------------------------------------
+BANDAI_CLIPS = [f"dataset-1_{c}_{s}_001" for c in ("walk", "bow", "run") for s in ("normal", "sad", "old")]
+
+
+def write_corpus(root: Path) -> Path:
+    """A nested corpus: 9 Bandai-Namco-named clips, 3 trials of CMU subject 05 and 1 of 07, a broken clip,
+    an NPZ clip and a file that is no motion."""
+    for k, name in enumerate(BANDAI_CLIPS):
+        folder = _mkdir(root / "bandai" / f"part{k % 2}")
+        write_bvh(folder / f"{name}.bvh", "bandai", scale=100.0, frames=8)
+    _mkdir(root / "cmu")
+    for name in ("05_01", "05_02", "05_03", "07_01"):
+        write_bvh(root / "cmu" / f"{name}.bvh", "3dsmax", scale=1 / 0.05644, frames=8)
+    write_bvh(root / "cmu" / "broken.bvh", motion_text="0 0 0")
+    m = load_bvh(root / "cmu" / "05_01.bvh", units="cmu")
+    np.savez(root / "mine.npz", joints=m.joints, fps=30.0, action="Patting")
+    (root / "notes.txt").write_text("not motion")
+    return root
+
+
+def _mkdir(path: Path) -> Path:
+    path.mkdir(parents=True, exist_ok=True)
+    return path
+
+
+def test_expand_motion_dirs_globs_files(tmp_path):
+    root = write_corpus(tmp_path / "corpus")
+    found = dict(expand_motion([str(root)]))
+    assert len(found) == 9 + 5 + 1 and not any(found.values())  # recursive, .bvh / .npz only, all found
+    globbed = dict(expand_motion([str(root / "bandai" / "**" / "*_walk_*.bvh"), str(root / "mine.npz")]))
+    assert sorted(Path(p).stem for p in globbed) == ["dataset-1_walk_normal_001", "dataset-1_walk_old_001",
+                                                      "dataset-1_walk_sad_001", "mine"]
+    assert globbed[str((root / "mine.npz").resolve())] is True
+    with pytest.raises(MotionError, match="nothing-here.*no .bvh / .npz"):
+        expand_motion([str(tmp_path / "nothing-here" / "*.bvh")])
+
+
+def test_library_splits_by_clip_and_subject(tmp_path, capsys):
+    root = write_corpus(tmp_path / "corpus")
+    lib = motion_library([str(root)], units=None)
+    assert list(lib.skipped) == [str((root / "cmu" / "broken.bvh").resolve())]
+    assert "truncated" in lib.skipped[str((root / "cmu" / "broken.bvh").resolve())]
+    clips = {s: [Path(p).stem for p in lib.clips[s]] for s in SPLITS}
+    every = [c for s in SPLITS for c in clips[s]]
+    assert sorted(every) == sorted(BANDAI_CLIPS + ["05_01", "05_02", "05_03", "07_01", "mine"])  # once each
+    assert all(clips[s] for s in SPLITS) and not lib.shared
+    # 12 groups (9 Bandai clips, CMU subjects 05 and 07, the NPZ): 8 / 2 / 2
+    assert [len({clip_group(p, load_clip(p)) for p in lib.clips[s]}) for s in SPLITS] == [8, 2, 2]
+    home = {s for s in SPLITS for c in clips[s] if c.startswith("05_")}
+    assert len(home) == 1  # a CMU subject's trials never straddle splits
+    # the split is a property of the clips, not of the order they are given in or of other runs
+    again = motion_library([str(root / "mine.npz"), str(root / "cmu"), str(root / "bandai")])
+    assert again.clips == lib.clips
+    # a broken file named directly is an error, not a skip
+    with pytest.raises(MotionError, match="broken.bvh: truncated"):
+        motion_library([str(root / "cmu" / "broken.bvh"), str(root / "bandai")])
+    # fewer than 3 groups: shared, with a warning
+    capsys.readouterr()
+    shared = motion_library([str(root / "cmu" / "05_01.bvh"), str(root / "mine.npz")])
+    assert shared.shared and shared.clips["train"] == shared.clips["test"]
+    assert "fewer than the 3 splits" in capsys.readouterr().err
+
+
+def test_generate_draws_each_split_from_its_clips(tmp_path):
+    root = write_corpus(tmp_path / "corpus")
+    out = tmp_path / "out"
+    generate(out, subjects=6, frames_per_subject=12, seed=0, pose_only=True, motion=[str(root)], units="cm")
+    summary = json.loads((out / "summary.json").read_text())
+    listed = summary["motion"]["clips"]
+    assert set(listed) == set(SPLITS) and summary["motion"]["shared_across_splits"] is False
+    # units="cm" reads the CMU-unit rigs as centimetres: a 27 cm person, skipped and counted like the broken file
+    skipped = {Path(p).stem: reason for p, reason in summary["motion"]["skipped"].items()}
+    assert sorted(skipped) == ["05_01", "05_02", "05_03", "07_01", "broken"]
+    assert "is not an adult's" in skipped["05_01"] and "truncated" in skipped["broken"]
+    assert sorted(c for s in SPLITS for c in listed[s]) == sorted(BANDAI_CLIPS + ["mine"])
+    samples = [decode(raw, decode_images=False) for shard in expand_paths([str(out)])
+               for raw in iter_raw_samples(shard)]
+    assert len(samples) == 6 * 12 and {s.meta["split"] for s in samples} == set(SPLITS)
+    for s in samples:
+        assert s.meta["motion"] in listed[s.meta["split"]], (s.meta["motion"], s.meta["split"])
+        if "_walk_" in s.meta["motion"]:
+            assert s.meta["action"] == "walk" and s.meta["action_category"] == 8
+        elif "_run_" in s.meta["motion"]:
+            assert s.meta["action"] == "run" and s.meta["action_category"] is None
+
+
+def test_shared_corpora_as_libraries():
+    bandai = _corpus("bandai1")[0].parent
+    lib = motion_library([str(bandai)], units="cm")
+    assert lib.skipped == {} and not lib.shared
+    sizes = [len(lib.clips[s]) for s in SPLITS]
+    assert sum(sizes) == 174 and sizes == [122, 26, 26]
+    assert len({p for s in SPLITS for p in lib.clips[s]}) == 174  # no clip in two splits
+    # CMU: subjects 01 and 131 are two groups, fewer than the splits: shared
+    cmu = motion_library([str(_corpus("cmu")[0].parent)])
+    assert cmu.shared and len(cmu.clips["test"]) == 4

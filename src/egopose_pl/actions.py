@@ -32,6 +32,14 @@ CLIP_CATEGORY: dict[str, int] = {
     "Counting__1_": 0, "Tpose_Take_001": 4, "upper_stretching": 4, "lower_stretching": 6, "walking": 8,
 }
 
+# Motion-corpus action names -> the official clip whose category fits; the other corpus actions (run, dash,
+# kick, slash, dance, guide, respond, call, ...) fit no official category and get none.
+CORPUS_ACTION_CLIP: dict[str, str] = {
+    # Bandai-Namco Research Motiondataset-1 contents
+    "walk": "walking", "walk-back": "walking", "walk-left": "walking", "walk-right": "walking",
+    "bow": "Quick_Formal_Bow", "bye": "Waving_Gesture", "byebye": "Waving_Gesture", "punch": "Boxing",
+}
+
 _SUFFIX = re.compile(r"_mixamo_com.*$")
 
 
@@ -41,10 +49,12 @@ def clip_name(action: str) -> str:
 
 
 def action_category(action: str | None) -> int | None:
-    """Category id of a clip name (suffix allowed), or None when the clip is unknown."""
+    """Category id of a clip name (suffix allowed) or of a corpus action (CORPUS_ACTION_CLIP), or None when
+    neither is known."""
     if not action:
         return None
-    return CLIP_CATEGORY.get(clip_name(action))
+    name = clip_name(action)
+    return CLIP_CATEGORY.get(CORPUS_ACTION_CLIP.get(name, name))
 
 
 def category_name(category: int | None) -> str | None:

@@ -162,9 +162,10 @@ class RecipeSummary:
     counted: dict = field(default_factory=dict)  # Count name -> Counter(reason -> n)
     shards: dict = field(default_factory=dict)  # shard name -> samples
     resumed_chunks: int = 0
+    info: dict = field(default_factory=dict)  # recipe-specific facts for summary.json (e.g. motion clips)
 
     def to_dict(self) -> dict[str, Any]:
-        return {"written": dict(self.written), "skipped": dict(self.skipped),
+        return {**self.info, "written": dict(self.written), "skipped": dict(self.skipped),
                 "counted": {name: dict(c) for name, c in sorted(self.counted.items())},
                 "samples": sum(self.written.values()),
                 "shards": len(self.shards), "resumed_chunks": self.resumed_chunks,
@@ -212,8 +213,10 @@ def _end_with_parent(parent: int) -> None:
 
 def run_recipe(out_dir: str | os.PathLike, chunks: Sequence[Chunk],
                produce: Callable[[Chunk], Iterable[Sample | Skip | Count]],
-               workers: int = 1, max_count: int = 1000, max_size: float = 256e6, desc: str = "recipe") -> RecipeSummary:
-    """Run `produce` over the chunks (in `workers` processes), write shards, index.json and summary.json.
+               workers: int = 1, max_count: int = 1000, max_size: float = 256e6, desc: str = "recipe",
+               info: dict | None = None) -> RecipeSummary:
+    """Run `produce` over the chunks (in `workers` processes), write shards, index.json and summary.json
+    (with `info`'s keys added).
 
     `produce` must be picklable (a module-level function or a functools.partial of one). Workers end with
     this process; an error here ends them at once, and a worker that died is a ChildProcessError.
@@ -223,7 +226,7 @@ def run_recipe(out_dir: str | os.PathLike, chunks: Sequence[Chunk],
     names = [c.name for c in chunks]
     if len(set(names)) != len(names) or any("-" in n or "." in n for n in names):
         raise ValueError("chunk names must be unique and contain no '-' or '.'")
-    summary = RecipeSummary()
+    summary = RecipeSummary(info=dict(info or {}))
     jobs = [(str(out_dir), c, produce, max_count, max_size) for c in chunks]
     bar = tqdm(total=len(jobs), desc=desc, unit="chunk")
     pool = ProcessPoolExecutor(workers, multiprocessing.get_context("fork"), _end_with_parent,

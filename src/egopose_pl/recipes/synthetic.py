@@ -1,16 +1,20 @@
 """Recipe: synthetic egocentric shards (procedural or imported motion, head-mounted fisheye renders).
 
     python data_recipes/synthetic.py --out DIR --subjects N --frames-per-subject N [--seed S]
-        [--pose-only] [--motion FILE ...] [--workers N] [--image-size 368] [--lens xr_egopose|equidistant]
+        [--pose-only] [--motion PATH ...] [--units m|cm|mm|inch|cmu] [--joint-map JSON] [--workers N]
+        [--image-size 368] [--lens xr_egopose|equidistant]
 
 One chunk per subject; subjects are split train / val / test (~70 / 15 / 15, at least one subject per
 split from 3 subjects on). Every sample follows data/sample.py: kp2d in stored-image pixels with
 visibility (1 outside the image or image circle, x, y the true projection, or self-occluded; 2 visible),
 pose3d absolute camera-frame metres, the stored camera (for the default lens the xR-EgoPose
 Kannala-Brandt lens cropped 800x800 on the principal point and resized to --image-size; the renderer
-draws directly through that camera), action = an official clip name (procedural) or the motion file's
-action (NPZ) or none (BVH). Imported motion without head orientation (BVH, NPZ without head_rot) gets
-its head frame from the joints (body.head_frame_from_joints) pitched down by a per-subject 10-30 degrees
+draws directly through that camera), action = an official clip name (procedural), the motion file's
+action (NPZ), the corpus's action (BVH named like a known corpus, motion_io.bvh_clip_info) or none, with
+action_category from actions.action_category (null where no official category fits). With --motion, clips
+are assigned to splits by clip group (data/synthetic/library.py) and summary.json lists them per split.
+Imported motion without head orientation (BVH, NPZ without head_rot) gets its head frame from the joints
+(body.head_frame_from_joints) pitched down by a per-subject 10-30 degrees
 (the wearer looks down a little, like the procedural families' 5-35 degrees).
 --pose-only writes no images; visibility uses the same sphere-chain depth test as with images.
 Deterministic given --seed.
@@ -29,7 +33,8 @@ from ..actions import action_category
 from ..data.sample import Sample, make_meta
 from ..data.shards import Chunk, RecipeSummary, Skip, print_summary, run_recipe
 from ..data.synthetic.body import FAMILIES, Motion, procedural_motion, random_body, rot_x, rot_y
-from ..data.synthetic.motion_io import load_motion
+from ..data.synthetic.library import load_clip, motion_library, split_subjects
+from ..data.synthetic.motion_io import UNITS, floor_lift
 from ..data.synthetic.render import (
     OCCLUSION_SPHERES,
     Renderer,
@@ -45,16 +50,6 @@ from .common import check_options, recipe_main
 
 SOURCE = "synthetic"
 SEQUENCE_FRAMES = 90  # procedural sequence length (3 s at 30 fps)
-FOOT_JOINTS = [JOINTS.index(n) for n in ("LeftFoot", "RightFoot", "LeftToeBase", "RightToeBase")]
-
-
-def split_subjects(n: int) -> list[str]:
-    """Split of each of n subjects: ~70 / 15 / 15 train / val / test, >= 1 each when n >= 3."""
-    if n < 3:
-        return ["train", "val"][:n] if n == 2 else ["train"] * n
-    n_test = max(1, round(0.15 * n))
-    n_val = max(1, round(0.15 * n))
-    return ["train"] * (n - n_val - n_test) + ["val"] * n_val + ["test"] * n_test
 
 
 @functools.lru_cache(maxsize=4)
@@ -62,20 +57,15 @@ def _renderer(lens: str, image_size: int) -> Renderer:
     return Renderer(lens_camera(lens, image_size))
 
 
-@functools.lru_cache(maxsize=64)
-def _load(path: str) -> Motion:
-    return load_motion(path)
-
-
 def _place(motion: Motion, rng: np.random.Generator) -> Motion:
     """Imported motion turned to a random heading about its mean floor position, moved to a random floor
-    point, and lifted so the feet rest on the floor (5th percentile of the lowest foot joint at 3 cm)."""
+    point, and lifted so the feet rest on the floor (motion_io.floor_lift)."""
     j = motion.joints
     centre = j[:, 0].mean(0) * [1, 0, 1]
     R = rot_y(rng.uniform(-np.pi, np.pi))
     shift = np.array([rng.uniform(-1, 1), 0.0, rng.uniform(-1, 1)])
     out = (j - centre) @ R.T + shift
-    out[..., 1] += 0.03 - np.percentile(out[:, FOOT_JOINTS, 1].min(1), 5)
+    out[..., 1] += floor_lift(out)
     head = None if motion.head_rot is None else R @ motion.head_rot
     return Motion(out, motion.fps, motion.action, head, motion.name)
 
@@ -97,7 +87,7 @@ def _sequences(p: dict, body, rng) -> Iterator[tuple[str, Motion]]:
     for f_i, path in enumerate(files):
         if n <= 0:
             break
-        m = _load(path)
+        m = load_clip(path, p["units"], p["joint_map"])
         start = int(rng.integers(max(1, m.joints.shape[0] - n + 1))) if f_i == 0 else 0  # a full window fits
         take = min(n, m.joints.shape[0] - start)
         piece = Motion(m.joints[start:start + take], m.fps, m.action,
@@ -149,29 +139,34 @@ def produce(chunk: Chunk) -> Iterator[Sample | Skip]:
 
 def generate(out, subjects: int, frames_per_subject: int, seed: int = 0, pose_only: bool = False,
              motion: Sequence[str] = (), workers: int = 1, image_size: int = 368,
-             lens: str = "xr_egopose") -> RecipeSummary:
+             lens: str = "xr_egopose", units: str | None = None, joint_map: str | None = None) -> RecipeSummary:
     """Write the shards (see the module docstring) and return the run's summary.
 
-    Motion files are loaded once here first, so a bad file fails before any work (MotionError). Rerunning
-    into the same `out` resumes (finished subjects are kept) only with the same options (else ValueError).
+    `motion`: files, directories and globs (data.synthetic.library), loaded once here first, so a bad file
+    named directly fails before any work (MotionError); each subject draws clips from its own split.
+    `units` / `joint_map`: for BVH files (motion_io.load_bvh). Rerunning into the same `out` resumes
+    (finished subjects are kept) only with the same options (else ValueError).
     """
     if subjects < 1 or frames_per_subject < 1:
         raise InputError("subjects and frames_per_subject must be >= 1")
     if lens not in LENSES:
         raise InputError(f"unknown lens {lens!r} (choose from {LENSES})")
-    paths = [str(Path(m).resolve()) for m in motion]
-    for path in paths:
-        _load(path)
+    joint_map = str(Path(joint_map).resolve()) if joint_map else None
+    library = motion_library(motion, units, joint_map) if motion else None
     check_options(Path(out), "synthetic", argparse.Namespace(
-        subjects=subjects, frames_per_subject=frames_per_subject, seed=seed, pose_only=pose_only, motion=paths,
+        subjects=subjects, frames_per_subject=frames_per_subject, seed=seed, pose_only=pose_only,
+        motion=library.clips if library else [], units=units, joint_map=joint_map,
         image_size=image_size, lens=lens))  # a resumed run must not mix chunks made with other options
     splits = split_subjects(subjects)
     chunks = [Chunk(splits[i], f"s{i:04d}", {"index": i, "seed": seed, "frames": frames_per_subject,
-                                               "pose_only": pose_only, "motion": paths, "lens": lens,
+                                               "pose_only": pose_only,
+                                               "motion": library.clips[splits[i]] if library else [],
+                                               "units": units, "joint_map": joint_map, "lens": lens,
                                                "image_size": image_size})
               for i in range(subjects)]
+    info = {"motion": library.summary()} if library else {}
     return run_recipe(out, chunks, produce, workers=workers, max_count=2000 if pose_only else 500,
-                      desc="synthetic")
+                      desc="synthetic", info=info)
 
 
 @recipe_main("synthetic.py")
@@ -182,13 +177,18 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--frames-per-subject", type=int, required=True)
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--pose-only", action="store_true", help="2D + 3D + camera only, no images")
-    parser.add_argument("--motion", nargs="+", action="extend", default=[], metavar="FILE",
-                        help="BVH / NPZ files to take the frames from instead of procedural motion")
+    parser.add_argument("--motion", nargs="+", action="extend", default=[], metavar="PATH",
+                        help="BVH / NPZ files, directories (recursive) or globs to take the frames from instead "
+                             "of procedural motion; clips are split train / val / test by clip (CMU: by subject)")
+    parser.add_argument("--units", choices=sorted(UNITS), default=None,
+                        help="BVH length unit (default: detected from the skeleton's height, with a warning)")
+    parser.add_argument("--joint-map", default=None, metavar="JSON",
+                        help="JSON {our joint: BVH joint} for rigs outside the known namings (README)")
     parser.add_argument("--workers", type=int, default=1)
     parser.add_argument("--image-size", type=int, default=368)
     parser.add_argument("--lens", choices=LENSES, default="xr_egopose")
     args = parser.parse_args(argv)
     summary = generate(args.out, args.subjects, args.frames_per_subject, args.seed, args.pose_only,
-                       args.motion, args.workers, args.image_size, args.lens)
+                       args.motion, args.workers, args.image_size, args.lens, args.units, args.joint_map)
     print_summary(summary, args.out)
     return 0
