@@ -324,3 +324,59 @@ def test_shared_corpora_as_libraries():
     # CMU: subjects 01 and 131 are two groups, fewer than the splits: shared
     cmu = motion_library([str(_corpus("cmu")[0].parent)])
     assert cmu.shared and len(cmu.clips["test"]) == 4
+
+
+# -- sanity ---------------------------------------------------------------------------------------------
+def _rest_clip(frames: int = 10) -> np.ndarray:
+    """(frames, 16, 3) the RIG standing still, metres."""
+    return np.repeat(np.stack([rest_positions()[n] for n in JOINTS])[None], frames, 0)
+
+
+def _stretched(j):
+    j[5:, J["LeftFoot"], 1] -= 0.05  # the shin grows by 5 cm halfway through
+    return j
+
+
+def _jumping(j):
+    j[3:] += [0, 0.6, 0]  # in the air for 7 of 10 frames
+    return j
+
+
+def _upside_down(j):
+    j[..., 1] *= -1
+    return j
+
+
+@pytest.mark.parametrize("change, message", [
+    (_stretched, "bone to LeftFoot changes length by 11 %"),
+    (_jumping, "feet are off the floor"),
+    (_upside_down, "head is below the feet"),
+    (lambda j: j * 0.6, "head-to-ankle length 0.91 m is not an adult's"),
+    (lambda j: j, None),
+])
+def test_sanity_checks_name_the_file(tmp_path, change, message):
+    path = tmp_path / "clip.npz"
+    np.savez(path, joints=change(_rest_clip()), fps=30.0)
+    if message is None:
+        assert load_clip(str(path)).joints.shape == (10, 16, 3)
+        return
+    with pytest.raises(MotionError, match=message) as err:
+        load_clip(str(path))
+    assert "clip.npz" in str(err.value)
+
+
+def test_stretching_bvh_bone_is_a_counted_skip(tmp_path):
+    """Position channels that move a joint away from its parent (a stretching bone) in a library."""
+    write_bvh(_mkdir(tmp_path / "lib") / "a.bvh", frames=6)
+    write_bvh(tmp_path / "lib" / "b.bvh", frames=6)
+    path = write_bvh(tmp_path / "lib" / "c.bvh", six_channels=True, frames=6)
+    rows = path.read_text().split("Frame Time: 0.0333333\n")
+    lines = rows[1].strip().split("\n")
+    # the LeftLeg then LeftFoot channels (x y z position, 3 rotations); the shin shortens from frame 3 on
+    legs = "0 -0.42 0 0 0 0 0 -0.42 0 0 0 0"
+    assert all(legs in ln for ln in lines)
+    lines = [ln.replace(legs, legs[:16] + "0 -0.3 0 0 0 0", 1) if k >= 3 else ln for k, ln in enumerate(lines)]
+    path.write_text(rows[0] + "Frame Time: 0.0333333\n" + "\n".join(lines) + "\n")
+    lib = motion_library([str(tmp_path / "lib")], units="m")
+    assert [Path(p).name for p in lib.skipped] == ["c.bvh"]
+    assert "bone to LeftFoot changes length" in next(iter(lib.skipped.values()))
