@@ -80,3 +80,24 @@ def test_loss_balance_measures_both_end_to_end_terms(tmp_path, capsys):
     assert out["balanced_lambda_2d"] == pytest.approx(out["loss_3d"] / out["heatmap_sse"])
     assert out["grad_2d"] > 0 and out["grad_3d"] > 0
     assert out["gradient_balanced_lambda_2d"] == pytest.approx(out["grad_3d"] / out["grad_2d"])
+
+
+def test_motion_distribution_benchmark_on_a_written_corpus(tmp_path, capsys):
+    """A corpus of procedural walking (NPZ, action "walk"): the walking family is close to it, crawling far."""
+    import numpy as np
+
+    from egopose_pl.data.synthetic.body import WIDE_FAMILIES, procedural_motion, random_body
+
+    bench = load("motion_distribution")
+    for k in range(3):
+        rng = np.random.default_rng(100 + k)
+        m = procedural_motion(random_body(rng), "walking", 60, rng)
+        np.savez(tmp_path / f"walk_{k}.npz", joints=m.joints, fps=30.0, action="walk")
+    assert bench.main(["--corpus", str(tmp_path), "--subjects", "3", "--frames", "60"]) == 0
+    out = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    assert set(out["families"]) == set(WIDE_FAMILIES) and set(out["mixes"]) == {"default", "wide"}
+    walking, crawling = out["families"]["walking"], out["families"]["crawling"]
+    assert walking["actions"] == ["walk"] and walking["real_frames"] == 180 and crawling["matched"] is None
+    assert walking["matched"]["pose_mm"] < 40 < crawling["corpus"]["pose_mm"]
+    assert walking["matched"]["angle_deg"] < crawling["corpus"]["angle_deg"]
+    assert len(walking["matched"]["per_joint"]) == 15 and "knee_L" in walking["matched"]["per_angle"]

@@ -10,7 +10,9 @@ import pytest
 from egopose_pl.actions import action_category
 from egopose_pl.data.synthetic.body import (
     ADULT_BONE_RANGE,
+    EXTRA_FAMILIES,
     FAMILIES,
+    FAMILY_SPEED,
     bone_kind,
     bone_lengths,
     head_frame_from_joints,
@@ -56,6 +58,40 @@ def test_procedural_families(family):
     assert np.abs(np.diff(m.joints, axis=0)).max() < 0.15
     # the left arm is on the body's left: head frame x (left) points from RightArm to LeftArm
     side = ((m.joints[:, J["LeftArm"]] - m.joints[:, J["RightArm"]]) * m.head_rot[:, :, 0]).sum(-1)
+    assert np.all(side > 0)
+
+
+@pytest.mark.parametrize("family", sorted(EXTRA_FAMILIES))
+def test_extra_families(family):
+    rng = np.random.default_rng(2)
+    body = random_body(rng)
+    m = procedural_motion(body, family, 90, rng)
+    j = m.joints
+    assert j.shape == (90, 16, 3) and np.isfinite(j).all()
+    assert m.action == family and action_category(m.action) is None  # no official category fits
+    for child, length in bone_lengths(j).items():
+        assert np.ptp(length) < (0.05 if child.endswith("UpLeg") else 1e-6), child
+    _check_plausible_adult(j, family)
+    feet = j[:, [J["LeftFoot"], J["RightFoot"], J["LeftToeBase"], J["RightToeBase"]], 1].min(1)
+    assert feet.min() > 0.0 and feet.min() < 0.08  # on the floor at least once, never below it
+    if family in ("running", "jumping"):  # flight
+        assert feet.max() > (0.15 if family == "jumping" else 0.05)
+    else:
+        assert feet.max() < 0.08
+    assert np.abs(np.diff(j, axis=0)).max() < 0.4
+    travelled = np.linalg.norm(j[-1, J["Neck"], [0, 2]] - j[0, J["Neck"], [0, 2]]) / 3.0  # m/s over 3 s
+    lo, hi = FAMILY_SPEED.get(family, (0.0, 0.0))
+    assert 0.7 * lo <= travelled <= hi + 0.1, travelled
+    neck = j[:, J["Neck"], 1]
+    knees = j[:, [J["LeftLeg"], J["RightLeg"]], 1]
+    if family == "crawling":  # on all fours: the neck low, hands and knees near the floor
+        assert neck.max() < 0.9 and j[:, [J["LeftHand"], J["RightHand"]], 1].min() < 0.15 and knees.max() < 0.3
+    elif family == "sitting":  # thighs level: the knees at hip height
+        hips = j[:, [J["LeftUpLeg"], J["RightUpLeg"]], 1]
+        assert np.abs(knees - hips).max() < 0.15 and neck.max() < 1.2
+    else:
+        assert neck.min() > (0.8 if family == "jumping" else 1.0)  # a jump starts from a crouch
+    side = ((j[:, J["LeftArm"]] - j[:, J["RightArm"]]) * m.head_rot[:, :, 0]).sum(-1)
     assert np.all(side > 0)
 
 

@@ -17,6 +17,7 @@ from egopose_pl.data.sample import decode
 from egopose_pl.data.shards import check_shards, expand_paths, iter_raw_samples
 from egopose_pl.data.synthetic.body import bone_lengths, procedural_motion, random_body
 from egopose_pl.data.synthetic.motion_io import load_bvh
+from egopose_pl.errors import InputError
 from egopose_pl.recipes.synthetic import generate, main, split_subjects
 from egopose_pl.skeleton import HEATMAP_TO_POSE
 
@@ -158,3 +159,18 @@ def test_resume_keeps_finished_subjects(tmp_path):
     assert again.resumed_chunks == 2 and sum(again.written.values()) == 6
     with pytest.raises(ValueError, match="seed"):  # other options would mix chunks of two runs
         generate(tmp_path, subjects=2, frames_per_subject=3, pose_only=True, seed=9)
+
+
+def test_families_option(tmp_path):
+    from egopose_pl.data.synthetic.body import FAMILIES, WIDE_FAMILIES
+    from egopose_pl.recipes.synthetic import resolve_families
+
+    assert resolve_families(["default"]) == list(FAMILIES)
+    assert resolve_families(["wide"]) == list(WIDE_FAMILIES)
+    assert resolve_families(["running", "default", "running"]) == ["running", *FAMILIES]
+    with pytest.raises(InputError, match="unknown motion family 'flying'"):
+        resolve_families(["flying"])
+    assert main(["--out", str(tmp_path / "o"), "--subjects", "3", "--frames-per-subject", "4", "--pose-only",
+                 "--families", "crawling", "dancing"]) == 0
+    motions = {s.meta["motion"]: s.meta["action"] for s in _samples(tmp_path / "o", images=False)}
+    assert motions == {"crawling": "crawling", "dancing": "dancing"}

@@ -1,7 +1,8 @@
 """Recipe: synthetic egocentric shards (procedural or imported motion, head-mounted fisheye renders).
 
     python data_recipes/synthetic.py --out DIR --subjects N --frames-per-subject N [--seed S]
-        [--pose-only] [--motion PATH ...] [--units m|cm|mm|inch|cmu] [--joint-map JSON] [--workers N]
+        [--pose-only] [--families default|wide|NAME ...] [--motion PATH ...] [--units m|cm|mm|inch|cmu]
+        [--joint-map JSON] [--workers N]
         [--image-size 368] [--lens xr_egopose|equidistant]
 
 One chunk per subject; subjects are split train / val / test (~70 / 15 / 15, at least one subject per
@@ -32,7 +33,7 @@ import numpy as np
 from ..actions import action_category
 from ..data.sample import Sample, make_meta
 from ..data.shards import Chunk, RecipeSummary, Skip, print_summary, run_recipe
-from ..data.synthetic.body import FAMILIES, Motion, procedural_motion, random_body, rot_x, rot_y
+from ..data.synthetic.body import FAMILIES, WIDE_FAMILIES, Motion, procedural_motion, random_body, rot_x, rot_y
 from ..data.synthetic.library import load_clip, motion_library, split_subjects
 from ..data.synthetic.motion_io import UNITS, floor_lift
 from ..data.synthetic.render import (
@@ -74,7 +75,7 @@ def _sequences(p: dict, body, rng) -> Iterator[tuple[str, Motion]]:
     """(family or file name, Motion) pieces totalling p["frames"] frames."""
     n = p["frames"]
     if not p["motion"]:
-        families = list(FAMILIES)
+        families = p["families"]
         k = 0
         while n > 0:
             fam = families[(p["index"] + k) % len(families)]
@@ -137,14 +138,33 @@ def produce(chunk: Chunk) -> Iterator[Sample | Skip]:
             yield Sample(key=f"{sequence}_{t:05d}", kp2d=kp2d[t], meta=meta, image=image, pose3d=pose3d[t])
 
 
+def resolve_families(names: Sequence[str]) -> list[str]:
+    """Family names (WIDE_FAMILIES keys) and the sets "default" (FAMILIES, the generator's default) and "wide"
+    (WIDE_FAMILIES) -> the ordered list of families, each once."""
+    out: list[str] = []
+    for name in names:
+        group = {"default": list(FAMILIES), "wide": list(WIDE_FAMILIES)}.get(name, [name])
+        for family in group:
+            if family not in WIDE_FAMILIES:
+                raise InputError(f"unknown motion family {family!r} (choose from default, wide, "
+                                 f"{', '.join(WIDE_FAMILIES)})")
+            if family not in out:
+                out.append(family)
+    if not out:
+        raise InputError("no motion family given")
+    return out
+
+
 def generate(out, subjects: int, frames_per_subject: int, seed: int = 0, pose_only: bool = False,
              motion: Sequence[str] = (), workers: int = 1, image_size: int = 368,
-             lens: str = "xr_egopose", units: str | None = None, joint_map: str | None = None) -> RecipeSummary:
+             lens: str = "xr_egopose", units: str | None = None, joint_map: str | None = None,
+             families: Sequence[str] = ("default",)) -> RecipeSummary:
     """Write the shards (see the module docstring) and return the run's summary.
 
     `motion`: files, directories and globs (data.synthetic.library), loaded once here first, so a bad file
     named directly fails before any work (MotionError); each subject draws clips from its own split.
-    `units` / `joint_map`: for BVH files (motion_io.load_bvh). Rerunning into the same `out` resumes
+    `units` / `joint_map`: for BVH files (motion_io.load_bvh). `families`: the procedural families subjects
+    cycle through (resolve_families). Rerunning into the same `out` resumes
     (finished subjects are kept) only with the same options (else ValueError).
     """
     if subjects < 1 or frames_per_subject < 1:
@@ -152,16 +172,18 @@ def generate(out, subjects: int, frames_per_subject: int, seed: int = 0, pose_on
     if lens not in LENSES:
         raise InputError(f"unknown lens {lens!r} (choose from {LENSES})")
     joint_map = str(Path(joint_map).resolve()) if joint_map else None
+    families = resolve_families(families)
     library = motion_library(motion, units, joint_map) if motion else None
     check_options(Path(out), "synthetic", argparse.Namespace(
         subjects=subjects, frames_per_subject=frames_per_subject, seed=seed, pose_only=pose_only,
-        motion=library.clips if library else [], units=units, joint_map=joint_map,
+        motion=library.clips if library else [], units=units, joint_map=joint_map, families=families,
         image_size=image_size, lens=lens))  # a resumed run must not mix chunks made with other options
     splits = split_subjects(subjects)
     chunks = [Chunk(splits[i], f"s{i:04d}", {"index": i, "seed": seed, "frames": frames_per_subject,
                                                "pose_only": pose_only,
                                                "motion": library.clips[splits[i]] if library else [],
-                                               "units": units, "joint_map": joint_map, "lens": lens,
+                                               "units": units, "joint_map": joint_map, "families": families,
+                                               "lens": lens,
                                                "image_size": image_size})
               for i in range(subjects)]
     info = {"motion": library.summary()} if library else {}
@@ -180,6 +202,9 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--motion", nargs="+", action="extend", default=[], metavar="PATH",
                         help="BVH / NPZ files, directories (recursive) or globs to take the frames from instead "
                              "of procedural motion; clips are split train / val / test by clip (CMU: by subject)")
+    parser.add_argument("--families", nargs="+", default=["default"], metavar="FAMILY",
+                        help="procedural families: default (the original 11), wide (those plus sitting, crawling, "
+                             "running, jumping, kicking, dancing) or names")
     parser.add_argument("--units", choices=sorted(UNITS), default=None,
                         help="BVH length unit (default: detected from the skeleton's height, with a warning)")
     parser.add_argument("--joint-map", default=None, metavar="JSON",
@@ -189,6 +214,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--lens", choices=LENSES, default="xr_egopose")
     args = parser.parse_args(argv)
     summary = generate(args.out, args.subjects, args.frames_per_subject, args.seed, args.pose_only,
-                       args.motion, args.workers, args.image_size, args.lens, args.units, args.joint_map)
+                       args.motion, args.workers, args.image_size, args.lens, args.units, args.joint_map,
+                       args.families)
     print_summary(summary, args.out)
     return 0

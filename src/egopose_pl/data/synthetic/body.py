@@ -117,6 +117,16 @@ FAMILIES: dict[str, str] = {
     "crouching": "lower_stretching", "patting": "Patting", "boxing": "Boxing",
 }
 
+# Families added for the actions of the other egocentric test sets (Mo2Cap2: walking, sitting, crawling,
+# crouching, boxing, dancing, stretching, waving) and running, jumping, kicking; they fit no official
+# category, so their action is their own name (category None). Not in the generator's default set (FAMILIES,
+# whose output stays byte-identical); WIDE_FAMILIES is both.
+EXTRA_FAMILIES: dict[str, str] = {f: f for f in ("sitting", "crawling", "running", "jumping", "kicking", "dancing")}
+WIDE_FAMILIES: dict[str, str] = {**FAMILIES, **EXTRA_FAMILIES}
+# Forward speed (m/s, uniform range) of the families that travel.
+FAMILY_SPEED: dict[str, tuple[float, float]] = {"walking": (1.0, 1.4), "running": (2.5, 3.5),
+                                                "crawling": (0.2, 0.5), "jumping": (0.0, 0.8)}
+
 DOFS = ("heading", "pitch", "roll", "twist", "head_pitch", "head_yaw", "head_roll",
         "sh_flex_L", "sh_abd_L", "sh_rot_L", "elbow_L", "sh_flex_R", "sh_abd_R", "sh_rot_R", "elbow_R",
         "hip_flex_L", "hip_abd_L", "knee_L", "ankle_L", "hip_flex_R", "hip_abd_R", "knee_R", "ankle_R")
@@ -138,7 +148,8 @@ def _osc(rng, t, amp, f_lo=0.2, f_hi=0.8):
 
 
 def family_angles(family: str, t: np.ndarray, rng: np.random.Generator) -> dict[str, np.ndarray]:
-    """Joint-angle trajectories (degrees, each (T,)) for one motion family at times t (s)."""
+    """Joint-angle trajectories (degrees, each (T,)) for one motion family at times t (s). The families that
+    leave the floor (running, jumping) also give "lift": (T,) metres the body rises above the floor."""
     T = t.shape[0]
     z = np.zeros(T)
     a = {d: z.copy() for d in DOFS}
@@ -243,14 +254,95 @@ def family_angles(family: str, t: np.ndarray, rng: np.random.Generator) -> dict[
         a["hip_abd_R"] += 8
         a["twist"] = 20 * np.sin(2 * np.pi * f * t)
         a["pitch"] += 8
+    elif family in EXTRA_FAMILIES:
+        _extra_family(family, t, rng, a, side, other)
     elif family != "standing":
-        raise ValueError(f"unknown motion family {family!r} (known: {sorted(FAMILIES)})")
+        raise ValueError(f"unknown motion family {family!r} (known: {sorted(WIDE_FAMILIES)})")
     for d in DOFS:
         if d == "heading":
             continue
         lo, hi = LIMITS[d.rsplit("_", 1)[0] if d[-2:] in ("_L", "_R") else d]
         a[d] = np.clip(a[d], lo, hi)
     return a
+
+
+def _extra_family(family: str, t: np.ndarray, rng: np.random.Generator, a: dict, side: str, other: str) -> None:
+    """EXTRA_FAMILIES' angles (degrees) written into `a` over the relaxed stance; "lift" (metres) for flight."""
+    if family == "running":
+        f = rng.uniform(1.3, 1.6)  # strides per second
+        ph = 2 * np.pi * f * t + rng.uniform(0, 2 * np.pi)
+        for s, p in (("L", ph), ("R", ph + np.pi)):
+            a[f"hip_flex_{s}"] = 20 + 35 * np.sin(p)
+            a[f"knee_{s}"] = 20 + 70 * np.clip(np.sin(p + 1.2), 0, None) ** 1.2 + 15 * np.clip(np.sin(p + 0.3), 0, None)
+            a[f"ankle_{s}"] = 12 * np.sin(p - 0.8)
+            a[f"sh_flex_{s}"] = 10 - 35 * np.sin(p)
+            a[f"elbow_{s}"] = 85 + 10 * np.sin(p)
+        a["pitch"] += 10
+        a["twist"] = 10 * np.sin(ph)
+        a["lift"] = 0.07 * np.clip(np.sin(2 * ph - 0.5), 0, None)
+    elif family == "jumping":
+        period = rng.uniform(0.8, 1.2)
+        u = (t / period + rng.uniform(0, 1)) % 1.0
+        crouch = np.where(u < 0.4, np.sin(np.pi * u / 0.4) ** 2, 0.0)
+        s_air = np.clip((u - 0.45) / 0.4, 0, 1)
+        air = 4 * s_air * (1 - s_air)  # 0 on the ground, 1 at the top of the jump
+        raise_arms = np.sin(np.pi * np.clip((u - 0.3) / 0.7, 0, 1)) ** 2  # swung up from the crouch on
+        depth = rng.uniform(50, 80)
+        for s in "LR":
+            a[f"hip_flex_{s}"] = 5 + crouch * depth + air * 10
+            a[f"knee_{s}"] = 5 + crouch * depth * 1.25 + air * 15
+            a[f"ankle_{s}"] = -crouch * depth * 0.35
+            a[f"sh_flex_{s}"] = 10 - crouch * 40 + raise_arms * rng.uniform(60, 150)
+            a[f"elbow_{s}"] = 15 + air * 20
+        a["pitch"] += crouch * 25
+        a["lift"] = air * rng.uniform(0.1, 0.3)
+    elif family == "kicking":
+        period = rng.uniform(1.2, 2.0)
+        k = np.clip(np.sin(2 * np.pi * t / period + rng.uniform(0, 2 * np.pi)), 0, None) ** 3
+        a[f"hip_flex_{side}"] = 5 + k * rng.uniform(60, 100)
+        a[f"knee_{side}"] = 15 + 280 * k * (1 - k)  # chambered (85) half way, extended at the top
+        a[f"knee_{other}"] = rng.uniform(10, 20) + 5 * k
+        for s in "LR":
+            a[f"sh_flex_{s}"] = rng.uniform(30, 50) + _osc(rng, t, 8)
+            a[f"sh_abd_{s}"] = rng.uniform(15, 30)
+            a[f"elbow_{s}"] = rng.uniform(80, 110) + _osc(rng, t, 10)
+        a["pitch"] -= 10 * k
+    elif family == "sitting":
+        for s in "LR":
+            a[f"hip_flex_{s}"] = rng.uniform(80, 100) + _osc(rng, t, 3)
+            a[f"knee_{s}"] = rng.uniform(80, 105) + _osc(rng, t, 6)
+            a[f"hip_abd_{s}"] = rng.uniform(5, 20) + _osc(rng, t, 3)
+            a[f"ankle_{s}"] = rng.uniform(-10, 10)
+            a[f"sh_flex_{s}"] = rng.uniform(15, 45) + _osc(rng, t, 10)
+            a[f"elbow_{s}"] = rng.uniform(50, 100) + _osc(rng, t, 15)
+        a[f"sh_flex_{side}"] += _osc(rng, t, 25, 0.3, 1.0)  # gesturing with one hand
+        a["pitch"] = rng.uniform(-5, 20) + _osc(rng, t, 4)
+    elif family == "crawling":
+        f = rng.uniform(0.5, 0.9)  # cycles per second
+        ph = 2 * np.pi * f * t + rng.uniform(0, 2 * np.pi)
+        pitch = rng.uniform(78, 92)
+        a["pitch"] = pitch + _osc(rng, t, 3)
+        a["head_pitch"] = rng.uniform(-30, -10) + _osc(rng, t, 6)  # looking ahead, not at the floor
+        for s, p in (("L", ph), ("R", ph + np.pi)):
+            a[f"hip_flex_{s}"] = rng.uniform(0, 15) + 15 * np.sin(p)
+            a[f"knee_{s}"] = rng.uniform(85, 100) + 10 * np.sin(p + 0.5)
+            a[f"ankle_{s}"] = rng.uniform(35, 45)  # instep towards the floor
+            a[f"sh_flex_{s}"] = pitch + 15 * np.sin(p + np.pi)  # arms vertical under the shoulders
+            a[f"sh_abd_{s}"] = rng.uniform(5, 15)
+            a[f"elbow_{s}"] = rng.uniform(0, 15)
+    elif family == "dancing":
+        f = rng.uniform(1.6, 2.2)  # beats per second
+        beat = np.clip(np.sin(2 * np.pi * f * t), 0, None)
+        for s in "LR":
+            a[f"knee_{s}"] = rng.uniform(10, 25) + 12 * beat
+            a[f"hip_flex_{s}"] = 0.6 * a[f"knee_{s}"]
+            a[f"hip_abd_{s}"] = rng.uniform(5, 15) + _osc(rng, t, 5, f / 2, f)
+            a[f"sh_flex_{s}"] = rng.uniform(20, 80) + _osc(rng, t, 50, f / 2, f)
+            a[f"sh_abd_{s}"] = rng.uniform(20, 70) + _osc(rng, t, 40, f / 2, f)
+            a[f"elbow_{s}"] = rng.uniform(40, 100) + _osc(rng, t, 40, f / 2, f)
+        a["twist"] = 25 * np.sin(np.pi * f * t + rng.uniform(0, 2 * np.pi))
+        a["roll"] = 8 * np.sin(np.pi * f * t)
+        a["head_pitch"] += _osc(rng, t, 6, f / 2, f)
 
 
 @dataclass
@@ -313,16 +405,20 @@ def forward_kinematics(body: BodyShape, ang: dict[str, np.ndarray],
 
 
 def procedural_motion(body: BodyShape, family: str, frames: int, rng: np.random.Generator, fps: float = 30.0) -> Motion:
-    """`frames` frames of one motion family, facing a random direction at a random floor position."""
+    """`frames` frames of one motion family (a WIDE_FAMILIES key), facing a random direction at a random floor
+    position, travelling forward at FAMILY_SPEED where it has one."""
     t = np.arange(frames) / fps
     ang = family_angles(family, t, rng)
+    lift = ang.pop("lift", None)
     heading0 = rng.uniform(-np.pi, np.pi)
     turn = np.radians(rng.uniform(-15, 15)) * t  # slow turning
     ang["heading"] = np.degrees(heading0 + turn)
     start = rng.uniform(-1.0, 1.0, size=2)
-    speed = rng.uniform(1.0, 1.4) if family == "walking" else 0.0
+    speed = rng.uniform(*FAMILY_SPEED[family]) if family in FAMILY_SPEED else 0.0
     h = np.radians(ang["heading"])
     vel = np.stack([np.sin(h), np.cos(h)], -1) * speed / fps  # forward = +z rotated by the heading
     root = start + np.cumsum(vel, axis=0) - vel[0]
     joints, head = forward_kinematics(body, ang, root)
-    return Motion(joints.astype(np.float64), fps, FAMILIES.get(family), head, family)
+    if lift is not None:
+        joints[:, :, 1] += lift[:, None]
+    return Motion(joints.astype(np.float64), fps, WIDE_FAMILIES.get(family), head, family)
