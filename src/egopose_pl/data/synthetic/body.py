@@ -273,11 +273,11 @@ def _extra_family(family: str, t: np.ndarray, rng: np.random.Generator, a: dict,
         ph = 2 * np.pi * f * t + rng.uniform(0, 2 * np.pi)
         for s, p in (("L", ph), ("R", ph + np.pi)):
             a[f"hip_flex_{s}"] = 20 + 35 * np.sin(p)
-            a[f"knee_{s}"] = 20 + 70 * np.clip(np.sin(p + 1.2), 0, None) ** 1.2 + 15 * np.clip(np.sin(p + 0.3), 0, None)
+            a[f"knee_{s}"] = 25 + 65 * np.clip(np.sin(p + 1.2), 0, None) ** 0.8 + 15 * np.clip(np.sin(p + 0.3), 0, None)
             a[f"ankle_{s}"] = 12 * np.sin(p - 0.8)
-            a[f"sh_flex_{s}"] = 10 - 35 * np.sin(p)
-            a[f"elbow_{s}"] = 85 + 10 * np.sin(p)
-        a["pitch"] += 10
+            a[f"sh_flex_{s}"] = 15 - 45 * np.sin(p)
+            a[f"elbow_{s}"] = rng.uniform(70, 110) + 20 * np.sin(p)
+        a["pitch"] += rng.uniform(0, 20)
         a["twist"] = 10 * np.sin(ph)
         a["lift"] = 0.07 * np.clip(np.sin(2 * ph - 0.5), 0, None)
     elif family == "jumping":
@@ -301,12 +301,13 @@ def _extra_family(family: str, t: np.ndarray, rng: np.random.Generator, a: dict,
         k = np.clip(np.sin(2 * np.pi * t / period + rng.uniform(0, 2 * np.pi)), 0, None) ** 3
         a[f"hip_flex_{side}"] = 5 + k * rng.uniform(60, 100)
         a[f"knee_{side}"] = 15 + 280 * k * (1 - k)  # chambered (85) half way, extended at the top
-        a[f"knee_{other}"] = rng.uniform(10, 20) + 5 * k
+        a[f"knee_{other}"] = rng.uniform(20, 40) + 5 * k
+        a[f"hip_flex_{other}"] = rng.uniform(15, 30)  # a fighting stance on the support leg
         for s in "LR":
             a[f"sh_flex_{s}"] = rng.uniform(30, 50) + _osc(rng, t, 8)
             a[f"sh_abd_{s}"] = rng.uniform(15, 30)
-            a[f"elbow_{s}"] = rng.uniform(80, 110) + _osc(rng, t, 10)
-        a["pitch"] -= 10 * k
+            a[f"elbow_{s}"] = rng.uniform(40, 120) + _osc(rng, t, 25)
+        a["pitch"] += rng.uniform(0, 10) - k * rng.uniform(0, 15)  # leaning back into the kick
     elif family == "sitting":
         for s in "LR":
             a[f"hip_flex_{s}"] = rng.uniform(80, 100) + _osc(rng, t, 3)
@@ -333,16 +334,18 @@ def _extra_family(family: str, t: np.ndarray, rng: np.random.Generator, a: dict,
     elif family == "dancing":
         f = rng.uniform(1.6, 2.2)  # beats per second
         beat = np.clip(np.sin(2 * np.pi * f * t), 0, None)
+        dip = np.clip(_osc(rng, t, 45, 0.2, 0.6), 0, None)  # slow deep knee bends
         for s in "LR":
-            a[f"knee_{s}"] = rng.uniform(10, 25) + 12 * beat
-            a[f"hip_flex_{s}"] = 0.6 * a[f"knee_{s}"]
+            a[f"knee_{s}"] = rng.uniform(10, 30) + 15 * beat + dip
+            a[f"hip_flex_{s}"] = 0.7 * a[f"knee_{s}"]
             a[f"hip_abd_{s}"] = rng.uniform(5, 15) + _osc(rng, t, 5, f / 2, f)
-            a[f"sh_flex_{s}"] = rng.uniform(20, 80) + _osc(rng, t, 50, f / 2, f)
+            a[f"sh_flex_{s}"] = rng.uniform(10, 70) + _osc(rng, t, 60, f / 2, f)
             a[f"sh_abd_{s}"] = rng.uniform(20, 70) + _osc(rng, t, 40, f / 2, f)
-            a[f"elbow_{s}"] = rng.uniform(40, 100) + _osc(rng, t, 40, f / 2, f)
+            a[f"elbow_{s}"] = rng.uniform(10, 70) + _osc(rng, t, 55, f / 2, f)
         a["twist"] = 25 * np.sin(np.pi * f * t + rng.uniform(0, 2 * np.pi))
         a["roll"] = 8 * np.sin(np.pi * f * t)
-        a["head_pitch"] += _osc(rng, t, 6, f / 2, f)
+        a["pitch"] += np.clip(_osc(rng, t, 25, 0.2, 0.6), 0, None)
+        a["head_pitch"] += _osc(rng, t, 12, f / 2, f)
 
 
 @dataclass
