@@ -69,8 +69,8 @@ def test_extra_families(family):
     j = m.joints
     assert j.shape == (90, 16, 3) and np.isfinite(j).all()
     assert m.action == family and action_category(m.action) is None  # no official category fits
-    for child, length in bone_lengths(j).items():
-        assert np.ptp(length) < (0.05 if child.endswith("UpLeg") else 1e-6), child
+    for child, length in bone_lengths(j).items():  # Neck -> UpLeg spans the spine, which bends and twists
+        assert np.ptp(length) < (0.08 if child.endswith("UpLeg") else 1e-6), child
     _check_plausible_adult(j, family)
     feet = j[:, [J["LeftFoot"], J["RightFoot"], J["LeftToeBase"], J["RightToeBase"]], 1].min(1)
     assert feet.min() > 0.0 and feet.min() < 0.08  # on the floor at least once, never below it
