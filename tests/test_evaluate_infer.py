@@ -99,6 +99,30 @@ def test_evaluate_recenter_scores_the_prediction_on_its_own_neck(work, capsys):
     assert "--recenter does not apply" in capsys.readouterr().err
 
 
+def test_evaluate_named_sets_each_into_its_folder(work, capsys):
+    """--set NAME=SHARDS: each set scored on its own (the same numbers as a plain run on it) into OUT/NAME."""
+    out = work["dir"] / "eval_sets"
+    one, two = work["shards"] / "s-000000.tar", work["shards"] / "s-000001.tar"
+    assert evaluate.main([str(work["ckpt"]["lift"]), "--set", f"first={one}", "--set", f"both={one} {two}",
+                          "--out", str(out)]) == 0
+    printed = capsys.readouterr().out
+    assert "first: 3 samples" in printed and "both: 6 samples" in printed
+    first = json.loads((out / "first" / "results.json").read_text())
+    both = json.loads((out / "both" / "results.json").read_text())
+    assert first["samples"] == 3 and both["samples"] == 6
+    assert evaluate.main([str(work["ckpt"]["lift"]), str(one), "--out", str(work["dir"] / "eval_one")]) == 0
+    plain = json.loads((work["dir"] / "eval_one" / "results.json").read_text())
+    assert first["mpjpe_mm"] == pytest.approx(plain["mpjpe_mm"], rel=1e-6)
+    for argv, message in ((["--set", f"x={one}"], "--set needs --out"), ([str(one), "--set", f"x={one}"], "either"),
+                          (["--set", "x=", "--out", str(out)], "NAME=SHARDS")):
+        with pytest.raises(SystemExit):
+            evaluate.main([str(work["ckpt"]["lift"]), *argv])
+        assert message in capsys.readouterr().err
+    assert evaluate.main([str(work["ckpt"]["lift"]), "--set", f"gone={work['dir'] / 'nope.tar'}", "--out",
+                          str(out)]) == 2
+    assert "gone: " in capsys.readouterr().err
+
+
 def test_evaluate_heatmap_stage_writes_pck(work):
     out = work["dir"] / "eval_hm"
     assert evaluate.main([str(work["ckpt"]["hm"]), str(work["shards"] / "s-000000.tar"), "--out", str(out)]) == 0

@@ -1,4 +1,5 @@
-"""`egopose evaluate CKPT SHARDS... [--out DIR]`: test any stage checkpoint on any shard set, no YAML.
+"""`egopose evaluate CKPT SHARDS... [--out DIR]`: test any stage checkpoint on any shard set, no YAML;
+`egopose evaluate CKPT --set NAME=SHARDS ... --out DIR`: on several named sets in one process, into DIR/NAME.
 
 The stage class and its architecture come from the checkpoint (stages.load_stage); the data settings
 (input size, and whether batches carry images or pose-only heatmaps) from the stage. A pose-only lifter reads
@@ -135,8 +136,11 @@ def main(argv: list[str]) -> int:
         "Test any stage checkpoint (class read from the checkpoint) on any shard set, no YAML needed; writes "
         "results.json, results.md (the paper's Table 2 layout) and results.csv."))
     parser.add_argument("checkpoint", help="a HeatmapStage, LiftingStage or EndToEnd checkpoint (.ckpt)")
-    parser.add_argument("shards", nargs="+", help="shard files, directories, brace patterns or globs, or webdataset "
+    parser.add_argument("shards", nargs="*", help="shard files, directories, brace patterns or globs, or webdataset "
                                                   "URLs (pipe:CMD, http(s)://...; brace patterns only)")
+    parser.add_argument("--set", action="append", default=[], metavar="NAME=SHARDS", dest="sets",
+                        help="instead of SHARDS: a named test set (SHARDS space-separated), repeatable; each is "
+                             "scored on its own into OUT/NAME")
     parser.add_argument("--out", help="output folder (default: <checkpoint folder>/eval_<checkpoint name>)")
     parser.add_argument("--batch-size", type=int, default=16)
     parser.add_argument("--num-workers", type=int, default=0, help="DataLoader workers")
@@ -160,25 +164,37 @@ def main(argv: list[str]) -> int:
                         help="mo2cap2: rigid Procrustes (rotation + translation); default: with scale, as the "
                              "authors' Python code")
     args = parser.parse_args(argv)
+    if bool(args.shards) == bool(args.sets):
+        parser.error("give either SHARDS or one or more --set NAME=SHARDS")
+    if args.sets and not args.out:
+        parser.error("--set needs --out (each set is written to OUT/NAME)")
+    sets = {None: args.shards}
+    if args.sets:
+        bad = [s for s in args.sets if "=" not in s or not s.split("=", 1)[0] or not s.split("=", 1)[1].split()]
+        if bad:
+            parser.error(f"--set takes NAME=SHARDS, got {bad[0]!r}")
+        sets = {s.split("=", 1)[0]: s.split("=", 1)[1].split() for s in args.sets}
 
     from .data.sample import SampleError
 
-    try:
-        if args.protocol != "mo2cap2" and (args.bone_lengths or args.no_procrustes_scale):
-            raise ValueError("--bone-lengths and --no-procrustes-scale belong to --protocol mo2cap2")
-        reference = load_reference(args.bone_lengths) if args.bone_lengths else None
-        results, paths = evaluate(args.checkpoint, args.shards, args.out, args.batch_size, args.num_workers,
-                                  args.sigma, args.official_counting, args.accelerator, args.limit_batches,
-                                  args.lifter_input, args.recenter, args.protocol, reference,
-                                  not args.no_procrustes_scale)
-    except (FileNotFoundError, ValueError, SampleError) as e:  # SampleError is a ValueError: named shard/key
-        print(f"egopose evaluate: {e}", file=sys.stderr)
-        return 2
-    parts = [f"{results['samples']} samples"]
-    for key, unit, scale in (("mpjpe_mm", "mm", 1), ("upper_mm", "mm", 1), ("lower_mm", "mm", 1),
-                             ("pa_mpjpe_mm", "mm", 1), ("ba_mpjpe_mm", "mm", 1), ("pck", "%", 100)):
-        if results.get(key) is not None:
-            parts.append(f"{key.removesuffix('_mm')} {scale * results[key]:.1f} {unit}")
-    print(", ".join(parts))
-    print(f"results: {', '.join(str(p) for p in paths.values())}")
+    for name, shards in sets.items():
+        try:
+            if args.protocol != "mo2cap2" and (args.bone_lengths or args.no_procrustes_scale):
+                raise ValueError("--bone-lengths and --no-procrustes-scale belong to --protocol mo2cap2")
+            reference = load_reference(args.bone_lengths) if args.bone_lengths else None
+            out = Path(args.out) / name if name else args.out
+            results, paths = evaluate(args.checkpoint, shards, out, args.batch_size, args.num_workers,
+                                      args.sigma, args.official_counting, args.accelerator, args.limit_batches,
+                                      args.lifter_input, args.recenter, args.protocol, reference,
+                                      not args.no_procrustes_scale)
+        except (FileNotFoundError, ValueError, SampleError) as e:  # SampleError is a ValueError: named shard/key
+            print(f"egopose evaluate: {name + ': ' if name else ''}{e}", file=sys.stderr)
+            return 2
+        parts = [f"{results['samples']} samples"]
+        for key, unit, scale in (("mpjpe_mm", "mm", 1), ("upper_mm", "mm", 1), ("lower_mm", "mm", 1),
+                                 ("pa_mpjpe_mm", "mm", 1), ("ba_mpjpe_mm", "mm", 1), ("pck", "%", 100)):
+            if results.get(key) is not None:
+                parts.append(f"{key.removesuffix('_mm')} {scale * results[key]:.1f} {unit}")
+        print(f"{name + ': ' if name else ''}" + ", ".join(parts))
+        print(f"results: {', '.join(str(p) for p in paths.values())}")
     return 0
