@@ -24,6 +24,7 @@ import numpy as np
 from egopose_pl.data.synthetic.body import FAMILIES, WIDE_FAMILIES, procedural_motion, random_body
 from egopose_pl.data.synthetic.library import expand_motion, load_clip
 from egopose_pl.data.synthetic.motion_io import UNITS, MotionError, stature
+from egopose_pl.report import markdown_table
 from egopose_pl.skeleton import JOINTS
 
 J = {n: i for i, n in enumerate(JOINTS)}
@@ -120,11 +121,6 @@ def corpus_clips(paths: list[str], units: str | None) -> tuple[dict[str | None, 
     return by_action, skipped
 
 
-def _table(header: list[str], rows: list[list]) -> str:
-    lines = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
-    return "\n".join(lines + ["| " + " | ".join(str(v) for v in r) + " |" for r in rows])
-
-
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--corpus", nargs="+", default=[str(DEFAULT_CORPUS)],
@@ -153,19 +149,19 @@ def main(argv: list[str] | None = None) -> int:
     print(f"corpus: {', '.join(args.corpus)}: {sum(len(v) for v in by_action.values())} clips, "
           f"{len(real_all[1])} frames, {len(skipped)} skipped; synthetic: {args.subjects} bodies x {args.frames} "
           f"frames per family\n")
-    print(_table(["family", "corpus actions", "real frames", "angles W1 (deg)", "pose W1 (mm)",
+    print(markdown_table(["family", "corpus actions", "real frames", "angles W1 (deg)", "pose W1 (mm)",
                   "angles W1, whole corpus", "pose W1, whole corpus"],
                  [[f, "+".join(d["actions"]) or "-", d["real_frames"],
                    *((d["matched"]["angle_deg"], d["matched"]["pose_mm"]) if d["matched"] else ("-", "-")),
                    d["corpus"]["angle_deg"], d["corpus"]["pose_mm"]] for f, d in families.items()]))
     print("\nAll families mixed vs the whole corpus:\n")
-    print(_table(["mix", "angles W1 (deg)", "pose W1 (mm)"],
+    print(markdown_table(["mix", "angles W1 (deg)", "pose W1 (mm)"],
                  [[name, d["angle_deg"], d["pose_mm"]] for name, d in mixes.items()]))
     print("\nPer joint, pose W1 (mm), mix vs the whole corpus:\n")
-    print(_table(["joint", *mixes], [[n, *(d["per_joint"][n] for d in mixes.values())]
+    print(markdown_table(["joint", *mixes], [[n, *(d["per_joint"][n] for d in mixes.values())]
                                      for n in mixes["default"]["per_joint"]]))
     print("\nPer angle, W1 (deg), mix vs the whole corpus:\n")
-    print(_table(["angle", *mixes], [[n, *(d["per_angle"][n] for d in mixes.values())]
+    print(markdown_table(["angle", *mixes], [[n, *(d["per_angle"][n] for d in mixes.values())]
                                      for n in mixes["default"]["per_angle"]]))
     print(json.dumps({"corpus": args.corpus, "skipped": len(skipped), "families": families, "mixes": mixes}))
     return 0

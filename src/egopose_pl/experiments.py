@@ -7,7 +7,11 @@
   dual lifter, same data and budget, heatmaps with detector-like uncertainty).
 - `egopose experiment mixing --out runs/mixing`: 50% of the subjects with 3D, then the same plus the other
   50% as 2D-only samples (lambda_p = 0).
-Every training step goes through `python -m egopose_pl fit/test` in a subprocess, exactly as a user runs it.
+- `egopose experiment motion --out runs/motion`: the dual-branch lifter trained pose-only on procedural motion,
+  the Bandai-Namco clips, both, and the wide procedural families (equal budgets, >= 3 seeds), each tested on
+  held-apart procedural subjects, held-apart Bandai-Namco clips and the CMU clips (../shared/data/mocap).
+Every training step goes through `python -m egopose_pl fit/test/evaluate` in a subprocess, exactly as a user
+runs it.
 """
 
 from __future__ import annotations
@@ -21,10 +25,14 @@ import time
 from pathlib import Path
 from typing import Sequence
 
+import numpy as np
+
+from .errors import InputError
 from .recipes.synthetic import generate
-from .report import PAPER_TABLE2, format_table2, normalize_results
+from .report import PAPER_TABLE2, format_table2, markdown_table, normalize_results
 
 CONF = Path(__file__).resolve().parents[2] / "conf"
+MOCAP = Path(__file__).resolve().parents[3] / "shared" / "data" / "mocap"  # ../shared beside the checkout
 
 
 def _conf(name: str) -> str:
@@ -176,6 +184,127 @@ def mixing(out: Path, subjects: int = 24, frames: int = 1000, epochs: int = 6, b
     return table
 
 
+# -- motion: what real motion buys a lifter --------------------------------------------------------------
+MOTION_ARMS = {  # arm -> training datasets (equal weights)
+    "procedural": ("procedural",), "bandai": ("bandai",), "procedural + bandai": ("procedural", "bandai"),
+    "wide procedural": ("wide",),
+}
+MOTION_TESTS = {  # test set -> (dataset, shard pattern)
+    "procedural subjects": ("procedural", "test-*.tar"), "Bandai-Namco clips": ("bandai", "test-*.tar"),
+    "CMU clips": ("cmu", "*.tar"),
+}
+QUICK_MOTION = {"subjects": 3, "frames": 12, "epochs": 1, "batches": 2, "batch_size": 4, "image_size": 64}
+
+
+def _motion_data(shards: Path, mocap: Path, subjects: int, frames: int, workers: int) -> dict[str, dict]:
+    """Generate the four pose-only datasets (resumable); their summaries."""
+    for corpus in ("bandai1", "cmu"):
+        if not (mocap / corpus).is_dir():
+            raise InputError(f"{mocap / corpus}: motion corpus not found (see README: egopose experiment motion)")
+    made = {
+        "procedural": generate(shards / "procedural", subjects, frames, seed=11, pose_only=True, workers=workers),
+        "wide": generate(shards / "wide", subjects, frames, seed=11, pose_only=True, workers=workers,
+                         families=["wide"]),
+        "bandai": generate(shards / "bandai", subjects, frames, seed=12, pose_only=True, workers=workers,
+                           motion=[str(mocap / "bandai1")], units="cm"),
+        "cmu": generate(shards / "cmu", max(1, subjects // 4), frames, seed=13, pose_only=True, workers=workers,
+                        motion=[str(mocap / "cmu")], units="cmu"),
+    }
+    return {name: summary.to_dict() for name, summary in made.items()}
+
+
+def _mean_std(values: Sequence[float]) -> str:
+    return f"{np.mean(values):.1f} ± {np.std(values, ddof=1) if len(values) > 1 else 0.0:.1f}"
+
+
+def _motion_figure(path: Path, table: dict[str, dict[str, list[float]]]) -> None:
+    """Grouped bars: MPJPE (mm) per test set, one bar per arm, mean with the seeds' std as error bars."""
+    from matplotlib.figure import Figure
+
+    fig = Figure(figsize=(8, 3.6), dpi=110)
+    ax = fig.add_subplot()
+    width = 0.8 / len(table)
+    for k, (arm, per_set) in enumerate(table.items()):
+        x = np.arange(len(per_set)) + (k - (len(table) - 1) / 2) * width
+        values = list(per_set.values())
+        ax.bar(x, [np.mean(v) for v in values], width, yerr=[np.std(v, ddof=1) if len(v) > 1 else 0 for v in values],
+               label=arm, capsize=3)
+    ax.set_xticks(np.arange(len(MOTION_TESTS)), list(MOTION_TESTS))
+    ax.set_ylabel("MPJPE (mm)")
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path)
+
+
+def motion(out: Path, subjects: int = 16, frames: int = 400, epochs: int = 2, batches: int = 100, seeds: int = 3,
+           batch_size: int = 32, image_size: int = 256, workers: int = 2, mocap: Path = MOCAP,
+           quiet: bool = True, command: str | None = None) -> Path:
+    """The lifter (lifting_cpu.yaml, pose-only) trained on each MOTION_ARMS arm with `seeds` seeds and the same
+    budget (epochs x batches x batch_size), each tested on every MOTION_TESTS set (`egopose evaluate --set`).
+    Resumable: a run whose three results exist is kept. Writes motion.md (headed by `command`), results.json
+    and motion.png into `out`; returns the report's path."""
+    start = time.time()
+    shards = out / "data"
+    data = _motion_data(shards, Path(mocap), subjects, frames, workers)
+    common = ["--trainer.max_epochs", str(epochs), "--data.batches_per_epoch", str(batches),
+              "--data.batch_size", str(batch_size), "--data.image_size", str(image_size), "--data.num_workers", "1",
+              *_no_progress_bar(quiet)]
+    runs = [(arm, seed) for seed in range(seeds) for arm in MOTION_ARMS]
+    table: dict[str, dict[str, list[float]]] = {arm: {t: [] for t in MOTION_TESTS} for arm in MOTION_ARMS}
+    for done, (arm, seed) in enumerate(runs, 1):
+        root = out / "runs" / arm.replace(" + ", "_and_").replace(" ", "_") / f"seed{seed}"
+        results = {t: root / "eval" / t.replace(" ", "_") / "results.json" for t in MOTION_TESTS}
+        if not all(p.exists() for p in results.values()):
+            checkpoint = root / "checkpoints" / "best.ckpt"
+            if not checkpoint.exists():
+                shutil.rmtree(root, ignore_errors=True)  # an interrupted fit starts again
+                sources = [{"name": d, "shards": [str(shards / d / "train-*.tar")], "augmentation": "fisheye",
+                            "use_3d": True, "weight": 1.0 / len(MOTION_ARMS[arm])} for d in MOTION_ARMS[arm]]
+                val = [{"name": d, "shards": [str(shards / d / "val-*.tar")], "augmentation": "none"}
+                       for d in MOTION_ARMS[arm]]
+                egopose("fit", *_job_args("lifting_cpu.yaml", "data/synthetic_pose.yaml", root, shards),
+                        "--seed_everything", str(seed), "--data.train_sources", json.dumps(sources),
+                        "--data.val_sources", json.dumps(val), *common)
+            egopose("evaluate", str(checkpoint), "--out", str(root / "eval"), "--accelerator", "cpu",
+                    "--batch-size", str(batch_size),
+                    *(a for t, (d, pattern) in MOTION_TESTS.items()
+                      for a in ("--set", f"{t.replace(' ', '_')}={shards / d / pattern}")))
+        for t, path in results.items():
+            table[arm][t].append(normalize_results(json.loads(path.read_text()))["mpjpe_mm"])
+        elapsed = (time.time() - start) / 60
+        print(f"[motion] {done}/{len(runs)} {arm}, seed {seed}: "
+              + ", ".join(f"{t} {table[arm][t][-1]:.1f} mm" for t in MOTION_TESTS)
+              + f"; {elapsed:.1f} min, ~{elapsed / done * (len(runs) - done):.1f} min left", flush=True)
+    base = table["procedural"]
+    paired = {arm: {t: [a - b for a, b in zip(per_set[t], base[t])] for t in MOTION_TESTS}
+              for arm, per_set in table.items() if arm != "procedural"}
+    config = {"subjects": subjects, "frames": frames, "epochs": epochs, "batches": batches, "seeds": seeds,
+              "batch_size": batch_size, "image_size": image_size, "mocap": str(mocap)}
+    clips = {name: {split: len(names) for split, names in summary["motion"]["clips"].items()}
+             for name, summary in data.items() if "motion" in summary}
+    (out / "results.json").write_text(json.dumps({"config": config, "mpjpe_mm": table, "paired_vs_procedural": paired,
+                                                  "clips": clips}, indent=1) + "\n")
+    _motion_figure(out / "motion.png", table)
+    sets = list(MOTION_TESTS)
+    report = out / "motion.md"
+    report.write_text("\n".join([
+        "# What real motion buys a lifter (dual-branch, pose-only, MPJPE mm)", "",
+        f"`{command or f'egopose experiment motion --out {out}'}`: {subjects} subjects x {frames} frames per "
+        f"dataset, {epochs} x {batches} steps of batch {batch_size} "
+        f"per model at {image_size} px, seeds 0-{seeds - 1}; {(time.time() - start) / 60:.1f} min.", "",
+        f"Clips per split (train / val / test): Bandai-Namco {'/'.join(str(n) for n in clips['bandai'].values())}; "
+        f"CMU: all {clips['cmu']['test']} clips, test only (never trained on).", "",
+        "## Mean ± std over seeds", "",
+        markdown_table(["trained on", *sets], [[arm, *(_mean_std(per_set[t]) for t in sets)]
+                                               for arm, per_set in table.items()]), "",
+        "## Paired differences to the procedural arm (same seed; negative = better)", "",
+        markdown_table(["trained on", *sets], [[arm, *(_mean_std(per_set[t]) for t in sets)]
+                                               for arm, per_set in paired.items()]), "",
+        "![MPJPE per test set](motion.png)", "",
+    ]))
+    return report
+
+
 def demo_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="egopose demo", description=(
         "The paper's chain on generated synthetic data: lifting stage (pose-only) -> heatmap stage -> its heatmaps "
@@ -217,21 +346,36 @@ def demo_main(argv: list[str]) -> int:
 def experiment_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="egopose experiment", description="the paper's experiments on synthetic data",
                                      formatter_class=argparse.ArgumentDefaultsHelpFormatter)
-    parser.add_argument("name", choices=["table2", "mixing"],
-                        help="table2: coordinate / single / dual lifter; mixing: 3D alone vs 3D + 2D-only samples")
+    parser.add_argument("name", choices=["table2", "mixing", "motion"],
+                        help="table2: coordinate / single / dual lifter; mixing: 3D alone vs 3D + 2D-only samples; "
+                             "motion: procedural vs real (Bandai-Namco) motion vs both vs the wide families")
     parser.add_argument("--out", default=None, help="output folder, runs/<name> when None")
-    parser.add_argument("--subjects", type=int, default=24, help="pose-only subjects generated")
-    parser.add_argument("--frames", type=int, default=1000, help="frames per subject")
-    parser.add_argument("--epochs", type=int, default=6, help="training epochs per model")
-    parser.add_argument("--batches", type=int, default=200, help="training batches per epoch")
+    parser.add_argument("--subjects", type=int, default=None,
+                        help="pose-only subjects generated per dataset (None: table2 / mixing 24, motion 16)")
+    parser.add_argument("--frames", type=int, default=None, help="frames per subject (None: 1000, motion 400)")
+    parser.add_argument("--epochs", type=int, default=None, help="training epochs per model (None: 6, motion 2)")
+    parser.add_argument("--batches", type=int, default=None,
+                        help="training batches per epoch (None: 200, motion 100)")
+    parser.add_argument("--seeds", type=int, default=3, help="motion: training seeds per arm (>= 3 for the report)")
+    parser.add_argument("--mocap", default=str(MOCAP), help="motion: folder holding bandai1/ and cmu/")
+    parser.add_argument("--quick", action="store_true",
+                        help=f"motion: a tiny run for tests ({', '.join(f'{k} {v}' for k, v in QUICK_MOTION.items())})")
     return parser
 
 
 def experiment_main(argv: list[str]) -> int:
     parser = experiment_parser()
     a = parser.parse_args(argv)
-    run = {"table2": table2, "mixing": mixing}[a.name]
-    table = run(Path(a.out or f"runs/{a.name}"), a.subjects, a.frames, a.epochs, a.batches)
+    sizes = {k: v for k, v in (("subjects", a.subjects), ("frames", a.frames), ("epochs", a.epochs),
+                               ("batches", a.batches)) if v is not None}
+    out = Path(a.out or f"runs/{a.name}")
+    if a.name == "motion":
+        table = motion(out, **{**(QUICK_MOTION if a.quick else {}), **sizes}, seeds=a.seeds, mocap=Path(a.mocap),
+                       command=" ".join(["egopose", "experiment", *argv]))
+    else:
+        if a.quick or a.seeds != 3 or a.mocap != str(MOCAP):
+            parser.error("--quick, --seeds and --mocap belong to the motion experiment")
+        table = {"table2": table2, "mixing": mixing}[a.name](out, **sizes)
     print(table.read_text())
     print(f"[experiment] table: {table}")
     return 0

@@ -12,7 +12,7 @@ import csv
 import json
 import math
 from pathlib import Path
-from typing import Any, Mapping
+from typing import Any, Mapping, Sequence
 
 from .actions import CATEGORIES
 from .skeleton import HEATMAP_JOINTS, JOINTS
@@ -119,6 +119,12 @@ def normalize_results(results: Mapping[str, Any]) -> dict[str, Any]:
 
 def _fmt(v: float | None) -> str:
     return "-" if v is None else f"{v:.1f}"
+
+
+def markdown_table(header: Sequence[str], rows: Sequence[Sequence[Any]]) -> str:
+    """A markdown table (no trailing newline) of `rows` under `header`, cells as str()."""
+    lines = ["| " + " | ".join(map(str, header)) + " |", "|" + "---|" * len(header)]
+    return "\n".join(lines + ["| " + " | ".join(map(str, r)) + " |" for r in rows])
 
 
 def format_table2(rows: Mapping[str, Mapping[str, Any]]) -> str:
