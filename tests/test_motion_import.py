@@ -149,11 +149,10 @@ def test_bandai_corpus_imports_with_left_on_the_left():
                        "byebye", "respond", "call", "punch", "kick", "slash", "dance-short"}
 
 
-def test_cmu_units_detected_as_cmu(capsys):
-    files = _corpus("cmu")
-    for path in files:
-        load_bvh(path)
-    assert "detected 'cmu'" in capsys.readouterr().err
+def test_cmu_and_bandai_units_detected():
+    for corpus, unit in (("cmu", "cmu"), ("bandai1", "cm")):
+        for path in _corpus(corpus)[:4]:
+            assert np.array_equal(load_bvh(path).joints, load_bvh(path, units=unit).joints), path.name
 
 
 def test_expand_motion_dirs_globs_files(tmp_path):
