@@ -47,4 +47,5 @@ def test_motion_experiment_quick(tmp_path):
     assert json.loads((out / "results.json").read_text())["mpjpe_mm"] == results["mpjpe_mm"]
     # the corpus must be there
     missing = _experiment("--quick", "--mocap", str(tmp_path / "nowhere"), "--out", str(tmp_path / "m2"), cwd=tmp_path)
-    assert missing.returncode != 0 and "nowhere/bandai1: motion corpus not found" in missing.stderr
+    assert missing.returncode == 2 and "nowhere/bandai1: motion corpus not found" in missing.stderr
+    assert "Traceback" not in missing.stderr

@@ -370,8 +370,12 @@ def experiment_main(argv: list[str]) -> int:
                                ("batches", a.batches)) if v is not None}
     out = Path(a.out or f"runs/{a.name}")
     if a.name == "motion":
-        table = motion(out, **{**(QUICK_MOTION if a.quick else {}), **sizes}, seeds=a.seeds, mocap=Path(a.mocap),
-                       command=" ".join(["egopose", "experiment", *argv]))
+        try:
+            table = motion(out, **{**(QUICK_MOTION if a.quick else {}), **sizes}, seeds=a.seeds,
+                           mocap=Path(a.mocap), command=" ".join(["egopose", "experiment", *argv]))
+        except InputError as e:  # a missing corpus or a bad motion file, named
+            print(f"egopose experiment motion: {e}", file=sys.stderr)
+            return 2
     else:
         if a.quick or a.seeds != 3 or a.mocap != str(MOCAP):
             parser.error("--quick, --seeds and --mocap belong to the motion experiment")
