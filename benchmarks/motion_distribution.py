@@ -17,18 +17,17 @@ from __future__ import annotations
 import argparse
 import json
 import sys
-from pathlib import Path
 
 import numpy as np
 
 from egopose_pl.data.synthetic.body import FAMILIES, WIDE_FAMILIES, procedural_motion, random_body
 from egopose_pl.data.synthetic.library import expand_motion, load_clip
 from egopose_pl.data.synthetic.motion_io import UNITS, MotionError, stature
+from egopose_pl.experiments import MOCAP
 from egopose_pl.report import markdown_table
 from egopose_pl.skeleton import JOINTS
 
 J = {n: i for i, n in enumerate(JOINTS)}
-DEFAULT_CORPUS = Path(__file__).resolve().parents[2] / "shared" / "data" / "mocap" / "bandai1"
 REFERENCE_STATURE_M = 1.45
 QUANTILES = np.linspace(0.005, 0.995, 100)
 # family -> the corpus actions it imitates (Bandai-Namco Research Motiondataset-1 contents)
@@ -123,7 +122,7 @@ def corpus_clips(paths: list[str], units: str | None) -> tuple[dict[str | None, 
 
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    parser.add_argument("--corpus", nargs="+", default=[str(DEFAULT_CORPUS)],
+    parser.add_argument("--corpus", nargs="+", default=[str(MOCAP / "bandai1")],
                         help="BVH / NPZ files, directories or globs of real motion")
     parser.add_argument("--units", choices=sorted(UNITS), default=None, help="BVH units (default: detected)")
     parser.add_argument("--subjects", type=int, default=12, help="random bodies per family")

@@ -209,13 +209,14 @@ def _sources(mapping: dict[str, JointSource]) -> set[str]:
     return {p for src in mapping.values() for p in ((src,) if isinstance(src, str) else src)}
 
 
-def _match_naming(names: list[str], path, joint_map: str | None) -> tuple[str, dict[str, JointSource]]:
-    """(naming label, joint map) for a BVH's joint names (mixamorig: prefix already stripped)."""
+def _match_naming(names: list[str], path, joint_map: str | None) -> dict[str, JointSource]:
+    """The joint map (a BVH_NAMINGS entry, or the `joint_map` file's) that covers a BVH's joint names
+    (mixamorig: prefix already stripped)."""
     candidates = {"joint map": load_joint_map(joint_map)} if joint_map else BVH_NAMINGS
     missing = {label: sorted(_sources(m) - set(names)) for label, m in candidates.items()}
     for label, lacking in missing.items():
         if not lacking:
-            return label, candidates[label]
+            return candidates[label]
     if joint_map:
         raise MotionError(path, f"joints of {joint_map} not in the file: {missing['joint map']}")
     closest = min(missing, key=lambda k: len(missing[k]))
@@ -272,7 +273,7 @@ def load_bvh(path, units: str | None = None, joint_map: str | None = None, actio
     names = [_MIXAMO_PREFIX.sub("", j[0]) for j in joints]
     if len(set(names)) != len(names):
         raise MotionError(path, "duplicate joint names")
-    _label, mapping = _match_naming(names, path, joint_map)
+    mapping = _match_naming(names, path, joint_map)
     if units is not None and units not in UNITS:
         raise InputError(f"unknown units {units!r} (choose from {sorted(UNITS)})")
     pos = _bvh_world_positions(joints, motion)
