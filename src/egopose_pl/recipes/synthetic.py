@@ -2,8 +2,7 @@
 
     python data_recipes/synthetic.py --out DIR --subjects N --frames-per-subject N [--seed S]
         [--pose-only] [--families default|wide|NAME ...] [--motion PATH ...] [--units m|cm|mm|inch|cmu]
-        [--joint-map JSON] [--workers N]
-        [--image-size 368] [--lens xr_egopose|equidistant]
+        [--joint-map JSON] [--workers N] [--image-size 368] [--lens xr_egopose|equidistant]
 
 One chunk per subject; subjects are split train / val / test (~70 / 15 / 15, at least one subject per
 split from 3 subjects on). Every sample follows data/sample.py: kp2d in stored-image pixels with
@@ -15,8 +14,8 @@ action (NPZ), the corpus's action (BVH named like a known corpus, motion_io.bvh_
 action_category from actions.action_category (null where no official category fits). With --motion, clips
 are assigned to splits by clip group (data/synthetic/library.py) and summary.json lists them per split.
 Imported motion without head orientation (BVH, NPZ without head_rot) gets its head frame from the joints
-(body.head_frame_from_joints) pitched down by a per-subject 10-30 degrees
-(the wearer looks down a little, like the procedural families' 5-35 degrees).
+(body.head_frame_from_joints) pitched down by a per-subject 10-30 degrees (the wearer looks down a little,
+like the procedural families' 5-35 degrees).
 --pose-only writes no images; visibility uses the same sphere-chain depth test as with images.
 Deterministic given --seed.
 """
@@ -164,8 +163,8 @@ def generate(out, subjects: int, frames_per_subject: int, seed: int = 0, pose_on
     `motion`: files, directories and globs (data.synthetic.library), loaded once here first, so a bad file
     named directly fails before any work (MotionError); each subject draws clips from its own split.
     `units` / `joint_map`: for BVH files (motion_io.load_bvh). `families`: the procedural families subjects
-    cycle through (resolve_families). Rerunning into the same `out` resumes
-    (finished subjects are kept) only with the same options (else ValueError).
+    cycle through (resolve_families). Rerunning into the same `out` resumes (finished subjects are kept) only
+    with the same options (else ValueError).
     """
     if subjects < 1 or frames_per_subject < 1:
         raise InputError("subjects and frames_per_subject must be >= 1")
