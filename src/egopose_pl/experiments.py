@@ -236,7 +236,7 @@ def _motion_figure(path: Path, table: dict[str, dict[str, list[float]]]) -> None
     fig.savefig(path)
 
 
-def motion(out: Path, subjects: int = 16, frames: int = 400, epochs: int = 2, batches: int = 100, seeds: int = 3,
+def motion(out: Path, subjects: int = 40, frames: int = 160, epochs: int = 2, batches: int = 100, seeds: int = 3,
            batch_size: int = 32, image_size: int = 256, workers: int = 2, mocap: Path = MOCAP,
            quiet: bool = True, command: str | None = None) -> Path:
     """The lifter (lifting_cpu.yaml, pose-only) trained on each MOTION_ARMS arm with `seeds` seeds and the same
@@ -351,8 +351,8 @@ def experiment_parser() -> argparse.ArgumentParser:
                              "motion: procedural vs real (Bandai-Namco) motion vs both vs the wide families")
     parser.add_argument("--out", default=None, help="output folder, runs/<name> when None")
     parser.add_argument("--subjects", type=int, default=None,
-                        help="pose-only subjects generated per dataset (None: table2 / mixing 24, motion 16)")
-    parser.add_argument("--frames", type=int, default=None, help="frames per subject (None: 1000, motion 400)")
+                        help="pose-only subjects generated per dataset (None: table2 / mixing 24, motion 40)")
+    parser.add_argument("--frames", type=int, default=None, help="frames per subject (None: 1000, motion 160)")
     parser.add_argument("--epochs", type=int, default=None, help="training epochs per model (None: 6, motion 2)")
     parser.add_argument("--batches", type=int, default=None,
                         help="training batches per epoch (None: 200, motion 100)")

@@ -4,8 +4,8 @@ splits.
 
 A clip's group is bvh_clip_info's (a CMU subject's trials form one group; a Bandai-Namco clip is its own)
 or, for NPZ, the file's stem. Groups are ordered by a hash of their name (independent of the run's seed and
-of the order the files are given in) and split like subjects (~70 / 15 / 15, split_subjects). With fewer than 3 groups every
-split draws from every clip (a warning says so). A file named directly that cannot be used raises
+of the order the files are given in) and split like subjects (~70 / 15 / 15, split_subjects). With fewer
+than 3 groups every split draws from every clip (a warning says so). A file named directly that cannot be used raises
 MotionError; a file found in a directory or by a glob is skipped and counted, naming the file and reason.
 """
 
