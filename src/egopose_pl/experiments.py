@@ -7,8 +7,12 @@
   single / dual lifter, a lambda_hm sweep, depth-leak controls), over seeds.
 - `egopose experiment mixing --out runs/mixing`: 2D-only samples through the images: the 3D half of the
   training subjects alone, with the 2D-only half (equal 3D exposure), and a steps control, over seeds.
-Every training step is an `egopose fit` / `test` run: the demo's in a subprocess each, exactly as a user runs it;
-the experiments' (tens of short runs) through the same entry point in one interpreter.
+- `egopose experiment motion --out runs/motion`: the dual-branch lifter trained pose-only on procedural motion,
+  the Bandai-Namco clips, both, and the wide procedural families (equal budgets, >= 3 seeds), each tested on
+  held-apart procedural subjects, held-apart Bandai-Namco clips and the CMU clips (../shared/data/mocap).
+Every training step is an `egopose fit` / `test` / `evaluate` run: the demo's and the motion experiment's in a
+subprocess each, exactly as a user runs it; table2's and mixing's (tens of short runs) through the same entry
+point in one interpreter.
 """
 
 from __future__ import annotations
@@ -23,11 +27,15 @@ import time
 from pathlib import Path
 from typing import Sequence
 
+import numpy as np
+
+from .errors import InputError
 from .recipes.synthetic import generate
-from .report import PAPER_TABLE2, format_table2, normalize_results
+from .report import PAPER_TABLE2, format_table2, markdown_table, normalize_results
 from .seed_stats import bar_figure, fmt_mean_std, mean_std, paired
 
 CONF = Path(__file__).resolve().parents[2] / "conf"
+MOCAP = Path(__file__).resolve().parents[3] / "shared" / "data" / "mocap"  # ../shared beside the checkout
 
 
 def _conf(name: str) -> str:
@@ -368,6 +376,127 @@ def _mixing_report(out: Path, mpjpe: dict, pck: dict, results: dict, seeds: int,
     return report
 
 
+# -- motion: what real motion buys a lifter --------------------------------------------------------------
+MOTION_ARMS = {  # arm -> training datasets (equal weights)
+    "procedural": ("procedural",), "bandai": ("bandai",), "procedural + bandai": ("procedural", "bandai"),
+    "wide procedural": ("wide",),
+}
+MOTION_TESTS = {  # test set -> (dataset, shard pattern)
+    "procedural subjects": ("procedural", "test-*.tar"), "Bandai-Namco clips": ("bandai", "test-*.tar"),
+    "CMU clips": ("cmu", "*.tar"),
+}
+QUICK_MOTION = {"subjects": 3, "frames": 12, "epochs": 1, "batches": 2, "batch_size": 4, "image_size": 64}
+
+
+def _motion_data(shards: Path, mocap: Path, subjects: int, frames: int, workers: int) -> dict[str, dict]:
+    """Generate the four pose-only datasets (resumable); their summaries."""
+    for corpus in ("bandai1", "cmu"):
+        if not (mocap / corpus).is_dir():
+            raise InputError(f"{mocap / corpus}: motion corpus not found (see README: egopose experiment motion)")
+    made = {
+        "procedural": generate(shards / "procedural", subjects, frames, seed=11, pose_only=True, workers=workers),
+        "wide": generate(shards / "wide", subjects, frames, seed=11, pose_only=True, workers=workers,
+                         families=["wide"]),
+        "bandai": generate(shards / "bandai", subjects, frames, seed=12, pose_only=True, workers=workers,
+                           motion=[str(mocap / "bandai1")], units="cm"),
+        "cmu": generate(shards / "cmu", max(1, subjects // 4), frames, seed=13, pose_only=True, workers=workers,
+                        motion=[str(mocap / "cmu")], units="cmu"),
+    }
+    return {name: summary.to_dict() for name, summary in made.items()}
+
+
+def _mean_std(values: Sequence[float]) -> str:
+    return f"{np.mean(values):.1f} ± {np.std(values, ddof=1) if len(values) > 1 else 0.0:.1f}"
+
+
+def _motion_figure(path: Path, table: dict[str, dict[str, list[float]]]) -> None:
+    """Grouped bars: MPJPE (mm) per test set, one bar per arm, mean with the seeds' std as error bars."""
+    from matplotlib.figure import Figure
+
+    fig = Figure(figsize=(8, 3.6), dpi=110)
+    ax = fig.add_subplot()
+    width = 0.8 / len(table)
+    for k, (arm, per_set) in enumerate(table.items()):
+        x = np.arange(len(per_set)) + (k - (len(table) - 1) / 2) * width
+        values = list(per_set.values())
+        ax.bar(x, [np.mean(v) for v in values], width, yerr=[np.std(v, ddof=1) if len(v) > 1 else 0 for v in values],
+               label=arm, capsize=3)
+    ax.set_xticks(np.arange(len(MOTION_TESTS)), list(MOTION_TESTS))
+    ax.set_ylabel("MPJPE (mm)")
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path)
+
+
+def motion(out: Path, subjects: int = 40, frames: int = 160, epochs: int = 2, batches: int = 100, seeds: int = 3,
+           batch_size: int = 32, image_size: int = 256, workers: int = 2, mocap: Path = MOCAP,
+           quiet: bool = True, command: str | None = None) -> Path:
+    """The lifter (lifting_cpu.yaml, pose-only) trained on each MOTION_ARMS arm with `seeds` seeds and the same
+    budget (epochs x batches x batch_size), each tested on every MOTION_TESTS set (`egopose evaluate --set`).
+    Resumable: a run whose three results exist is kept. Writes motion.md (headed by `command`), results.json
+    and motion.png into `out`; returns the report's path."""
+    start = time.time()
+    shards = out / "data"
+    data = _motion_data(shards, Path(mocap), subjects, frames, workers)
+    common = ["--trainer.max_epochs", str(epochs), "--data.batches_per_epoch", str(batches),
+              "--data.batch_size", str(batch_size), "--data.image_size", str(image_size), "--data.num_workers", "1",
+              *_no_progress_bar(quiet)]
+    runs = [(arm, seed) for seed in range(seeds) for arm in MOTION_ARMS]
+    table: dict[str, dict[str, list[float]]] = {arm: {t: [] for t in MOTION_TESTS} for arm in MOTION_ARMS}
+    for done, (arm, seed) in enumerate(runs, 1):
+        root = out / "runs" / arm.replace(" + ", "_and_").replace(" ", "_") / f"seed{seed}"
+        results = {t: root / "eval" / t.replace(" ", "_") / "results.json" for t in MOTION_TESTS}
+        if not all(p.exists() for p in results.values()):
+            checkpoint = root / "checkpoints" / "best.ckpt"
+            if not checkpoint.exists():
+                shutil.rmtree(root, ignore_errors=True)  # an interrupted fit starts again
+                sources = [{"name": d, "shards": [str(shards / d / "train-*.tar")], "augmentation": "fisheye",
+                            "use_3d": True, "weight": 1.0 / len(MOTION_ARMS[arm])} for d in MOTION_ARMS[arm]]
+                val = [{"name": d, "shards": [str(shards / d / "val-*.tar")], "augmentation": "none"}
+                       for d in MOTION_ARMS[arm]]
+                egopose("fit", *_job_args("lifting_cpu.yaml", "data/synthetic_pose.yaml", root, shards),
+                        "--seed_everything", str(seed), "--data.train_sources", json.dumps(sources),
+                        "--data.val_sources", json.dumps(val), *common)
+            egopose("evaluate", str(checkpoint), "--out", str(root / "eval"), "--accelerator", "cpu",
+                    "--batch-size", str(batch_size),
+                    *(a for t, (d, pattern) in MOTION_TESTS.items()
+                      for a in ("--set", f"{t.replace(' ', '_')}={shards / d / pattern}")))
+        for t, path in results.items():
+            table[arm][t].append(normalize_results(json.loads(path.read_text()))["mpjpe_mm"])
+        elapsed = (time.time() - start) / 60
+        print(f"[motion] {done}/{len(runs)} {arm}, seed {seed}: "
+              + ", ".join(f"{t} {table[arm][t][-1]:.1f} mm" for t in MOTION_TESTS)
+              + f"; {elapsed:.1f} min, ~{elapsed / done * (len(runs) - done):.1f} min left", flush=True)
+    base = table["procedural"]
+    paired = {arm: {t: [a - b for a, b in zip(per_set[t], base[t])] for t in MOTION_TESTS}
+              for arm, per_set in table.items() if arm != "procedural"}
+    config = {"subjects": subjects, "frames": frames, "epochs": epochs, "batches": batches, "seeds": seeds,
+              "batch_size": batch_size, "image_size": image_size, "mocap": str(mocap)}
+    clips = {name: {split: len(names) for split, names in summary["motion"]["clips"].items()}
+             for name, summary in data.items() if "motion" in summary}
+    (out / "results.json").write_text(json.dumps({"config": config, "mpjpe_mm": table, "paired_vs_procedural": paired,
+                                                  "clips": clips}, indent=1) + "\n")
+    _motion_figure(out / "motion.png", table)
+    sets = list(MOTION_TESTS)
+    report = out / "motion.md"
+    report.write_text("\n".join([
+        "# What real motion buys a lifter (dual-branch, pose-only, MPJPE mm)", "",
+        f"`{command or f'egopose experiment motion --out {out}'}`: {subjects} subjects x {frames} frames per "
+        f"dataset, {epochs} x {batches} steps of batch {batch_size} "
+        f"per model at {image_size} px, seeds 0-{seeds - 1}; {(time.time() - start) / 60:.1f} min.", "",
+        f"Clips per split (train / val / test): Bandai-Namco {'/'.join(str(n) for n in clips['bandai'].values())}; "
+        f"CMU: all {clips['cmu']['test']} clips, test only (never trained on).", "",
+        "## Mean ± std over seeds", "",
+        markdown_table(["trained on", *sets], [[arm, *(_mean_std(per_set[t]) for t in sets)]
+                                               for arm, per_set in table.items()]), "",
+        "## Paired differences to the procedural arm (same seed; negative = better)", "",
+        markdown_table(["trained on", *sets], [[arm, *(_mean_std(per_set[t]) for t in sets)]
+                                               for arm, per_set in paired.items()]), "",
+        "![MPJPE per test set](motion.png)", "",
+    ]))
+    return report
+
+
 def demo_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="egopose demo", description=(
         "The paper's chain on generated synthetic data: lifting stage (pose-only) -> heatmap stage -> its heatmaps "
@@ -413,27 +542,32 @@ QUICK_EXTRA = ["--data.image_size", "64", "--data.batch_size", "4", "--data.batc
 def experiment_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="egopose experiment", description="the paper's experiments on synthetic data",
                                      formatter_class=argparse.ArgumentDefaultsHelpFormatter, epilog=(
-                                         "Arguments after -- go to every egopose fit / test."))
-    parser.add_argument("name", choices=["table2", "mixing"],
+                                         "table2 / mixing: arguments after -- go to every egopose fit / test."))
+    parser.add_argument("name", choices=["table2", "mixing", "motion"],
                         help="table2: coordinate / single / dual lifter on stage-1 heatmaps, lambda_hm sweep, "
-                             "depth-leak controls; mixing: 3D alone vs 3D + 2D-only samples")
+                             "depth-leak controls; mixing: 3D alone vs 3D + 2D-only samples through the images; "
+                             "motion: procedural vs real (Bandai-Namco) motion vs both vs the wide families")
     parser.add_argument("--out", default=None, help="output folder, runs/<name> when None")
     parser.add_argument("--seeds", type=int, default=3, help="seeds per arm")
-    parser.add_argument("--quick", action="store_true", help="a tiny size (64 px, a few steps, 2 seeds) for tests")
+    parser.add_argument("--quick", action="store_true", help="a tiny size (64 px, a few steps) for tests")
+    parser.add_argument("--subjects", type=int, default=None,
+                        help="None: table2 / mixing 10 rendered subjects with 3D (mixing: about 70 percent of them "
+                             "train), motion 40 pose-only subjects per dataset")
+    parser.add_argument("--frames", type=int, default=None, help="frames per subject (None: 100, motion 160)")
     parser.add_argument("--detector-subjects", type=int, default=8,
                         help="table2: rendered subjects the heatmap stage trains on")
-    parser.add_argument("--subjects", type=int, default=10,
-                        help="rendered subjects with 3D (table2: the lifters'; mixing: about 70 percent of them train)")
     parser.add_argument("--subjects-2d", type=int, default=8,
                         help="mixing: rendered subjects whose training split gives the 2D-only samples")
-    parser.add_argument("--frames", type=int, default=100, help="frames per rendered subject")
-    parser.add_argument("--pose-subjects", type=int, default=20, help="pose-only subjects for the lifters")
-    parser.add_argument("--pose-frames", type=int, default=1000, help="frames per pose-only subject")
+    parser.add_argument("--pose-subjects", type=int, default=20, help="table2 / mixing: pose-only lifter subjects")
+    parser.add_argument("--pose-frames", type=int, default=1000, help="table2 / mixing: frames per pose-only subject")
     parser.add_argument("--lifting-epochs", type=int, default=2, help="table2: pose-only lifter epochs (x 100 steps)")
     parser.add_argument("--finetune-epochs", type=int, default=1,
                         help="table2: lifter epochs (x 100 steps) on stage-1 heatmaps")
     parser.add_argument("--heatmap-epochs", type=int, default=6,
                         help="mixing: heatmap-stage epochs (x 50 steps) of the base arm, doubled in the others")
+    parser.add_argument("--epochs", type=int, default=None, help="motion: training epochs per model (None: 2)")
+    parser.add_argument("--batches", type=int, default=None, help="motion: training batches per epoch (None: 100)")
+    parser.add_argument("--mocap", default=str(MOCAP), help="motion: folder holding bandai1/ and cmu/")
     return parser
 
 
@@ -442,17 +576,26 @@ def experiment_main(argv: list[str]) -> int:
     cut = argv.index("--") if "--" in argv else len(argv)
     a, extra = parser.parse_args(argv[:cut]), argv[cut + 1:]
     out = Path(a.out or f"runs/{a.name}")
-    if a.name == "table2":
-        size = dict(seeds=a.seeds, detector_subjects=a.detector_subjects, subjects=a.subjects, frames=a.frames,
-                    pose_subjects=a.pose_subjects, pose_frames=a.pose_frames, lifting_epochs=a.lifting_epochs,
-                    finetune_epochs=a.finetune_epochs)
+    if a.name == "motion":
+        sizes = {k: v for k, v in (("subjects", a.subjects), ("frames", a.frames), ("epochs", a.epochs),
+                                   ("batches", a.batches)) if v is not None}
+        try:
+            table = motion(out, **{**(QUICK_MOTION if a.quick else {}), **sizes}, seeds=a.seeds,
+                           mocap=Path(a.mocap), command=" ".join(["egopose", "experiment", *argv]))
+        except InputError as e:  # a missing corpus or a bad motion file, named
+            print(f"egopose experiment motion: {e}", file=sys.stderr)
+            return 2
+    elif a.name == "table2":
+        size = dict(seeds=a.seeds, detector_subjects=a.detector_subjects, subjects=a.subjects or 10,
+                    frames=a.frames or 100, pose_subjects=a.pose_subjects, pose_frames=a.pose_frames,
+                    lifting_epochs=a.lifting_epochs, finetune_epochs=a.finetune_epochs)
         if a.quick:
             size = dict(seeds=2, detector_subjects=3, subjects=3, frames=4, pose_subjects=3, pose_frames=16,
                         lifting_epochs=1, finetune_epochs=1)
             extra = [*QUICK_EXTRA, *extra]
         table = table2(out, **size, extra=extra)
     else:
-        size = dict(seeds=a.seeds, subjects=a.subjects, subjects_2d=a.subjects_2d, frames=a.frames,
+        size = dict(seeds=a.seeds, subjects=a.subjects or 10, subjects_2d=a.subjects_2d, frames=a.frames or 100,
                     pose_subjects=a.pose_subjects, pose_frames=a.pose_frames, heatmap_epochs=a.heatmap_epochs)
         if a.quick:
             size = dict(seeds=2, subjects=3, subjects_2d=3, frames=4, pose_subjects=3, pose_frames=16,
