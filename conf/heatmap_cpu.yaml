@@ -13,10 +13,6 @@ trainer:
   callbacks:
     - class_path: egopose_pl.callbacks.HeatmapReconstructionLogger
       init_args: {every_n_steps: 0, num_samples: 2}
-    # validation, the checkpoints and the end of training use a moving average of the weights and BatchNorm
-    # statistics, decay min(0.99, (1 + n) / (10 + n)) after n steps (README "The demo")
-    - class_path: egopose_pl.callbacks.WarmupEMA
-      init_args: {decay: 0.99}
 model:
   class_path: egopose_pl.stages.HeatmapStage
   init_args:

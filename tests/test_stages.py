@@ -303,7 +303,7 @@ def test_end_to_end_stage1_rate_and_frozen_batchnorm(tmp_path):
 
 
 def test_weight_average_is_what_the_checkpoint_serves(tmp_path):
-    """With WarmupEMA (conf/heatmap_cpu.yaml) a checkpoint saved during training holds the
+    """With WarmupEMA (a trainer callback) a checkpoint saved during training holds the
     averaged weights and BatchNorm statistics in state_dict, which load_heatmap_net (EndToEnd, `egopose heatmaps`)
     reads; the raw weights sit under current_model_state, from which a resumed fit continues."""
     from egopose_pl.callbacks import WarmupEMA

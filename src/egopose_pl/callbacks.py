@@ -214,7 +214,9 @@ class WarmupEMA(WeightAveraging):
     included: validation, the checkpoints' state_dict (what EndToEnd and `egopose heatmaps` read; the raw
     weights sit under current_model_state, from which a resumed fit continues) and the end of training use
     the average. Lightning's EMAWeightAveraging has no warmup: from step 0 its average keeps the
-    initialisation for ~1 / (1 - decay) steps, and started later a shorter run keeps the initial weights."""
+    initialisation for ~1 / (1 - decay) steps, and started later a shorter run keeps the initial weights.
+    Add it with `--trainer.callbacks+=egopose_pl.callbacks.WarmupEMA`; tried on the demo's heatmap stage and not
+    adopted (README "The demo")."""
 
     def __init__(self, decay: float = 0.999):
         super().__init__(avg_fn=functools.partial(warmup_ema_step, decay=decay))
