@@ -177,6 +177,16 @@ class RunLog:
         return results
 
 
+def _generate(experiment: str, shards: Path, workers: int, **sets: tuple[int, int, int]) -> Path:
+    """Generate each named set {folder: (subjects, frames per subject, seed)} under `shards` (resumable); a
+    folder named synthetic_pose is pose-only, the others are rendered with images. Returns `shards`."""
+    print(f"[{experiment}] generating synthetic data under {shards}", flush=True)
+    for folder, (subjects, frames, seed) in sets.items():
+        generate(shards / folder, subjects, frames, seed=seed, pose_only=folder == "synthetic_pose",
+                 workers=workers)
+    return shards
+
+
 def _sources(name: str, root: Path, split: str, **kw) -> list[dict]:
     return [{"name": name, "shards": [str(root / f"{split}-*.tar")], **kw}]
 
@@ -200,11 +210,8 @@ def table2(out: Path, seeds: int = 3, detector_subjects: int = 8, subjects: int 
     steps and batch for every arm; seeds 0..seeds-1 vary initialisation and data order. Writes report.md,
     results.json (every arm, every seed) and figures/ under `out`; rerunning skips finished runs."""
     start = time.time()
-    shards = out / "data"
-    print(f"[table2] generating synthetic data under {shards}", flush=True)
-    generate(shards / "detector", detector_subjects, frames, seed=20, workers=workers)
-    generate(shards / "synthetic", subjects, frames, seed=21, workers=workers)
-    generate(shards / "synthetic_pose", pose_subjects, pose_frames, seed=22, pose_only=True, workers=workers)
+    shards = _generate("table2", out / "data", workers, detector=(detector_subjects, frames, 20),
+                       synthetic=(subjects, frames, 21), synthetic_pose=(pose_subjects, pose_frames, 22))
     extra = [*_no_progress_bar(quiet), *extra]
     kinds = list(LIFTER_NAMES)
     log = RunLog("table2", 1 + seeds * (4 * len(kinds) + len(LAMBDA_HM_SWEEP)))
@@ -309,11 +316,8 @@ def mixing(out: Path, seeds: int = 3, subjects: int = 10, subjects_2d: int = 8, 
     split: end-to-end MPJPE, the heatmap stage's and the end-to-end PCK.
     Writes report.md, results.json (every arm, every seed) and figures/; rerunning skips finished runs."""
     start = time.time()
-    shards = out / "data"
-    print(f"[mixing] generating synthetic data under {shards}", flush=True)
-    generate(shards / "synthetic", subjects, frames, seed=30, workers=workers)
-    generate(shards / "only_2d", subjects_2d, frames, seed=31, workers=workers)
-    generate(shards / "synthetic_pose", pose_subjects, pose_frames, seed=32, pose_only=True, workers=workers)
+    shards = _generate("mixing", out / "data", workers, synthetic=(subjects, frames, 30),
+                       only_2d=(subjects_2d, frames, 31), synthetic_pose=(pose_subjects, pose_frames, 32))
     extra = ["--data.image_size", str(image_size), *_no_progress_bar(quiet), *extra]
     with_3d = _sources("synthetic", shards / "synthetic", "train", augmentation="fisheye", use_3d=True)
     only_2d = _sources("only_2d", shards / "only_2d", "train", augmentation="fisheye", use_3d=False)
