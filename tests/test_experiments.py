@@ -62,3 +62,17 @@ def test_mixing_quick_writes_every_arm_and_seed(tmp_path):
     report = (out / "report.md").read_text()
     assert "## Paired differences" in report
     assert (out / "figures" / "mixing_mpjpe.png").is_file() and (out / "figures" / "mixing_pck.png").is_file()
+
+
+def test_cached_reads_a_finished_step_and_reruns_an_unreadable_one(tmp_path, capsys):
+    from egopose_pl.experiments import cached
+
+    def run(value):
+        (tmp_path / "results.json").write_text(json.dumps({"mpjpe_mm": value}))
+        return {"mpjpe_mm": value}
+
+    assert cached(tmp_path, run, 1.0) == {"mpjpe_mm": 1.0}
+    assert cached(tmp_path, run, 2.0) == {"mpjpe_mm": 1.0}  # finished: not run again
+    (tmp_path / "results.json").write_text('{"mpjpe_mm": 1')  # truncated by a kill
+    assert cached(tmp_path, run, 3.0) == {"mpjpe_mm": 3.0}
+    assert f"{tmp_path / 'results.json'}: unreadable" in capsys.readouterr().out

@@ -32,7 +32,7 @@ import numpy as np
 from .errors import InputError
 from .recipes.synthetic import generate
 from .report import PAPER_TABLE2, format_table2, markdown_table, normalize_results
-from .seed_stats import bar_figure, fmt_mean_std, mean_std, paired
+from .seed_stats import VERDICT_RULE, bar_figure, fmt_mean_std, fmt_per_seed, mean_std, paired
 
 CONF = Path(__file__).resolve().parents[2] / "conf"
 MOCAP = Path(__file__).resolve().parents[3] / "shared" / "data" / "mocap"  # ../shared beside the checkout
@@ -156,7 +156,12 @@ def cached(root: Path, run, *args) -> dict:
     """`root`/results.json when an earlier run of the experiment finished this step (a rerun skips it), else
     run(*args)'s results."""
     done = root / "results.json"
-    return json.loads(done.read_text()) if done.exists() else run(*args)
+    if done.exists():
+        try:
+            return json.loads(done.read_text())
+        except json.JSONDecodeError as e:  # a run killed while writing it: that step is not finished
+            print(f"{done}: unreadable ({e}), running the step again", flush=True)
+    return run(*args)
 
 
 class RunLog:
@@ -272,18 +277,17 @@ def _table2_report(out: Path, arms: dict, results: dict, pck: float, seeds: int,
     def mean_of(arm: str, key: str) -> str:
         return fmt_mean_std([results[arm][s][key] for s in results[arm]])
 
-    head = "| arm | MPJPE per seed | MPJPE | upper | lower | PA-MPJPE |\n|---|---|---|---|---|---|\n"
-    rows = "".join(f"| {arm} | {' / '.join(f'{v:.1f}' for v in arms[arm].values())} | {mean_of(arm, 'mpjpe_mm')} | "
-                   f"{mean_of(arm, 'upper_mm')} | {mean_of(arm, 'lower_mm')} | {mean_of(arm, 'pa_mpjpe_mm')} |\n"
-                   for arm in arms)
+    table = markdown_table(["arm", "MPJPE per seed", "MPJPE", "upper", "lower", "PA-MPJPE"],
+                           [[arm, fmt_per_seed(arms[arm].values()),
+                             *(mean_of(arm, k) for k in ("mpjpe_mm", "upper_mm", "lower_mm", "pa_mpjpe_mm"))]
+                            for arm in arms])
     report = out / "report.md"
     report.write_text(
         "# Table 2 on stage-1 heatmaps (synthetic data, CPU-sized models, mm, Neck-relative)\n\n"
         f"`egopose experiment table2 --out {out} --seeds {seeds}` in {seconds / 60:.1f} min. Heatmap stage "
         f"(the common detector) test PCK@0.1 on the lifters' test subjects: {pck:.3f}. Mean +- std over seeds "
-        f"0..{seeds - 1}.\n\n" + head + rows + "\n## Paired differences (per seed, a - b)\n\n"
-        "A difference counts when every seed moves the same way and the mean exceeds its std; else no "
-        "difference.\n\n" + "".join(f"- {c.line()}\n" for c in claims)
+        f"0..{seeds - 1}.\n\n" + table + "\n\n## Paired differences (per seed, a - b)\n\n"
+        + VERDICT_RULE + "\n\n" + "".join(f"- {c.line()}\n" for c in claims)
         + f"\n![table2]({figure.relative_to(out)})\n\nThe paper (xR-EgoPose test set):\n\n"
         + format_table2(PAPER_TABLE2))
     (out / "results.json").write_text(json.dumps({
@@ -358,21 +362,20 @@ def _mixing_report(out: Path, mpjpe: dict, pck: dict, results: dict, seeds: int,
     figures = [bar_figure(out / "figures" / "mixing_mpjpe.png", mpjpe, f"End-to-end MPJPE ({seeds} seeds)"),
                bar_figure(out / "figures" / "mixing_pck.png", pck, f"PCK@0.1 ({seeds} seeds)", ylabel="PCK@0.1")]
 
-    def cells(values: dict[int, float], digits: int) -> str:
-        mean, std = mean_std(list(values.values()))
-        return f"{' / '.join(f'{v:.{digits}f}' for v in values.values())} | {mean:.{digits}f} +- {std:.{digits}f}"
+    def cells(values: dict[int, float], digits: int) -> list[str]:
+        return [fmt_per_seed(values.values(), digits), fmt_mean_std(list(values.values()), digits)]
 
-    rows = "".join(f"| {arm} | {cells(mpjpe[arm], 1)} | {cells(pck[f'{arm}: heatmap stage'], 3)} | "
-                   f"{cells(pck[f'{arm}: end to end'], 3)} |\n" for arm in mpjpe)
+    table = markdown_table(["arm", "MPJPE per seed", "MPJPE", "heatmap-stage PCK per seed", "PCK",
+                            "end-to-end PCK per seed", "PCK"],
+                           [[arm, *cells(mpjpe[arm], 1), *cells(pck[f"{arm}: heatmap stage"], 3),
+                             *cells(pck[f"{arm}: end to end"], 3)] for arm in mpjpe])
     report = out / "report.md"
     report.write_text(
         "# 2D-only samples through the images (synthetic data, CPU-sized models)\n\n"
         f"`egopose experiment mixing --out {out} --seeds {seeds}` in {seconds / 60:.1f} min. End-to-end MPJPE (mm, "
         "Neck-relative) and PCK@0.1 on the 3D subjects' test frames, per seed and mean +- std.\n\n"
-        "| arm | MPJPE per seed | MPJPE | heatmap-stage PCK per seed | PCK | end-to-end PCK per seed | PCK |\n"
-        "|---|---|---|---|---|---|---|\n" + rows + "\n## Paired differences (per seed, a - b)\n\n"
-        "A difference counts when every seed moves the same way and the mean exceeds its std; else no "
-        "difference.\n\n" + "".join(f"- {c.line()}\n" for c in claims) + "\n"
+        + table + "\n\n## Paired differences (per seed, a - b)\n\n"
+        + VERDICT_RULE + "\n\n" + "".join(f"- {c.line()}\n" for c in claims) + "\n"
         + "".join(f"![{f.stem}]({f.relative_to(out)})\n" for f in figures)
         + "\nThe paper (Table 4, xR-EgoPose test set): 68.0 mm without, 64.0 mm with the extra 2D data.\n")
     (out / "results.json").write_text(json.dumps({
@@ -410,10 +413,6 @@ def _motion_data(shards: Path, mocap: Path, subjects: int, frames: int, workers:
     return {name: summary.to_dict() for name, summary in made.items()}
 
 
-def _mean_std(values: Sequence[float]) -> str:
-    return f"{np.mean(values):.1f} ± {np.std(values, ddof=1) if len(values) > 1 else 0.0:.1f}"
-
-
 def _motion_figure(path: Path, table: dict[str, dict[str, list[float]]]) -> None:
     """Grouped bars: MPJPE (mm) per test set, one bar per arm, mean with the seeds' std as error bars."""
     from matplotlib.figure import Figure
@@ -424,7 +423,7 @@ def _motion_figure(path: Path, table: dict[str, dict[str, list[float]]]) -> None
     for k, (arm, per_set) in enumerate(table.items()):
         x = np.arange(len(per_set)) + (k - (len(table) - 1) / 2) * width
         values = list(per_set.values())
-        ax.bar(x, [np.mean(v) for v in values], width, yerr=[np.std(v, ddof=1) if len(v) > 1 else 0 for v in values],
+        ax.bar(x, [mean_std(v)[0] for v in values], width, yerr=[mean_std(v)[1] for v in values],
                label=arm, capsize=3)
     ax.set_xticks(np.arange(len(MOTION_TESTS)), list(MOTION_TESTS))
     ax.set_ylabel("MPJPE (mm)")
@@ -492,10 +491,10 @@ def motion(out: Path, subjects: int = 40, frames: int = 160, epochs: int = 2, ba
         f"Clips per split (train / val / test): Bandai-Namco {'/'.join(str(n) for n in clips['bandai'].values())}; "
         f"CMU: all {clips['cmu']['test']} clips, test only (never trained on).", "",
         "## Mean ± std over seeds", "",
-        markdown_table(["trained on", *sets], [[arm, *(_mean_std(per_set[t]) for t in sets)]
+        markdown_table(["trained on", *sets], [[arm, *(fmt_mean_std(per_set[t]) for t in sets)]
                                                for arm, per_set in table.items()]), "",
         "## Paired differences to the procedural arm (same seed; negative = better)", "",
-        markdown_table(["trained on", *sets], [[arm, *(_mean_std(per_set[t]) for t in sets)]
+        markdown_table(["trained on", *sets], [[arm, *(fmt_mean_std(per_set[t]) for t in sets)]
                                                for arm, per_set in paired.items()]), "",
         "![MPJPE per test set](motion.png)", "",
     ]))

@@ -131,16 +131,14 @@ def format_table2(rows: Mapping[str, Mapping[str, Any]]) -> str:
     """Markdown table like the paper's Table 2: per model, rows upper / lower / average; columns the 9
     actions (paper order) and All. `rows` maps a model name to its results (any form
     `normalize_results` accepts)."""
-    head = ["Method", "Body part", *TABLE2_ORDER, "All"]
-    lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    lines = []
     for name, res in rows.items():
         r = normalize_results(res)
         for part, per_action, total in (("upper", "per_action_upper", "upper_mm"),
                                         ("lower", "per_action_lower", "lower_mm"),
                                         ("average", "per_action", "mpjpe_mm")):
-            cells = [name, part, *(_fmt(r[per_action][c]) for c in TABLE2_ORDER), _fmt(r[total])]
-            lines.append("| " + " | ".join(cells) + " |")
-    return "\n".join(lines) + "\n"
+            lines.append([name, part, *(_fmt(r[per_action][c]) for c in TABLE2_ORDER), _fmt(r[total])])
+    return markdown_table(["Method", "Body part", *TABLE2_ORDER, "All"], lines) + "\n"
 
 
 def format_joint_table(results: Mapping[str, Any]) -> str:

@@ -24,9 +24,18 @@ def mean_std(values: Sequence[float]) -> tuple[float, float]:
     return mean, std
 
 
-def fmt_mean_std(values: Sequence[float]) -> str:
+def fmt_mean_std(values: Sequence[float], digits: int = 1) -> str:
     mean, std = mean_std(values)
-    return f"{mean:.1f} +- {std:.1f}"
+    return f"{mean:.{digits}f} +- {std:.{digits}f}"
+
+
+def fmt_per_seed(values: Sequence[float], digits: int = 1) -> str:
+    """'v0 / v1 / ...' in seed order."""
+    return " / ".join(f"{v:.{digits}f}" for v in values)
+
+
+VERDICT_RULE = ("A difference counts when every seed moves the same way and the mean exceeds its std; else no "
+                "difference.")  # the rule paired() applies, stated in the reports
 
 
 @dataclass
@@ -45,7 +54,7 @@ class Paired:
 
     def line(self) -> str:
         f = self.digits
-        per_seed = " / ".join(f"{d:+.{f}f}" for d in self.differences.values())
+        per_seed = " / ".join(f"{d:+.{f}f}" for d in self.differences.values())  # signed, unlike fmt_per_seed
         what = {"lower": f"{self.a} lower than {self.b}", "higher": f"{self.a} higher than {self.b}",
                 "no difference": f"no difference between {self.a} and {self.b}"}[self.verdict]
         unit = f" {self.unit}" if self.unit else ""
