@@ -30,17 +30,20 @@ def test_motion_experiment_quick(tmp_path):
     assert list(results["mpjpe_mm"]) == arms and all(list(v) == sets for v in results["mpjpe_mm"].values())
     assert results["clips"]["bandai"] == {"train": 7, "val": 1, "test": 1}  # 9 clips, clip-level split
     assert results["clips"]["cmu"]["test"] == 4  # two CMU subjects: every clip (broken.bvh skipped)
-    for arm in arms[1:]:
-        for t in sets:
-            (mine,), (base,) = results["mpjpe_mm"][arm][t], results["mpjpe_mm"]["procedural"][t]
-            assert results["paired_vs_procedural"][arm][t] == [pytest.approx(mine - base)]
+    for t in sets:
+        assert [c["a"] for c in results["claims"][t]] == arms[1:]
+        for claim in results["claims"][t]:
+            (mine,), (base,) = results["mpjpe_mm"][claim["a"]][t], results["mpjpe_mm"]["procedural"][t]
+            assert claim["b"] == "procedural" and claim["differences"] == {"0": pytest.approx(mine - base)}
+            assert claim["verdict"] == "no difference"  # one seed never makes a finding
     for arm_dir in ("procedural", "bandai", "procedural_and_bandai", "wide_procedural"):
         for t in ("procedural_subjects", "Bandai-Namco_clips", "CMU_clips"):
             assert (out / "runs" / arm_dir / "seed0" / "eval" / t / "results.json").is_file()
-    report = (out / "motion.md").read_text()
+    report = (out / "report.md").read_text()
     assert report.startswith("# What real motion buys a lifter")
     assert "egopose experiment motion --quick --seeds 1" in report and "Paired differences" in report
-    assert "| procedural + bandai |" in report and (out / "motion.png").stat().st_size > 1000
+    assert "| procedural + bandai |" in report and (out / "figures" / "motion.png").stat().st_size > 1000
+    assert "- CMU clips: MPJPE: no difference between wide procedural and procedural" in report
     # a rerun finds every run done: no training, the same numbers
     again = _experiment(*args, cwd=tmp_path)
     assert again.returncode == 0 and "$ egopose fit" not in again.stdout and "$ egopose evaluate" not in again.stdout

@@ -73,6 +73,15 @@ def test_coordinate_lifter_reads_argmax_coordinates():
     assert pose.shape == (1, 16, 3) and recon is None
 
 
+def test_coordinate_lifter_starts_at_body_scale():
+    """In training mode (dropout 0.5) the untrained lifter's poses stay within body scale (Neck-relative joints
+    lie within ~1.5 m); predicting metres directly put them at a std of ~2.8 m, which 200 steps did not undo."""
+    torch.manual_seed(0)
+    lifter = CoordinateLifter(heatmap_size=31).train()
+    pose, _ = lifter(torch.rand(64, 15, 31, 31))
+    assert pose.std() < 0.5
+
+
 def test_backbone_weights_from_local_file(tmp_path):
     ref = resnet18(weights=None)
     path = tmp_path / "r18.pth"

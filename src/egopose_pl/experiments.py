@@ -201,7 +201,7 @@ LAMBDA_HM_SWEEP = (0.0, 1e-4, 1e-2)  # besides the default 1e-3 (models.losses.L
 
 
 def table2(out: Path, seeds: int = 3, detector_subjects: int = 8, subjects: int = 10, frames: int = 100,
-           pose_subjects: int = 20, pose_frames: int = 1000, lifting_epochs: int = 2, finetune_epochs: int = 1,
+           pose_subjects: int = 20, pose_frames: int = 1000, lifting_epochs: int = 4, finetune_epochs: int = 1,
            workers: int = 2, quiet: bool = True, extra: Sequence[str] = ()) -> Path:
     """The paper's Table 2 on stage-1 heatmaps. A heatmap stage (conf/heatmap_cpu.yaml, seed 0, the arms'
     common detector) trained on `detector_subjects` rendered subjects; its heatmaps written over `subjects`
@@ -429,6 +429,7 @@ def _motion_figure(path: Path, table: dict[str, dict[str, list[float]]]) -> None
     ax.set_ylabel("MPJPE (mm)")
     ax.legend(fontsize=8)
     fig.tight_layout()
+    path.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(path)
 
 
@@ -437,8 +438,8 @@ def motion(out: Path, subjects: int = 40, frames: int = 160, epochs: int = 2, ba
            quiet: bool = True, command: str | None = None) -> Path:
     """The lifter (lifting_cpu.yaml, pose-only) trained on each MOTION_ARMS arm with `seeds` seeds and the same
     budget (epochs x batches x batch_size), each tested on every MOTION_TESTS set (`egopose evaluate --set`).
-    Resumable: a run whose three results exist is kept. Writes motion.md (headed by `command`), results.json
-    and motion.png into `out`; returns the report's path."""
+    Seeds vary initialisation and data order. Resumable: a run whose three results exist is kept. Writes
+    report.md (headed by `command`), results.json and figures/motion.png into `out`; returns the report's path."""
     start = time.time()
     shards = out / "data"
     data = _motion_data(shards, Path(mocap), subjects, frames, workers)
@@ -459,7 +460,7 @@ def motion(out: Path, subjects: int = 40, frames: int = 160, epochs: int = 2, ba
                 val = [{"name": d, "shards": [str(shards / d / "val-*.tar")], "augmentation": "none"}
                        for d in MOTION_ARMS[arm]]
                 egopose("fit", *_job_args("lifting_cpu.yaml", "data/synthetic_pose.yaml", root, shards),
-                        "--seed_everything", str(seed), "--data.train_sources", json.dumps(sources),
+                        "--seed_everything", str(seed), "--data.seed", str(seed), "--data.train_sources", json.dumps(sources),
                         "--data.val_sources", json.dumps(val), *common)
             egopose("evaluate", str(checkpoint), "--out", str(root / "eval"), "--accelerator", "cpu",
                     "--batch-size", str(batch_size),
@@ -471,32 +472,34 @@ def motion(out: Path, subjects: int = 40, frames: int = 160, epochs: int = 2, ba
         print(f"[motion] {done}/{len(runs)} {arm}, seed {seed}: "
               + ", ".join(f"{t} {table[arm][t][-1]:.1f} mm" for t in MOTION_TESTS)
               + f"; {elapsed:.1f} min, ~{elapsed / done * (len(runs) - done):.1f} min left", flush=True)
-    base = table["procedural"]
-    paired = {arm: {t: [a - b for a, b in zip(per_set[t], base[t])] for t in MOTION_TESTS}
-              for arm, per_set in table.items() if arm != "procedural"}
+    per_seed = {t: {arm: dict(enumerate(table[arm][t])) for arm in MOTION_ARMS} for t in MOTION_TESTS}
+    claims = {t: [paired(arm, "procedural", per_seed[t]) for arm in MOTION_ARMS if arm != "procedural"]
+              for t in MOTION_TESTS}
     config = {"subjects": subjects, "frames": frames, "epochs": epochs, "batches": batches, "seeds": seeds,
               "batch_size": batch_size, "image_size": image_size, "mocap": str(mocap)}
     clips = {name: {split: len(names) for split, names in summary["motion"]["clips"].items()}
              for name, summary in data.items() if "motion" in summary}
-    (out / "results.json").write_text(json.dumps({"config": config, "mpjpe_mm": table, "paired_vs_procedural": paired,
-                                                  "clips": clips}, indent=1) + "\n")
-    _motion_figure(out / "motion.png", table)
+    minutes = (time.time() - start) / 60
+    (out / "results.json").write_text(json.dumps({
+        "config": config, "minutes": minutes, "mpjpe_mm": table, "clips": clips,
+        "claims": {t: [c.as_dict() for c in cs] for t, cs in claims.items()}}, indent=1) + "\n")
+    figure = out / "figures" / "motion.png"
+    _motion_figure(figure, table)
     sets = list(MOTION_TESTS)
-    report = out / "motion.md"
+    report = out / "report.md"
     report.write_text("\n".join([
         "# What real motion buys a lifter (dual-branch, pose-only, MPJPE mm)", "",
         f"`{command or f'egopose experiment motion --out {out}'}`: {subjects} subjects x {frames} frames per "
         f"dataset, {epochs} x {batches} steps of batch {batch_size} "
-        f"per model at {image_size} px, seeds 0-{seeds - 1}; {(time.time() - start) / 60:.1f} min.", "",
+        f"per model at {image_size} px, seeds 0-{seeds - 1}; {minutes:.1f} min.", "",
         f"Clips per split (train / val / test): Bandai-Namco {'/'.join(str(n) for n in clips['bandai'].values())}; "
         f"CMU: all {clips['cmu']['test']} clips, test only (never trained on).", "",
-        "## Mean ± std over seeds", "",
-        markdown_table(["trained on", *sets], [[arm, *(fmt_mean_std(per_set[t]) for t in sets)]
-                                               for arm, per_set in table.items()]), "",
-        "## Paired differences to the procedural arm (same seed; negative = better)", "",
-        markdown_table(["trained on", *sets], [[arm, *(fmt_mean_std(per_set[t]) for t in sets)]
-                                               for arm, per_set in paired.items()]), "",
-        "![MPJPE per test set](motion.png)", "",
+        "## Mean +- std over seeds (per seed in brackets)", "",
+        markdown_table(["trained on", *sets], [[arm, *(f"{fmt_mean_std(per_set[t])} ({fmt_per_seed(per_set[t])})"
+                                                      for t in sets)] for arm, per_set in table.items()]), "",
+        "## Paired differences to the procedural arm (per seed, a - b; negative = better)", "", VERDICT_RULE, "",
+        *(f"- {t}: {c.line()}" for t in sets for c in claims[t]), "",
+        f"![MPJPE per test set]({figure.relative_to(out)})", "",
     ]))
     return report
 
@@ -564,7 +567,8 @@ def experiment_parser() -> argparse.ArgumentParser:
                         help="mixing: rendered subjects whose training split gives the 2D-only samples")
     parser.add_argument("--pose-subjects", type=int, default=20, help="table2 / mixing: pose-only lifter subjects")
     parser.add_argument("--pose-frames", type=int, default=1000, help="table2 / mixing: frames per pose-only subject")
-    parser.add_argument("--lifting-epochs", type=int, default=2, help="table2: pose-only lifter epochs (x 100 steps)")
+    parser.add_argument("--lifting-epochs", type=int, default=4,
+                        help="table2: pose-only lifter epochs (x 100 steps; 4 as the demo's lifter)")
     parser.add_argument("--finetune-epochs", type=int, default=1,
                         help="table2: lifter epochs (x 100 steps) on stage-1 heatmaps")
     parser.add_argument("--heatmap-epochs", type=int, default=4,

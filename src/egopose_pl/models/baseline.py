@@ -10,6 +10,9 @@ from ..skeleton import NUM_HEATMAP_JOINTS, NUM_JOINTS
 from .heatmap_net import xavier_init
 
 
+POSE_SCALE_M = 0.1  # the MLP predicts decimetres, see CoordinateLifter
+
+
 class _Block(nn.Module):
     """Two (Linear -> BN -> ReLU -> Dropout) layers with a residual connection."""
 
@@ -27,7 +30,10 @@ class CoordinateLifter(nn.Module):
     """(B, K, h, h) heatmaps -> sub-pixel argmax coordinates in [-1, 1] -> (B, J, 3) pose (metres).
 
     The argmax is not differentiable: trained end to end, no gradient reaches the heatmap net from 3D.
-    Same call signature as DualBranchLifter; it never reconstructs heatmaps.
+    Same call signature as DualBranchLifter; it never reconstructs heatmaps. The MLP's output is in units of
+    POSE_SCALE_M, as Martinez et al. standardise their targets: in metres the xavier-initialised network with
+    dropout 0.5 starts at outputs of std ~2.8 m and 200 Adam steps at lr 1e-3 left it at 580 mm validation
+    error; in decimetres 158 mm (the table2 experiment's pose-only data, README).
     """
 
     def __init__(self, heatmap_size: int = 47, width: int = 1024, blocks: int = 2, dropout: float = 0.5,
@@ -47,4 +53,4 @@ class CoordinateLifter(nn.Module):
         return (coords / (self.heatmap_size - 1) * 2 - 1).flatten(1)
 
     def forward(self, heatmaps: torch.Tensor, reconstruct: bool = True) -> tuple[torch.Tensor, None]:
-        return self.net(self.coordinates(heatmaps)).view(-1, self.num_joints, 3), None
+        return (self.net(self.coordinates(heatmaps)) * POSE_SCALE_M).view(-1, self.num_joints, 3), None
