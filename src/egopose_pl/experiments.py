@@ -460,8 +460,8 @@ def motion(out: Path, subjects: int = 40, frames: int = 160, epochs: int = 2, ba
                 val = [{"name": d, "shards": [str(shards / d / "val-*.tar")], "augmentation": "none"}
                        for d in MOTION_ARMS[arm]]
                 egopose("fit", *_job_args("lifting_cpu.yaml", "data/synthetic_pose.yaml", root, shards),
-                        "--seed_everything", str(seed), "--data.seed", str(seed), "--data.train_sources", json.dumps(sources),
-                        "--data.val_sources", json.dumps(val), *common)
+                        "--seed_everything", str(seed), "--data.seed", str(seed),
+                        "--data.train_sources", json.dumps(sources), "--data.val_sources", json.dumps(val), *common)
             egopose("evaluate", str(checkpoint), "--out", str(root / "eval"), "--accelerator", "cpu",
                     "--batch-size", str(batch_size),
                     *(a for t, (d, pattern) in MOTION_TESTS.items()

@@ -9,7 +9,6 @@ from ..data.heatmaps import decode
 from ..skeleton import NUM_HEATMAP_JOINTS, NUM_JOINTS
 from .heatmap_net import xavier_init
 
-
 POSE_SCALE_M = 0.1  # the MLP predicts decimetres, see CoordinateLifter
 
 
