@@ -28,11 +28,22 @@ from .augment import AugmentConfig
 from .batching import SampleTransform
 from .corruption import CorruptionConfig
 from .heatmaps import DEFAULT_SIGMA, HeatmapCodec
-from .streams import MixedTrainStream, OrderedSamples, SourceConfig, TrainLoader, dist_info, source_urls
+from .streams import (
+    MixedTrainStream,
+    OrderedSamples,
+    SourceConfig,
+    TrainLoader,
+    dist_info,
+    refuse_multiview,
+    source_urls,
+)
 
 
 class EgoPoseDataModule(L.LightningDataModule):
     """Sources + weights -> Batch loaders (data/batch.py) for the heatmap, lifting and end-to-end stages.
+
+    The batches are mono (one image and one 2D label set per sample): a source of multi-view (stereo) samples is
+    refused when its loader is built, alone or mixed with mono sources (streams.refuse_multiview names them).
 
     Args:
         train_sources / val_sources / test_sources: shard sets (test falls back to val when None).
@@ -126,6 +137,7 @@ class EgoPoseDataModule(L.LightningDataModule):
             raise ValueError("EgoPoseDataModule: no train_sources configured")
         rank = dist_info()[0] if rank is None else rank
         sources = [(self.source_names.index(c.name), c, source_urls(c)) for c in self.train_sources]
+        refuse_multiview([(c, urls) for _, c, urls in sources])
         if self._skipped is None:
             self._skipped = multiprocessing.Array("q", len(sources))
         return MixedTrainStream(sources, self.transform(train=True), self.batch_size, self.seed, rank,
@@ -135,7 +147,9 @@ class EgoPoseDataModule(L.LightningDataModule):
                      world_size: int | None = None) -> OrderedSamples:
         r, w = dist_info()
         rank, world_size = (r if rank is None else rank), (w if world_size is None else world_size)
-        shards = [(self.source_names.index(c.name), c, url) for c in sources for url in source_urls(c)]
+        named = [(c, source_urls(c)) for c in sources]
+        refuse_multiview(named)
+        shards = [(self.source_names.index(c.name), c, url) for c, urls in named for url in urls]
         return OrderedSamples(shards, self.transform(train=False), self.eval_batch_size, rank, world_size)
 
     # -- Lightning hooks -------------------------------------------------------------------------

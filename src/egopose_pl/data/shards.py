@@ -637,15 +637,22 @@ def indexed_counts(shards: Sequence[str]) -> dict[str, int | None]:
     return {shard: indexes[index_location(shard)].get(shard_name(shard)) for shard in shards}
 
 
-def holds_samples(urls: Sequence[str]) -> bool:
-    """Whether any of the shards holds a sample; each is read only up to its first (a damaged one holds none)."""
+def first_raw_sample(urls: Sequence[str]) -> dict[str, Any] | None:
+    """The first raw sample of the first shard holding one, None when none does; each shard is read only up to
+    its first sample (a damaged one holds none)."""
     for url in urls:
         samples = iter_raw_samples(url)
         try:
-            if next(samples, None) is not None:
-                return True
+            raw = next(samples, None)
+            if raw is not None:
+                return raw
         except SampleError:
             continue
         finally:
             samples.close()
-    return False
+    return None
+
+
+def holds_samples(urls: Sequence[str]) -> bool:
+    """Whether any of the shards holds a sample (first_raw_sample)."""
+    return first_raw_sample(urls) is not None

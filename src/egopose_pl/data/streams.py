@@ -37,7 +37,7 @@ from ..errors import InputError
 from .augment import PROFILES, Photometric, ProfileName
 from .batching import SampleTransform
 from .sample import SampleError, decode
-from .shards import expand_paths, holds_samples, iter_raw_samples
+from .shards import expand_paths, first_raw_sample, holds_samples, iter_raw_samples
 
 MAX_CONSECUTIVE_BAD = 1000
 
@@ -79,6 +79,25 @@ def source_urls(cfg: SourceConfig) -> list[str]:
         raise InputError(f"source {cfg.name!r}: no samples in its {len(urls)} shard(s) ({', '.join(urls[:3])}"
                          f"{', ...' if len(urls) > 3 else ''})")
     return urls
+
+
+def refuse_multiview(sources: list[tuple[SourceConfig, list[str]]]) -> None:
+    """InputError when any of the (config, shard urls) sources holds multi-view (stereo) samples, as its first
+    sample's members show (`<view>.kp2d.npy`): the batches hold one image and one 2D label set per sample, and no
+    model here reads several views. The message names the multi-view sources and, mixed with them, the mono ones."""
+    views = {}
+    for cfg, urls in sources:
+        raw = first_raw_sample(urls) or {}
+        views[cfg.name] = sorted(m.partition(".")[0] for m in raw if m.endswith(".kp2d.npy") and m != "kp2d.npy")
+    stereo = [f"{name!r} (views {', '.join(v)})" for name, v in views.items() if v]
+    if not stereo:
+        return
+    mono = [repr(name) for name, v in views.items() if not v]
+    if mono:
+        raise InputError(f"sources {', '.join(stereo)} hold multi-view (stereo) samples and sources {', '.join(mono)} "
+                         "mono ones: one run reads one kind, and no model here reads several views; train them apart")
+    raise InputError(f"sources {', '.join(stereo)} hold multi-view (stereo) samples: these batches hold one image per "
+                     "sample and no model here reads several views")
 
 
 def dist_info() -> tuple[int, int]:
