@@ -465,6 +465,19 @@ def transform_points(matrix: np.ndarray, points: np.ndarray) -> np.ndarray:
     return points @ matrix[:3, :3].T + matrix[:3, 3]
 
 
+def rigid_fit(source: np.ndarray, target: np.ndarray) -> np.ndarray:
+    """The (4, 4) rigid transform M (a rotation, det +1, and a translation; no scale) that best maps (N, 3) points
+    `source` onto `target` in least squares (Kabsch): transform_points(M, source) ~ target, in their unit."""
+    src, dst = np.asarray(source, np.float64), np.asarray(target, np.float64)
+    mu_s, mu_d = src.mean(0), dst.mean(0)
+    u, _, vt = np.linalg.svd((dst - mu_d).T @ (src - mu_s))
+    d = np.diag([1.0, 1.0, np.sign(np.linalg.det(u @ vt)) or 1.0])
+    m = np.eye(4)
+    m[:3, :3] = u @ d @ vt
+    m[:3, 3] = mu_d - m[:3, :3] @ mu_s
+    return m
+
+
 def pixel_density(camera: Camera, points, step: float = 1e-4) -> tuple[np.ndarray, np.ndarray]:
     """(..., 3) camera-frame points (metres) -> radial and tangential pixels per centimetre, (...,) each.
 

@@ -151,6 +151,19 @@ MO2CAP2_MAP: dict[str, JointSource] = {
 # Our pose index of each Mo2Cap2 joint, by name: a 16-joint pose -> the 15 Mo2Cap2 joints.
 OURS_OF_MO2CAP2 = indices([next(o for o, t in MO2CAP2_MAP.items() if t == n) for n in MO2CAP2_JOINTS])
 
+# UnrealEgo / UnrealEgo2 16 evaluation joints (UnrealEgo utils/loss.py, the UE4 mannequin's names; UnrealEgo-RW names
+# them as ours): the same 16 as ours by name (upperarm = shoulder, lowerarm = elbow, thigh = hip, calf = knee,
+# ball = toe). Their poses are relative to the pelvis, which is none of the 16.
+UNREALEGO_JOINTS: tuple[str, ...] = (
+    "head", "neck_01", "upperarm_l", "upperarm_r", "lowerarm_l", "lowerarm_r", "hand_l", "hand_r",
+    "thigh_l", "thigh_r", "calf_l", "calf_r", "foot_l", "foot_r", "ball_l", "ball_r",
+)
+UNREALEGO_ROOT = "pelvis"
+UNREALEGO_MAP: dict[str, JointSource] = {
+    "Neck": "neck_01", "Head": "head", "LeftToeBase": "ball_l", "RightToeBase": "ball_r",
+    **_limb_map("upperarm_{s}", "lowerarm_{s}", "hand_{s}", "thigh_{s}", "calf_{s}", "foot_{s}", "l", "r"),
+}
+
 
 def map_joints(
     values: np.ndarray,

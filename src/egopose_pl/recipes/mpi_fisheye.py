@@ -33,12 +33,12 @@ MASK_RADIUS = 509.0  # px: the MPI pipeline's image circle
 DEFAULT_SIZE = 256
 
 
-def add_mpi_arguments(p: argparse.ArgumentParser) -> None:
-    """--calibration (required), --mask-radius; --size defaults to the MPI pipeline's 256."""
+def add_mpi_arguments(p: argparse.ArgumentParser, mask_radius: float = MASK_RADIUS) -> None:
+    """--calibration (required), --mask-radius (default `mask_radius`); --size defaults to the MPI pipeline's 256."""
     p.add_argument("--calibration", required=True, type=Path,
                    help="OCamCalib calibration JSON of the head-mounted camera (MPI or UnrealEgo keys)")
-    p.add_argument("--mask-radius", type=float, default=MASK_RADIUS,
-                   help=f"black out pixels farther than this from the principal point (px; default {MASK_RADIUS:g}, "
+    p.add_argument("--mask-radius", type=float, default=mask_radius,
+                   help=f"black out pixels farther than this from the principal point (px; default {mask_radius:g}, "
                         "0: no mask)")
     p.set_defaults(size=DEFAULT_SIZE)
 
@@ -115,11 +115,9 @@ class MpiPipeline:
         yy, xx = np.mgrid[0:self.camera.height, 0:self.camera.width]
         return np.hypot(xx - self.camera.cx, yy - self.camera.cy) <= self.mask_radius
 
-    def sample(self, key: str, image_path: Path, pose: np.ndarray, source: str, split: str, origin: str,
-               **meta: Any) -> Sample | Skip:
-        """One frame: `image_path` and its (15, 3) Mo2Cap2-order camera-frame pose in metres -> a Sample (pose3d
-        (16, 3) by name, Head unknown in pose3d_mask), or the Skip of an unreadable / missing / wrong-size image.
-        `meta`: make_meta's subject, sequence, frame, action, action_category and the source's extras."""
+    def image(self, image_path: Path) -> np.ndarray | Skip:
+        """The stored (size, size, 3) image of a raw frame (masked, cropped, resized), or the Skip of a missing,
+        unreadable or wrong-size image."""
         image = read_image(image_path)
         if image is None:
             return Skip("missing image" if not Path(image_path).exists() else "unreadable image", str(image_path))
@@ -130,16 +128,29 @@ class MpiPipeline:
         if self._mask is not None:
             image = np.where(self._mask[..., None], image, 0).astype(np.uint8)
         x0, y0, side = self.box
-        image, _ = crop_and_resize(image, x0, y0, side, self.size)
-        pose3d, known = map_joints(pose, MO2CAP2_JOINTS, MO2CAP2_MAP, JOINTS)
-        raw_uv = cam.project(pose3d[HEATMAP_TO_POSE].astype(np.float64))
-        stored = self.stored_camera
-        uv = stored.project(pose3d[HEATMAP_TO_POSE].astype(np.float64))
+        return crop_and_resize(image, x0, y0, side, self.size)[0]
+
+    def kp2d(self, pose3d: np.ndarray) -> np.ndarray:
+        """(15, 3) kp2d of a (16, 3) camera-frame pose (metres): its projection through the stored camera,
+        visibility 2 inside the stored image and the image circle, 1 outside, 0 (at 0, 0) where it does not
+        project."""
+        cam, stored = self.camera, self.stored_camera
+        points = np.asarray(pose3d, np.float64)[HEATMAP_TO_POSE]
+        raw_uv, uv = cam.project(points), stored.project(points)
         ok = np.isfinite(uv).all(1)
         in_circle = self.mask_radius <= 0 or np.hypot(*(np.nan_to_num(raw_uv) - [cam.cx, cam.cy]).T) <= self.mask_radius
         vis = np.where(ok, np.where(stored.in_image(np.nan_to_num(uv)) & in_circle, 2.0, 1.0), 0.0)
-        kp2d = np.concatenate([np.where(ok[:, None], uv, 0.0), vis[:, None]], 1).astype(np.float32)
-        m = make_meta(source, split, stored, kp2d_from_3d=True, **meta)
-        return Sample(key=key, kp2d=kp2d, meta=m, image=image, pose3d=pose3d, pose3d_mask=known,
-                      image_format=self.image_format, origin=origin)
+        return np.concatenate([np.where(ok[:, None], uv, 0.0), vis[:, None]], 1).astype(np.float32)
 
+    def sample(self, key: str, image_path: Path, pose: np.ndarray, source: str, split: str, origin: str,
+               **meta: Any) -> Sample | Skip:
+        """One frame: `image_path` and its (15, 3) Mo2Cap2-order camera-frame pose in metres -> a Sample (pose3d
+        (16, 3) by name, Head unknown in pose3d_mask), or the Skip of an unreadable / missing / wrong-size image.
+        `meta`: make_meta's subject, sequence, frame, action, action_category and the source's extras."""
+        image = self.image(image_path)
+        if isinstance(image, Skip):
+            return image
+        pose3d, known = map_joints(pose, MO2CAP2_JOINTS, MO2CAP2_MAP, JOINTS)
+        m = make_meta(source, split, self.stored_camera, kp2d_from_3d=True, **meta)
+        return Sample(key=key, kp2d=self.kp2d(pose3d), meta=m, image=image, pose3d=pose3d, pose3d_mask=known,
+                      image_format=self.image_format, origin=origin)

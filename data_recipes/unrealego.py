@@ -1,0 +1,3 @@
+from egopose_pl.recipes.unrealego import main
+
+raise SystemExit(main())
