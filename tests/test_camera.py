@@ -315,3 +315,17 @@ def test_ocam_pixel_density_follows_the_polynomial():
         radial, tangential = C.pixel_density(cam, p)
         assert radial == pytest.approx(drho / (dist * 100), rel=1e-5)
         assert tangential == pytest.approx(rho / math.sin(a) / (dist * 100), rel=1e-5)
+
+
+def test_rigid_fit_recovers_a_rigid_transform_and_never_reflects():
+    from egopose_pl.camera import euler_sxyz, rigid_fit, transform_points
+
+    rng = np.random.default_rng(3)
+    points = rng.normal(0, 0.5, (17, 3))
+    m = np.eye(4)
+    m[:3, :3], m[:3, 3] = euler_sxyz(0.4, -1.2, 2.0), [0.06, -0.01, 0.2]
+    np.testing.assert_allclose(rigid_fit(points, transform_points(m, points)), m, atol=1e-12)
+    mirrored = points * [-1, 1, 1]  # no rotation maps a point set onto its mirror image: the fit stays a rotation
+    fit = rigid_fit(points, mirrored)
+    assert np.linalg.det(fit[:3, :3]) == pytest.approx(1.0)
+    assert np.abs(transform_points(fit, points) - mirrored).max() > 0.1
