@@ -1,5 +1,7 @@
 """The Mo2Cap2 protocol (protocols.py) on hand-checkable poses."""
 
+import json
+
 import numpy as np
 import pytest
 
@@ -130,3 +132,50 @@ def test_h36m_protocols_pelvis_relative_and_procrustes():
     scaled = 1.5 * (target - target[:, :1])  # a similarity: protocol 2 removes it, protocol 1 does not
     r = P.h36m_errors(scaled, target, ["Walking", "Eating"])
     assert r["pa_mpjpe_mm"] == pytest.approx(0.0, abs=1e-6) and r["mpjpe_mm"] > 10
+
+
+def test_unrealego_joints_are_ours_by_name():
+    assert len(sk.UNREALEGO_JOINTS) == 16 and set(sk.UNREALEGO_MAP) == set(sk.JOINTS)
+    assert sorted(sk.UNREALEGO_MAP.values()) == sorted(sk.UNREALEGO_JOINTS)
+    for ours, theirs in (("Neck", "neck_01"), ("LeftArm", "upperarm_l"), ("RightForeArm", "lowerarm_r"),
+                         ("LeftHand", "hand_l"), ("RightUpLeg", "thigh_r"), ("LeftLeg", "calf_l"),
+                         ("RightFoot", "foot_r"), ("LeftToeBase", "ball_l")):
+        assert sk.UNREALEGO_MAP[ours] == theirs
+
+
+def _similarity_reference(pred: np.ndarray, target: np.ndarray) -> np.ndarray:
+    """One (16, 3) frame similarity-aligned onto its target, written out step by step (Umeyama)."""
+    mu_p, mu_t = pred.mean(0), target.mean(0)
+    p0, t0 = pred - mu_p, target - mu_t
+    u, _, vt = np.linalg.svd(p0.T @ t0)
+    z = np.diag([1.0, 1.0, np.sign(np.linalg.det(vt.T @ u.T))])
+    rot = vt.T @ z @ u.T
+    scale = np.trace(rot @ p0.T @ t0) / (p0 ** 2).sum()
+    return scale * p0 @ rot.T + mu_t
+
+
+def test_unrealego_protocol_mpjpe_pa_per_category(tmp_path):
+    target = RNG.uniform(-0.6, 0.6, (5, 16, 3))  # pelvis-relative, metres
+    actions = ["dancing", "dancing", "dancing", "golf", "golf"]
+    pred = target.copy()
+    pred[0, 3] += [0.032, 0.0, 0.0]  # one joint of a dancing frame 32 mm off: 2 mm over its 16 joints
+    r = P.unrealego_errors(pred, target, actions)
+    assert r["samples"] == 5 and r["mpjpe_mm"] == pytest.approx(2.0 / 5)
+    assert r["per_action"]["dancing"]["samples"] == 3 and r["per_action"]["dancing"]["mpjpe_mm"] == pytest.approx(2 / 3)
+    assert r["per_action"]["golf"]["mpjpe_mm"] == 0 and r["mean_over_actions"]["mpjpe_mm"] == pytest.approx(1.0 / 3)
+    # PA-MPJPE: per-frame similarity Procrustes, as written out step by step
+    noisy = target * 1.2 + RNG.normal(0, 0.02, target.shape)
+    r = P.unrealego_errors(noisy, target, actions)
+    want = [np.linalg.norm(_similarity_reference(noisy[i], target[i]) - target[i], axis=1).mean() * 1000
+            for i in range(5)]
+    assert r["pa_mpjpe_mm"] == pytest.approx(np.mean(want), rel=1e-9)
+    assert r["per_action"]["golf"]["pa_mpjpe_mm"] == pytest.approx(np.mean(want[3:]), rel=1e-9)
+    assert r["mpjpe_mm"] > 2 * r["pa_mpjpe_mm"]  # the scale counts in MPJPE only
+    with pytest.raises(ValueError, match=r"must both be \(N, 16, 3\)"):
+        P.unrealego_errors(pred[:, :15], target[:, :15], actions)
+    with pytest.raises(ValueError, match="4 action labels for 5 poses"):
+        P.unrealego_errors(pred, target, actions[:4])
+    paths = P.write_protocol_report(r, tmp_path, "stereo model", "unrealego")
+    assert json.loads(paths["json"].read_text())["per_action"]["golf"]["samples"] == 2
+    md = paths["md"].read_text()
+    assert "UnrealEgo protocol" in md and "| golf | 2 |" in md and "| Mean over actions | 5 |" in md

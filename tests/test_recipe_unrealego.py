@@ -242,3 +242,24 @@ def test_script_runs(mini, tmp_path):
                           capture_output=True, text=True)
     assert done.returncode == 0, done.stderr
     assert "wrote 1 samples" in done.stdout and "skipped 1: missing json" in done.stdout
+
+
+def test_protocol_scores_the_written_samples_pelvis_relative(mini, tmp_path):
+    """The UnrealEgo protocol on the recipe's samples: the ground truth pose3d - pelvis3d is the planted device pose
+    relative to the planted pelvis; a prediction turned 10 degrees about the pelvis scores its known MPJPE and a
+    PA-MPJPE of 0."""
+    from egopose_pl.protocols import unrealego_errors
+
+    *_, expected = mini
+    assert run(mini, tmp_path / "o") == 0
+    samples = read_all(tmp_path / "o")
+    keys = sorted(samples)
+    target = np.stack([samples[k].pose3d - samples[k].pelvis3d for k in keys]).astype(np.float64)
+    planted = np.stack([ours(expected[k]["device"]) - expected[k]["device"][len(UNREALEGO_JOINTS)] for k in keys])
+    np.testing.assert_allclose(target, planted, atol=2e-6)
+    c, s = np.cos(np.radians(10)), np.sin(np.radians(10))
+    pred = target @ np.array([[c, -s, 0], [s, c, 0], [0, 0, 1]]).T
+    r = unrealego_errors(pred, target, [samples[k].meta["action"] for k in keys])
+    want = np.linalg.norm(pred - target, axis=-1).mean() * 1000
+    assert r["mpjpe_mm"] == pytest.approx(want) and r["pa_mpjpe_mm"] == pytest.approx(0, abs=1e-6)
+    assert set(r["per_action"]) == {"soccer", "dancing", "jumping", "standing_with_upper_body_movement"}

@@ -19,6 +19,12 @@ Human3.6M in the literature's protocols (Martinez et al. 2017, VideoPose3D): the
 of the 17 by name (spine and neck_base it has not: left out of both averages, `joints` in the result says which
 were scored), its pelvis being the midpoint of its hips (the H36M pelvis is that midpoint: the hips are opposite
 offsets of it).
+
+UnrealEgo / UnrealEgo2 (Akada et al. 2022, 2024; UnrealEgo utils/util.py compute_similarity_transform): the 16
+evaluation joints, which are ours by name (skeleton.UNREALEGO_MAP), both poses relative to the pelvis (none of the
+16: the samples keep it as pelvis3d.npy, the authors' models predict pelvis-relative poses), mm: MPJPE without
+alignment and PA-MPJPE (similarity Procrustes per frame, no reflection), over all frames, per motion category (the
+samples' `action`) and as the mean over the categories.
 """
 
 from __future__ import annotations
@@ -43,10 +49,12 @@ from .skeleton import (
 )
 
 # protocol -> the Sample json field its per-group rows are keyed by, and its report's description
-PROTOCOL_GROUPS: dict[str, str] = {"mo2cap2": "action", "sceneego": "sequence", "h36m": "action"}
+PROTOCOL_GROUPS: dict[str, str] = {"mo2cap2": "action", "sceneego": "sequence", "h36m": "action",
+                                   "unrealego": "action"}
 PROTOCOL_TEXT = {"mo2cap2": "Mo2Cap2 protocol, 15 joints, mm (upper: joints 0-6, lower: 7-14).",
                  "sceneego": "SceneEgo protocol, the 15 Mo2Cap2 joints, mm (upper: joints 0-6, lower: 7-14).",
-                 "h36m": "Human3.6M protocols, pelvis-relative, mm: MPJPE = protocol 1, PA-MPJPE = protocol 2."}
+                 "h36m": "Human3.6M protocols, pelvis-relative, mm: MPJPE = protocol 1, PA-MPJPE = protocol 2.",
+                 "unrealego": "UnrealEgo protocol, 16 joints, pelvis-relative, mm, per motion category."}
 
 
 def to_mo2cap2(poses: np.ndarray) -> np.ndarray:
@@ -165,19 +173,35 @@ def h36m_errors(pred: np.ndarray, target: np.ndarray, actions: Sequence[str], jo
     pred, target = np.asarray(pred, np.float64), np.asarray(target, np.float64)
     if pred.shape != target.shape or pred.shape[1:] != (len(H36M_JOINTS), 3):
         raise ValueError(f"pred {pred.shape} and target {target.shape} must both be (N, 17, 3)")
-    if len(actions) != len(pred):
-        raise ValueError(f"{len(actions)} action labels for {len(pred)} poses")
     scored = np.ones(len(H36M_JOINTS), bool) if joints is None else np.asarray(joints, bool)
     p = (pred - pred[:, H36M_PELVIS:H36M_PELVIS + 1])[:, scored]
     t = (target - target[:, H36M_PELVIS:H36M_PELVIS + 1])[:, scored]
-    errors = {"mpjpe_mm": joint_errors(p, t).mean(1) * 1000.0,
-              "pa_mpjpe_mm": joint_errors(procrustes_align(p, t, scale=True), t).mean(1) * 1000.0}
+    return {"samples": len(pred), "joints": [n for n, s in zip(H36M_JOINTS, scored) if s],
+            **_mpjpe_pa_per_action(p, t, actions)}
+
+
+def unrealego_errors(pred: np.ndarray, target: np.ndarray, actions: Sequence[str]) -> dict:
+    """The UnrealEgo protocol on (N, 16, 3) pelvis-relative poses in our joint order (the 16 UnrealEgo joints by
+    name), metres -> mm: the result of h36m_errors' layout without "joints" ({"samples", "mpjpe_mm",
+    "pa_mpjpe_mm", "mean_over_actions", "per_action"}), actions being the motion categories."""
+    pred, target = np.asarray(pred, np.float64), np.asarray(target, np.float64)
+    if pred.shape != target.shape or pred.shape[1:] != (len(JOINTS), 3):
+        raise ValueError(f"pred {pred.shape} and target {target.shape} must both be (N, 16, 3)")
+    return {"samples": len(pred), **_mpjpe_pa_per_action(pred, target, actions)}
+
+
+def _mpjpe_pa_per_action(pred: np.ndarray, target: np.ndarray, actions: Sequence[str]) -> dict:
+    """(N, J, 3) poses, aligned as the protocol wants, metres -> {"mpjpe_mm", "pa_mpjpe_mm" (similarity Procrustes
+    per frame), "mean_over_actions", "per_action"} in mm, each frame's error the mean over its J joints."""
+    if len(actions) != len(pred):
+        raise ValueError(f"{len(actions)} action labels for {len(pred)} poses")
+    errors = {"mpjpe_mm": joint_errors(pred, target).mean(1) * 1000.0,
+              "pa_mpjpe_mm": joint_errors(procrustes_align(pred, target, scale=True), target).mean(1) * 1000.0}
     labels = np.asarray(actions, dtype=object)
     per_action = {}
     for a in sorted(set(labels.tolist())):
         rows = labels == a
         per_action[a] = {"samples": int(rows.sum()), **{k: float(e[rows].mean()) for k, e in errors.items()}}
-    return {"samples": len(pred), "joints": [n for n, s in zip(H36M_JOINTS, scored) if s],
-            **{k: float(e.mean()) for k, e in errors.items()},
+    return {**{k: float(e.mean()) for k, e in errors.items()},
             "mean_over_actions": {k: float(np.mean([r[k] for r in per_action.values()])) for k in errors},
             "per_action": per_action}
