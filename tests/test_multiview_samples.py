@@ -177,3 +177,17 @@ def test_datamodule_refuses_stereo_sources_naming_them(tmp_path, make_fisheye_sh
     batch = next(iter(EgoPoseDataModule(val_sources=[SourceConfig("xr", mono)], batch_size=2, num_workers=0,
                                         image_size=64).val_dataloader()))
     assert batch["image"].shape == (2, 3, 64, 64)  # mono sources alone load as before
+
+
+def test_a_stereo_sample_inside_a_mono_source_is_a_bad_sample_named_by_shard_and_key(tmp_path, make_fisheye_shards):
+    from egopose_pl.data.datamodule import EgoPoseDataModule
+    from egopose_pl.data.sample import SampleError
+    from egopose_pl.data.streams import SourceConfig
+
+    mono, keys = make_fisheye_shards("mono", n_shards=1, per_shard=2)
+    with ShardWriter(tmp_path / "mono", "zz") as w:  # sorts after the mono shard: its first sample stays mono
+        w.write(stereo_sample("st9"))
+    dm = EgoPoseDataModule(val_sources=[SourceConfig("xr", [str(tmp_path / "mono")])], batch_size=4, num_workers=0,
+                           image_size=64)
+    with pytest.raises(SampleError, match=r"zz-000000.tar: sample 'st9': a multi-view sample \(views left, right\)"):
+        list(dm.val_dataloader())

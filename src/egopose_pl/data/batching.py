@@ -114,6 +114,9 @@ class BatchBuilder:
         if row >= self.capacity:
             raise IndexError(f"batch is full ({self.capacity} samples)")
         shard = sample.extra.get("shard", "<memory>")
+        if sample.views:  # a source whose first sample is mono, holding stereo ones further on
+            raise SampleError(shard, sample.key, f"a multi-view sample (views {', '.join(sample.views)}): these "
+                                                 "batches hold mono samples")
         if not transform.pose_only and sample.image is None:
             raise SampleError(shard, sample.key, "no image (a pose-only sample; set pose_only=True)")
         profile = PROFILES[source.augmentation if transform.train else "none"]
