@@ -28,7 +28,7 @@ SEQUENCES = [("train", "Lab_Scene", "rp_eric_rigged_001_ue4", "026", "Chip", 4),
              ("validation", "Lab_Scene", "rp_eric_rigged_001_ue4", "001", "Jump", 2),
              ("test", "ArchVis", "rp_adanna_rigged_003_ue4", "017", "Opening", 3)]
 DEFECTS = {("Chip", 1): "missing_image", ("Chip", 2): "missing_joint", ("Dancing", 1): "nan_pose",
-           ("Opening", 0): "off_rig", ("Opening", 2): "no_json"}
+           ("Opening", 0): "off_rig", ("Opening", 2): "no_json", ("Jump", 1): "one_2d_off"}  # the last one is kept
 SPLIT = {"train": "train", "validation": "val", "test": "test"}
 OURS_OF = {theirs: ours for ours, theirs in UNREALEGO_MAP.items()}
 
@@ -91,6 +91,9 @@ def build(root, version: int, seed: int):
                 if version == 2:
                     entry["device_pts3d"] = (device[j] * 100).tolist()
                 joints[name] = entry
+            pts2d = {v: np.array([joints[nm][f"camera_{v}_pts2d"] for nm in names]) for v in rigs}
+            if defect == "one_2d_off":
+                joints["hand_l"]["camera_left_pts2d"][0] += 40.0  # counted; kp2d comes from the 3D
             if defect == "missing_joint":
                 del joints["calf_l"]
             if defect == "nan_pose":
@@ -107,12 +110,10 @@ def build(root, version: int, seed: int):
                 if not (defect == "missing_image" and v == "right"):
                     images[v] = write_png(rgb.joinpath(*parts, "fisheye_final_image", f"camera_{v}", f"final_{f}.png"),
                                           rng)
-            if defect is None:
+            if defect in (None, "one_2d_off"):
                 key = "_".join(parts + (str(f),))
                 expected[key] = {"split": SPLIT[split], "parts": parts, "frame": f, "device": device,
-                                 "cams": cams, "rigs": rigs, "images": images,
-                                 "pts2d": {v: np.array([joints[nm][f"camera_{v}_pts2d"] for nm in names])
-                                           for v in rigs}}
+                                 "cams": cams, "rigs": rigs, "images": images, "pts2d": pts2d}
     for split, rows in lines.items():
         (rgb / f"{split}.txt").write_text("\n".join(rows) + "\n")
     return rgb, pose_root, expected
@@ -151,7 +152,7 @@ def test_every_sample_matches_the_miniature(mini, tmp_path):
     assert re.search(r"Dancing/json/frame_1\.json: joint 'hand_r' 'camera_left_pts3d' is not 3 finite", examples)
     assert re.search(r"Opening/json/frame_0\.json: camera_(left|right)_pts3d .* mm off the rigid fit", examples)
     assert re.search(r"Opening/json/frame_2\.json", examples)
-    assert summary["counted"] == {}
+    assert summary["counted"] == {"joints_2d_off": {"left: over 20 px from the calibrated lens": 1}}
     samples = read_all(out)
     assert set(samples) == set(expected)
     yy, xx = np.mgrid[0:1024, 0:1024]
@@ -221,6 +222,10 @@ def test_bad_inputs_are_named(mini, tmp_path, capsys):
         assert run(mini, tmp_path / "o4", "--splits", "validation", "--missing-sequences", "skip") == 0
         summary = json.loads((tmp_path / "o4" / "summary.json").read_text())
         assert summary["written"] == {"val": 2} and summary["skipped"] == {"sequence folder not found": 1}
+        empty = rgb / "Lab_Scene/Day/rp_eric_rigged_001_ue4" / GLASSES / "007/Crawl"
+        (empty / "fisheye_final_image" / "camera_left").mkdir(parents=True)
+        assert run(mini, tmp_path / "o4b", "--splits", "validation") == 0
+        assert json.loads((tmp_path / "o4b" / "summary.json").read_text())["skipped"] == {"sequence without frames": 1}
         split.write_text(text + text)
         assert run(mini, tmp_path / "o5", "--splits", "validation") == 2
         assert re.search(r"validation\.txt: line 2: sequence .*/001/Jump is listed twice \(also .*validation\.txt: "

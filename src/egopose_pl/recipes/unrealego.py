@@ -67,14 +67,13 @@ _JSON = re.compile(r"frame_(\d+)\.json")
 
 
 def image_folder(sequence: Path, view: str) -> Path:
+    """A sequence's image folder of one view."""
     return sequence / "fisheye_final_image" / f"camera_{view}"
 
 
-def _frames(folder: Path, pattern: re.Pattern) -> dict[int, Path]:
-    """Frame id -> file of a folder's files matching `pattern` ({} when there is no folder)."""
-    if not folder.is_dir():
-        return {}
-    return {int(m[1]): p for p in folder.iterdir() if (m := pattern.fullmatch(p.name))}
+def _frame_ids(folder: Path, pattern: re.Pattern) -> set[int]:
+    """The frame ids of a folder's files matching `pattern` (none when there is no folder)."""
+    return {int(m[1]) for p in folder.iterdir() if (m := pattern.fullmatch(p.name))} if folder.is_dir() else set()
 
 
 def read_split(path: Path) -> list[tuple[int, tuple[str, ...]]]:
@@ -101,7 +100,8 @@ def read_split(path: Path) -> list[tuple[int, tuple[str, ...]]]:
 def plan_chunks(root: Path, pose_root: Path, splits: list[str], chunk_size: int,
                 missing: str) -> list[Chunk]:
     """Chunks of (sequence parts, image folder, json folder, [frame ids], [(skip reason, detail)]) per sequence
-    of the split files."""
+    of the split files; a sequence without a frame (no folder with --missing-sequences skip, or empty) is one
+    counted skip."""
     chunks, listed = [], {}
     for stem in splits:
         split_file = root / f"{stem}.txt"
@@ -113,17 +113,15 @@ def plan_chunks(root: Path, pose_root: Path, splits: list[str], chunk_size: int,
                 raise InputError(f"{where}: sequence {'/'.join(parts)} is listed twice (also {listed[parts]})")
             listed[parts] = where
             folder = root.joinpath(*parts)
-            if not folder.is_dir():
-                if missing == "error":
-                    raise InputError(f"{where}: sequence folder {folder} not found (--missing-sequences skip counts "
-                                     "it instead)")
-                chunks.append(Chunk(SPLITS[stem], sample_key(*parts, "missing"),
-                                    (parts, "", "", [], [("sequence folder not found", f"{where}: {folder}")])))
-                continue
+            if not folder.is_dir() and missing == "error":
+                raise InputError(f"{where}: sequence folder {folder} not found (--missing-sequences skip counts it "
+                                 "instead)")
             json_folder = pose_root.joinpath(*parts) / "json"
-            frames = set(_frames(json_folder, _JSON))
-            for view in VIEWS:
-                frames |= set(_frames(image_folder(folder, view), _IMAGE))
+            frames = _frame_ids(json_folder, _JSON).union(*(_frame_ids(image_folder(folder, v), _IMAGE) for v in VIEWS))
+            if not frames:
+                reason = "sequence folder not found" if not folder.is_dir() else "sequence without frames"
+                chunks.append(Chunk(SPLITS[stem], sample_key(*parts, "none"), (parts, "", "", [],
+                                                                               [(reason, f"{where}: {folder}")])))
             for c, part in enumerate(chunked(sorted(frames), chunk_size)):
                 chunks.append(Chunk(SPLITS[stem], sample_key(*parts, f"{c:04d}"),
                                     (parts, str(folder), str(json_folder), list(part), [])))
