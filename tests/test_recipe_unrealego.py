@@ -182,7 +182,9 @@ def test_every_sample_matches_the_miniature(mini, tmp_path):
             np.testing.assert_allclose(s.views[v].kp2d[:, :2], STORED.project(ours(want["cams"][v])[heat]), atol=1e-3)
             planted_2d = (ours(want["pts2d"][v])[heat] + 0.5) * 256 / 1024 - 0.5
             assert np.abs(s.views[v].kp2d[:, :2] - planted_2d).max() < 0.5  # the dataset's 2D, within its noise
-            assert set(s.views[v].kp2d[:, 2].tolist()) <= {1.0, 2.0}
+            raw_uv = LENS.project(in_cam[heat])
+            seen = STORED.in_image(s.views[v].kp2d[:, :2]) & (np.hypot(*(raw_uv - [LENS.cx, LENS.cy]).T) <= 512)
+            assert s.views[v].kp2d[:, 2].tolist() == np.where(seen, 2.0, 1.0).tolist()
             masked = np.where(circle, want["images"][v], 0).astype(np.uint8)
             image = cv2.resize(masked, (256, 256), interpolation=cv2.INTER_AREA)
             assert np.abs(s.views[v].image.astype(int) - image).mean() < 3  # each view its own image

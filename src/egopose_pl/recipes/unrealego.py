@@ -62,6 +62,7 @@ CATEGORIES = {f"{i:03d}": name for i, name in enumerate((
     "standing_and_moving_sideways", "dancing", "boxing", "wrestling", "soccer", "baseball", "basketball",
     "american_football", "golf"), 1)}
 READ_JOINTS = UNREALEGO_JOINTS + (UNREALEGO_ROOT,)
+PELVIS = READ_JOINTS.index(UNREALEGO_ROOT)
 _IMAGE = re.compile(r"final_(\d+)\.png")
 _JSON = re.compile(r"frame_(\d+)\.json")
 
@@ -227,7 +228,7 @@ def produce(chunk: Chunk, pipeline: MpiPipeline, max_2d_error: float,
                          json_file=f"{rel}/json/frame_{frame}.json",
                          image_files={v: f"{rel}/fisheye_final_image/camera_{v}/final_{frame}.png" for v in VIEWS})
         yield Sample(key=sample_key(*parts, frame), kp2d=None, meta=meta, pose3d=_ours(labels["device"]),
-                     pelvis3d=labels["device"][-1].astype(np.float32), views=views, origin=str(json_path))
+                     pelvis3d=labels["device"][PELVIS].astype(np.float32), views=views, origin=str(json_path))
 
 
 @recipe_main("unrealego.py")
