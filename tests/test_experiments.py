@@ -35,9 +35,13 @@ def test_table2_quick_writes_every_arm_and_seed_and_resumes(tmp_path):
     report = (out / "report.md").read_text()
     assert "## Paired differences" in report and "The paper (xR-EgoPose test set)" in report
     assert (out / "figures" / "table2.png").is_file() and "![table2](figures/table2.png)" in report
+    assert f"egopose experiment table2 --quick --out {out}`: its {runs} training / test runs took" in report
+    ledger = json.loads((out / "run_seconds.json").read_text())
+    assert len(ledger) == runs and abs(sum(ledger.values()) / 60 - results["run_minutes"]) < 1e-9
     again = ok(egopose("experiment", "table2", "--quick", "--out", str(out), cwd=tmp_path, timeout=600))
     assert "$ egopose fit" not in again.stdout and "$ egopose test" not in again.stdout
-    assert json.loads((out / "results.json").read_text())["arms"] == arms
+    rerun = json.loads((out / "results.json").read_text())
+    assert rerun["arms"] == arms and rerun["run_minutes"] == results["run_minutes"]  # skipped runs keep their cost
 
 
 @pytest.mark.slow
@@ -62,6 +66,29 @@ def test_mixing_quick_writes_every_arm_and_seed(tmp_path):
     report = (out / "report.md").read_text()
     assert "## Paired differences" in report
     assert (out / "figures" / "mixing_mpjpe.png").is_file() and (out / "figures" / "mixing_pck.png").is_file()
+
+
+def test_run_log_keeps_each_runs_seconds_across_resumes(tmp_path, capsys):
+    from egopose_pl.experiments import RunLog
+
+    RESULTS = {"mpjpe_mm": 5.0, "upper_mm": 4.0, "lower_mm": 6.0, "pa_mpjpe_mm": 3.0}  # a test run's results.json
+
+    def run(job, data, root, in_process):
+        root.mkdir(parents=True, exist_ok=True)
+        (root / "results.json").write_text(json.dumps(RESULTS))
+        return RESULTS
+
+    ledger = tmp_path / "run_seconds.json"
+    RunLog("t", 1, ledger)("a run", run, "job", "data", tmp_path / "a")
+    first = json.loads(ledger.read_text())
+    assert list(first) == [str(tmp_path / "a")] and "[t] 1/1 a run: 5.000" in capsys.readouterr().out
+    resumed = RunLog("t", 2, ledger)
+    resumed("a run", run, "job", "data", tmp_path / "a")  # finished: skipped, its seconds kept
+    resumed("b run", run, "job", "data", tmp_path / "b")
+    assert resumed.seconds[str(tmp_path / "a")] == first[str(tmp_path / "a")]
+    assert json.loads(ledger.read_text()) == resumed.seconds and len(resumed.seconds) == 2
+    assert resumed.timing(90.0).endswith("this invocation 1.5 min with data generation")
+    assert resumed.timing(90.0).startswith("its 2 training / test runs took 0.0 min in all")
 
 
 def test_cached_reads_a_finished_step_and_reruns_an_unreadable_one(tmp_path, capsys):

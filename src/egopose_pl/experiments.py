@@ -18,7 +18,6 @@ point in one interpreter.
 from __future__ import annotations
 
 import argparse
-import functools
 import json
 import shutil
 import subprocess
@@ -165,21 +164,38 @@ def cached(root: Path, run, *args) -> dict:
 
 
 class RunLog:
-    """One progress line per run: `[name] i/total what: MPJPE mm or PCK (seconds)`."""
+    """One progress line per run: `[name] i/total what: MPJPE mm or PCK (seconds)`; each run's seconds kept in
+    the `ledger` JSON {run folder: seconds}, so a resumed experiment still reports what its runs cost."""
 
-    def __init__(self, name: str, total: int):
-        self.name, self.total, self.done = name, total, 0
+    def __init__(self, name: str, total: int, ledger: Path):
+        self.name, self.total, self.done, self.ledger = name, total, 0, ledger
+        self.seconds: dict[str, float] = json.loads(ledger.read_text()) if ledger.exists() else {}
 
     def __call__(self, what: str, run, *args) -> dict:
         """run(*args, in_process=True) (fit_and_test or test_only, their third argument the run folder) unless
         cached."""
-        start = time.time()
-        results = normalize_results(cached(args[2], functools.partial(run, in_process=True), *args))
+        start, ran = time.time(), []
+
+        def timed(*a):
+            ran.append(True)
+            return run(*a, in_process=True)
+
+        results = normalize_results(cached(args[2], timed, *args))
+        elapsed = time.time() - start
+        if ran:
+            self.seconds[str(args[2])] = elapsed
+            self.ledger.parent.mkdir(parents=True, exist_ok=True)
+            self.ledger.write_text(json.dumps(self.seconds, indent=1) + "\n")
         self.done += 1
         value = results.get("mpjpe_mm") if results.get("mpjpe_mm") is not None else results.get("pck")
-        print(f"[{self.name}] {self.done}/{self.total} {what}: {value:.3f} ({time.time() - start:.0f} s)",
-              flush=True)
+        print(f"[{self.name}] {self.done}/{self.total} {what}: {value:.3f} ({elapsed:.0f} s)", flush=True)
         return results
+
+    def timing(self, invocation_seconds: float) -> str:
+        """A sentence for the report: the runs' minutes summed over every invocation, and this invocation's."""
+        return (f"its {len(self.seconds)} training / test runs took {sum(self.seconds.values()) / 60:.1f} min in all "
+                f"(`{self.ledger.name}`, summed over the invocations that ran them), this invocation "
+                f"{invocation_seconds / 60:.1f} min with data generation")
 
 
 def _generate(experiment: str, shards: Path, workers: int, **sets: tuple[int, int, int]) -> Path:
@@ -201,8 +217,8 @@ LAMBDA_HM_SWEEP = (0.0, 1e-4, 1e-2)  # besides the default 1e-3 (models.losses.L
 
 
 def table2(out: Path, seeds: int = 3, detector_subjects: int = 8, subjects: int = 10, frames: int = 100,
-           pose_subjects: int = 20, pose_frames: int = 1000, lifting_epochs: int = 4, finetune_epochs: int = 1,
-           workers: int = 2, quiet: bool = True, extra: Sequence[str] = ()) -> Path:
+           pose_subjects: int = 20, pose_frames: int = 1000, lifting_epochs: int = 3, finetune_epochs: int = 1,
+           workers: int = 2, quiet: bool = True, extra: Sequence[str] = (), command: str | None = None) -> Path:
     """The paper's Table 2 on stage-1 heatmaps. A heatmap stage (conf/heatmap_cpu.yaml, seed 0, the arms'
     common detector) trained on `detector_subjects` rendered subjects; its heatmaps written over `subjects`
     other rendered subjects; per seed and lifter kind (coordinate / single / dual): pose-only pre-training
@@ -219,7 +235,7 @@ def table2(out: Path, seeds: int = 3, detector_subjects: int = 8, subjects: int 
                        synthetic=(subjects, frames, 21), synthetic_pose=(pose_subjects, pose_frames, 22))
     extra = [*_no_progress_bar(quiet), *extra]
     kinds = list(LIFTER_NAMES)
-    log = RunLog("table2", 1 + seeds * (4 * len(kinds) + len(LAMBDA_HM_SWEEP)))
+    log = RunLog("table2", 1 + seeds * (4 * len(kinds) + len(LAMBDA_HM_SWEEP)), out / "run_seconds.json")
     detector = out / "detector"
     detector_ckpt = detector / "checkpoints" / "best.ckpt"
     pck = log("heatmap stage (test PCK on the lifters' test subjects)", fit_and_test,
@@ -259,13 +275,17 @@ def table2(out: Path, seeds: int = 3, detector_subjects: int = 8, subjects: int 
                     "data/synthetic_stage1.yaml", runs / f"finetuned{suffix.replace(', lambda_hm ', '_lambda_hm')}",
                     shards, *lifter, *weight, "--model.init_args.lifter_checkpoint", str(pretrained),
                     "--trainer.max_epochs", str(finetune_epochs)))
-    return _table2_report(out, arms, results, pck, seeds, time.time() - start)
+    return _table2_report(out, arms, results, pck, seeds, log, time.time() - start,
+                          command or f"egopose experiment table2 --out {out} --seeds {seeds}")
 
 
-def _table2_report(out: Path, arms: dict, results: dict, pck: float, seeds: int, seconds: float) -> Path:
-    main = {LIFTER_NAMES[k]: f"{LIFTER_NAMES[k]}: fine-tuned on stage-1 heatmaps" for k in LIFTER_NAMES}
-    coord, single, dual = main.values()
-    claims = [paired(dual, single, arms), paired(dual, coord, arms), paired(single, coord, arms)]
+def _table2_report(out: Path, arms: dict, results: dict, pck: float, seeds: int, log: RunLog, seconds: float,
+                   command: str) -> Path:
+    claims = []
+    for condition in ("fine-tuned on stage-1 heatmaps", "pose-only, on stage-1 heatmaps", "pose-only, new corruption"):
+        coord, single, dual = (f"{name}: {condition}" for name in LIFTER_NAMES.values())
+        claims += [paired(dual, single, arms), paired(dual, coord, arms), paired(single, coord, arms)]
+    dual = f"{LIFTER_NAMES['dual']}: fine-tuned on stage-1 heatmaps"
     for name in LIFTER_NAMES.values():
         claims.append(paired(f"{name}: pose-only, old depth-driven sigma", f"{name}: pose-only, new corruption", arms))
         claims.append(paired(f"{name}: fine-tuned on stage-1 heatmaps", f"{name}: pose-only, on stage-1 heatmaps",
@@ -284,14 +304,15 @@ def _table2_report(out: Path, arms: dict, results: dict, pck: float, seeds: int,
     report = out / "report.md"
     report.write_text(
         "# Table 2 on stage-1 heatmaps (synthetic data, CPU-sized models, mm, Neck-relative)\n\n"
-        f"`egopose experiment table2 --out {out} --seeds {seeds}` in {seconds / 60:.1f} min. Heatmap stage "
+        f"`{command}`: {log.timing(seconds)}. Heatmap stage "
         f"(the common detector) test PCK@0.1 on the lifters' test subjects: {pck:.3f}. Mean +- std over seeds "
         f"0..{seeds - 1}.\n\n" + table + "\n\n## Paired differences (per seed, a - b)\n\n"
         + VERDICT_RULE + "\n\n" + "".join(f"- {c.line()}\n" for c in claims)
         + f"\n![table2]({figure.relative_to(out)})\n\nThe paper (xR-EgoPose test set):\n\n"
         + format_table2(PAPER_TABLE2))
     (out / "results.json").write_text(json.dumps({
-        "seeds": seeds, "minutes": seconds / 60, "detector_pck": pck, "arms": results,
+        "seeds": seeds, "run_minutes": sum(log.seconds.values()) / 60, "invocation_minutes": seconds / 60,
+        "detector_pck": pck, "arms": results,
         "claims": [c.as_dict() for c in claims]}, indent=1) + "\n")
     return report
 
@@ -305,7 +326,8 @@ MIXING_ARMS = {
 
 def mixing(out: Path, seeds: int = 3, subjects: int = 10, subjects_2d: int = 8, frames: int = 100,
            pose_subjects: int = 20, pose_frames: int = 1000, heatmap_epochs: int = 4, e2e_epochs: int = 1,
-           image_size: int = 160, workers: int = 2, quiet: bool = True, extra: Sequence[str] = ()) -> Path:
+           image_size: int = 160, workers: int = 2, quiet: bool = True, extra: Sequence[str] = (),
+           command: str | None = None) -> Path:
     """2D-only samples through the images, the paper's egocentric protocol on synthetic data. The training
     subjects with 3D (`subjects` rendered, ~70% of them train) and as many other rendered training subjects
     with their 2D labels only (`subjects_2d`, their train split; use_3d false, so lambda_p is 0 for them).
@@ -327,7 +349,7 @@ def mixing(out: Path, seeds: int = 3, subjects: int = 10, subjects_2d: int = 8, 
     only_2d = _sources("only_2d", shards / "only_2d", "train", augmentation="fisheye", use_3d=False)
     train = {"3d_half": with_3d, "3d_half_long": with_3d,
              "mixed": [dict(with_3d[0], weight=0.5), dict(only_2d[0], weight=0.5)]}
-    log = RunLog("mixing", seeds * (1 + 2 * len(MIXING_ARMS)))
+    log = RunLog("mixing", seeds * (1 + 2 * len(MIXING_ARMS)), out / "run_seconds.json")
     mpjpe: dict[str, dict[int, float]] = {}
     pck: dict[str, dict[int, float]] = {}
     results: dict[str, dict[str, dict]] = {}
@@ -350,10 +372,12 @@ def mixing(out: Path, seeds: int = 3, subjects: int = 10, subjects_2d: int = 8, 
             pck.setdefault(f"{arm}: heatmap stage", {})[seed] = stage1["pck"]
             pck.setdefault(f"{arm}: end to end", {})[seed] = e2e["pck"]
             results.setdefault(arm, {})[str(seed)] = {"heatmap stage": stage1, "end to end": e2e}
-    return _mixing_report(out, mpjpe, pck, results, seeds, time.time() - start)
+    return _mixing_report(out, mpjpe, pck, results, seeds, log, time.time() - start,
+                          command or f"egopose experiment mixing --out {out} --seeds {seeds}")
 
 
-def _mixing_report(out: Path, mpjpe: dict, pck: dict, results: dict, seeds: int, seconds: float) -> Path:
+def _mixing_report(out: Path, mpjpe: dict, pck: dict, results: dict, seeds: int, log: RunLog, seconds: float,
+                   command: str) -> Path:
     base, mixed, long = MIXING_ARMS
     as_pck = {"metric": "PCK@0.1", "unit": "", "digits": 3}
     claims = [paired(mixed, base, mpjpe), paired(mixed, long, mpjpe), paired(long, base, mpjpe)]
@@ -372,14 +396,15 @@ def _mixing_report(out: Path, mpjpe: dict, pck: dict, results: dict, seeds: int,
     report = out / "report.md"
     report.write_text(
         "# 2D-only samples through the images (synthetic data, CPU-sized models)\n\n"
-        f"`egopose experiment mixing --out {out} --seeds {seeds}` in {seconds / 60:.1f} min. End-to-end MPJPE (mm, "
+        f"`{command}`: {log.timing(seconds)}. End-to-end MPJPE (mm, "
         "Neck-relative) and PCK@0.1 on the 3D subjects' test frames, per seed and mean +- std.\n\n"
         + table + "\n\n## Paired differences (per seed, a - b)\n\n"
         + VERDICT_RULE + "\n\n" + "".join(f"- {c.line()}\n" for c in claims) + "\n"
         + "".join(f"![{f.stem}]({f.relative_to(out)})\n" for f in figures)
         + "\nThe paper (Table 4, xR-EgoPose test set): 68.0 mm without, 64.0 mm with the extra 2D data.\n")
     (out / "results.json").write_text(json.dumps({
-        "seeds": seeds, "minutes": seconds / 60, "arms": results, "claims": [c.as_dict() for c in claims]},
+        "seeds": seeds, "run_minutes": sum(log.seconds.values()) / 60, "invocation_minutes": seconds / 60,
+        "arms": results, "claims": [c.as_dict() for c in claims]},
         indent=1) + "\n")
     return report
 
@@ -516,7 +541,7 @@ def demo_parser() -> argparse.ArgumentParser:
     parser.add_argument("--frames", type=int, default=100, help="frames per rendered subject")
     parser.add_argument("--pose-subjects", type=int, default=20, help="pose-only subjects for the lifter")
     parser.add_argument("--pose-frames", type=int, default=1000, help="frames per pose-only subject")
-    parser.add_argument("--lifting-epochs", type=int, default=4, help="lifter epochs on pose-only heatmaps")
+    parser.add_argument("--lifting-epochs", type=int, default=3, help="lifter epochs on pose-only heatmaps")
     parser.add_argument("--heatmap-epochs", type=int, default=8, help="heatmap-stage epochs")
     parser.add_argument("--finetune-epochs", type=int, default=2, help="lifter epochs on stage-1 heatmaps")
     parser.add_argument("--e2e-epochs", type=int, default=1, help="end-to-end epochs")
@@ -567,8 +592,8 @@ def experiment_parser() -> argparse.ArgumentParser:
                         help="mixing: rendered subjects whose training split gives the 2D-only samples")
     parser.add_argument("--pose-subjects", type=int, default=20, help="table2 / mixing: pose-only lifter subjects")
     parser.add_argument("--pose-frames", type=int, default=1000, help="table2 / mixing: frames per pose-only subject")
-    parser.add_argument("--lifting-epochs", type=int, default=4,
-                        help="table2: pose-only lifter epochs (x 100 steps; 4 as the demo's lifter)")
+    parser.add_argument("--lifting-epochs", type=int, default=3,
+                        help="table2: pose-only lifter epochs (x 100 steps)")
     parser.add_argument("--finetune-epochs", type=int, default=1,
                         help="table2: lifter epochs (x 100 steps) on stage-1 heatmaps")
     parser.add_argument("--heatmap-epochs", type=int, default=4,
@@ -602,7 +627,7 @@ def experiment_main(argv: list[str]) -> int:
             size = dict(seeds=2, detector_subjects=3, subjects=3, frames=4, pose_subjects=3, pose_frames=16,
                         lifting_epochs=1, finetune_epochs=1)
             extra = [*QUICK_EXTRA, *extra]
-        table = table2(out, **size, extra=extra)
+        table = table2(out, **size, extra=extra, command=" ".join(["egopose", "experiment", *argv]))
     else:
         size = dict(seeds=a.seeds, subjects=a.subjects or 10, subjects_2d=a.subjects_2d, frames=a.frames or 100,
                     pose_subjects=a.pose_subjects, pose_frames=a.pose_frames, heatmap_epochs=a.heatmap_epochs,
@@ -611,7 +636,7 @@ def experiment_main(argv: list[str]) -> int:
             size = dict(seeds=2, subjects=3, subjects_2d=3, frames=4, pose_subjects=3, pose_frames=16,
                         heatmap_epochs=1)
             extra = [*QUICK_EXTRA, *extra]
-        table = mixing(out, **size, extra=extra)
+        table = mixing(out, **size, extra=extra, command=" ".join(["egopose", "experiment", *argv]))
     print(table.read_text())
     print(f"[experiment] report: {table}")
     return 0
