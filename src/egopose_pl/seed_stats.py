@@ -95,7 +95,7 @@ def bar_figure(path: Path, arms: Mapping[str, Mapping[int, float]], title: str, 
     ax.set_yticks(range(len(names)), names, fontsize=8)
     ax.invert_yaxis()
     ax.set_xlabel(ylabel)
-    ax.set_title(textwrap.fill(title, 90), fontsize=8)
+    fig.suptitle(textwrap.fill(title, 110), fontsize=8)  # centred on the figure: long row labels push the axes right
     fig.tight_layout()
     path.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(path, dpi=110)
