@@ -42,6 +42,10 @@ def test_table2_quick_writes_every_arm_and_seed_and_resumes(tmp_path):
     assert "$ egopose fit" not in again.stdout and "$ egopose test" not in again.stdout
     rerun = json.loads((out / "results.json").read_text())
     assert rerun["arms"] == arms and rerun["run_minutes"] == results["run_minutes"]  # skipped runs keep their cost
+    other = egopose("experiment", "table2", "--quick", "--out", str(out), "--", "--trainer.max_steps", "3",
+                    cwd=tmp_path)  # another size into the same folder: refused before any run
+    assert other.returncode == 2 and "holds runs of another size" in other.stderr, other.stderr[-2000:]
+    assert "Traceback" not in other.stderr and "$ egopose" not in other.stdout
 
 
 @pytest.mark.slow
@@ -66,6 +70,16 @@ def test_mixing_quick_writes_every_arm_and_seed(tmp_path):
     report = (out / "report.md").read_text()
     assert "## Paired differences" in report
     assert (out / "figures" / "mixing_mpjpe.png").is_file() and (out / "figures" / "mixing_pck.png").is_file()
+
+
+def test_same_size_refuses_to_resume_another_size(tmp_path):
+    from egopose_pl.errors import InputError
+    from egopose_pl.experiments import same_size
+
+    same_size(tmp_path / "x", {"steps": 1, "subjects": 2})
+    same_size(tmp_path / "x", {"steps": 1, "subjects": 2})  # the same size resumes
+    with pytest.raises(InputError, match=r"holds runs of another size \(subjects 2 -> 3, width None -> 4; .*json\)"):
+        same_size(tmp_path / "x", {"steps": 1, "subjects": 3, "width": 4})
 
 
 def test_run_log_keeps_each_runs_seconds_across_resumes(tmp_path, capsys):

@@ -18,6 +18,7 @@ point in one interpreter.
 from __future__ import annotations
 
 import argparse
+import functools
 import json
 import shutil
 import subprocess
@@ -198,6 +199,22 @@ class RunLog:
                 f"{invocation_seconds / 60:.1f} min with data generation")
 
 
+def same_size(out: Path, size: dict) -> None:
+    """Record the experiment's `size` (its options but the seeds: more seeds only add runs) in
+    `out`/experiment.json, or, resuming, refuse a different one: a rerun skips finished runs by folder, so runs of
+    two sizes would otherwise be reported together."""
+    path = out / "experiment.json"
+    if path.exists():
+        before = json.loads(path.read_text())
+        if before != size:
+            changed = ", ".join(f"{k} {before.get(k)!r} -> {size.get(k)!r}" for k in sorted(set(before) | set(size))
+                                if before.get(k) != size.get(k))
+            raise InputError(f"{out} holds runs of another size ({changed}; {path}): pass another --out, or delete it")
+        return
+    out.mkdir(parents=True, exist_ok=True)
+    path.write_text(json.dumps(size, indent=1) + "\n")
+
+
 def _generate(experiment: str, shards: Path, workers: int, **sets: tuple[int, int, int]) -> Path:
     """Generate each named set {folder: (subjects, frames per subject, seed)} under `shards` (resumable); a
     folder named synthetic_pose is pose-only, the others are rendered with images. Returns `shards`."""
@@ -231,6 +248,9 @@ def table2(out: Path, seeds: int = 3, detector_subjects: int = 8, subjects: int 
     steps and batch for every arm; seeds 0..seeds-1 vary initialisation and data order. Writes report.md,
     results.json (every arm, every seed) and figures/ under `out`; rerunning skips finished runs."""
     start = time.time()
+    same_size(out, dict(experiment="table2", detector_subjects=detector_subjects, subjects=subjects,
+                        frames=frames, pose_subjects=pose_subjects, pose_frames=pose_frames,
+                        lifting_epochs=lifting_epochs, finetune_epochs=finetune_epochs, extra=list(extra)))
     shards = _generate("table2", out / "data", workers, detector=(detector_subjects, frames, 20),
                        synthetic=(subjects, frames, 21), synthetic_pose=(pose_subjects, pose_frames, 22))
     extra = [*_no_progress_bar(quiet), *extra]
@@ -342,6 +362,9 @@ def mixing(out: Path, seeds: int = 3, subjects: int = 10, subjects_2d: int = 8, 
     split: end-to-end MPJPE, the heatmap stage's and the end-to-end PCK.
     Writes report.md, results.json (every arm, every seed) and figures/; rerunning skips finished runs."""
     start = time.time()
+    same_size(out, dict(experiment="mixing", subjects=subjects, subjects_2d=subjects_2d, frames=frames,
+                        pose_subjects=pose_subjects, pose_frames=pose_frames, heatmap_epochs=heatmap_epochs,
+                        e2e_epochs=e2e_epochs, image_size=image_size, extra=list(extra)))
     shards = _generate("mixing", out / "data", workers, synthetic=(subjects, frames, 30),
                        only_2d=(subjects_2d, frames, 31), synthetic_pose=(pose_subjects, pose_frames, 32))
     extra = ["--data.image_size", str(image_size), *_no_progress_bar(quiet), *extra]
@@ -466,6 +489,8 @@ def motion(out: Path, subjects: int = 40, frames: int = 160, epochs: int = 2, ba
     Seeds vary initialisation and data order. Resumable: a run whose three results exist is kept. Writes
     report.md (headed by `command`), results.json and figures/motion.png into `out`; returns the report's path."""
     start = time.time()
+    same_size(out, dict(experiment="motion", subjects=subjects, frames=frames, epochs=epochs, batches=batches,
+                        batch_size=batch_size, image_size=image_size, mocap=str(mocap)))
     shards = out / "data"
     data = _motion_data(shards, Path(mocap), subjects, frames, workers)
     common = ["--trainer.max_epochs", str(epochs), "--data.batches_per_epoch", str(batches),
@@ -613,12 +638,8 @@ def experiment_main(argv: list[str]) -> int:
     if a.name == "motion":
         sizes = {k: v for k, v in (("subjects", a.subjects), ("frames", a.frames), ("epochs", a.epochs),
                                    ("batches", a.batches)) if v is not None}
-        try:
-            table = motion(out, **{**(QUICK_MOTION if a.quick else {}), **sizes}, seeds=a.seeds,
-                           mocap=Path(a.mocap), command=" ".join(["egopose", "experiment", *argv]))
-        except InputError as e:  # a missing corpus or a bad motion file, named
-            print(f"egopose experiment motion: {e}", file=sys.stderr)
-            return 2
+        run = functools.partial(motion, out, **{**(QUICK_MOTION if a.quick else {}), **sizes}, seeds=a.seeds,
+                                mocap=Path(a.mocap))
     elif a.name == "table2":
         size = dict(seeds=a.seeds, detector_subjects=a.detector_subjects, subjects=a.subjects or 10,
                     frames=a.frames or 100, pose_subjects=a.pose_subjects, pose_frames=a.pose_frames,
@@ -627,7 +648,7 @@ def experiment_main(argv: list[str]) -> int:
             size = dict(seeds=2, detector_subjects=3, subjects=3, frames=4, pose_subjects=3, pose_frames=16,
                         lifting_epochs=1, finetune_epochs=1)
             extra = [*QUICK_EXTRA, *extra]
-        table = table2(out, **size, extra=extra, command=" ".join(["egopose", "experiment", *argv]))
+        run = functools.partial(table2, out, **size, extra=extra)
     else:
         size = dict(seeds=a.seeds, subjects=a.subjects or 10, subjects_2d=a.subjects_2d, frames=a.frames or 100,
                     pose_subjects=a.pose_subjects, pose_frames=a.pose_frames, heatmap_epochs=a.heatmap_epochs,
@@ -636,7 +657,12 @@ def experiment_main(argv: list[str]) -> int:
             size = dict(seeds=2, subjects=3, subjects_2d=3, frames=4, pose_subjects=3, pose_frames=16,
                         heatmap_epochs=1)
             extra = [*QUICK_EXTRA, *extra]
-        table = mixing(out, **size, extra=extra, command=" ".join(["egopose", "experiment", *argv]))
+        run = functools.partial(mixing, out, **size, extra=extra)
+    try:
+        table = run(command=" ".join(["egopose", "experiment", *argv]))
+    except InputError as e:  # another size in `out`, a missing corpus or a bad motion file, named
+        print(f"egopose experiment {a.name}: {e}", file=sys.stderr)
+        return 2
     print(table.read_text())
     print(f"[experiment] report: {table}")
     return 0
