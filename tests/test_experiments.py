@@ -117,3 +117,15 @@ def test_cached_reads_a_finished_step_and_reruns_an_unreadable_one(tmp_path, cap
     (tmp_path / "results.json").write_text('{"mpjpe_mm": 1')  # truncated by a kill
     assert cached(tmp_path, run, 3.0) == {"mpjpe_mm": 3.0}
     assert f"{tmp_path / 'results.json'}: unreadable" in capsys.readouterr().out
+
+
+def test_demo_command_defaults_are_the_demo_functions():
+    """`egopose demo` runs the sizes README's demo numbers came from: its options default to demo()'s."""
+    import inspect
+
+    from egopose_pl.experiments import demo, demo_parser
+
+    params = inspect.signature(demo).parameters
+    options = {k: v for k, v in vars(demo_parser().parse_args([])).items()
+               if k in params and params[k].default is not inspect.Parameter.empty}
+    assert options and options == {k: params[k].default for k in options}

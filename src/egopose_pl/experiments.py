@@ -566,7 +566,7 @@ def demo_parser() -> argparse.ArgumentParser:
     parser.add_argument("--frames", type=int, default=100, help="frames per rendered subject")
     parser.add_argument("--pose-subjects", type=int, default=20, help="pose-only subjects for the lifter")
     parser.add_argument("--pose-frames", type=int, default=1000, help="frames per pose-only subject")
-    parser.add_argument("--lifting-epochs", type=int, default=3, help="lifter epochs on pose-only heatmaps")
+    parser.add_argument("--lifting-epochs", type=int, default=4, help="lifter epochs on pose-only heatmaps")
     parser.add_argument("--heatmap-epochs", type=int, default=8, help="heatmap-stage epochs")
     parser.add_argument("--finetune-epochs", type=int, default=2, help="lifter epochs on stage-1 heatmaps")
     parser.add_argument("--e2e-epochs", type=int, default=1, help="end-to-end epochs")
