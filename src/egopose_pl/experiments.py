@@ -345,7 +345,7 @@ MIXING_ARMS = {
 
 
 def mixing(out: Path, seeds: int = 3, subjects: int = 10, subjects_2d: int = 8, frames: int = 100,
-           pose_subjects: int = 20, pose_frames: int = 1000, heatmap_epochs: int = 4, e2e_epochs: int = 1,
+           pose_subjects: int = 20, pose_frames: int = 1000, heatmap_epochs: int = 3, e2e_epochs: int = 1,
            image_size: int = 160, workers: int = 2, quiet: bool = True, extra: Sequence[str] = (),
            command: str | None = None) -> Path:
     """2D-only samples through the images, the paper's egocentric protocol on synthetic data. The training
@@ -621,7 +621,7 @@ def experiment_parser() -> argparse.ArgumentParser:
                         help="table2: pose-only lifter epochs (x 100 steps)")
     parser.add_argument("--finetune-epochs", type=int, default=1,
                         help="table2: lifter epochs (x 100 steps) on stage-1 heatmaps")
-    parser.add_argument("--heatmap-epochs", type=int, default=4,
+    parser.add_argument("--heatmap-epochs", type=int, default=3,
                         help="mixing: heatmap-stage epochs (x 50 steps) of the base arm, doubled in the others")
     parser.add_argument("--image-size", type=int, default=160, help="mixing: model input side (px) of every run")
     parser.add_argument("--epochs", type=int, default=None, help="motion: training epochs per model (None: 2)")
