@@ -28,20 +28,19 @@ from pathlib import Path
 import numpy as np
 
 from ..data.sample import Sample, make_meta
-from ..data.shards import Chunk, Skip, run_recipe
+from ..data.shards import Chunk, Skip
 from ..errors import InputError
 from ..images import read_image
 from ..skeleton import COCO_JOINTS, COCO_MAP, map_keypoints
 from .common import (
     ABSURD_BOX,
     box_problem,
-    check_options,
     chunked,
-    finish,
     front_facing_camera,
     person_crop,
     recipe_main,
     recipe_parser,
+    run_recipe_main,
     sample_key,
 )
 
@@ -161,6 +160,4 @@ def main(argv: list[str] | None = None) -> int:
     chunks = [Chunk(split, f"{split}{i:05d}", part) for i, part in enumerate(chunked(entries, args.chunk_size))]
     produce_fn = partial(produce, images_dir=str(args.images), names=names, size=args.size,
                          bbox_scale=args.bbox_scale, image_format=args.image_format, annotations=args.annotations.name)
-    check_options(args.out, "coco", args)
-    summary = run_recipe(args.out, chunks, produce_fn, workers=args.workers, max_count=args.max_count, desc="coco")
-    return finish(summary, args.out)
+    return run_recipe_main(args, "coco", chunks, produce_fn)

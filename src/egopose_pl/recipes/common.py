@@ -20,7 +20,7 @@ from pathlib import Path
 import numpy as np
 
 from ..camera import Camera, Pinhole
-from ..data.shards import RecipeSummary, print_summary, write_json
+from ..data.shards import print_summary, run_recipe, write_json
 from ..errors import InputError
 from ..images import crop_and_resize
 
@@ -98,9 +98,12 @@ def check_options(out: Path, recipe: str, args: argparse.Namespace) -> None:
     write_json(path, record, indent=1)  # atomic: processes starting together (ranks)
 
 
-def finish(summary: RecipeSummary, out: Path) -> int:
-    """Print the summary (also written to OUT/summary.json); exit code 0."""
-    print_summary(summary, out)
+def run_recipe_main(args: argparse.Namespace, recipe: str, chunks: Sequence, produce: Callable) -> int:
+    """A recipe main's end: record or check the options (check_options), run the chunks into args.out with
+    args.workers / args.max_count, print the summary (also written to OUT/summary.json); exit code 0."""
+    check_options(args.out, recipe, args)
+    summary = run_recipe(args.out, chunks, produce, workers=args.workers, max_count=args.max_count, desc=recipe)
+    print_summary(summary, args.out)
     return 0
 
 

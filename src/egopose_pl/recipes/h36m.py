@@ -42,19 +42,18 @@ import numpy as np
 from .. import safe_pickle
 from ..camera import Pinhole
 from ..data.sample import Sample, make_meta
-from ..data.shards import Chunk, Count, Skip, run_recipe
+from ..data.shards import Chunk, Count, Skip
 from ..errors import InputError
 from ..images import read_image
 from ..skeleton import H36M_JOINTS, H36M_MAP, HEATMAP_JOINTS, JOINTS, map_joints
 from .common import (
     ABSURD_BOX,
     box_problem,
-    check_options,
     crop_camera,
-    finish,
     person_crop,
     recipe_main,
     recipe_parser,
+    run_recipe_main,
     sample_key,
 )
 
@@ -300,6 +299,4 @@ def main(argv: list[str] | None = None) -> int:
     produce_fn = partial(produce, images_dir=str(args.images), cameras=cameras, size=args.size,
                          box_scale=args.box_scale, max_2d_error=args.max_2d_error,
                          image_format=args.image_format, protocol=args.protocol)
-    check_options(args.out, "h36m", args)
-    summary = run_recipe(args.out, chunks, produce_fn, workers=args.workers, max_count=args.max_count, desc="h36m")
-    return finish(summary, args.out)
+    return run_recipe_main(args, "h36m", chunks, produce_fn)

@@ -31,10 +31,10 @@ import numpy as np
 import scipy.io
 
 from ..data.sample import Sample
-from ..data.shards import Chunk, Count, Skip, run_recipe
+from ..data.shards import Chunk, Count, Skip
 from ..errors import InputError
-from .common import check_options, chunked, finish, recipe_main, recipe_parser, sample_key
-from .mpi_fisheye import MpiPipeline, add_mpi_arguments, load_calibration, pose15
+from .common import chunked, recipe_main, recipe_parser, run_recipe_main, sample_key
+from .mpi_fisheye import MpiPipeline, add_mpi_arguments, parse_mpi_arguments, pose15
 
 SOURCE = "mo2cap2"
 FIRST_FRAME = {"weipeng_studio": 387, "olek_outdoor": 158}  # file frame of GT row 0 (Ego-STAN)
@@ -171,12 +171,7 @@ def main(argv: list[str] | None = None) -> int:
                    help=f"file frame of GT row 0 (default {' '.join(f'{k}={v}' for k, v in FIRST_FRAME.items())})")
     p.add_argument("--without-action", choices=("keep", "skip"), default="keep",
                    help="frames outside every action range: keep (action null, counted) or skip (Ego-STAN)")
-    args = p.parse_args(argv)
-    if not args.root.is_dir():
-        p.error(f"--root {args.root}: not a directory")
-    pipeline = MpiPipeline(load_calibration(args.calibration), args.size, args.mask_radius, args.image_format)
+    args, pipeline = parse_mpi_arguments(p, argv)
     chunks = plan_chunks(args.root, args.pairing, _first_frames(args.first_frame), args.chunk_size)
-    check_options(args.out, SOURCE, args)
-    summary = run_recipe(args.out, chunks, partial(produce, pipeline=pipeline, without_action=args.without_action),
-                         workers=args.workers, max_count=args.max_count, desc=SOURCE)
-    return finish(summary, args.out)
+    work = partial(produce, pipeline=pipeline, without_action=args.without_action)
+    return run_recipe_main(args, SOURCE, chunks, work)

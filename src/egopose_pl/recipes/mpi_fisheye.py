@@ -43,6 +43,15 @@ def add_mpi_arguments(p: argparse.ArgumentParser, mask_radius: float = MASK_RADI
     p.set_defaults(size=DEFAULT_SIZE)
 
 
+def parse_mpi_arguments(p: argparse.ArgumentParser, argv: list[str] | None) -> tuple[argparse.Namespace, MpiPipeline]:
+    """Parse a recipe's argv (p has --root and add_mpi_arguments' options); a --root that is not a folder is
+    p.error; returns the arguments and the MPI pipeline of their calibration (InputError naming a bad file)."""
+    args = p.parse_args(argv)
+    if not args.root.is_dir():
+        p.error(f"--root {args.root}: not a directory")
+    return args, MpiPipeline(load_calibration(args.calibration), args.size, args.mask_radius, args.image_format)
+
+
 def load_calibration(path: Path) -> OCam:
     """The calibration JSON -> OCam; a bad file is an InputError naming the file and the key."""
     try:

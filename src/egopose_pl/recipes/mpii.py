@@ -28,20 +28,19 @@ from typing import Any
 import numpy as np
 
 from ..data.sample import Sample, make_meta
-from ..data.shards import Chunk, Skip, run_recipe
+from ..data.shards import Chunk, Skip
 from ..errors import InputError
 from ..images import read_image
 from ..skeleton import MPII_JOINTS, MPII_MAP, map_keypoints
 from .common import (
     ABSURD_BOX,
     box_problem,
-    check_options,
     chunked,
-    finish,
     front_facing_camera,
     person_crop,
     recipe_main,
     recipe_parser,
+    run_recipe_main,
     sample_key,
 )
 
@@ -209,6 +208,4 @@ def main(argv: list[str] | None = None) -> int:
         chunks += [Chunk(split, f"{split}{i:05d}", part) for i, part in enumerate(chunked(mine, args.chunk_size))]
     produce_fn = partial(produce, images_dir=str(args.images), size=args.size, box_scale=args.box_scale,
                          image_format=args.image_format)
-    check_options(args.out, "mpii", args)
-    summary = run_recipe(args.out, chunks, produce_fn, workers=args.workers, max_count=args.max_count, desc="mpii")
-    return finish(summary, args.out)
+    return run_recipe_main(args, "mpii", chunks, produce_fn)

@@ -21,10 +21,10 @@ from pathlib import Path
 from typing import Iterator
 
 from ..data.sample import Sample
-from ..data.shards import Chunk, Skip, run_recipe
+from ..data.shards import Chunk, Skip
 from ..errors import InputError
-from .common import check_options, chunked, finish, recipe_main, recipe_parser, sample_key
-from .mpi_fisheye import MpiPipeline, add_mpi_arguments, load_calibration, load_entries, pose15, read_json_ints
+from .common import chunked, recipe_main, recipe_parser, run_recipe_main, sample_key
+from .mpi_fisheye import MpiPipeline, add_mpi_arguments, load_entries, parse_mpi_arguments, pose15, read_json_ints
 
 SOURCE = "sceneego"
 SPLITS: dict[str, tuple[str, ...]] = {"test": ("new_jian1", "new_jian2", "new_diogo1", "new_diogo2"),
@@ -76,12 +76,6 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--root", required=True, type=Path, help="folder holding the sequence folders")
     add_mpi_arguments(p)
     p.add_argument("--splits", nargs="+", choices=list(SPLITS), default=list(SPLITS))
-    args = p.parse_args(argv)
-    if not args.root.is_dir():
-        p.error(f"--root {args.root}: not a directory")
-    pipeline = MpiPipeline(load_calibration(args.calibration), args.size, args.mask_radius, args.image_format)
+    args, pipeline = parse_mpi_arguments(p, argv)
     chunks = plan_chunks(args.root, args.splits, args.chunk_size)
-    check_options(args.out, SOURCE, args)
-    summary = run_recipe(args.out, chunks, partial(produce, pipeline=pipeline), workers=args.workers,
-                         max_count=args.max_count, desc=SOURCE)
-    return finish(summary, args.out)
+    return run_recipe_main(args, SOURCE, chunks, partial(produce, pipeline=pipeline))

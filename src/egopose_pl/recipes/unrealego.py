@@ -40,11 +40,11 @@ import numpy as np
 
 from ..camera import rigid_fit, transform_points
 from ..data.sample import Sample, View, make_meta, views_meta
-from ..data.shards import Chunk, Count, Skip, run_recipe
+from ..data.shards import Chunk, Count, Skip
 from ..errors import InputError
 from ..skeleton import JOINTS, UNREALEGO_JOINTS, UNREALEGO_MAP, UNREALEGO_ROOT, map_joints
-from .common import check_options, chunked, finish, recipe_main, recipe_parser, sample_key
-from .mpi_fisheye import MpiPipeline, add_mpi_arguments, load_calibration
+from .common import chunked, recipe_main, recipe_parser, run_recipe_main, sample_key
+from .mpi_fisheye import MpiPipeline, add_mpi_arguments, parse_mpi_arguments
 
 SOURCE = "unrealego"
 SPLITS = {"train": "train", "validation": "val", "test": "test"}  # split file stem -> our split
@@ -248,13 +248,8 @@ def main(argv: list[str] | None = None) -> int:
                         f"whose median is that far is an error (default {MAX_2D_ERROR:g}; 0: no check)")
     p.add_argument("--missing-sequences", choices=("error", "skip"), default="error",
                    help="a split line whose sequence folder is missing: an error (default) or a counted skip")
-    args = p.parse_args(argv)
-    if not args.root.is_dir():
-        p.error(f"--root {args.root}: not a directory")
-    pipeline = MpiPipeline(load_calibration(args.calibration), args.size, args.mask_radius, args.image_format)
+    args, pipeline = parse_mpi_arguments(p, argv)
     chunks = plan_chunks(args.root, args.pose_root or args.root, args.splits, args.chunk_size, args.missing_sequences)
-    check_options(args.out, SOURCE, args)
     work = partial(produce, pipeline=pipeline, max_2d_error=args.max_2d_error, calibration=str(args.calibration))
-    summary = run_recipe(args.out, chunks, work, workers=args.workers, max_count=args.max_count, desc=SOURCE)
-    return finish(summary, args.out)
+    return run_recipe_main(args, SOURCE, chunks, work)
 

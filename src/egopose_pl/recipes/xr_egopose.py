@@ -39,11 +39,19 @@ import numpy as np
 from ..actions import action_category, clip_name
 from ..camera import XR_EGOPOSE_RAW, centered_crop_box
 from ..data.sample import Sample, make_meta
-from ..data.shards import Chunk, Count, Skip, run_recipe
+from ..data.shards import Chunk, Count, Skip
 from ..errors import InputError
 from ..images import crop_and_resize, read_image
 from ..skeleton import HEATMAP_JOINTS, HEATMAP_TO_POSE, JOINTS
-from .common import apply_affine, check_options, chunked, crop_camera, finish, recipe_main, recipe_parser, sample_key
+from .common import (
+    apply_affine,
+    chunked,
+    crop_camera,
+    recipe_main,
+    recipe_parser,
+    run_recipe_main,
+    sample_key,
+)
 
 SOURCE = "xr_egopose"
 SET_SPLITS = {"TrainSet": "train", "TestSet": "test", "ValSet": "val"}
@@ -248,7 +256,4 @@ def main(argv: list[str] | None = None) -> int:
         p.error(f"--root {args.root}: not a directory")
     opts = Options(args.crop, args.size, args.image_format, args.far_outside, args.max_2d_error)
     chunks = plan_chunks(args.root, args.sets, args.chunk_size)
-    check_options(args.out, "xr_egopose", args)
-    summary = run_recipe(args.out, chunks, partial(produce, opts=opts), workers=args.workers,
-                         max_count=args.max_count, desc="xr_egopose")
-    return finish(summary, args.out)
+    return run_recipe_main(args, "xr_egopose", chunks, partial(produce, opts=opts))
