@@ -2,7 +2,7 @@
 
     python data_recipes/synthetic.py --out DIR --subjects N --frames-per-subject N [--seed S]
         [--pose-only] [--families default|wide|NAME ...] [--motion PATH ...] [--units m|cm|mm|inch|cmu]
-        [--joint-map JSON] [--workers N] [--image-size 368] [--lens xr_egopose|equidistant]
+        [--joint-map JSON] [--workers N] [--image-size 368] [--lens xr_egopose|equidistant] [--rig mono|stereo]
 
 One chunk per subject; subjects are split train / val / test (~70 / 15 / 15, at least one subject per
 split from 3 subjects on). Every sample follows data/sample.py: kp2d in stored-image pixels with
@@ -16,6 +16,10 @@ are assigned to splits by clip group (data/synthetic/library.py) and summary.jso
 Imported motion without head orientation (BVH, NPZ without head_rot) gets its head frame from the joints
 (body.head_frame_from_joints) pitched down by a per-subject 10-30 degrees (the wearer looks down a little,
 like the procedural families' 5-35 degrees).
+--rig stereo: glasses with two such fisheyes 12 cm apart (data/synthetic/rig.py), the per-subject slip
+moving both; multi-view samples with views `left` (the wearer's left) and `right`, each with its image,
+kp2d (visibility per view), camera and extrinsics (camera -> device), and pose3d in the device frame
+(origin midway between the cameras, x toward the right camera, y down, z forward). Two renders per frame.
 --pose-only writes no images; visibility uses the same sphere-chain depth test as with images.
 Deterministic given --seed.
 """
@@ -30,7 +34,7 @@ from typing import Iterator, Sequence
 import numpy as np
 
 from ..actions import action_category
-from ..data.sample import Sample, make_meta
+from ..data.sample import Sample, View, make_meta, views_meta
 from ..data.shards import Chunk, RecipeSummary, Skip, print_summary, run_recipe
 from ..data.synthetic.body import FAMILIES, WIDE_FAMILIES, Motion, procedural_motion, random_body, rot_x, rot_y
 from ..data.synthetic.library import load_clip, motion_library, split_subjects
@@ -43,13 +47,24 @@ from ..data.synthetic.render import (
     random_appearance,
     random_room,
 )
-from ..data.synthetic.rig import LENSES, camera_poses, lens_camera, random_mount, world_to_camera
+from ..data.synthetic.rig import (
+    LENSES,
+    RIGS,
+    camera_poses,
+    device_poses,
+    lens_camera,
+    random_mount,
+    stereo_extrinsics,
+    view_poses,
+    world_to_camera,
+)
 from ..errors import InputError
 from ..skeleton import HEATMAP_TO_POSE, JOINTS
 from .common import check_options, recipe_main
 
 SOURCE = "synthetic"
 SEQUENCE_FRAMES = 90  # procedural sequence length (3 s at 30 fps)
+MONO = "camera"  # the mono rig's one camera, among the per-camera labels and images
 
 
 @functools.lru_cache(maxsize=4)
@@ -96,8 +111,24 @@ def _sequences(p: dict, body, rng) -> Iterator[tuple[str, Motion]]:
         yield m.name, _place(piece, rng)
 
 
+def _camera_labels(joints: np.ndarray, dense: tuple[np.ndarray, np.ndarray, np.ndarray], centre: np.ndarray,
+                   rot: np.ndarray, camera) -> tuple[np.ndarray, np.ndarray]:
+    """One camera's labels: world joints (T, 16, 3), the visibility test's sphere chains (part_spheres: world
+    centres (T, S, 3), radii (S,), part (S,)), camera centres (T, 3) and camera-to-world (T, 3, 3) -> the
+    camera-frame pose (T, 16, 3) float32 metres and kp2d (T, 15, 3) float32, the projection of that stored pose
+    in stored-image px with visibility (render.joint_visibility)."""
+    pose = world_to_camera(joints, centre, rot).astype(np.float32)
+    kp_cam = pose[:, HEATMAP_TO_POSE].astype(np.float64)
+    uv = camera.project(kp_cam)
+    spheres, radii, owner = dense
+    vis = joint_visibility(kp_cam, world_to_camera(spheres, centre, rot), radii, owner, camera, uv)
+    kp2d = np.concatenate([np.where(vis[..., None] > 0, uv, 0.0), vis[..., None]], -1)
+    return pose, kp2d.astype(np.float32)
+
+
 def produce(chunk: Chunk) -> Iterator[Sample | Skip]:
-    """All samples of one subject (chunk.payload: index, seed, frames, pose_only, motion, lens, image_size)."""
+    """All samples of one subject (chunk.payload: index, seed, frames, pose_only, motion, lens, image_size, rig):
+    mono samples, or multi-view ones (views STEREO_VIEWS, pose3d in the device frame: rig.py) for rig stereo."""
     p = chunk.payload
     rng = np.random.default_rng([p["seed"], p["index"]])
     subject = f"synth_{p['index']:04d}"
@@ -107,34 +138,47 @@ def produce(chunk: Chunk) -> Iterator[Sample | Skip]:
     appearance = random_appearance(rng, (camera.height, camera.width))
     mount = random_mount(rng)
     gaze = rot_x(np.radians(rng.uniform(10, 30)))  # head pitch for motion without head orientation
+    extrinsics = stereo_extrinsics() if p["rig"] == "stereo" else None
     for seq, (name, motion) in enumerate(_sequences(p, body, rng)):
         joints = motion.joints
         head = motion.head_rot if motion.head_rot is not None else motion.head_frames() @ gaze
-        C, R = camera_poses(joints[:, JOINTS.index("Head")], head, mount)
-        pose3d = world_to_camera(joints, C, R).astype(np.float32)
-        kp_cam = pose3d[:, HEATMAP_TO_POSE].astype(np.float64)
-        uv = camera.project(kp_cam)
-        dense, d_rad, d_own = part_spheres(joints, body, OCCLUSION_SPHERES)
-        vis = joint_visibility(kp_cam, world_to_camera(dense, C, R), d_rad, d_own, camera, uv)
-        kp2d = np.concatenate([np.where(vis[..., None] > 0, uv, 0.0), vis[..., None]], -1)
-        kp2d = kp2d.astype(np.float32)
+        head_pos = joints[:, JOINTS.index("Head")]
+        if extrinsics is None:
+            poses = {MONO: camera_poses(head_pos, head, mount)}
+        else:
+            origin, device_rot = device_poses(head_pos, head, mount)
+            poses = {view: view_poses(origin, device_rot, e) for view, e in extrinsics.items()}
+        dense = part_spheres(joints, body, OCCLUSION_SPHERES)
+        labels = {view: _camera_labels(joints, dense, C, R, camera) for view, (C, R) in poses.items()}
+        pose3d = labels[MONO][0] if extrinsics is None else \
+            world_to_camera(joints, origin, device_rot).astype(np.float32)
         if renderer is not None:
             spheres, rad, own = part_spheres(joints, body)
-            spheres = world_to_camera(spheres, C, R)
+            view_spheres = {view: world_to_camera(spheres, C, R) for view, (C, R) in poses.items()}
             root = joints[:, 0, [0, 2]]
             extent = float(np.ptp(root, axis=0).max())
             room = random_room(rng, root.mean(0), extent)
             light = float(rng.uniform(0.75, 1.15))
         sequence = f"{subject}_{seq:03d}"
         for t in range(joints.shape[0]):
-            image = None
+            images = dict.fromkeys(poses)
             if renderer is not None:
-                image, _ = renderer.render(room, C[t], R[t], spheres[t], rad, own, appearance,
-                                           light * float(rng.uniform(0.97, 1.03)))
-            meta = make_meta(SOURCE, chunk.split, camera, subject=subject, sequence=sequence, frame=t,
-                             action=motion.action, action_category=action_category(motion.action),
-                             motion=name, lens=p["lens"], body_height=round(body.height, 3), build=body.build)
-            yield Sample(key=f"{sequence}_{t:05d}", kp2d=kp2d[t], meta=meta, image=image, pose3d=pose3d[t])
+                frame_light = light * float(rng.uniform(0.97, 1.03))
+                for view, (C, R) in poses.items():
+                    images[view], _ = renderer.render(room, C[t], R[t], view_spheres[view][t], rad, own, appearance,
+                                                      frame_light)
+            info = dict(subject=subject, sequence=sequence, frame=t, action=motion.action,
+                        action_category=action_category(motion.action), motion=name, lens=p["lens"],
+                        body_height=round(body.height, 3), build=body.build)
+            key = f"{sequence}_{t:05d}"
+            if extrinsics is None:
+                yield Sample(key=key, kp2d=labels[MONO][1][t], meta=make_meta(SOURCE, chunk.split, camera, **info),
+                             image=images[MONO], pose3d=pose3d[t])
+            else:
+                meta = make_meta(SOURCE, chunk.split, None, views=views_meta(
+                    {view: (camera, e) for view, e in extrinsics.items()}), **info)
+                yield Sample(key=key, kp2d=None, meta=meta, pose3d=pose3d[t],
+                             views={view: View(kp2d=labels[view][1][t], image=images[view]) for view in poses})
 
 
 def resolve_families(names: Sequence[str]) -> list[str]:
@@ -157,32 +201,35 @@ def resolve_families(names: Sequence[str]) -> list[str]:
 def generate(out, subjects: int, frames_per_subject: int, seed: int = 0, pose_only: bool = False,
              motion: Sequence[str] = (), workers: int = 1, image_size: int = 368,
              lens: str = "xr_egopose", units: str | None = None, joint_map: str | None = None,
-             families: Sequence[str] = ("default",)) -> RecipeSummary:
+             families: Sequence[str] = ("default",), rig: str = "mono") -> RecipeSummary:
     """Write the shards (see the module docstring) and return the run's summary.
 
     `motion`: files, directories and globs (data.synthetic.library), loaded once here first, so a bad file
     named directly fails before any work (MotionError); each subject draws clips from its own split.
     `units` / `joint_map`: for BVH files (motion_io.load_bvh). `families`: the procedural families subjects
-    cycle through (resolve_families). Rerunning into the same `out` resumes (finished subjects are kept) only
+    cycle through (resolve_families). `rig`: mono (one camera) or stereo (glasses, multi-view samples; rig.py).
+    Rerunning into the same `out` resumes (finished subjects are kept) only
     with the same options (else ValueError).
     """
     if subjects < 1 or frames_per_subject < 1:
         raise InputError("subjects and frames_per_subject must be >= 1")
     if lens not in LENSES:
         raise InputError(f"unknown lens {lens!r} (choose from {LENSES})")
+    if rig not in RIGS:
+        raise InputError(f"unknown rig {rig!r} (choose from {RIGS})")
     joint_map = str(Path(joint_map).resolve()) if joint_map else None
     families = resolve_families(families)
     library = motion_library(motion, units, joint_map) if motion else None
     check_options(Path(out), "synthetic", argparse.Namespace(
         subjects=subjects, frames_per_subject=frames_per_subject, seed=seed, pose_only=pose_only,
         motion=library.clips if library else [], units=units, joint_map=joint_map, families=families,
-        image_size=image_size, lens=lens))  # a resumed run must not mix chunks made with other options
+        image_size=image_size, lens=lens, rig=rig))  # a resumed run must not mix chunks made with other options
     splits = split_subjects(subjects)
     chunks = [Chunk(splits[i], f"s{i:04d}", {"index": i, "seed": seed, "frames": frames_per_subject,
                                                "pose_only": pose_only,
                                                "motion": library.clips[splits[i]] if library else [],
                                                "units": units, "joint_map": joint_map, "families": families,
-                                               "lens": lens,
+                                               "lens": lens, "rig": rig,
                                                "image_size": image_size})
               for i in range(subjects)]
     info = {"motion": library.summary()} if library else {}
@@ -211,9 +258,12 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--workers", type=int, default=1)
     parser.add_argument("--image-size", type=int, default=368)
     parser.add_argument("--lens", choices=LENSES, default="xr_egopose")
+    parser.add_argument("--rig", choices=RIGS, default="mono",
+                        help="mono: one head-mounted fisheye; stereo: two on glasses 12 cm apart, multi-view samples "
+                             "(views left / right, pose3d in the device frame)")
     args = parser.parse_args(argv)
     summary = generate(args.out, args.subjects, args.frames_per_subject, args.seed, args.pose_only,
                        args.motion, args.workers, args.image_size, args.lens, args.units, args.joint_map,
-                       args.families)
+                       args.families, args.rig)
     print_summary(summary, args.out)
     return 0
