@@ -10,10 +10,11 @@ and `right`, STEREO_BASELINE (12 cm) apart on one rigid glasses frame, each orie
 Device frame (the frame of a stereo sample's pose3d and of its views' extrinsics), fixed to the glasses
 frame: origin midway between the two camera centres, x from the left camera toward the right camera (the
 wearer's right), y down, z forward (the way the face points): right-handed, an OpenCV camera looking ahead
-from the bridge of the nose. On a level head with the nominal mount the cameras sit at x = -6 / +6 cm,
-y = z = 0. The nominal rig is symmetric about the device's y-z plane: the mirror (x -> -x) of the left
-camera's pose is the right camera's, so a horizontal image flip that swaps the views is exact. The
-per-subject slip (random_mount) moves the whole glasses frame: both cameras keep their extrinsics.
+from the bridge of the nose. The cameras sit at x = -6 / +6 cm, y = z = 0 (stereo_extrinsics). The rig is
+symmetric about the device's y-z plane: with M = diag(-1, 1, 1, 1) (x -> -x), M T_left M = T_right for the
+camera -> device transforms, so a horizontal image flip that swaps the views (the flipped view's camera
+being camera.flip()) and mirrors the device-frame pose is exact. The per-subject slip (random_mount) moves
+the whole glasses frame on the head: both cameras keep their extrinsics.
 """
 
 from __future__ import annotations
