@@ -465,6 +465,20 @@ def transform_points(matrix: np.ndarray, points: np.ndarray) -> np.ndarray:
     return points @ matrix[:3, :3].T + matrix[:3, 3]
 
 
+def bisector_reflection(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """(4, 4) reflection about the perpendicular bisector plane of the points a and b (3,) (normal along b - a,
+    through their midpoint): it swaps a and b and is its own inverse (det -1). ValueError when they coincide."""
+    a, b = np.asarray(a, np.float64), np.asarray(b, np.float64)
+    length = float(np.linalg.norm(b - a))
+    if not length > 1e-9:
+        raise ValueError(f"the points {a.tolist()} and {b.tolist()} coincide: no plane bisects them")
+    normal = (b - a) / length
+    m = np.eye(4)
+    m[:3, :3] -= 2.0 * np.outer(normal, normal)
+    m[:3, 3] = normal * float(normal @ (a + b))  # 2 n (n . midpoint)
+    return m
+
+
 def rigid_fit(source: np.ndarray, target: np.ndarray) -> np.ndarray:
     """The (4, 4) rigid transform M (a rotation, det +1, and a translation; no scale) that best maps (N, 3) points
     `source` onto `target` in least squares (Kabsch): transform_points(M, source) ~ target, in their unit."""

@@ -17,6 +17,13 @@ Profiles (`PROFILES`, named by a training source's `augmentation`):
 A lens that cannot be rotated consistently (fx != fy, or tangential distortion such as Human3.6M's)
 gets no rotation; the other parts still apply.
 
+A multi-view (stereo) sample (RigGeometry, rig_geometry): each view gets its profile's steps but the flip on
+its own draws (its camera frame turns with them: the 3D stays in the device frame and the view's extrinsics
+take the inverse turn); the flip mirrors the whole rig at once, with the profile's probability: every view's
+image and 2D, the device-frame 3D and the extrinsics about the rig's mirror plane (the perpendicular bisector
+plane of the two camera centres), the two views swapped (the mirrored left image is a right view) and the
+left / right joints swapped in 2D and 3D.
+
 Photometric (OpenCV): tone (brightness and gamma as a lookup table), tint (white balance, hue, saturation
 as a colour matrix), noise, blur, JPEG, with the black image-circle of a fisheye image re-applied
 afterwards (pixels that were black stay black). The image stays uint8 (H, W, 3); the loaders deliver it
@@ -33,7 +40,7 @@ from typing import Any, Literal
 import cv2
 import numpy as np
 
-from ..camera import Camera
+from ..camera import Camera, bisector_reflection, transform_points
 from ..skeleton import FLIP_PERM, HEATMAP_FLIP_PERM
 from .heatmaps import grid_affine
 
@@ -281,25 +288,27 @@ def can_rotate(camera: Camera) -> bool:
     return True
 
 
-def fisheye_geometry(geo: Geometry, cfg: FisheyeAugment, rng: np.random.Generator) -> None:
-    """Zoom, rotation and flip about the principal point, each with its probability."""
+def fisheye_geometry(geo: Geometry, cfg: FisheyeAugment, rng: np.random.Generator, flip: bool = True) -> None:
+    """Zoom, rotation and flip about the principal point, each with its probability (flip=False: no flip step;
+    a multi-view sample flips all its views at once, RigGeometry.flip)."""
     if _chance(rng, cfg.zoom_prob):
         geo.zoom(float(rng.uniform(*cfg.zoom_range)))
     if _chance(rng, cfg.rotate_prob) and can_rotate(geo.camera):
         geo.rotate(math.radians(float(rng.uniform(-cfg.max_rotate_deg, cfg.max_rotate_deg))))
-    if _chance(rng, cfg.flip_prob):
+    if flip and _chance(rng, cfg.flip_prob):
         geo.flip()
 
 
-def topdown_geometry(geo: Geometry, cfg: TopdownAugment, rng: np.random.Generator) -> None:
-    """Scale and rotation about the image centre, then flip, each with its probability."""
+def topdown_geometry(geo: Geometry, cfg: TopdownAugment, rng: np.random.Generator, flip: bool = True) -> None:
+    """Scale and rotation about the image centre, then flip, each with its probability (flip=False: no flip
+    step, as fisheye_geometry)."""
     scale = float(rng.uniform(*cfg.scale_range)) if _chance(rng, cfg.scale_prob) else 1.0
     angle = math.radians(float(rng.uniform(-cfg.max_rotate_deg, cfg.max_rotate_deg))) \
         if _chance(rng, cfg.rotate_prob) and can_rotate(geo.camera) else 0.0
     if scale != 1.0 or angle != 0.0:
         cam = geo.camera
         geo.about_point(((cam.width - 1) / 2, (cam.height - 1) / 2), scale, angle)
-    if _chance(rng, cfg.flip_prob):
+    if flip and _chance(rng, cfg.flip_prob):
         geo.flip()
 
 
@@ -308,22 +317,103 @@ ProfileName = Literal["fisheye", "topdown", "none"]
 
 @dataclass(frozen=True)
 class Profile:
-    """One augmentation profile: `geometry(geo, augment, rng)` (None: no geometric step) with its settings
-    from the AugmentConfig, whether the photometric part runs, and whether it keeps the black area black
-    (the outside of a fisheye image circle)."""
+    """One augmentation profile: `geometry(geo, augment, rng, flip=True)` (None: no geometric step) with its
+    settings from the AugmentConfig (flip=False leaves its flip out), `flip_prob(augment)` that flip's
+    probability (a multi-view sample's one flip of the whole rig), whether the photometric part runs, and
+    whether it keeps the black area black (the outside of a fisheye image circle)."""
 
-    geometry: Callable[[Geometry, AugmentConfig, np.random.Generator], None] | None
+    geometry: Callable[..., None] | None
     photometric: bool
     keep_black: bool
+    flip_prob: Callable[[AugmentConfig], float] | None = None
 
 
 PROFILES: dict[ProfileName, Profile] = {
-    "fisheye": Profile(lambda geo, augment, rng: fisheye_geometry(geo, augment.fisheye, rng),
-                       photometric=True, keep_black=True),
-    "topdown": Profile(lambda geo, augment, rng: topdown_geometry(geo, augment.topdown, rng),
-                       photometric=True, keep_black=False),
+    "fisheye": Profile(lambda geo, augment, rng, flip=True: fisheye_geometry(geo, augment.fisheye, rng, flip),
+                       photometric=True, keep_black=True, flip_prob=lambda augment: augment.fisheye.flip_prob),
+    "topdown": Profile(lambda geo, augment, rng, flip=True: topdown_geometry(geo, augment.topdown, rng, flip),
+                       photometric=True, keep_black=False, flip_prob=lambda augment: augment.topdown.flip_prob),
     "none": Profile(None, photometric=False, keep_black=False),
 }
+
+
+@dataclass
+class RigGeometry:
+    """A multi-view sample's labels moving with its views' images: `views` {view: Geometry} in the sample's view
+    order (each the view's camera and kp2d, with the device-frame pose moved into that camera: its steps turn
+    that camera's frame, never the device frame), `extrinsics` {view: (4, 4)} the stored camera -> device
+    transforms (metres), pose3d (16, 3) metres device frame (absolute) or None, pose3d_mask (16,) bool or None;
+    `mirror` (4, 4) the device-frame reflection applied so far (identity: none), `flipped` whether an odd number
+    of flips happened (the two views then fill each other's slot)."""
+
+    views: dict[str, Geometry]
+    extrinsics: dict[str, np.ndarray]
+    pose3d: np.ndarray | None = None
+    pose3d_mask: np.ndarray | None = None
+    mirror: np.ndarray = field(default_factory=lambda: np.eye(4))
+    flipped: bool = False
+
+    @classmethod
+    def of(cls, cameras: Mapping[str, Camera], kp2d: Mapping[str, np.ndarray], extrinsics: Mapping[str, np.ndarray],
+           pose3d: np.ndarray | None = None, pose3d_mask: np.ndarray | None = None) -> RigGeometry:
+        """The rig of {view: stored camera} (in that order), {view: kp2d (15, 3)}, {view: (4, 4) camera -> device}
+        and the device-frame pose3d (16, 3) / pose3d_mask (16,) (or None)."""
+        stored = {name: np.asarray(extrinsics[name], np.float64) for name in cameras}
+        pose = None if pose3d is None else np.asarray(pose3d, np.float64)
+        views = {name: Geometry(camera, kp2d[name],
+                                None if pose is None else transform_points(np.linalg.inv(stored[name]), pose),
+                                pose3d_mask) for name, camera in cameras.items()}
+        return cls(views, stored, pose3d, pose3d_mask)
+
+    def flip(self) -> None:
+        """Horizontal mirror of the rig: every view's image and 2D (Geometry.flip), the device frame reflected
+        about the perpendicular bisector plane of the two camera centres (camera.bisector_reflection: a flip
+        keeps the pair of centres, so the plane is the stored one; a symmetric rig's extrinsics come out as
+        stored), the views swapped, left / right joints swapped (at `slots` / `pose`). ValueError unless the
+        sample has 2 views."""
+        names = list(self.views)
+        if len(names) != 2:
+            raise ValueError(f"a horizontal flip swaps the two views of a stereo rig; this sample has {len(names)} "
+                             f"({', '.join(names)})")
+        self.mirror = bisector_reflection(*(self.extrinsics[n][:3, 3] for n in names)) @ self.mirror
+        for geo in self.views.values():
+            geo.flip()
+        self.flipped = not self.flipped
+
+    def slots(self) -> list[tuple[str, Geometry, np.ndarray]]:
+        """Per slot (the sample's view order): the view whose image and labels fill it (the other one after a
+        flip), its Geometry, and the slot's (4, 4) camera -> device extrinsics after every step:
+        mirror @ stored @ inverse(linear3d) (the view's steps turned its camera frame by linear3d)."""
+        names = list(self.views)
+        out = []
+        for name in names[::-1] if self.flipped else names:
+            geo = self.views[name]
+            undo = np.eye(4)
+            undo[:3, :3] = np.linalg.inv(geo.linear3d)
+            out.append((name, geo, self.mirror @ self.extrinsics[name] @ undo))
+        return out
+
+    def pose(self) -> tuple[np.ndarray | None, np.ndarray | None]:
+        """pose3d (16, 3) float32 metres, device frame, and pose3d_mask (16,) after every step: reflected by
+        `mirror`, left / right joints swapped after a flip (None where absent)."""
+        pose, mask = self.pose3d, self.pose3d_mask
+        if pose is not None:
+            pose = transform_points(self.mirror, np.asarray(pose, np.float64)).astype(np.float32)
+        if self.flipped:
+            pose = None if pose is None else pose[FLIP_PERM]
+            mask = None if mask is None else mask[FLIP_PERM]
+        return pose, mask
+
+
+def rig_geometry(rig: RigGeometry, profile: Profile, augment: AugmentConfig, rng: np.random.Generator) -> None:
+    """A profile's geometry on a multi-view sample: each view's steps but the flip on its own draws (view order),
+    then one flip of the whole rig with the profile's flip probability."""
+    if profile.geometry is None:
+        return
+    for geo in rig.views.values():
+        profile.geometry(geo, augment, rng, flip=False)
+    if _chance(rng, profile.flip_prob(augment)):
+        rig.flip()
 
 
 LUMA = np.array([0.299, 0.587, 0.114])  # Rec. 601 weights of R, G, B
