@@ -4,6 +4,20 @@ BatchBuilder; any dict with these fields works, e.g. default_collate of per-samp
 B = batch size, K = 15 heatmap joints, J = 16 pose joints, H x W model input, h x w heatmap grid.
 A missing label is a zero tensor plus an explicit mask, never inferred from zeros.
 The image leaves the data workers as uint8 and is normalised on the device (see `image` below).
+
+Multi-view (stereo) batches (a run of multi-view sources: every sample of a batch has the same views, V of them,
+in the samples' json `views` order) give each per-view field a view axis after the batch axis (S = H = W):
+  image          (B, V, 3, S, S) uint8, each view channels-last (image.flatten(0, 1) is a channels-last
+                 (B*V, 3, S, S) view); normalise_images takes it as it is. Absent in pose-only mode
+  heatmaps       (B, V, K, h, h) float32 targets; input_heatmaps (B, V, K, h, h) pose-only lifter input (each
+                 view's corruption from its own 2D, camera and camera-frame 3D)
+  joint_weight   (B, V, K); kp2d (B, V, K, 3) each view's model-input px; camera_model (B, V);
+                 camera (B, V, CAMERA_PARAMS) each view's model-input camera after augmentation
+  extrinsics     (B, V, 4, 4) float32 camera -> device (p_device = R p_camera + t, metres) after augmentation
+  pose3d         (B, J, 3) device (head) frame, Neck-relative; root3d (B, 3) the device-frame Neck
+  views          list[str] the V view names (one list for the batch)
+pose3d_mask, has_3d, action, source and key are as mono. A view's camera-frame pose is
+inverse(extrinsics[:, v]) applied to root3d + pose3d, and its camera projects that onto kp2d[:, v].
 """
 
 from __future__ import annotations
@@ -42,6 +56,8 @@ class Batch(TypedDict, total=False):
     action: torch.Tensor         # (B,) int64 action category id, -1 when none
     source: torch.Tensor         # (B,) int64 index of the sample's source in the datamodule's list
     key: list[str]               # sample keys
+    extrinsics: torch.Tensor     # multi-view only: (B, V, 4, 4) float32 camera -> device, metres (docstring above)
+    views: list[str]             # multi-view only: the V view names, the order of every view axis
 
 IMAGENET_MEAN = (0.485, 0.456, 0.406)
 IMAGENET_STD = (0.229, 0.224, 0.225)

@@ -5,6 +5,11 @@ images, augmentation, corruption); its BatchBuilder writes each sample into one 
 buffers: the image warped straight into the batch buffer, the heatmap targets rendered once per batch.
 The datasets therefore yield whole batches and the DataLoaders run with batch_size=None.
 
+A multi-view (stereo) transform (`views`: the run's view names) gives every per-view field a view axis after
+the batch axis (data/batch.py): each view is filled as a mono sample is (the same per-view code), its
+geometry from augment.RigGeometry; a batch holds one kind, so a mono sample in a stereo batch, a stereo one in
+a mono batch, or a sample with other views (names or order) is a SampleError.
+
 Pose-only mode decodes no images; `input_heatmaps` are detector-like maps from the 2D labels
 (corruption.py), drawn from the training random stream in training and seeded by the sample key
 otherwise (the same maps on every pass), or, for a source with `lifter_input: stored`, the sample's
@@ -16,7 +21,8 @@ from __future__ import annotations
 
 import math
 import zlib
-from typing import TYPE_CHECKING, Any
+from collections.abc import Callable, Sequence
+from typing import TYPE_CHECKING, Any, NoReturn
 
 import numpy as np
 import torch
@@ -24,7 +30,7 @@ from torch.utils.data import get_worker_info
 
 from ..camera import Camera, KannalaBrandt, OCam, Pinhole
 from ..skeleton import NUM_HEATMAP_JOINTS, NUM_JOINTS, ROOT_IDX
-from .augment import PROFILES, AugmentConfig, Geometry, Photometric
+from .augment import PROFILES, AugmentConfig, Geometry, Photometric, Profile, RigGeometry, rig_geometry
 from .batch import CAMERA_MODEL_IDS, CAMERA_PARAMS
 from .corruption import CorruptionConfig, corrupt_heatmaps
 from .heatmaps import HeatmapCodec
@@ -61,15 +67,17 @@ def shared_empty(shape: tuple[int, ...], dtype: torch.dtype) -> torch.Tensor:
 
 class SampleTransform:
     """What happens to every sample: the heatmap codec (model input side, heatmap side, sigma), pose-only
-    or images, augmentation (`train`: the profile of each sample's source) and corruption settings.
+    or images, augmentation (`train`: the profile of each sample's source) and corruption settings, and
+    `views`: the view names of a multi-view (stereo) run, in batch order (() for mono samples).
     Picklable (it travels to the DataLoader workers); `batch(capacity)` starts a BatchBuilder that
     applies it."""
 
     def __init__(self, codec: HeatmapCodec, pose_only: bool = False, augment: AugmentConfig | None = None,
-                 corruption: CorruptionConfig | None = None, train: bool = False):
+                 corruption: CorruptionConfig | None = None, train: bool = False, views: Sequence[str] = ()):
         self.codec, self.pose_only, self.train = codec, pose_only, train
         self.augment = augment or AugmentConfig()
         self.corruption = corruption or CorruptionConfig()
+        self.views = tuple(views)
 
     def batch(self, capacity: int) -> BatchBuilder:
         return BatchBuilder(self, capacity)
@@ -83,26 +91,31 @@ class BatchBuilder:
     photometric augmentation, the labels into preallocated arrays. `build` renders the heatmap targets of
     all rows at once and returns the Batch; its `image` is the (n, 3, S, S) channels-last view of the
     buffer (torch.channels_last: what GPU convolutions prefer; pinning and .to(device) keep it). Inside a
-    DataLoader worker the image and heatmap buffers are in shared memory.
+    DataLoader worker the image and heatmap buffers are in shared memory. A multi-view transform's buffers
+    have a view axis after the row: (capacity, V, S, S, 3) images, (n, V, 3, S, S) in the Batch.
     """
 
     def __init__(self, transform: SampleTransform, capacity: int):
         n, k = capacity, NUM_HEATMAP_JOINTS
         s, h = transform.codec.image_size, transform.codec.heatmap_size
+        v = len(transform.views)
+        lead = (n, v) if v else (n,)  # the per-view fields' leading axes
         self.transform, self.capacity, self.count, self.keys = transform, capacity, 0, []
         # the large buffers are tensors (shared memory in a worker), the small ones numpy until `build`
-        self.tensors: dict[str, torch.Tensor] = {"heatmaps": shared_empty((n, k, h, h), torch.float32)}
+        self.tensors: dict[str, torch.Tensor] = {"heatmaps": shared_empty((*lead, k, h, h), torch.float32)}
         if transform.pose_only:
-            self.tensors["input_heatmaps"] = shared_empty((n, k, h, h), torch.float32)
+            self.tensors["input_heatmaps"] = shared_empty((*lead, k, h, h), torch.float32)
         else:
-            self.tensors["image"] = shared_empty((n, s, s, 3), torch.uint8)  # (H, W, 3) rows; permuted in build
+            self.tensors["image"] = shared_empty((*lead, s, s, 3), torch.uint8)  # (H, W, 3) slots; permuted in build
         self.arrays = {name: tensor.numpy() for name, tensor in self.tensors.items()}
         self.arrays.update(
-            kp2d=np.zeros((n, k, 3), np.float32), pose3d=np.zeros((n, NUM_JOINTS, 3), np.float32),
+            kp2d=np.zeros((*lead, k, 3), np.float32), pose3d=np.zeros((n, NUM_JOINTS, 3), np.float32),
             pose3d_mask=np.zeros((n, NUM_JOINTS), np.float32), root3d=np.zeros((n, 3), np.float32),
-            has_3d=np.zeros(n, bool), camera_model=np.zeros(n, np.int64),
-            camera=np.zeros((n, CAMERA_PARAMS), np.float32), action=np.zeros(n, np.int64),
+            has_3d=np.zeros(n, bool), camera_model=np.zeros(lead, np.int64),
+            camera=np.zeros((*lead, CAMERA_PARAMS), np.float32), action=np.zeros(n, np.int64),
             source=np.zeros(n, np.int64))
+        if v:
+            self.arrays["extrinsics"] = np.zeros((n, v, 4, 4), np.float32)
 
     def __len__(self) -> int:
         return self.count
@@ -114,41 +127,48 @@ class BatchBuilder:
         if row >= self.capacity:
             raise IndexError(f"batch is full ({self.capacity} samples)")
         shard = sample.extra.get("shard", "<memory>")
-        if sample.views:  # a source whose first sample is mono, holding stereo ones further on
-            raise SampleError(shard, sample.key, f"a multi-view sample (views {', '.join(sample.views)}): these "
-                                                 "batches hold mono samples")
-        if not transform.pose_only and sample.image is None:
-            raise SampleError(shard, sample.key, "no image (a pose-only sample; set pose_only=True)")
+
+        def fail(reason: str) -> NoReturn:
+            raise SampleError(shard, sample.key, reason)
+
+        views = tuple(sample.meta.get("views", ()))
+        if views != transform.views:
+            fail(_kind_problem(views, transform.views))
+        if not transform.pose_only:
+            images = [sample.views[v].image for v in views] if views else [sample.image]
+            if any(image is None for image in images):
+                fail("no image (a pose-only sample; set pose_only=True)")
+        if views and transform.pose_only and source.lifter_input == "stored":
+            fail("a multi-view sample holds no heatmaps.npy: a stereo source's lifter_input is 'rendered'")
         profile = PROFILES[source.augmentation if transform.train else "none"]
-        geo = Geometry(sample.camera, sample.kp2d, sample.pose3d, sample.pose3d_mask)
         size = transform.codec.image_size
         try:
-            if (geo.camera.width, geo.camera.height) != (size, size):
-                geo.resize(size, size)
-            if profile.geometry is not None:
-                profile.geometry(geo, transform.augment, rng)
+            if views:
+                rig = RigGeometry.of(sample.cameras, {v: sample.views[v].kp2d for v in views}, sample.extrinsics,
+                                     sample.pose3d, sample.pose3d_mask)
+                for geo in rig.views.values():
+                    _to_model_input(geo, size)
+                rig_geometry(rig, profile, transform.augment, rng)
+                slots = rig.slots()
+                pose3d, mask = rig.pose()
+            else:
+                geo = Geometry(sample.camera, sample.kp2d, sample.pose3d, sample.pose3d_mask)
+                _to_model_input(geo, size)
+                if profile.geometry is not None:
+                    profile.geometry(geo, transform.augment, rng)
         except ValueError as e:  # e.g. a rotation asked of a lens that is not radially symmetric
-            raise SampleError(shard, sample.key, f"augmentation: {e}") from None
-        kp2d, pose3d, mask = geo.labels()
-        if transform.pose_only and source.lifter_input == "stored":
-            stored, h = sample.heatmaps, transform.codec.heatmap_size
-            if stored is None:
-                raise SampleError(shard, sample.key, "no heatmaps.npy (its source has lifter_input: stored; "
-                                                     "`egopose heatmaps` writes them)")
-            if stored.shape[-1] != h:
-                raise SampleError(shard, sample.key, f"heatmaps.npy is {stored.shape[-1]}x{stored.shape[-1]}, a "
-                                                     f"{size} px model input takes {h}x{h}")
-            geo.warp_heatmaps(stored, (sample.camera.width, sample.camera.height), out=arrays["input_heatmaps"][row])
-        elif transform.pose_only:
+            fail(f"augmentation: {e}")
+        corruption_rng = None
+        if transform.pose_only and source.lifter_input == "rendered":
             corruption_rng = rng if transform.train else np.random.default_rng(zlib.crc32(sample.key.encode()))
-            arrays["input_heatmaps"][row] = corrupt_heatmaps(kp2d, geo.camera, pose3d, transform.codec,
-                                                             transform.corruption, corruption_rng)
+        if views:
+            for slot, (name, geo, extrinsics) in enumerate(slots):
+                self._fill_view((row, slot), geo, sample.views[name].image, None, sample.cameras[name], source, rng,
+                                corruption_rng, photometric, profile, fail)
+                arrays["extrinsics"][row, slot] = extrinsics
         else:
-            slot = arrays["image"][row]
-            geo.warp(sample.image, out=slot)
-            if photometric is not None and profile.photometric:
-                photometric(slot, rng, keep_black=profile.keep_black)
-        arrays["kp2d"][row] = kp2d
+            pose3d, mask = self._fill_view((row,), geo, sample.image, sample.heatmaps, sample.camera, source, rng,
+                                           corruption_rng, photometric, profile, fail)
         known = np.ones(NUM_JOINTS, bool) if mask is None else mask.astype(bool)
         has_3d = bool(pose3d is not None and source.use_3d and known[ROOT_IDX])
         if has_3d:
@@ -159,12 +179,40 @@ class BatchBuilder:
         else:
             arrays["root3d"][row], arrays["pose3d"][row], arrays["pose3d_mask"][row] = 0.0, 0.0, 0.0
         arrays["has_3d"][row] = has_3d
-        arrays["camera_model"][row] = camera_vector(geo.camera, arrays["camera"][row])
         category = sample.meta.get("action_category")
         arrays["action"][row] = -1 if category is None else int(category)
         arrays["source"][row] = source_id
         self.keys.append(sample.key)
         self.count += 1
+
+    def _fill_view(self, at: tuple[int, ...], geo: Geometry, image: np.ndarray | None, stored: np.ndarray | None,
+                   camera: Camera, source: SourceConfig, rng: np.random.Generator,
+                   corruption_rng: np.random.Generator | None, photometric: Photometric | None, profile: Profile,
+                   fail: Callable[[str], NoReturn]) -> tuple[np.ndarray | None, np.ndarray | None]:
+        """One view into its slot `at` ((row,) mono, (row, view) multi-view) once its geometry is done: the model
+        input (the image warped, then the photometric parts; pose-only: the stored heatmaps (`stored`, on the
+        grid of the stored image of `camera`) warped, or detector-like maps rendered with `corruption_rng`), its
+        kp2d and camera. Returns the view's camera-frame pose3d (16, 3) and pose3d_mask (16,) (or None)."""
+        transform, arrays = self.transform, self.arrays
+        kp2d, pose3d, mask = geo.labels()
+        if transform.pose_only and source.lifter_input == "stored":
+            h, size = transform.codec.heatmap_size, transform.codec.image_size
+            if stored is None:
+                fail("no heatmaps.npy (its source has lifter_input: stored; `egopose heatmaps` writes them)")
+            if stored.shape[-1] != h:
+                fail(f"heatmaps.npy is {stored.shape[-1]}x{stored.shape[-1]}, a {size} px model input takes {h}x{h}")
+            geo.warp_heatmaps(stored, (camera.width, camera.height), out=arrays["input_heatmaps"][at])
+        elif transform.pose_only:
+            arrays["input_heatmaps"][at] = corrupt_heatmaps(kp2d, geo.camera, pose3d, transform.codec,
+                                                            transform.corruption, corruption_rng)
+        else:
+            slot = arrays["image"][at]
+            geo.warp(image, out=slot)
+            if photometric is not None and profile.photometric:
+                photometric(slot, rng, keep_black=profile.keep_black)
+        arrays["kp2d"][at] = kp2d
+        arrays["camera_model"][at] = camera_vector(geo.camera, arrays["camera"][at])
+        return pose3d, mask
 
     def build(self) -> dict[str, Any]:
         """The Batch of the rows added so far (n of them; views of the buffers)."""
@@ -174,5 +222,22 @@ class BatchBuilder:
         batch.update({k: v[:n] for k, v in self.tensors.items()}, joint_weight=torch.from_numpy(weight),
                      key=list(self.keys))
         if "image" in batch:
-            batch["image"] = batch["image"].permute(0, 3, 1, 2)
+            batch["image"] = batch["image"].movedim(-1, -3)  # (..., S, S, 3) -> (..., 3, S, S), channels-last views
+        if self.transform.views:
+            batch["views"] = list(self.transform.views)
         return batch
+
+
+def _to_model_input(geo: Geometry, size: int) -> None:
+    """Resize a view's geometry to the size x size model input (nothing when it is that size)."""
+    if (geo.camera.width, geo.camera.height) != (size, size):
+        geo.resize(size, size)
+
+
+def _kind_problem(views: tuple[str, ...], batch_views: tuple[str, ...]) -> str:
+    """Why a sample of `views` (() mono) cannot go into a batch of `batch_views` (() mono)."""
+    if not batch_views:  # a source whose first sample is mono, holding stereo ones further on
+        return f"a multi-view sample (views {', '.join(views)}): these batches hold mono samples"
+    if not views:
+        return f"a mono sample: these batches hold multi-view samples (views {', '.join(batch_views)})"
+    return f"views {', '.join(views)}: these batches hold views {', '.join(batch_views)}, in this order"
