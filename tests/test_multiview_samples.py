@@ -1,5 +1,6 @@
 """Multi-view (stereo) samples in the shard schema: members per view, per-view camera and extrinsics in the json,
-3D in the device frame; `data check` naming shard, key and member; the datamodule refusing them."""
+3D in the device frame; `data check` naming shard, key and member; the datamodule refusing them mixed with mono
+ones (their batches: tests/test_stereo_batches.py)."""
 
 from __future__ import annotations
 
@@ -157,7 +158,7 @@ def test_data_check_names_shard_key_and_member_of_bad_stereo_samples(tmp_path):
     assert done.returncode == 1 and "stereo.tar noright: missing right.kp2d.npy" in done.stdout, done.stdout
 
 
-def test_datamodule_refuses_stereo_sources_naming_them(tmp_path, make_fisheye_shards):
+def test_datamodule_refuses_stereo_sources_mixed_with_mono_ones_naming_them(tmp_path, make_fisheye_shards):
     from egopose_pl.data.datamodule import EgoPoseDataModule
     from egopose_pl.data.streams import SourceConfig
 
@@ -169,14 +170,17 @@ def test_datamodule_refuses_stereo_sources_naming_them(tmp_path, make_fisheye_sh
     dm = EgoPoseDataModule(train_sources=[SourceConfig("xr", mono), stereo], batch_size=2, num_workers=0,
                            image_size=64)
     with pytest.raises(InputError, match=r"sources 'ue' \(views left, right\) hold multi-view \(stereo\) samples "
-                                         r"and sources 'xr' mono ones"):
+                                         r"and sources 'xr' mono ones: one run reads one kind"):
         dm.train_dataloader()
-    dm = EgoPoseDataModule(val_sources=[stereo], batch_size=2, num_workers=0, image_size=64)
-    with pytest.raises(InputError, match=r"sources 'ue' \(views left, right\) hold multi-view .* one image per sample"):
+    dm = EgoPoseDataModule(val_sources=[stereo, SourceConfig("xr", mono)], batch_size=2, num_workers=0, image_size=64)
+    with pytest.raises(InputError, match=r"sources 'ue' \(views left, right\) hold multi-view .* and sources 'xr' mono"):
         dm.val_dataloader()
     batch = next(iter(EgoPoseDataModule(val_sources=[SourceConfig("xr", mono)], batch_size=2, num_workers=0,
                                         image_size=64).val_dataloader()))
-    assert batch["image"].shape == (2, 3, 64, 64)  # mono sources alone load as before
+    assert batch["image"].shape == (2, 3, 64, 64) and "views" not in batch  # mono sources alone load as before
+    batch = next(iter(EgoPoseDataModule(val_sources=[stereo], batch_size=2, num_workers=0,
+                                        image_size=64).val_dataloader()))
+    assert batch["image"].shape == (2, 2, 3, 64, 64) and batch["views"] == ["left", "right"]  # stereo alone too
 
 
 def test_a_stereo_sample_inside_a_mono_source_is_a_bad_sample_named_by_shard_and_key(tmp_path, make_fisheye_shards):

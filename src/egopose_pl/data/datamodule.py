@@ -17,6 +17,7 @@ from __future__ import annotations
 import math
 import multiprocessing
 import signal
+from collections.abc import Sequence
 from typing import Any
 
 import cv2
@@ -24,6 +25,7 @@ import lightning as L
 from lightning.pytorch.utilities import rank_zero_warn
 from torch.utils.data import DataLoader
 
+from ..errors import InputError
 from .augment import AugmentConfig
 from .batching import SampleTransform
 from .corruption import CorruptionConfig
@@ -34,7 +36,7 @@ from .streams import (
     SourceConfig,
     TrainLoader,
     dist_info,
-    refuse_multiview,
+    run_views,
     source_urls,
 )
 
@@ -42,8 +44,10 @@ from .streams import (
 class EgoPoseDataModule(L.LightningDataModule):
     """Sources + weights -> Batch loaders (data/batch.py) for the heatmap, lifting and end-to-end stages.
 
-    The batches are mono (one image and one 2D label set per sample): a source of multi-view (stereo) samples is
-    refused when its loader is built, alone or mixed with mono sources (streams.refuse_multiview names them).
+    A loader's sources are all mono or all multi-view (stereo, with the same views): mixed, its loader is refused
+    when built (streams.run_views names them). Multi-view sources give multi-view batches (data/batch.py: a view
+    axis after the batch axis, 3D in the device frame), pose-only too (with lifter_input "rendered": such samples
+    hold no heatmaps.npy).
 
     Args:
         train_sources / val_sources / test_sources: shard sets (test falls back to val when None).
@@ -104,8 +108,19 @@ class EgoPoseDataModule(L.LightningDataModule):
         return self.codec.sigma
 
     # -- pieces ----------------------------------------------------------------------------------
-    def transform(self, train: bool) -> SampleTransform:
-        return SampleTransform(self.codec, self.pose_only, self.augment, self.corruption, train)
+    def transform(self, train: bool, views: Sequence[str] = ()) -> SampleTransform:
+        """The SampleTransform of a training (`train`) or evaluation loader; `views`: a multi-view run's views."""
+        return SampleTransform(self.codec, self.pose_only, self.augment, self.corruption, train, views)
+
+    def _views(self, sources: list[tuple[SourceConfig, list[str]]]) -> tuple[str, ...]:
+        """The views of a loader's (config, shard urls) sources (streams.run_views); InputError naming the
+        multi-view sources that ask pose-only mode for stored heatmaps (such samples hold none)."""
+        views = run_views(sources)
+        stored = [repr(c.name) for c, _ in sources if c.lifter_input == "stored"]
+        if views and self.pose_only and stored:
+            raise InputError(f"sources {', '.join(stored)} have lifter_input: stored, but multi-view (stereo) samples "
+                             "hold no heatmaps.npy: use lifter_input: rendered")
+        return views
 
     def _loader_kwargs(self) -> dict[str, Any]:
         """The datasets yield whole batches (BatchBuilder), so the loaders do no batching."""
@@ -137,10 +152,10 @@ class EgoPoseDataModule(L.LightningDataModule):
             raise ValueError("EgoPoseDataModule: no train_sources configured")
         rank = dist_info()[0] if rank is None else rank
         sources = [(self.source_names.index(c.name), c, source_urls(c)) for c in self.train_sources]
-        refuse_multiview([(c, urls) for _, c, urls in sources])
+        views = self._views([(c, urls) for _, c, urls in sources])
         if self._skipped is None:
             self._skipped = multiprocessing.Array("q", len(sources))
-        return MixedTrainStream(sources, self.transform(train=True), self.batch_size, self.seed, rank,
+        return MixedTrainStream(sources, self.transform(True, views), self.batch_size, self.seed, rank,
                                 self.shuffle_buffer, self._skipped)
 
     def eval_dataset(self, sources: list[SourceConfig], rank: int | None = None,
@@ -148,9 +163,9 @@ class EgoPoseDataModule(L.LightningDataModule):
         r, w = dist_info()
         rank, world_size = (r if rank is None else rank), (w if world_size is None else world_size)
         named = [(c, source_urls(c)) for c in sources]
-        refuse_multiview(named)
+        views = self._views(named)
         shards = [(self.source_names.index(c.name), c, url) for c, urls in named for url in urls]
-        return OrderedSamples(shards, self.transform(train=False), self.eval_batch_size, rank, world_size)
+        return OrderedSamples(shards, self.transform(False, views), self.eval_batch_size, rank, world_size)
 
     # -- Lightning hooks -------------------------------------------------------------------------
     def train_dataloader(self) -> TrainLoader:

@@ -10,7 +10,8 @@ the length set, runs longer. Training workers must not be persistent (they must 
 count). A bad training sample (decode, schema or geometry error, damaged tar) is skipped with a warning
 naming shard and key and counted (`skipped`); a source giving MAX_CONSECUTIVE_BAD bad samples in a row
 raises. A source whose shards hold no sample at all is an error when its dataset is built (source_urls), in
-training and evaluation alike.
+training and evaluation alike. A run's sources are all mono or all multi-view (stereo) with the same views
+(run_views): its batches hold one kind (batching.py).
 
 Validation / test (OrderedSamples): every sample exactly once, in shard order, split over (rank, world
 size, worker) in slots: by shard when there are at least as many shards as slots, else by sample index
@@ -22,6 +23,7 @@ batch counts. A bad sample raises SampleError (shard, key, reason).
 from __future__ import annotations
 
 import bisect
+import json
 import os
 import warnings
 from collections.abc import Iterator
@@ -81,23 +83,40 @@ def source_urls(cfg: SourceConfig) -> list[str]:
     return urls
 
 
-def refuse_multiview(sources: list[tuple[SourceConfig, list[str]]]) -> None:
-    """InputError when any of the (config, shard urls) sources holds multi-view (stereo) samples, as its first
-    sample's members show (`<view>.kp2d.npy`): the batches hold one image and one 2D label set per sample, and no
-    model here reads several views. The message names the multi-view sources and, mixed with them, the mono ones."""
-    views = {}
-    for cfg, urls in sources:
-        raw = first_raw_sample(urls) or {}
-        views[cfg.name] = sorted(m.partition(".")[0] for m in raw if m.endswith(".kp2d.npy") and m != "kp2d.npy")
+def run_views(sources: list[tuple[SourceConfig, list[str]]]) -> tuple[str, ...]:
+    """The kind of a run of (config, shard urls) sources, as each source's first sample shows: () when all are
+    mono, else the view names all of them hold (multi-view / stereo samples, `<view>.kp2d.npy`), in their json
+    `views` order (the order of the batches' view axis). InputError naming the sources when mono and multi-view
+    sources are mixed (one run reads one kind) or multi-view sources hold different views."""
+    views = {cfg.name: _first_views(urls) for cfg, urls in sources}
     stereo = [f"{name!r} (views {', '.join(v)})" for name, v in views.items() if v]
     if not stereo:
-        return
+        return ()
     mono = [repr(name) for name, v in views.items() if not v]
     if mono:
         raise InputError(f"sources {', '.join(stereo)} hold multi-view (stereo) samples and sources {', '.join(mono)} "
-                         "mono ones: one run reads one kind, and no model here reads several views; train them apart")
-    raise InputError(f"sources {', '.join(stereo)} hold multi-view (stereo) samples: these batches hold one image per "
-                     "sample and no model here reads several views")
+                         "mono ones: one run reads one kind (its batches hold one image per sample, or one per view); "
+                         "train them apart")
+    kinds = set(views.values())
+    if len(kinds) > 1:
+        raise InputError(f"sources {', '.join(stereo)} hold different views: a multi-view run's batches hold the same "
+                         "views in the same order")
+    return kinds.pop()
+
+
+def _first_views(urls: list[str]) -> tuple[str, ...]:
+    """The view names of the first sample of `urls` (() for a mono one): from its view members, in its json's
+    `views` order when that lists the same names (sorted otherwise, e.g. a json that does not parse)."""
+    raw = first_raw_sample(urls) or {}
+    names = sorted(m.partition(".")[0] for m in raw if m.endswith(".kp2d.npy") and m != "kp2d.npy")
+    if not names:
+        return ()
+    try:
+        listed = list(json.loads(raw["json"])["views"])
+        ordered = sorted(listed) == names
+    except (KeyError, TypeError, ValueError):  # no json, not an object, does not parse
+        ordered = False
+    return tuple(listed if ordered else names)
 
 
 def dist_info() -> tuple[int, int]:
