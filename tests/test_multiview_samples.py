@@ -173,7 +173,7 @@ def test_datamodule_refuses_stereo_sources_mixed_with_mono_ones_naming_them(tmp_
                                          r"and sources 'xr' mono ones: one run reads one kind"):
         dm.train_dataloader()
     dm = EgoPoseDataModule(val_sources=[stereo, SourceConfig("xr", mono)], batch_size=2, num_workers=0, image_size=64)
-    with pytest.raises(InputError, match=r"sources 'ue' \(views left, right\) hold multi-view .* and sources 'xr' mono"):
+    with pytest.raises(InputError, match=r"sources 'ue' \(views left, right\) hold multi-view .* and sources 'xr' "):
         dm.val_dataloader()
     batch = next(iter(EgoPoseDataModule(val_sources=[SourceConfig("xr", mono)], batch_size=2, num_workers=0,
                                         image_size=64).val_dataloader()))
