@@ -26,7 +26,9 @@ class _Block(nn.Module):
 
 
 class CoordinateLifter(nn.Module):
-    """(B, K, h, h) heatmaps -> sub-pixel argmax coordinates in [-1, 1] -> (B, J, 3) pose (metres).
+    """(B, C, h, h) heatmaps -> sub-pixel argmax coordinates in [-1, 1] -> (B, J, 3) pose (metres).
+
+    C = num_heatmap_joints: K, or V x K for V views stacked (models.stack_views), read as V x K 2D joints.
 
     The argmax is not differentiable: trained end to end, no gradient reaches the heatmap net from 3D.
     Same call signature as DualBranchLifter; it never reconstructs heatmaps. The MLP's output is in units of
@@ -47,7 +49,7 @@ class CoordinateLifter(nn.Module):
         xavier_init(self)
 
     def coordinates(self, heatmaps: torch.Tensor) -> torch.Tensor:
-        """(B, K, h, h) -> (B, 2K) joint coordinates normalised to [-1, 1] over the grid."""
+        """(B, C, h, h) -> (B, 2C) joint coordinates normalised to [-1, 1] over the grid."""
         coords, _ = decode(heatmaps.detach())
         return (coords / (self.heatmap_size - 1) * 2 - 1).flatten(1)
 

@@ -44,7 +44,7 @@ def xavier_init(module: nn.Module) -> None:
 
 
 class HeatmapNet(nn.Module):
-    """(B, 3, S, S) normalised image -> (B, K, h, h) heatmaps, h = 4 * ceil(S / 32) - 1.
+    """(B, 3, S, S) normalised image -> (B, K, h, h) heatmaps, h = 4 * ceil(S / 32) - 1 (per view: see forward).
 
     depth: ResNet 18 / 34 / 50 / 101. pretrained: None (Xavier init, the paper), "torchvision"
     (torchvision's ImageNet weights, from its cache or downloaded by torchvision), or a path to a local
@@ -71,7 +71,11 @@ class HeatmapNet(nn.Module):
             self.backbone.load_state_dict(_resnet_state(depth, pretrained))
 
     def forward(self, image: torch.Tensor) -> torch.Tensor:
-        return self.head(self.backbone(image))
+        """(B, 3, S, S) -> (B, K, h, h); (B, V, 3, S, S) views -> (B, V, K, h, h), the V views folded into the
+        batch (one network, shared weights; BatchNorm statistics over all B x V images)."""
+        lead = image.shape[:-3]
+        heatmaps = self.head(self.backbone(image.reshape(-1, *image.shape[-3:])))
+        return heatmaps.reshape(*lead, *heatmaps.shape[-3:])
 
 
 def _resnet_state(depth: int, pretrained: str) -> dict[str, torch.Tensor]:

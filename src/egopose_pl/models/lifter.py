@@ -38,10 +38,11 @@ def mlp(dims: Sequence[int]) -> nn.Sequential:
 
 
 class DualBranchLifter(nn.Module):
-    """(B, K, h, h) heatmaps -> (B, J, 3) pose (metres, Neck-relative) and (B, K, h, h) reconstruction.
+    """(B, C, h, h) heatmaps -> (B, J, 3) pose (metres, Neck-relative) and (B, C, h, h) reconstruction.
 
-    single_branch=True builds no heatmap decoder (the paper's ablation); `forward(..., reconstruct=False)`
-    skips it at inference (the pose does not depend on it).
+    C = num_heatmap_joints input maps: K, or V x K for V views stacked (models.stack_views). single_branch=True
+    builds no heatmap decoder (the paper's ablation); `forward(..., reconstruct=False)` skips it at inference
+    (the pose does not depend on it).
     """
 
     def __init__(self, heatmap_size: int = 47, latent_dim: int = 20, single_branch: bool = False,
@@ -73,7 +74,7 @@ class DualBranchLifter(nn.Module):
         xavier_init(self)
 
     def encode(self, heatmaps: torch.Tensor) -> torch.Tensor:
-        """(B, K, h, h) -> (B, latent_dim)."""
+        """(B, C, h, h) -> (B, latent_dim)."""
         return self.encoder(heatmaps)
 
     def decode_pose(self, z: torch.Tensor) -> torch.Tensor:
@@ -85,7 +86,7 @@ class DualBranchLifter(nn.Module):
         return self.pose_decoder(z).view(-1, self.num_joints, 3)
 
     def forward(self, heatmaps: torch.Tensor, reconstruct: bool = True) -> tuple[torch.Tensor, torch.Tensor | None]:
-        """Returns pose (B, J, 3) and the reconstruction (B, K, h, h), or None when not built / not asked."""
+        """Returns pose (B, J, 3) and the reconstruction (B, C, h, h), or None when not built / not asked."""
         z = self.encode(heatmaps)
         pose = self.decode_pose(z)
         recon = self.heatmap_decoder(z) if reconstruct and self.heatmap_decoder is not None else None
