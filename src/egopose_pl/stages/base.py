@@ -8,6 +8,12 @@ also for a rank with fewer or no batches: Metric objects are never passed to sel
 logged as `val/<name>` / `test/<name>`, then reset. After a test epoch `self.last_test_results` holds
 the full breakdown as plain floats / lists: {"pose": PoseMetrics.compute() (with PA), "pck":
 PCK.compute()} (keys present where the stage has them).
+
+Views: a stage of `views` V > 1 cameras (a stereo rig) reads batches whose per-camera fields carry a view axis
+after the batch one (image (B, V, 3, S, S), heatmaps / input_heatmaps (B, V, K, h, h), joint_weight (B, V, K),
+kp2d (B, V, K, 3)); the pose fields stay per sample (pose3d (B, J, 3), device frame). `val_pck` / `test_pck`
+count the joints of every view, `val_pck_views` / `test_pck_views` (one PCK per view) are logged as
+`<prefix>/pck_view<v>` (v in the batch's view order) and kept in last_test_results the same way.
 """
 
 from __future__ import annotations
@@ -25,7 +31,9 @@ import torch
 from ..checkpoints import STAGE_KEY, check_stage
 from ..data.batch import normalise_images
 from ..data.heatmaps import HeatmapCodec
+from ..errors import InputError
 from ..metrics import PCK, LossMeans, PoseMetrics, to_python
+from ..models import check_views
 from ..models.losses import LOSS_NAMES
 
 
@@ -46,11 +54,12 @@ class OptimConfig:
 
 @dataclass
 class StageOutput:
-    """What a stage's forward returns (None where the stage does not produce it). B samples, K = 15, J = 16.
+    """What a stage's forward returns (None where the stage does not produce it). B samples, K = 15, J = 16;
+    a stage of V > 1 views gives every map field per view, (B, V, K, h, h) for (B, K, h, h).
 
     heatmaps: (B, K, h, h) predicted by a heatmap network (HeatmapStage, EndToEnd, stage-1-input LiftingStage).
     lifter_input: (B, K, h, h) what the lifter read (the predicted heatmaps, or the rendered pose-only maps).
-    pose3d: (B, J, 3) metres, Neck-relative camera frame.
+    pose3d: (B, J, 3) metres, Neck-relative camera frame (a stereo rig's device frame).
     reconstructed_heatmaps: (B, K, h, h) from the lifter's second branch.
     """
 
@@ -103,7 +112,8 @@ class EgoPoseStage(L.LightningModule):
     """Base class. Subclasses call `self.save_init_arguments()` (plain values and argument-group dataclasses,
     saved as dicts) and set `reads_images`.
 
-    Uniform attributes: `codec` (HeatmapCodec of the model input: `image_size`, `heatmap_size`), `reads_images`
+    Uniform attributes: `codec` (HeatmapCodec of the model input: `image_size`, `heatmap_size`), `views` (cameras
+    per sample: 1 mono, V > 1 a batch with a view axis, see the module notes), `reads_images`
     (batches carry `image`; else the lifter reads the pose-only `input_heatmaps`), `monitor` (the metric and
     direction of the CLI's best checkpoint), `WEIGHT_SOURCES` (init arguments naming files whose weights a
     saved checkpoint of the stage already holds: set to None when it is rebuilt, stages.load_stage).
@@ -113,9 +123,12 @@ class EgoPoseStage(L.LightningModule):
     WEIGHT_SOURCES: tuple[str, ...] = ()
     reads_images: bool = True
 
-    def __init__(self, image_size: int, optim: OptimConfig):
+    def __init__(self, image_size: int, optim: OptimConfig, views: int = 1):
         super().__init__()
+        if not (isinstance(views, int) and views >= 1):
+            raise ValueError(f"views must be a positive integer, got {views!r}")
         self.codec = HeatmapCodec(image_size)
+        self.views = views
         self.optim = optim
         self.last_test_results: dict[str, Any] = {}
         self.val_losses, self.test_losses = LossMeans(LOSS_NAMES), LossMeans(LOSS_NAMES)
@@ -212,6 +225,16 @@ class EgoPoseStage(L.LightningModule):
         InputError naming the file and both classes."""
         path = self._trainer.ckpt_path if self._trainer is not None else "checkpoint"
         check_stage(path, checkpoint.get(STAGE_KEY), [type(self).__name__])
+        saved = (checkpoint.get("hyper_parameters") or {}).get("lifter")
+        if isinstance(saved, dict) and saved.get("views", 1) != self.views:
+            raise InputError(f"{path}: its lifter reads {saved.get('views', 1)} view(s), this "
+                             f"{type(self).__name__}'s lifter {self.views}")
+
+    def view_input(self, batch: dict, key: str) -> torch.Tensor:
+        """batch[key], an image or map field, checked against the stage's views (models.check_views): InputError
+        naming both shapes for a mono batch given to a stereo stage, a stereo one to a mono stage or one of
+        another view count."""
+        return check_views(batch[key], self.views, f"{type(self).__name__}(views={self.views}) batch[{key!r}]")
 
     # -- metrics --------------------------------------------------------------------------------
     def _update_pose(self, metric: PoseMetrics, pose: torch.Tensor, batch: dict) -> None:
@@ -222,11 +245,24 @@ class EgoPoseStage(L.LightningModule):
             action = torch.full(pose.shape[:1], -1, dtype=torch.long, device=pose.device)
         metric.update(pose, batch["pose3d"], mask, action)
 
-    def _update_pck(self, metric: PCK, heatmaps: torch.Tensor, batch: dict) -> None:
-        """PCK of the heatmap argmax (sub-pixel), in model-input pixels, over the labelled joints in view."""
+    def add_pck(self, threshold: float) -> None:
+        """val_pck / test_pck (PCK at threshold x image_size px), and with views > 1 val_pck_views /
+        test_pck_views (one PCK per view)."""
+        for prefix in ("val", "test"):
+            setattr(self, f"{prefix}_pck", PCK(threshold, self.image_size))
+            if self.views > 1:
+                setattr(self, f"{prefix}_pck_views",
+                        torch.nn.ModuleList(PCK(threshold, self.image_size) for _ in range(self.views)))
+
+    def _update_pck(self, prefix: str, heatmaps: torch.Tensor, batch: dict) -> None:
+        """`<prefix>_pck` (and per view `<prefix>_pck_views`) of the heatmap argmax (sub-pixel), in model-input
+        pixels, over the labelled joints in view; heatmaps (B, K, h, h) or (B, V, K, h, h)."""
         xy, _ = self.codec.decode(heatmaps.detach().float())
-        in_view = self.codec.in_view(batch["kp2d"]).to(batch["joint_weight"].dtype)
-        metric.update(xy, batch["kp2d"], batch["joint_weight"] * in_view)
+        kp2d = batch["kp2d"]
+        weight = batch["joint_weight"] * self.codec.in_view(kp2d).to(batch["joint_weight"].dtype)
+        getattr(self, f"{prefix}_pck").update(xy.flatten(0, -3), kp2d.flatten(0, -3), weight.flatten(0, -2))
+        for v, metric in enumerate(getattr(self, f"{prefix}_pck_views", ())):
+            metric.update(xy[:, v], kp2d[:, v], weight[:, v])
 
     def _epoch_metrics(self, prefix: str) -> dict[str, Any]:
         """Compute, log scalars as `<prefix>/<name>`, reset; return the breakdown as python values."""
@@ -244,6 +280,11 @@ class EgoPoseStage(L.LightningModule):
                 if value.ndim == 0:
                     self.log(f"{prefix}/{name}", value.float(), sync_dist=False)
             results[kind] = to_python(values)
+            metric.reset()
+        for v, metric in enumerate(getattr(self, f"{prefix}_pck_views", ())):
+            value = metric.compute()["pck"]
+            self.log(f"{prefix}/pck_view{v}", value.float(), sync_dist=False)
+            results[f"pck_view{v}"] = value.item()
             metric.reset()
         return results
 

@@ -4,8 +4,8 @@ from __future__ import annotations
 
 import torch
 
-from ..metrics import PCK, PoseMetrics
-from ..models import HeatmapNetConfig, LifterConfig
+from ..metrics import PoseMetrics
+from ..models import HeatmapNetConfig, LifterConfig, split_views, stack_views
 from ..models.losses import LossWeights, heatmap_sse, lifting_loss
 from ..networks import load_heatmap_net, load_lifter
 from .base import EgoPoseStage, OptimConfig, StageOutput
@@ -27,6 +27,12 @@ class EndToEnd(EgoPoseStage):
     freeze_batchnorm: the heatmap network's BatchNorm layers stay in eval mode while training (running
     statistics from stage 1 are kept; their affine weights still train), as usual when fine-tuning a
     network with small batches.
+
+    lifter.views V > 1 (a stereo rig): batch["image"] (B, V, 3, S, S); the heatmap network runs on every view
+    (shared weights, heatmaps (B, V, 15, h, h)), the lifter reads them stacked (B, V x 15, h, h) and gives the
+    pose in the device frame; the 2D term sums over both views' maps of a sample (as the reconstruction does),
+    val/pck counts every view's joints, val/pck_view<v> each view's. heatmap_checkpoint may hold a mono or a
+    stereo HeatmapStage's network, lifter_checkpoint must hold a lifter of the same views.
     """
 
     monitor = ("val/mpjpe_mm", "min")
@@ -37,7 +43,7 @@ class EndToEnd(EgoPoseStage):
                  lifter_checkpoint: str | None = None, pretrained: str | None = None, lambda_2d: float = 0.007,
                  loss: LossWeights = LossWeights(), pck_threshold: float = 0.1,
                  optim: OptimConfig = OptimConfig(), heatmap_lr_scale: float = 1.0, freeze_batchnorm: bool = False):
-        super().__init__(image_size, optim)
+        super().__init__(image_size, optim, lifter.views)
         self.save_init_arguments()
         self.lambda_2d, self.loss_weights = lambda_2d, loss
         self.heatmap_lr_scale, self.freeze_batchnorm = heatmap_lr_scale, freeze_batchnorm
@@ -49,7 +55,7 @@ class EndToEnd(EgoPoseStage):
                 saved = load(path)
                 saved.check(config, image_size)
                 target.load_state_dict(saved.net.state_dict())
-        self.val_pck, self.test_pck = PCK(pck_threshold, image_size), PCK(pck_threshold, image_size)
+        self.add_pck(pck_threshold)
         self.val_pose_metrics, self.test_pose_metrics = PoseMetrics(), PoseMetrics(pa=True)
 
     def frozen_modules(self) -> list[torch.nn.Module]:
@@ -64,16 +70,18 @@ class EndToEnd(EgoPoseStage):
         return [{"params": lifter}, {"params": stage1, "lr_scale": self.heatmap_lr_scale}]
 
     def forward(self, batch: dict, reconstruct: bool = True) -> StageOutput:
-        heatmaps = self.heatmap_net(batch["image"])
-        pose, recon = self.lifter(heatmaps, reconstruct=reconstruct)
-        return StageOutput(heatmaps=heatmaps, lifter_input=heatmaps, pose3d=pose, reconstructed_heatmaps=recon)
+        heatmaps = self.heatmap_net(self.view_input(batch, "image"))
+        pose, recon = self.lifter(stack_views(heatmaps, self.views), reconstruct=reconstruct)
+        return StageOutput(heatmaps=heatmaps, lifter_input=heatmaps, pose3d=pose,
+                           reconstructed_heatmaps=None if recon is None else split_views(recon, self.views))
 
     def loss(self, batch: dict, out: StageOutput) -> tuple[torch.Tensor, dict]:
-        loss2d = heatmap_sse(out.heatmaps, batch["heatmaps"], batch["joint_weight"])
+        loss2d = heatmap_sse(*(stack_views(x, self.views) for x in (out.heatmaps, batch["heatmaps"],
+                                                                    batch["joint_weight"])))
         loss3d, parts = lifting_loss(out.pose3d, batch["pose3d"], batch["pose3d_mask"], batch["has_3d"],
                                      out.reconstructed_heatmaps, out.heatmaps.detach(), self.loss_weights)
         return self.lambda_2d * loss2d + loss3d, {"heatmap_sse": loss2d.detach(), **parts}
 
     def update_metrics(self, prefix: str, batch: dict, out: StageOutput) -> None:
-        self._update_pck(getattr(self, f"{prefix}_pck"), out.heatmaps, batch)
+        self._update_pck(prefix, out.heatmaps, batch)
         self._update_pose(getattr(self, f"{prefix}_pose_metrics"), out.pose3d, batch)

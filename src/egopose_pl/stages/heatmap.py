@@ -4,8 +4,7 @@ from __future__ import annotations
 
 import torch
 
-from ..metrics import PCK
-from ..models import HeatmapNetConfig
+from ..models import HeatmapNetConfig, stack_views
 from ..models.losses import heatmap_mse
 from .base import EgoPoseStage, OptimConfig, StageOutput
 
@@ -16,24 +15,29 @@ class HeatmapStage(EgoPoseStage):
     heatmap_net: the network's architecture; pretrained: None (Xavier init, the paper), "torchvision" or a
     local ResNet weights file for the backbone. Loss: heatmap_mse against batch["heatmaps"] weighted by
     batch["joint_weight"]. Logs val/pck, test/pck (PCK at pck_threshold x image_size px).
+
+    views: 1 (mono), or V > 1 for batches of V cameras (image (B, V, 3, S, S) -> heatmaps (B, V, 15, h, h)): the
+    one network runs on every view (shared weights), the loss and val/pck average over all views' joints,
+    val/pck_view<v> per view. Its heatmap_net serves mono and stereo lifters alike.
     """
 
     monitor = ("val/pck", "max")
     WEIGHT_SOURCES = ("pretrained",)
 
     def __init__(self, image_size: int = 368, heatmap_net: HeatmapNetConfig = HeatmapNetConfig(),
-                 pretrained: str | None = None, pck_threshold: float = 0.1, optim: OptimConfig = OptimConfig()):
-        super().__init__(image_size, optim)
+                 pretrained: str | None = None, pck_threshold: float = 0.1, optim: OptimConfig = OptimConfig(),
+                 views: int = 1):
+        super().__init__(image_size, optim, views)
         self.save_init_arguments()
         self.heatmap_net = heatmap_net.build(pretrained)
-        self.val_pck = PCK(pck_threshold, image_size)
-        self.test_pck = PCK(pck_threshold, image_size)
+        self.add_pck(pck_threshold)
 
     def forward(self, batch: dict, reconstruct: bool = True) -> StageOutput:
-        return StageOutput(heatmaps=self.heatmap_net(batch["image"]))
+        return StageOutput(heatmaps=self.heatmap_net(self.view_input(batch, "image")))
 
     def loss(self, batch: dict, out: StageOutput) -> tuple[torch.Tensor, dict]:
-        return heatmap_mse(out.heatmaps, batch["heatmaps"], batch["joint_weight"]), {}
+        return heatmap_mse(*(stack_views(x, self.views) for x in (out.heatmaps, batch["heatmaps"],
+                                                                  batch["joint_weight"]))), {}
 
     def update_metrics(self, prefix: str, batch: dict, out: StageOutput) -> None:
-        self._update_pck(getattr(self, f"{prefix}_pck"), out.heatmaps, batch)
+        self._update_pck(prefix, out.heatmaps, batch)

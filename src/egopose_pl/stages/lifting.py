@@ -8,7 +8,7 @@ from typing import Literal
 import torch
 
 from ..metrics import PoseMetrics
-from ..models import HeatmapNetConfig, LifterConfig
+from ..models import HeatmapNetConfig, LifterConfig, split_views, stack_views
 from ..models.losses import LossWeights, lifting_loss
 from ..networks import load_heatmap_net, load_lifter
 from .base import EgoPoseStage, OptimConfig, StageOutput
@@ -26,6 +26,10 @@ class LiftingStage(EgoPoseStage):
     the lifter's input. lifter_checkpoint: a checkpoint holding a lifter of the same architecture (a LiftingStage
     or EndToEnd) whose weights initialise this one, e.g. the pose-only lifter fine-tuned on stage-1 heatmaps.
     Loss: models.losses.lifting_loss with `loss` weights (the paper's by default).
+
+    lifter.views V > 1 (a stereo rig): the lifter input is per view, batch["input_heatmaps"] (B, V, 15, h, h)
+    or the frozen HeatmapNet run on each of batch["image"]'s V views (B, V, 3, S, S); the lifter reads the views
+    stacked (B, V x 15, h, h) and gives the pose in the device frame, the StageOutput maps (B, V, 15, h, h).
     """
 
     monitor = ("val/mpjpe_mm", "min")
@@ -35,7 +39,7 @@ class LiftingStage(EgoPoseStage):
                  heatmap_source: Literal["pose_only", "stage1"] = "pose_only", heatmap_checkpoint: str | None = None,
                  heatmap_net: HeatmapNetConfig | None = None, lifter_checkpoint: str | None = None,
                  loss: LossWeights = LossWeights(), optim: OptimConfig = OptimConfig()):
-        super().__init__(image_size, optim)
+        super().__init__(image_size, optim, lifter.views)
         self.save_init_arguments()
         self.reads_images = heatmap_source == "stage1"
         self.loss_weights = loss
@@ -70,22 +74,23 @@ class LiftingStage(EgoPoseStage):
         return [] if self.heatmap_net is None else [self.heatmap_net]
 
     def lifter_input(self, batch: dict) -> torch.Tensor:
-        """(B, 15, h, h): batch["input_heatmaps"] (pose_only) or the frozen net's output on batch["image"] (on a
-        CUDA device under bfloat16 autocast whatever the trainer's precision: it is not trained, float32 maps)."""
+        """(B, 15, h, h), with views > 1 (B, V, 15, h, h): batch["input_heatmaps"] (pose_only) or the frozen net's
+        output on batch["image"] (on a CUDA device under bfloat16 autocast whatever the trainer's precision: it
+        is not trained, float32 maps)."""
         if self.heatmap_net is not None:
-            image = batch["image"]
+            image = self.view_input(batch, "image")
             with torch.no_grad(), torch.autocast("cuda", torch.bfloat16, enabled=image.device.type == "cuda"):
                 return self.heatmap_net(image).float()
         if "input_heatmaps" not in batch:
             raise KeyError("LiftingStage(heatmap_source='pose_only') needs batch['input_heatmaps'] (keys: "
                            f"{sorted(batch)})")
-        return batch["input_heatmaps"]
+        return self.view_input(batch, "input_heatmaps")
 
     def forward(self, batch: dict, reconstruct: bool = True) -> StageOutput:
         x = self.lifter_input(batch)
-        pose, recon = self.lifter(x, reconstruct=reconstruct)
+        pose, recon = self.lifter(stack_views(x, self.views), reconstruct=reconstruct)
         return StageOutput(heatmaps=x if self.heatmap_net is not None else None, lifter_input=x, pose3d=pose,
-                           reconstructed_heatmaps=recon)
+                           reconstructed_heatmaps=None if recon is None else split_views(recon, self.views))
 
     def loss(self, batch: dict, out: StageOutput) -> tuple[torch.Tensor, dict]:
         return lifting_loss(out.pose3d, batch["pose3d"], batch["pose3d_mask"], batch["has_3d"],
