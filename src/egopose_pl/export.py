@@ -4,10 +4,11 @@
 checkpoint trained on stage-1 predictions (heatmap_source="stage1"), or a LiftingStage checkpoint plus
 `--heatmap-checkpoint` (a HeatmapStage checkpoint). The exported graph maps a (B, 3, S, S) float32 image,
 normalised with IMAGENET_MEAN / IMAGENET_STD, to a (B, 16, 3) pose in metres (camera frame, Neck-relative);
-the batch dimension is dynamic; an .onnx file holds its weights (one file). `--check` reloads the file
-(torch.export.load / onnxruntime) and compares it with eager PyTorch on a random image (max abs difference
-printed; exit 1 above --tolerance). Each step is a line on stderr; the last line on stdout is a JSON report
-naming the files written.
+a stereo model (a lifter of V views) takes the V views' images (B, V, 3, S, S), in the view order it was
+trained on, to the (B, 16, 3) pose in the device frame; the batch dimension is dynamic; an .onnx file holds
+its weights (one file). `--check` reloads the file (torch.export.load / onnxruntime) and compares it with
+eager PyTorch on a random image (max abs difference printed; exit 1 above --tolerance). Each step is a line
+on stderr; the last line on stdout is a JSON report naming the files written.
 """
 
 from __future__ import annotations
@@ -24,28 +25,31 @@ from torch import nn
 from .networks import inference_model
 
 
-def example_input(image_size: int, batch: int = 2, seed: int = 0) -> torch.Tensor:
-    return torch.randn(batch, 3, image_size, image_size, generator=torch.Generator().manual_seed(seed))
+def example_input(image_size: int, batch: int = 2, seed: int = 0, views: int = 1) -> torch.Tensor:
+    """A random normalised image (batch, 3, S, S), with views > 1 (batch, views, 3, S, S)."""
+    shape = (batch, 3, image_size, image_size) if views == 1 else (batch, views, 3, image_size, image_size)
+    return torch.randn(shape, generator=torch.Generator().manual_seed(seed))
 
 
 def _batch_dim():
     return torch.export.Dim("batch", min=1, max=4096)
 
 
-def export_pt2(model: nn.Module, path: str | Path, image_size: int) -> Path:
-    """torch.export the model (dynamic batch) and save the ExportedProgram to `path` (.pt2)."""
-    program = torch.export.export(model.eval(), (example_input(image_size),),
+def export_pt2(model: nn.Module, path: str | Path, image_size: int, views: int = 1) -> Path:
+    """torch.export the model (dynamic batch; `views` images a sample where views > 1) and save the
+    ExportedProgram to `path` (.pt2)."""
+    program = torch.export.export(model.eval(), (example_input(image_size, views=views),),
                                   dynamic_shapes={"image": {0: _batch_dim()}})
     torch.export.save(program, str(path))
     return Path(path)
 
 
-def export_onnx(model: nn.Module, path: str | Path, image_size: int) -> Path:
-    """torch.onnx.export (dynamo exporter, dynamic batch) to `path`, weights inside the file (one file: the paper
-    model is 201 MiB, far below protobuf's 2 GB, above which torch would write `<path>.data` beside it);
-    input "image", output "pose3d"."""
+def export_onnx(model: nn.Module, path: str | Path, image_size: int, views: int = 1) -> Path:
+    """torch.onnx.export (dynamo exporter, dynamic batch; `views` images a sample where views > 1) to `path`,
+    weights inside the file (one file: the paper model is 201 MiB, far below protobuf's 2 GB, above which torch
+    would write `<path>.data` beside it); input "image", output "pose3d"."""
     Path(f"{path}.data").unlink(missing_ok=True)  # a stale external-data file of an earlier export
-    torch.onnx.export(model.eval(), (example_input(image_size),), str(path), input_names=["image"],
+    torch.onnx.export(model.eval(), (example_input(image_size, views=views),), str(path), input_names=["image"],
                       output_names=["pose3d"], dynamic_shapes={"image": {0: _batch_dim()}}, dynamo=True,
                       external_data=False, verbose=False)
     return Path(path)
@@ -57,7 +61,8 @@ def exported_files(path: str | Path) -> list[Path]:
 
 
 def run_exported(path: str | Path, image: torch.Tensor) -> torch.Tensor:
-    """Run an exported file (.pt2 via torch.export.load, .onnx via onnxruntime on CPU) on `image`."""
+    """Run an exported file (.pt2 via torch.export.load, .onnx via onnxruntime on CPU) on `image` ((B, 3, S, S),
+    or (B, V, 3, S, S) for a stereo model) -> (B, 16, 3)."""
     path = Path(path)
     if path.suffix == ".onnx":
         import onnxruntime as ort
@@ -89,13 +94,14 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     out = Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)
-    step(f"exporting to {args.format} ({model.image_size} px input, dynamic batch)")
-    (export_pt2 if args.format == "pt2" else export_onnx)(model, out, model.image_size)
+    views = "" if model.views == 1 else f", {model.views} views"
+    step(f"exporting to {args.format} ({model.image_size} px input{views}, dynamic batch)")
+    (export_pt2 if args.format == "pt2" else export_onnx)(model, out, model.image_size, model.views)
     report = {"out": str(out), "files": [str(p) for p in exported_files(out)], "format": args.format,
-              "image_size": model.image_size}
+              "image_size": model.image_size, "views": model.views}
     if args.check:
         step(f"checking {out} against eager PyTorch")
-        image = example_input(model.image_size, batch=3, seed=1)
+        image = example_input(model.image_size, batch=3, seed=1, views=model.views)
         with torch.no_grad():
             report["max_abs_diff"] = (run_exported(out, image) - model(image)).abs().max().item()
     step("done: " + ", ".join(report["files"]))

@@ -175,15 +175,22 @@ def overlay_image(rgb: np.ndarray, kp2d: np.ndarray, pose3d: np.ndarray, height:
 def load_model(checkpoint: str | None, heatmap_checkpoint: str | None, lifter_checkpoint: str | None,
                device: str = "cpu") -> tuple[InferenceModel, dict[str, str]]:
     """The inference model of `checkpoint`, or of `lifter_checkpoint` behind `heatmap_checkpoint`, on
-    `device`, with the checkpoint names to record in poses.json."""
+    `device`, with the checkpoint names to record in poses.json. A stereo model (a lifter of several views) is
+    an InferError: each frame here is one camera's."""
     if checkpoint is not None:
         if heatmap_checkpoint or lifter_checkpoint:
             raise InferError("give --checkpoint, or --heatmap-checkpoint with --lifter-checkpoint, not both")
-        return inference_model(checkpoint).to(device), {"checkpoint": str(checkpoint)}
-    if not (heatmap_checkpoint and lifter_checkpoint):
+        model, names = inference_model(checkpoint), {"checkpoint": str(checkpoint)}
+    elif not (heatmap_checkpoint and lifter_checkpoint):
         raise InferError("give --checkpoint (EndToEnd), or both --heatmap-checkpoint and --lifter-checkpoint")
-    return (inference_model(lifter_checkpoint, heatmap_checkpoint).to(device),
-            {"heatmap_checkpoint": str(heatmap_checkpoint), "lifter_checkpoint": str(lifter_checkpoint)})
+    else:
+        model = inference_model(lifter_checkpoint, heatmap_checkpoint)
+        names = {"heatmap_checkpoint": str(heatmap_checkpoint), "lifter_checkpoint": str(lifter_checkpoint)}
+    if model.views != 1:
+        raise InferError(f"{checkpoint or lifter_checkpoint}: a stereo model ({model.views} views) reads "
+                         f"{model.views} images a frame; egopose infer reads one camera's frames (egopose export "
+                         "gives a model of (B, V, 3, S, S) images)")
+    return model.to(device), names
 
 
 def infer(inputs: list[str], out_dir: str | Path, model: InferenceModel, camera: Camera, camera_desc: str = "",

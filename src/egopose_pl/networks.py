@@ -11,6 +11,7 @@ from which the heatmap side follows (data.heatmaps.heatmap_size_for).
 from __future__ import annotations
 
 import copy
+import dataclasses
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -19,7 +20,7 @@ from torch import nn
 
 from .checkpoints import load_checkpoint, saved_stage
 from .data.heatmaps import HeatmapCodec
-from .models import HeatmapNetConfig, LifterConfig
+from .models import HeatmapNetConfig, LifterConfig, check_views, stack_views
 
 
 @dataclass
@@ -32,10 +33,16 @@ class SavedNetwork:
     path: Path
 
     def check(self, config, image_size: int) -> None:
-        """ValueError naming the file when its architecture or input size differs from the ones given."""
-        saved = {"config": self.config, "image_size": self.image_size}
-        wanted = {"config": config, "image_size": image_size}
-        diff = [f"{k}: checkpoint {saved[k]} vs {wanted[k]}" for k in saved if saved[k] != wanted[k]]
+        """ValueError naming the file when its architecture or input size differs from the ones given, each
+        differing config field with both values (e.g. "views: checkpoint 2 vs 1", a stereo lifter asked for
+        as a mono one)."""
+        saved, wanted = {"image_size": self.image_size}, {"image_size": image_size}
+        if type(config) is type(self.config):
+            saved.update(dataclasses.asdict(self.config))
+            wanted.update(dataclasses.asdict(config))
+        else:
+            saved["config"], wanted["config"] = self.config, config
+        diff = [f"{k}: checkpoint {saved[k]!r} vs {wanted[k]!r}" for k in saved if saved[k] != wanted[k]]
         if diff:
             raise ValueError(f"{self.path}: architecture differs from the one asked for ({'; '.join(diff)})")
 
@@ -72,18 +79,21 @@ def load_lifter(path: str | Path) -> SavedNetwork:
 
 
 class InferenceModel(nn.Module):
-    """(B, 3, S, S) normalised image -> (B, 16, 3) pose (m, Neck-relative, camera frame).
+    """(B, 3, S, S) normalised image -> (B, 16, 3) pose (m, Neck-relative, camera frame); with views V > 1 (a
+    lifter of V views) (B, V, 3, S, S), the heatmap net run on each view -> (B, 16, 3) in the device frame.
 
     Holds the heatmap net, the lifter's encoder and pose decoder only (the heatmap decoder is dropped: it
-    does not affect the pose). `predict` also returns the (B, 15, h, h) heatmaps the pose was lifted from.
+    does not affect the pose). `predict` also returns the (B, 15, h, h) (per view (B, V, 15, h, h)) heatmaps
+    the pose was lifted from.
     """
 
-    def __init__(self, heatmap_net: nn.Module, lifter: nn.Module, image_size: int):
+    def __init__(self, heatmap_net: nn.Module, lifter: nn.Module, image_size: int, views: int = 1):
         super().__init__()
         self.heatmap_net = heatmap_net
         self.lifter = copy.deepcopy(lifter)
         self.lifter.heatmap_decoder = None
         self.codec = HeatmapCodec(image_size)
+        self.views = views
         self.eval()
 
     @property
@@ -91,9 +101,10 @@ class InferenceModel(nn.Module):
         return self.codec.image_size
 
     def predict(self, image: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """(B, 3, S, S) -> heatmaps (B, 15, h, h), pose (B, 16, 3)."""
-        heatmaps = self.heatmap_net(image)
-        pose, _ = self.lifter(heatmaps, reconstruct=False)
+        """(B, 3, S, S) -> heatmaps (B, 15, h, h), pose (B, 16, 3); views > 1: (B, V, 3, S, S) -> heatmaps
+        (B, V, 15, h, h), pose (B, 16, 3). InputError naming the shapes for an image of another layout."""
+        heatmaps = self.heatmap_net(check_views(image, self.views, f"InferenceModel(views={self.views}) image"))
+        pose, _ = self.lifter(stack_views(heatmaps, self.views), reconstruct=False)
         return heatmaps, pose
 
     def forward(self, image: torch.Tensor) -> torch.Tensor:
@@ -102,7 +113,8 @@ class InferenceModel(nn.Module):
 
 def inference_model(checkpoint: str | Path, heatmap_checkpoint: str | Path | None = None) -> InferenceModel:
     """The lifter of `checkpoint` behind the heatmap net of `heatmap_checkpoint`, or of `checkpoint` itself
-    when it holds one (EndToEnd, stage-1-input LiftingStage). Eval mode, on CPU."""
+    when it holds one (EndToEnd, stage-1-input LiftingStage); it reads as many views as the lifter (any
+    heatmap net runs on each). Eval mode, on CPU."""
     lifter = load_lifter(checkpoint)
     try:
         heatmap = load_heatmap_net(heatmap_checkpoint or checkpoint)
@@ -115,4 +127,4 @@ def inference_model(checkpoint: str | Path, heatmap_checkpoint: str | Path | Non
     if lifter_heatmaps != net_heatmaps:
         raise ValueError(f"{heatmap.path} makes {net_heatmaps}px heatmaps but {lifter.path} reads "
                          f"{lifter_heatmaps}px ones")
-    return InferenceModel(heatmap.net, lifter.net, heatmap.image_size)
+    return InferenceModel(heatmap.net, lifter.net, heatmap.image_size, lifter.config.views)
