@@ -366,3 +366,23 @@ def test_infer_refuses_a_stereo_model(stereo_e2e):
 
     with pytest.raises(InferError, match=r"e2e\.ckpt: a stereo model \(2 views\).*one camera"):
         load_model(str(stereo_e2e), None, None)
+
+
+def test_stereo_cpu_config_layers_two_views_over_the_mono_one(tmp_path):
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    import yaml
+
+    conf = Path(__file__).resolve().parents[1] / "conf"
+    cmd = [sys.executable, "-m", "egopose_pl", "fit", "--config", str(conf / "lifting_cpu.yaml"), "--config",
+           str(conf / "lifting_stereo_cpu.yaml"), "--config", str(conf / "data" / "synthetic_pose.yaml"),
+           "--shards_root", str(tmp_path), "--print_config"]
+    proc = subprocess.run(cmd, cwd=tmp_path, capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    cfg = yaml.safe_load(proc.stdout)
+    model = cfg["model"]
+    assert model["class_path"] == "egopose_pl.stages.LiftingStage" and model["init_args"]["lifter"]["views"] == 2
+    assert model["init_args"]["lifter"]["kind"] == "dual" and model["init_args"]["heatmap_source"] == "pose_only"
+    assert [c["class_path"] for c in cfg["trainer"]["callbacks"]] == ["egopose_pl.callbacks.PoseFigureLogger"]
