@@ -259,8 +259,9 @@ class ResultsReport(pl.Callback):
 class PosePredictionWriter(BasePredictionWriter):
     """`egopose predict`: collect the stage's predict_step outputs and write, per rank,
     `<out_dir or log dir>/predictions.npz` (`predictions_rank<r>.npz` with several ranks): keys (N,),
-    pose3d (N, 16, 3) m Neck-relative camera frame (3D stages), kp2d (N, 15, 3) x, y in model-input px and
-    the heatmap peak (heatmap stages), joints / heatmap_joints names; prints the path and sample count."""
+    pose3d (N, 16, 3) m Neck-relative camera frame (3D stages; a stereo stage's device frame), kp2d (N, 15, 3)
+    x, y in model-input px and the heatmap peak (heatmap stages; per view (N, V, 15, 3) for a stage of V
+    views), joints / heatmap_joints names; prints the path and sample count."""
 
     def __init__(self, out_dir: str | None = None):
         super().__init__(write_interval="batch")
