@@ -126,8 +126,10 @@ def test_lifters_read_both_views_stacked():
     assert LifterConfig("dual", hidden=64, views=V).build(H).heatmap_decoder[-1].out_channels == V * 15
     assert LifterConfig("coordinate", views=V).build(H).net[0].in_features == V * 15 * 2
     assert LifterConfig().channels == 15 and LifterConfig(views=3).channels == 45
-    with pytest.raises(ValueError, match="views must be a positive integer, got 0"):
+    with pytest.raises(ValueError, match="lifter views must be a positive integer, got 0"):
         LifterConfig(views=0).build(H)
+    with pytest.raises(ValueError, match="HeatmapStage views must be a positive integer, got 0"):
+        small(HeatmapStage, views=0)
 
 
 def test_one_heatmap_net_shared_by_the_views():

@@ -44,9 +44,15 @@ class LifterConfig:
     def build(self, heatmap_size: int) -> nn.Module:
         if self.kind not in LIFTERS:
             raise ValueError(f"lifter kind must be one of {sorted(LIFTERS)}, got {self.kind!r}")
-        if not (isinstance(self.views, int) and self.views >= 1):
-            raise ValueError(f"lifter views must be a positive integer, got {self.views!r}")
+        check_view_count(self.views, "lifter")
         return LIFTERS[self.kind](heatmap_size, self)
+
+
+def check_view_count(views: object, owner: str) -> int:
+    """views, a positive int (cameras per sample) -> itself; else ValueError naming `owner`."""
+    if isinstance(views, bool) or not isinstance(views, int) or views < 1:
+        raise ValueError(f"{owner} views must be a positive integer, got {views!r}")
+    return views
 
 
 def check_views(x: torch.Tensor, views: int, name: str) -> torch.Tensor:
@@ -79,4 +85,4 @@ LIFTERS: dict[str, Callable[[int, LifterConfig], nn.Module]] = {
 }
 
 __all__ = ["HeatmapNet", "HeatmapNetConfig", "DualBranchLifter", "CoordinateLifter", "LifterConfig", "LIFTERS",
-           "check_views", "split_views", "stack_views"]
+           "check_view_count", "check_views", "split_views", "stack_views"]

@@ -33,7 +33,7 @@ from ..data.batch import normalise_images
 from ..data.heatmaps import HeatmapCodec
 from ..errors import InputError
 from ..metrics import PCK, LossMeans, PoseMetrics, to_python
-from ..models import check_views
+from ..models import check_view_count, check_views
 from ..models.losses import LOSS_NAMES
 
 
@@ -125,10 +125,8 @@ class EgoPoseStage(L.LightningModule):
 
     def __init__(self, image_size: int, optim: OptimConfig, views: int = 1):
         super().__init__()
-        if not (isinstance(views, int) and views >= 1):
-            raise ValueError(f"views must be a positive integer, got {views!r}")
         self.codec = HeatmapCodec(image_size)
-        self.views = views
+        self.views = check_view_count(views, type(self).__name__)
         self.optim = optim
         self.last_test_results: dict[str, Any] = {}
         self.val_losses, self.test_losses = LossMeans(LOSS_NAMES), LossMeans(LOSS_NAMES)
