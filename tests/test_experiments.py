@@ -1,4 +1,4 @@
-"""`egopose experiment table2 / mixing --quick` end to end through the real CLI: every arm over every seed in
+"""`egopose experiment table2 / mixing / stereo --quick` end to end through the real CLI: every arm over every seed in
 results.json, the report with its paired claims and figures, and a rerun that skips every finished run."""
 
 import json
@@ -8,7 +8,7 @@ import pytest
 import torch
 from test_cli import egopose, ok
 
-from egopose_pl.experiments import LAMBDA_HM_SWEEP, LIFTER_NAMES, MIXING_ARMS
+from egopose_pl.experiments import BODY_PARTS, LAMBDA_HM_SWEEP, LIFTER_NAMES, MIXING_ARMS, STEREO_ARMS
 
 
 @pytest.mark.slow
@@ -70,6 +70,32 @@ def test_mixing_quick_writes_every_arm_and_seed(tmp_path):
     report = (out / "report.md").read_text()
     assert "## Paired differences" in report
     assert (out / "figures" / "mixing_mpjpe.png").is_file() and (out / "figures" / "mixing_pck.png").is_file()
+
+
+@pytest.mark.slow
+def test_stereo_quick_writes_every_arm_seed_and_body_part(tmp_path):
+    out = tmp_path / "stereo"
+    proc = ok(egopose("experiment", "stereo", "--quick", "--out", str(out), cwd=tmp_path, timeout=900))
+    runs = 2 * len(STEREO_ARMS)
+    assert f"[stereo] {runs}/{runs} " in proc.stdout
+    results = json.loads((out / "results.json").read_text())
+    assert set(results["arms"]) == set(STEREO_ARMS) and set(results["body_parts_mm"]) == set(BODY_PARTS)
+    for arm, per_seed in results["arms"].items():
+        assert sorted(per_seed) == ["0", "1"], arm
+        assert all(math.isfinite(r["mpjpe_mm"]) and r["samples"] > 0 for r in per_seed.values()), arm
+    samples = {arm: per_seed["0"]["samples"] for arm, per_seed in results["arms"].items()}
+    assert len(set(samples.values())) == 1, samples  # every arm tested on the same frames
+    # the two-view arm's lifter reads both views' maps, the mono arms' one view's
+    lifters = {folder: torch.load(out / "seed0" / folder / "checkpoints" / "last.ckpt", weights_only=True)
+               for folder in ("left", "right", "stereo")}
+    first = {k: v["state_dict"]["lifter.encoder.0.weight"].shape[1] for k, v in lifters.items()}
+    assert first == {"left": 15, "right": 15, "stereo": 30}
+    assert len({v["global_step"] for v in lifters.values()}) == 1  # equal steps
+    claims = {(c["metric"], c["a"], c["b"]) for c in results["claims"]}
+    assert ("MPJPE", "stereo, both views", "mono, left view") in claims
+    assert ("MPJPE, hands", "stereo, both views", "mono, right view") in claims
+    report = (out / "report.md").read_text()
+    assert "## Paired differences" in report and (out / "figures" / "stereo.png").is_file()
 
 
 def test_same_size_refuses_to_resume_another_size(tmp_path):

@@ -382,3 +382,40 @@ def test_a_bad_sample_of_a_stereo_run_is_skipped_in_training_and_named_in_valida
     assert set(keys) == {"good0", "good1"} and dm.skipped["ue"] >= 1
     with pytest.raises(S.SampleError, match=rf"{case}/train-000000\.tar: sample '{case}': {BAD[case][1]}"):
         list(dm.val_dataloader())
+
+
+# -- one view of a stereo source as mono samples -----------------------------------------------------------
+def test_one_view_is_the_mono_sample_of_that_camera():
+    st = stereo_sample("st0", 3)
+    st.pelvis3d = st.pose3d[ROOT_IDX] + np.float32([0.0, 0.5, 0.0])
+    for name in VIEWS:
+        mono = st.one_view(name)
+        to_camera = np.linalg.inv(st.extrinsics[name])
+        assert mono.views == {} and "views" not in mono.meta and mono.meta["view"] == name
+        assert mono.camera == CAMERA and mono.kp2d is st.views[name].kp2d and mono.image is st.views[name].image
+        np.testing.assert_allclose(mono.pose3d, transform_points(to_camera, st.pose3d.astype(np.float64)), atol=1e-6)
+        np.testing.assert_allclose(mono.pelvis3d, transform_points(to_camera, st.pelvis3d.astype(np.float64)),
+                                   atol=1e-6)
+        uv = CAMERA.project(mono.pose3d[HEATMAP_TO_POSE].astype(np.float64))  # the view's 2D is the mono 3D's
+        np.testing.assert_allclose(uv, mono.kp2d[:, :2], atol=1e-3)
+    with pytest.raises(ValueError, match="no view 'middle'.*left, right"):
+        st.one_view("middle")
+
+
+def test_a_source_reading_one_view_gives_mono_batches_of_that_view(tmp_path):
+    shards = write_stereo(tmp_path / "ue")
+    dm = EgoPoseDataModule(test_sources=[SourceConfig("ue", [shards], view="right")], batch_size=3, num_workers=0,
+                           image_size=SIZE)
+    batches = list(dm.test_dataloader())
+    assert [k for b in batches for k in b["key"]] == [f"st{i}" for i in range(6)]
+    first = batches[0]
+    assert "views" not in first and first["image"].shape == (3, 3, SIZE, SIZE) and first["kp2d"].shape == (3, 15, 3)
+    mono = SampleTransform(HeatmapCodec(SIZE)).batch(1)
+    mono.add(stereo_sample("st0", 0).one_view("right"), SourceConfig("m", ["unused"]), 0, np.random.default_rng(0))
+    expected = mono.build()
+    for key in ("kp2d", "pose3d", "root3d", "camera", "image"):
+        torch.testing.assert_close(first[key][:1], expected[key], msg=key)
+    # a mono sample in a source that reads a view is a bad sample naming the source and the view
+    builder = SampleTransform(HeatmapCodec(SIZE)).batch(1)
+    with pytest.raises(S.SampleError, match="source 'ue' reads view 'right': no view 'right'.*mono sample"):
+        builder.add(mono_sample("m0"), SourceConfig("ue", ["unused"], view="right"), 0, np.random.default_rng(0))

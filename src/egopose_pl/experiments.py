@@ -33,6 +33,7 @@ from .errors import InputError
 from .recipes.synthetic import generate
 from .report import PAPER_TABLE2, format_table2, markdown_table, normalize_results
 from .seed_stats import VERDICT_RULE, bar_figure, fmt_mean_std, fmt_per_seed, mean_std, paired
+from .skeleton import JOINTS
 
 CONF = Path(__file__).resolve().parents[2] / "conf"
 MOCAP = Path(__file__).resolve().parents[3] / "shared" / "data" / "mocap"  # ../shared beside the checkout
@@ -432,6 +433,88 @@ def _mixing_report(out: Path, mpjpe: dict, pck: dict, results: dict, seeds: int,
     return report
 
 
+# -- stereo: one view against both ----------------------------------------------------------------------
+STEREO_ARMS = {  # arm -> the view a mono lifter reads (None: the two-view lifter reads both)
+    "mono, left view": "left", "mono, right view": "right", "stereo, both views": None,
+}
+BODY_PARTS = {  # body part -> its joints (skeleton.JOINTS)
+    "head, neck": ("Head", "Neck"), "shoulders, elbows": ("LeftArm", "RightArm", "LeftForeArm", "RightForeArm"),
+    "hands": ("LeftHand", "RightHand"), "hips, knees": ("LeftUpLeg", "RightUpLeg", "LeftLeg", "RightLeg"),
+    "feet, toes": ("LeftFoot", "RightFoot", "LeftToeBase", "RightToeBase"),
+    "wearer's left": tuple(n for n in JOINTS if n.startswith("Left")),
+    "wearer's right": tuple(n for n in JOINTS if n.startswith("Right")),
+}
+
+
+def stereo(out: Path, seeds: int = 3, subjects: int = 20, frames: int = 1000, epochs: int = 4, workers: int = 2,
+           quiet: bool = True, extra: Sequence[str] = (), command: str | None = None) -> Path:
+    """One fisheye against the glasses' two (the synthetic stereo rig, pose-only): on the same generated stereo
+    subjects (`--rig stereo --pose-only`), the dual-branch lifter (conf/lifting_cpu.yaml) reading one view as a
+    mono sample (left, or right: its 2D, the 3D in its camera frame) against the two-view lifter
+    (conf/lifting_stereo_cpu.yaml: both views' maps stacked, the 3D in the device frame). Neck-relative MPJPE
+    is rotation-invariant, so the frames compare. Same frames, steps (`epochs` x 100 of batch 32), corruption
+    and augmentation profile for every arm; seeds 0..seeds-1 vary initialisation and data order. Tested on the
+    held-apart test subjects, per body part (BODY_PARTS). Writes report.md, results.json (every arm, every
+    seed) and figures/ under `out`; rerunning skips finished runs."""
+    start = time.time()
+    same_size(out, dict(experiment="stereo", subjects=subjects, frames=frames, epochs=epochs, extra=list(extra)))
+    shards = out / "data"
+    print(f"[stereo] generating synthetic data under {shards}", flush=True)
+    generate(shards / "synthetic_stereo_pose", subjects, frames, seed=40, pose_only=True, workers=workers,
+             rig="stereo")
+    extra = [*_no_progress_bar(quiet), "--trainer.max_epochs", str(epochs), *extra]
+    root = shards / "synthetic_stereo_pose"
+    log = RunLog("stereo", seeds * len(STEREO_ARMS), out / "run_seconds.json")
+    mpjpe: dict[str, dict[int, float]] = {}
+    results: dict[str, dict[str, dict]] = {}
+    for seed in range(seeds):
+        for arm, view in STEREO_ARMS.items():
+            picked = {} if view is None else {"view": view}
+            sources = [a for split, flag in (("train", "train_sources"), ("val", "val_sources"),
+                                             ("test", "test_sources"))
+                       for a in (f"--data.{flag}", json.dumps(_sources(
+                           "synthetic_stereo_pose", root, split, **picked,
+                           **({"augmentation": "fisheye", "use_3d": True} if split == "train" else
+                              {"augmentation": "none"}))))]
+            runs = out / f"seed{seed}" / (view or "stereo")
+            # the two-view config layered over the mono one; its default_root_dir set back to the run's
+            model = [] if view is not None else ["--config", _conf("lifting_stereo_cpu.yaml"),
+                                                 "--trainer.default_root_dir", str(runs)]
+            res = log(f"seed {seed} {arm}", fit_and_test, "lifting_cpu.yaml", "data/synthetic_stereo_pose.yaml",
+                      runs, shards, *model, *sources, "--seed_everything", str(seed), "--data.seed", str(seed),
+                      *extra)
+            mpjpe.setdefault(arm, {})[seed] = res["mpjpe_mm"]
+            results.setdefault(arm, {})[str(seed)] = res
+    return _stereo_report(out, mpjpe, results, seeds, log, time.time() - start,
+                          command or f"egopose experiment stereo --out {out} --seeds {seeds}")
+
+
+def _stereo_report(out: Path, mpjpe: dict, results: dict, seeds: int, log: RunLog, seconds: float,
+                   command: str) -> Path:
+    parts = {part: {arm: {int(s): float(np.mean([r["per_joint"][j] for j in joints]))
+                          for s, r in per_seed.items()} for arm, per_seed in results.items()}
+             for part, joints in BODY_PARTS.items()}
+    left, right, both = STEREO_ARMS
+    claims = [paired(both, left, mpjpe), paired(both, right, mpjpe), paired(left, right, mpjpe)]
+    claims += [paired(both, mono, per_arm, metric=f"MPJPE, {part}") for part, per_arm in parts.items()
+               for mono in (left, right)]
+    figure = bar_figure(out / "figures" / "stereo.png", mpjpe, f"One view against two ({seeds} seeds)")
+    table = markdown_table(["arm", "MPJPE per seed", "MPJPE", *parts],
+                           [[arm, fmt_per_seed(mpjpe[arm].values()), fmt_mean_std(list(mpjpe[arm].values())),
+                             *(fmt_mean_std(list(parts[p][arm].values())) for p in parts)] for arm in mpjpe])
+    report = out / "report.md"
+    report.write_text(
+        "# One fisheye against the glasses' two (synthetic stereo rig, pose-only lifters, CPU-sized)\n\n"
+        f"`{command}`: {log.timing(seconds)}. MPJPE (mm, Neck-relative) on the test subjects, per seed and "
+        "mean +- std, per body part.\n\n" + table + "\n\n## Paired differences (per seed, a - b)\n\n"
+        + VERDICT_RULE + "\n\n" + "".join(f"- {c.line()}\n" for c in claims)
+        + f"\n![stereo]({figure.relative_to(out)})\n")
+    (out / "results.json").write_text(json.dumps({
+        "seeds": seeds, "run_minutes": sum(log.seconds.values()) / 60, "invocation_minutes": seconds / 60,
+        "arms": results, "body_parts_mm": parts, "claims": [c.as_dict() for c in claims]}, indent=1) + "\n")
+    return report
+
+
 # -- motion: what real motion buys a lifter --------------------------------------------------------------
 MOTION_ARMS = {  # arm -> training datasets (equal weights)
     "procedural": ("procedural",), "bandai": ("bandai",), "procedural + bandai": ("procedural", "bandai"),
@@ -600,17 +683,19 @@ def experiment_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="egopose experiment", description="the paper's experiments on synthetic data",
                                      formatter_class=argparse.ArgumentDefaultsHelpFormatter, epilog=(
                                          "table2 / mixing: arguments after -- go to every egopose fit / test."))
-    parser.add_argument("name", choices=["table2", "mixing", "motion"],
+    parser.add_argument("name", choices=["table2", "mixing", "motion", "stereo"],
                         help="table2: coordinate / single / dual lifter on stage-1 heatmaps, lambda_hm sweep, "
                              "depth-leak controls; mixing: 3D alone vs 3D + 2D-only samples through the images; "
-                             "motion: procedural vs real (Bandai-Namco) motion vs both vs the wide families")
+                             "motion: procedural vs real (Bandai-Namco) motion vs both vs the wide families; "
+                             "stereo: a lifter on one fisheye (left or right) vs on both views of the glasses")
     parser.add_argument("--out", default=None, help="output folder, runs/<name> when None")
     parser.add_argument("--seeds", type=int, default=3, help="seeds per arm")
     parser.add_argument("--quick", action="store_true", help="a tiny size (64 px, a few steps) for tests")
     parser.add_argument("--subjects", type=int, default=None,
                         help="None: table2 / mixing 10 rendered subjects with 3D (mixing: about 70 percent of them "
-                             "train), motion 40 pose-only subjects per dataset")
-    parser.add_argument("--frames", type=int, default=None, help="frames per subject (None: 100, motion 160)")
+                             "train), motion 40 pose-only subjects per dataset, stereo 20 pose-only stereo subjects")
+    parser.add_argument("--frames", type=int, default=None,
+                        help="frames per subject (None: 100, motion 160, stereo 1000)")
     parser.add_argument("--detector-subjects", type=int, default=8,
                         help="table2: rendered subjects the heatmap stage trains on")
     parser.add_argument("--subjects-2d", type=int, default=8,
@@ -624,7 +709,8 @@ def experiment_parser() -> argparse.ArgumentParser:
     parser.add_argument("--heatmap-epochs", type=int, default=3,
                         help="mixing: heatmap-stage epochs (x 50 steps) of the base arm, doubled in the others")
     parser.add_argument("--image-size", type=int, default=160, help="mixing: model input side (px) of every run")
-    parser.add_argument("--epochs", type=int, default=None, help="motion: training epochs per model (None: 2)")
+    parser.add_argument("--epochs", type=int, default=None,
+                        help="motion / stereo: training epochs (x 100 batches) per model (None: motion 2, stereo 4)")
     parser.add_argument("--batches", type=int, default=None, help="motion: training batches per epoch (None: 100)")
     parser.add_argument("--mocap", default=str(MOCAP), help="motion: folder holding bandai1/ and cmu/")
     return parser
@@ -640,6 +726,12 @@ def experiment_main(argv: list[str]) -> int:
                                    ("batches", a.batches)) if v is not None}
         run = functools.partial(motion, out, **{**(QUICK_MOTION if a.quick else {}), **sizes}, seeds=a.seeds,
                                 mocap=Path(a.mocap))
+    elif a.name == "stereo":
+        size = dict(seeds=a.seeds, subjects=a.subjects or 20, frames=a.frames or 1000, epochs=a.epochs or 4)
+        if a.quick:
+            size = dict(seeds=2, subjects=3, frames=16, epochs=1)
+            extra = [*QUICK_EXTRA, *extra]
+        run = functools.partial(stereo, out, **size, extra=extra)
     elif a.name == "table2":
         size = dict(seeds=a.seeds, detector_subjects=a.detector_subjects, subjects=a.subjects or 10,
                     frames=a.frames or 100, pose_subjects=a.pose_subjects, pose_frames=a.pose_frames,

@@ -131,6 +131,11 @@ class BatchBuilder:
         def fail(reason: str) -> NoReturn:
             raise SampleError(shard, sample.key, reason)
 
+        if source.view is not None:
+            try:
+                sample = sample.one_view(source.view)
+            except ValueError as e:
+                fail(f"source {source.name!r} reads view {source.view!r}: {e}")
         views = tuple(sample.meta.get("views", ()))
         if views != transform.views:
             fail(_kind_problem(views, transform.views))

@@ -49,7 +49,7 @@ import cv2
 import numpy as np
 
 from ..actions import CATEGORIES
-from ..camera import Camera, camera_from_dict
+from ..camera import Camera, camera_from_dict, transform_points
 from ..errors import InputError
 from ..skeleton import H36M_JOINTS, NUM_HEATMAP_JOINTS, NUM_JOINTS
 
@@ -150,6 +150,24 @@ class Sample:
     def extrinsics(self) -> dict[str, np.ndarray]:
         """A multi-view sample's (4, 4) camera -> device transform per view, metres ({} for a mono sample)."""
         return {name: np.array(v["extrinsics"], np.float64) for name, v in self.meta.get("views", {}).items()}
+
+    def one_view(self, name: str) -> Sample:
+        """View `name` of a multi-view sample as a mono sample: that view's image, kp2d and camera, its pose3d and
+        pelvis3d moved from the device frame into that view's camera frame (metres); meta["view"] names it.
+        ValueError naming the sample's views when it has no view `name` (or is mono)."""
+        if name not in self.views:
+            raise ValueError(f"no view {name!r} (the sample's views: {', '.join(self.views) or 'none, a mono sample'})")
+        device_to_camera = np.linalg.inv(self.extrinsics[name])
+
+        def moved(points: np.ndarray | None) -> np.ndarray | None:
+            return None if points is None else transform_points(device_to_camera, points).astype(np.float32)
+
+        meta = {k: v for k, v in self.meta.items() if k != "views"}
+        meta.update(camera=self.meta["views"][name]["camera"], view=name)
+        view = self.views[name]
+        return Sample(key=self.key, kp2d=view.kp2d, meta=meta, image=view.image, pose3d=moved(self.pose3d),
+                      pose3d_mask=self.pose3d_mask, image_format=view.image_format, extra=self.extra,
+                      origin=self.origin, pelvis3d=moved(self.pelvis3d))
 
     @property
     def has_3d(self) -> bool:

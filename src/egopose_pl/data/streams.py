@@ -51,7 +51,8 @@ class SourceConfig:
     `weight`: its share of the training mix; `augmentation`: its training profile (augment.PROFILES);
     `use_3d`: whether its 3D labels are used; `lifter_input` (pose-only mode): "rendered" (detector-like
     maps from the 2D labels, corruption.py) or "stored" (the samples' heatmaps.npy, e.g. from
-    `egopose heatmaps`, moved with the labels by the augmentation)."""
+    `egopose heatmaps`, moved with the labels by the augmentation); `view`: read that one view of multi-view
+    samples as mono samples (Sample.one_view: the 3D in that camera's frame), None: the samples as stored."""
 
     name: str
     shards: list[str]
@@ -59,6 +60,7 @@ class SourceConfig:
     augmentation: ProfileName = "fisheye"
     use_3d: bool = True
     lifter_input: Literal["rendered", "stored"] = "rendered"
+    view: str | None = None
 
     def __post_init__(self):
         if self.augmentation not in PROFILES:
@@ -84,11 +86,12 @@ def source_urls(cfg: SourceConfig) -> list[str]:
 
 
 def run_views(sources: list[tuple[SourceConfig, list[str]]]) -> tuple[str, ...]:
-    """The kind of a run of (config, shard urls) sources, as each source's first sample shows: () when all are
-    mono, else the view names all of them hold (multi-view / stereo samples, `<view>.kp2d.npy`), in their json
-    `views` order (the order of the batches' view axis). InputError naming the sources when mono and multi-view
-    sources are mixed (one run reads one kind) or multi-view sources hold different views."""
-    views = {cfg.name: _first_views(urls) for cfg, urls in sources}
+    """The kind of a run of (config, shard urls) sources, as each source's first sample shows (a source with a
+    `view` is mono): () when all are mono, else the view names all of them hold (multi-view / stereo samples,
+    `<view>.kp2d.npy`), in their json `views` order (the order of the batches' view axis). InputError naming the
+    sources when mono and multi-view sources are mixed (one run reads one kind) or multi-view sources hold
+    different views."""
+    views = {cfg.name: () if cfg.view is not None else _first_views(urls) for cfg, urls in sources}
     stereo = [f"{name!r} (views {', '.join(v)})" for name, v in views.items() if v]
     if not stereo:
         return ()
