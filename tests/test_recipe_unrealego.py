@@ -270,3 +270,36 @@ def test_protocol_scores_the_written_samples_pelvis_relative(mini, tmp_path):
     want = np.linalg.norm(pred - target, axis=-1).mean() * 1000
     assert r["mpjpe_mm"] == pytest.approx(want) and r["pa_mpjpe_mm"] == pytest.approx(0, abs=1e-6)
     assert set(r["per_action"]) == {"soccer", "dancing", "jumping", "standing_with_upper_body_movement"}
+
+
+def test_evaluate_protocol_unrealego_scores_a_two_view_model(mini, tmp_path, capsys):
+    """`egopose evaluate --protocol unrealego` of a (barely trained) two-view pose-only lifter on the recipe's
+    shards: every sample scored, pelvis-relative, the predicted pelvis its hips' midpoint; the numbers equal the
+    protocol recomputed from the written predictions and the shards."""
+    from test_stereo_model import fit_and_save, make_stereo_batch, small
+
+    from egopose_pl import evaluate
+    from egopose_pl.protocols import unrealego_errors
+    from egopose_pl.stages import LiftingStage
+
+    assert run(mini, tmp_path / "o") == 0
+    samples = read_all(tmp_path / "o")
+    batch = {k: v for k, v in make_stereo_batch().items() if k != "image"}
+    _, checkpoint = fit_and_save(small(LiftingStage), tmp_path, "stereo", [batch])
+    out = tmp_path / "eval"
+    assert evaluate.main([str(checkpoint), str(tmp_path / "o"), "--out", str(out), "--protocol", "unrealego",
+                          "--accelerator", "cpu"]) == 0
+    result = json.loads((out / "unrealego.json").read_text())
+    with np.load(out / "predictions.npz") as f:
+        predicted = dict(zip(f["keys"].tolist(), f["pose3d"]))
+    keys = sorted(samples)
+    hips = [JOINTS.index("LeftUpLeg"), JOINTS.index("RightUpLeg")]
+    pred = np.stack([predicted[k] - predicted[k][hips].mean(0) for k in keys])
+    target = np.stack([samples[k].pose3d - samples[k].pelvis3d for k in keys])
+    want = unrealego_errors(pred, target, [samples[k].meta["action"] for k in keys])
+    assert result["samples"] == len(keys) and result["protocol"] == "unrealego"
+    assert result["mpjpe_mm"] == pytest.approx(want["mpjpe_mm"], rel=1e-5)
+    assert result["pa_mpjpe_mm"] == pytest.approx(want["pa_mpjpe_mm"], rel=1e-5)
+    offset = np.mean([np.linalg.norm(samples[k].pelvis3d - samples[k].pose3d[hips].mean(0)) for k in keys])
+    assert result["pelvis_offset_mm"] == pytest.approx(1000 * offset, rel=1e-5)
+    assert "UnrealEgo protocol" in (out / "unrealego.md").read_text()

@@ -14,6 +14,9 @@ mo2cap2.json and mo2cap2.md; samples without 3D or with any of the 15 joints unk
 `--protocol sceneego` is the same on the same 15 joints, per sequence (sceneego.json, sceneego.md).
 `--protocol h36m` scores Human3.6M protocols 1 and 2 against the samples' own 17 joints (pose3d_h36m.npy), per
 action (h36m.json, h36m.md).
+`--protocol unrealego` scores the UnrealEgo protocol (pelvis-relative MPJPE / PA-MPJPE on the 16 joints, per motion
+category) against the samples' pelvis3d.npy, e.g. a two-view model on data_recipes/unrealego.py shards
+(unrealego.json, unrealego.md).
 """
 
 from __future__ import annotations
@@ -109,6 +112,41 @@ def h36m_protocol(model, checkpoint: Path, urls: list[str], dm, trainer, writer,
     return result, {"predictions": writer.path, **paths}
 
 
+def unrealego_protocol(model, checkpoint: Path, urls: list[str], dm, trainer, writer,
+                       out_dir: Path) -> tuple[dict, dict[str, Path]]:
+    """Score the UnrealEgo protocol (protocols.unrealego_errors) on every sample of `urls` with all 16 joints' 3D
+    and pelvis3d.npy (data_recipes/unrealego.py; the others are counted), per motion category (`action`): both
+    poses relative to their pelvis, the predicted pelvis being the midpoint of the predicted hips (our 16 joints
+    hold none). The ground truth's pelvis lies off its hips' midpoint (UnrealEgo's mannequin): `pelvis_offset_mm`,
+    its mean distance, is an error MPJPE counts and PA-MPJPE (aligned per frame) does not. Writes unrealego.json
+    and unrealego.md."""
+    from .protocols import unrealego_errors, write_protocol_report
+    from .skeleton import JOINTS
+
+    hips = [JOINTS.index("LeftUpLeg"), JOINTS.index("RightUpLeg")]
+    pred, target, actions, offsets = [], [], [], []
+    skipped = {"no 3D or no pelvis3d": 0, "a joint unknown": 0}
+    for predicted, sample in predicted_samples(model, urls, dm, trainer, writer):
+        if sample.pose3d is None or sample.pelvis3d is None:
+            skipped["no 3D or no pelvis3d"] += 1
+            continue
+        if sample.pose3d_mask is not None and not sample.pose3d_mask.all():
+            skipped["a joint unknown"] += 1
+            continue
+        pred.append(predicted - predicted[hips].mean(0))
+        target.append(sample.pose3d - sample.pelvis3d)
+        offsets.append(float(np.linalg.norm(sample.pelvis3d - sample.pose3d[hips].mean(0))))
+        actions.append(str(sample.meta.get("action")))
+    if not pred:
+        raise ValueError(f"no sample in {' '.join(urls)} holds all 16 joints' 3D and pelvis3d.npy "
+                         f"(data_recipes/unrealego.py writes them; {skipped})")
+    result = {**unrealego_errors(np.stack(pred), np.stack(target), actions), "protocol": "unrealego",
+              "pelvis_offset_mm": 1000.0 * float(np.mean(offsets)), "skipped": skipped,
+              "checkpoint": str(checkpoint), "stage": type(model).__name__}
+    paths = write_protocol_report(result, out_dir, f"{type(model).__name__} {checkpoint.name}", "unrealego")
+    return result, {"predictions": writer.path, **paths}
+
+
 def evaluate(checkpoint: str | Path, shards: list[str], out_dir: str | Path | None = None, batch_size: int = 16,
              num_workers: int = 0, sigma: float = DEFAULT_SIGMA, official_counting: bool = False,
              accelerator: str = "auto", limit_batches: int | None = None,
@@ -117,7 +155,8 @@ def evaluate(checkpoint: str | Path, shards: list[str], out_dir: str | Path | No
     """Test the stage saved in `checkpoint` on `shards`; returns (normalised results, written paths).
     `recenter`: score each predicted pose moved onto its own Neck (default: as predicted, the Neck's error kept).
     `protocol="mo2cap2"` / `"sceneego"`: `mo2cap2_protocol` with `bone_lengths` (a reference pose or lengths;
-    None: no BA-MPJPE) and `procrustes_scale`; `"h36m"`: `h36m_protocol`; each returns its result dict.
+    None: no BA-MPJPE) and `procrustes_scale`; `"h36m"`: `h36m_protocol`; `"unrealego"`: `unrealego_protocol`;
+    each returns its result dict.
 
     Raises FileNotFoundError (a missing checkpoint or shard) and InputError (a bad checkpoint, shards holding no
     sample, a bad sample: SampleError); nothing is written then.
@@ -155,6 +194,8 @@ def evaluate(checkpoint: str | Path, shards: list[str], out_dir: str | Path | No
                          limit_predict_batches=limit_batches)
     if protocol == "h36m":
         return h36m_protocol(model, checkpoint, urls, dm, trainer, writer, out_dir)
+    if protocol == "unrealego":
+        return unrealego_protocol(model, checkpoint, urls, dm, trainer, writer, out_dir)
     if protocol in ("mo2cap2", "sceneego"):
         return mo2cap2_protocol(model, checkpoint, urls, dm, trainer, writer, out_dir, bone_lengths, procrustes_scale,
                                 protocol)
@@ -194,11 +235,14 @@ def main(argv: list[str]) -> int:
     parser.add_argument("--recenter", action="store_true",
                         help="move each predicted pose onto its own Neck before scoring (Neck error 0); default: the "
                              "prediction as output against the Neck-relative ground truth, as the paper's table")
-    parser.add_argument("--protocol", choices=("xr_egopose", "mo2cap2", "sceneego", "h36m"), default="xr_egopose",
+    parser.add_argument("--protocol", choices=("xr_egopose", "mo2cap2", "sceneego", "h36m", "unrealego"),
+                        default="xr_egopose",
                         help="mo2cap2: the 15 Mo2Cap2 joints by name, MPJPE / PA-MPJPE / BA-MPJPE per action, upper "
                              "0-6 / lower 7-14 (mo2cap2.json, mo2cap2.md); sceneego: the same per sequence "
                              "(sceneego.json, sceneego.md); h36m: Human3.6M protocol 1 (pelvis-relative MPJPE) and 2 "
-                             "(PA-MPJPE) on its 17 joints (those the model predicts), per action (h36m.json, h36m.md)")
+                             "(PA-MPJPE) on its 17 joints (those the model predicts), per action (h36m.json, h36m.md); "
+                             "unrealego: pelvis-relative MPJPE / PA-MPJPE on the 16 joints per motion category, the "
+                             "predicted pelvis the midpoint of the predicted hips (unrealego.json, unrealego.md)")
     parser.add_argument("--bone-lengths", help="mo2cap2 / sceneego: reference for BA-MPJPE, a (15, 3) Mo2Cap2 pose "
                                                "or 14 bone lengths in metres (.npy or JSON); without it no BA-MPJPE")
     parser.add_argument("--no-procrustes-scale", action="store_true",
@@ -220,7 +264,7 @@ def main(argv: list[str]) -> int:
 
     for name, shards in sets.items():
         try:
-            if args.protocol in ("xr_egopose", "h36m") and (args.bone_lengths or args.no_procrustes_scale):
+            if args.protocol in ("xr_egopose", "h36m", "unrealego") and (args.bone_lengths or args.no_procrustes_scale):
                 raise ValueError("--bone-lengths and --no-procrustes-scale belong to --protocol mo2cap2 or sceneego")
             reference = load_reference(args.bone_lengths) if args.bone_lengths else None
             out = Path(args.out) / name if name else args.out

@@ -54,7 +54,8 @@ PROTOCOL_GROUPS: dict[str, str] = {"mo2cap2": "action", "sceneego": "sequence", 
 PROTOCOL_TEXT = {"mo2cap2": "Mo2Cap2 protocol, 15 joints, mm (upper: joints 0-6, lower: 7-14).",
                  "sceneego": "SceneEgo protocol, the 15 Mo2Cap2 joints, mm (upper: joints 0-6, lower: 7-14).",
                  "h36m": "Human3.6M protocols, pelvis-relative, mm: MPJPE = protocol 1, PA-MPJPE = protocol 2.",
-                 "unrealego": "UnrealEgo protocol, 16 joints, pelvis-relative, mm, per motion category."}
+                 "unrealego": "UnrealEgo protocol, 16 joints, pelvis-relative, mm, per motion category (a model on our "
+                              "16 joints: its pelvis the midpoint of its hips)."}
 
 
 def to_mo2cap2(poses: np.ndarray) -> np.ndarray:
