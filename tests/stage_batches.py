@@ -78,3 +78,22 @@ def save_stage(model, path, batch):
     trainer.fit(model, loader([batch]))
     trainer.save_checkpoint(path, weights_only=True)
     return path
+
+
+def losses_before_after(model, batch: dict, steps: int = 15) -> tuple[float, float]:
+    """The stage's loss on `batch` before and after `steps` optimiser steps on it (the same dropout masks for
+    both measurements)."""
+
+    def fixed_loss() -> float:
+        torch.manual_seed(0)
+        with torch.no_grad():
+            return model.loss(batch, model(batch))[0].item()
+
+    opt = model.configure_optimizers()
+    before = fixed_loss()
+    for _ in range(steps):
+        opt.zero_grad()
+        loss, _ = model.loss(batch, model(batch))
+        loss.backward()
+        opt.step()
+    return before, fixed_loss()

@@ -5,7 +5,7 @@ import lightning.pytorch as pl
 import pytest
 import torch
 from lightning.pytorch.callbacks import ModelCheckpoint
-from stage_batches import loader, make_batch, one_thread  # noqa: F401 (autouse fixture)
+from stage_batches import loader, losses_before_after, make_batch, one_thread  # noqa: F401 (autouse fixture)
 
 from egopose_pl.checkpoints import STAGE_KEY, load_checkpoint
 from egopose_pl.models import HeatmapNetConfig, LifterConfig
@@ -31,26 +31,13 @@ def trainer(tmp_path, steps=2, **kw):
                       enable_model_summary=False, num_sanity_val_steps=0, default_root_dir=tmp_path, **kw)
 
 
-def fixed_loss(model, batch):
-    torch.manual_seed(0)  # same dropout masks before and after training
-    with torch.no_grad():
-        return model.loss(batch, model(batch))[0].item()
-
-
 @pytest.mark.parametrize("cls,kw", [(HeatmapStage, {}), (LiftingStage, {}), (LiftingStage, {"lifter": "single"}),
                                     (LiftingStage, {"lifter": "coordinate"}), (EndToEnd, {})])
 def test_a_few_steps_lower_the_loss(cls, kw):
     torch.manual_seed(0)
     model = small(cls, **kw).train()
-    batch = make_batch(8, S, n_3d=6)
-    opt = model.configure_optimizers()
-    before = fixed_loss(model, batch)
-    for _ in range(15):
-        opt.zero_grad()
-        loss, _ = model.loss(batch, model(batch))
-        loss.backward()
-        opt.step()
-    assert fixed_loss(model, batch) < 0.9 * before
+    before, after = losses_before_after(model, make_batch(8, S, n_3d=6))
+    assert after < 0.9 * before
 
 
 def test_forward_contract():

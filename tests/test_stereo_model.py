@@ -7,7 +7,7 @@ import json
 import lightning.pytorch as pl
 import pytest
 import torch
-from stage_batches import loader, make_batch, one_thread  # noqa: F401 (autouse fixture)
+from stage_batches import loader, losses_before_after, make_batch, one_thread  # noqa: F401 (autouse fixture)
 
 from egopose_pl import export
 from egopose_pl.checkpoints import load_checkpoint
@@ -163,26 +163,13 @@ def test_swapping_the_views_changes_the_lifted_pose(kind):
 
 
 # -- training -----------------------------------------------------------------------------------------
-def fixed_loss(model, batch):
-    torch.manual_seed(0)  # same dropout masks before and after training
-    with torch.no_grad():
-        return model.loss(batch, model(batch))[0].item()
-
-
 @pytest.mark.parametrize("cls,kw", [(HeatmapStage, {}), (LiftingStage, {}), (LiftingStage, {"lifter": "single"}),
                                     (LiftingStage, {"lifter": "coordinate"}), (EndToEnd, {})])
 def test_a_few_steps_on_stereo_batches_lower_the_loss(cls, kw):
     torch.manual_seed(0)
     model = small(cls, **kw).train()
-    batch = make_stereo_batch(8, n_3d=6)
-    opt = model.configure_optimizers()
-    before = fixed_loss(model, batch)
-    for _ in range(15):
-        opt.zero_grad()
-        loss, _ = model.loss(batch, model(batch))
-        loss.backward()
-        opt.step()
-    assert fixed_loss(model, batch) < 0.9 * before
+    before, after = losses_before_after(model, make_stereo_batch(8, n_3d=6))
+    assert after < 0.9 * before
 
 
 def test_losses_cover_both_views():
