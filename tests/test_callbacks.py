@@ -216,3 +216,29 @@ def test_warmup_ema_step_follows_the_warmed_up_decay():
     assert remaining < 1e-3  # the initial value has faded after 400 steps
     buffer = warmup_ema_step(torch.tensor([10]), torch.tensor([20]), torch.tensor(1), decay=0.99)
     assert buffer.item() == pytest.approx(10 + 10 * 9 / 11)  # integer buffers (num_batches_tracked) average too
+
+
+def test_heatmap_figure_of_a_stereo_batch_stacks_one_named_row_per_view():
+    """A stereo batch (data/batch.py: a view axis) gives one figure per sample, the views' rows stacked, each row
+    the mono figure of that view's slices."""
+    from test_stereo_model import make_stereo_batch
+
+    from egopose_pl.callbacks import PER_VIEW_KEYS, _first
+
+    batch = _first(make_stereo_batch(3), 2)
+    assert batch["views"] == ["left", "right"]
+    h = batch["heatmaps"].shape[-1]
+    g = torch.Generator().manual_seed(0)
+    out = StageOutput(heatmaps=torch.rand(2, 2, 15, h, h, generator=g), pose3d=torch.zeros(2, 16, 3),
+                      reconstructed_heatmaps=torch.rand(2, 2, 15, h, h, generator=g))
+    cb, codec = HeatmapReconstructionLogger(cell=16), HeatmapCodec(batch["image"].shape[-1])
+    images = cb.figure(batch, out, codec)
+    assert len(images) == 2
+    right = cb.figure({k: (t[:, 1] if k in PER_VIEW_KEYS else t) for k, t in batch.items() if k != "views"},
+                      StageOutput(heatmaps=out.heatmaps[:, 1], pose3d=out.pose3d,
+                                  reconstructed_heatmaps=out.reconstructed_heatmaps[:, 1]), codec)
+    rows = right[0].shape[0]
+    for stacked, mono in zip(images, right):
+        assert stacked.shape == (2 * rows + 2, mono.shape[1], 3)
+        np.testing.assert_array_equal(stacked[rows + 2 + 20:], mono[20:])  # below the view's label
+        assert not np.array_equal(stacked[20:rows], mono[20:])  # the left view's row is another

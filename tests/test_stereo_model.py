@@ -374,4 +374,5 @@ def test_stereo_cpu_config_layers_two_views_over_the_mono_one(tmp_path):
     model = cfg["model"]
     assert model["class_path"] == "egopose_pl.stages.LiftingStage" and model["init_args"]["lifter"]["views"] == 2
     assert model["init_args"]["lifter"]["kind"] == "dual" and model["init_args"]["heatmap_source"] == "pose_only"
-    assert [c["class_path"] for c in cfg["trainer"]["callbacks"]] == ["egopose_pl.callbacks.PoseFigureLogger"]
+    assert [c["class_path"] for c in cfg["trainer"]["callbacks"]] == [
+        "egopose_pl.callbacks.HeatmapReconstructionLogger", "egopose_pl.callbacks.PoseFigureLogger"]

@@ -51,14 +51,28 @@ def log_image(trainer: pl.Trainer, tag: str, image: np.ndarray, step: int) -> Pa
 
 
 def _first(batch: dict, n: int) -> dict:
-    """The first n samples of a batch, detached, on the CPU (non-tensor entries sliced when lists)."""
+    """The first n samples of a batch, detached, on the CPU (per-sample lists sliced; a stereo batch's `views`
+    names kept whole)."""
     out = {}
     for k, v in batch.items():
         if isinstance(v, torch.Tensor):
             out[k] = v[:n].detach().cpu()
         elif isinstance(v, (list, tuple)):
-            out[k] = list(v[:n])
+            out[k] = list(v if k == "views" else v[:n])
     return out
+
+
+PER_VIEW_KEYS = ("image", "heatmaps", "input_heatmaps", "joint_weight", "kp2d")  # a stereo batch's (B, V, ...) fields
+
+
+def _one_view(batch: dict, out: StageOutput, v: int) -> tuple[dict, StageOutput]:
+    """View v of a stereo batch and of its stage's output, as a mono batch and output (data/batch.py)."""
+    def maps(t: torch.Tensor | None) -> torch.Tensor | None:
+        return None if t is None else t[:, v]
+
+    mono = {k: (t[:, v] if k in PER_VIEW_KEYS else t) for k, t in batch.items() if k != "views"}
+    return mono, StageOutput(heatmaps=maps(out.heatmaps), lifter_input=maps(out.lifter_input), pose3d=out.pose3d,
+                             reconstructed_heatmaps=maps(out.reconstructed_heatmaps))
 
 
 @torch.no_grad()
@@ -124,8 +138,16 @@ class HeatmapReconstructionLogger(_FigureLogger):
         self.cell = cell
 
     def figure(self, batch: dict, out: StageOutput, codec: HeatmapCodec) -> list[np.ndarray]:
+        """Mono: one row of panels per sample; stereo (batch["views"]): one row per view, named, stacked."""
         if out.heatmaps is None and out.lifter_input is None and out.reconstructed_heatmaps is None:
             return []
+        if not batch.get("views"):
+            return self._rows(batch, out, codec)
+        rows = [self._rows(*_one_view(batch, out, v), codec) for v in range(len(batch["views"]))]
+        return [viz.tile([viz.label(row, f"view {name}") for name, row in zip(batch["views"], per_sample)], cols=1)
+                for per_sample in zip(*rows)]
+
+    def _rows(self, batch: dict, out: StageOutput, codec: HeatmapCodec) -> list[np.ndarray]:
         rendered_input = out.lifter_input if out.heatmaps is None else None
         grids = [(name, maps) for name, maps in (("GT heatmaps", batch.get("heatmaps")),
                                                  ("stage-1 heatmaps", out.heatmaps),
