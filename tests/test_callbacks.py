@@ -223,7 +223,8 @@ def test_heatmap_figure_of_a_stereo_batch_stacks_one_named_row_per_view():
     the mono figure of that view's slices."""
     from test_stereo_model import make_stereo_batch
 
-    from egopose_pl.callbacks import PER_VIEW_KEYS, _first
+    from egopose_pl.callbacks import _first
+    from egopose_pl.data.batch import PER_VIEW_FIELDS
 
     batch = _first(make_stereo_batch(3), 2)
     assert batch["views"] == ["left", "right"]
@@ -234,7 +235,7 @@ def test_heatmap_figure_of_a_stereo_batch_stacks_one_named_row_per_view():
     cb, codec = HeatmapReconstructionLogger(cell=16), HeatmapCodec(batch["image"].shape[-1])
     images = cb.figure(batch, out, codec)
     assert len(images) == 2
-    right = cb.figure({k: (t[:, 1] if k in PER_VIEW_KEYS else t) for k, t in batch.items() if k != "views"},
+    right = cb.figure({k: (t[:, 1] if k in PER_VIEW_FIELDS else t) for k, t in batch.items() if k != "views"},
                       StageOutput(heatmaps=out.heatmaps[:, 1], pose3d=out.pose3d,
                                   reconstructed_heatmaps=out.reconstructed_heatmaps[:, 1]), codec)
     rows = right[0].shape[0]

@@ -21,6 +21,7 @@ from lightning.pytorch.loggers import CSVLogger, TensorBoardLogger
 from lightning.pytorch.utilities import rank_zero_warn
 
 from . import viz
+from .data.batch import PER_VIEW_FIELDS
 from .data.heatmaps import HeatmapCodec
 from .report import write_report
 from .skeleton import HEATMAP_JOINTS, JOINTS
@@ -62,15 +63,12 @@ def _first(batch: dict, n: int) -> dict:
     return out
 
 
-PER_VIEW_KEYS = ("image", "heatmaps", "input_heatmaps", "joint_weight", "kp2d")  # a stereo batch's (B, V, ...) fields
-
-
 def _one_view(batch: dict, out: StageOutput, v: int) -> tuple[dict, StageOutput]:
     """View v of a stereo batch and of its stage's output, as a mono batch and output (data/batch.py)."""
     def maps(t: torch.Tensor | None) -> torch.Tensor | None:
         return None if t is None else t[:, v]
 
-    mono = {k: (t[:, v] if k in PER_VIEW_KEYS else t) for k, t in batch.items() if k != "views"}
+    mono = {k: (t[:, v] if k in PER_VIEW_FIELDS else t) for k, t in batch.items() if k != "views"}
     return mono, StageOutput(heatmaps=maps(out.heatmaps), lifter_input=maps(out.lifter_input), pose3d=out.pose3d,
                              reconstructed_heatmaps=maps(out.reconstructed_heatmaps))
 

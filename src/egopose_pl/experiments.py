@@ -469,20 +469,17 @@ def stereo(out: Path, seeds: int = 3, subjects: int = 20, frames: int = 1000, ep
     results: dict[str, dict[str, dict]] = {}
     for seed in range(seeds):
         for arm, view in STEREO_ARMS.items():
-            picked = {} if view is None else {"view": view}
-            sources = [a for split, flag in (("train", "train_sources"), ("val", "val_sources"),
-                                             ("test", "test_sources"))
-                       for a in (f"--data.{flag}", json.dumps(_sources(
-                           "synthetic_stereo_pose", root, split, **picked,
-                           **({"augmentation": "fisheye", "use_3d": True} if split == "train" else
-                              {"augmentation": "none"}))))]
             runs = out / f"seed{seed}" / (view or "stereo")
-            # the two-view config layered over the mono one; its default_root_dir set back to the run's
-            model = [] if view is not None else ["--config", _conf("lifting_stereo_cpu.yaml"),
-                                                 "--trainer.default_root_dir", str(runs)]
+            if view is None:  # the two-view config layered over the mono one, its default_root_dir set back
+                args = ["--config", _conf("lifting_stereo_cpu.yaml"), "--trainer.default_root_dir", str(runs)]
+            else:  # the data config's sources, each reading that one view
+                args = []
+                for split in ("train", "val", "test"):
+                    kind = {"augmentation": "fisheye", "use_3d": True} if split == "train" else {"augmentation": "none"}
+                    args += [f"--data.{split}_sources",
+                             json.dumps(_sources("synthetic_stereo_pose", root, split, view=view, **kind))]
             res = log(f"seed {seed} {arm}", fit_and_test, "lifting_cpu.yaml", "data/synthetic_stereo_pose.yaml",
-                      runs, shards, *model, *sources, "--seed_everything", str(seed), "--data.seed", str(seed),
-                      *extra)
+                      runs, shards, *args, "--seed_everything", str(seed), "--data.seed", str(seed), *extra)
             mpjpe.setdefault(arm, {})[seed] = res["mpjpe_mm"]
             results.setdefault(arm, {})[str(seed)] = res
     return _stereo_report(out, mpjpe, results, seeds, log, time.time() - start,

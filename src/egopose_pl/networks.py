@@ -20,7 +20,7 @@ from torch import nn
 
 from .checkpoints import load_checkpoint, saved_stage
 from .data.heatmaps import HeatmapCodec
-from .models import HeatmapNetConfig, LifterConfig, check_views, stack_views
+from .models import HeatmapNetConfig, LifterConfig, check_views, lift_views
 
 
 @dataclass
@@ -104,7 +104,7 @@ class InferenceModel(nn.Module):
         """(B, 3, S, S) -> heatmaps (B, 15, h, h), pose (B, 16, 3); views > 1: (B, V, 3, S, S) -> heatmaps
         (B, V, 15, h, h), pose (B, 16, 3). InputError naming the shapes for an image of another layout."""
         heatmaps = self.heatmap_net(check_views(image, self.views, f"InferenceModel(views={self.views}) image"))
-        pose, _ = self.lifter(stack_views(heatmaps, self.views), reconstruct=False)
+        pose, _ = lift_views(self.lifter, heatmaps, self.views, reconstruct=False)
         return heatmaps, pose
 
     def forward(self, image: torch.Tensor) -> torch.Tensor:

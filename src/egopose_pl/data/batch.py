@@ -28,6 +28,10 @@ import torch
 
 from ..constants import device_constant
 
+# a multi-view batch's fields with a view axis after the batch axis (the docstring above)
+PER_VIEW_FIELDS = ("image", "heatmaps", "input_heatmaps", "joint_weight", "kp2d", "camera_model", "camera",
+                   "extrinsics")
+
 # Camera parameters in one fixed-width vector so fisheye and pinhole samples collate together.
 CAMERA_MODEL_IDS = {"kannala_brandt": 0, "equidistant": 1, "pinhole": 2, "ocam": 3}
 # kannala_brandt / equidistant: fx fy cx cy k1 k2 k3 k4; pinhole: fx fy cx cy k0 k1 k2 p0 p1 (last slot);

@@ -76,6 +76,14 @@ def split_views(x: torch.Tensor, views: int) -> torch.Tensor:
     return x if views == 1 else x.unflatten(1, (views, -1))
 
 
+def lift_views(lifter: nn.Module, maps: torch.Tensor, views: int,
+               reconstruct: bool = True) -> tuple[torch.Tensor, torch.Tensor | None]:
+    """A lifter of `views` cameras on per-view maps (B, K, h, h) mono or (B, V, K, h, h): the pose (B, J, 3) and
+    the reconstruction in the maps' layout (None when the lifter has no second branch or reconstruct is False)."""
+    pose, recon = lifter(stack_views(maps, views), reconstruct=reconstruct)
+    return pose, None if recon is None else split_views(recon, views)
+
+
 LIFTERS: dict[str, Callable[[int, LifterConfig], nn.Module]] = {
     "dual": lambda size, c: DualBranchLifter(size, c.latent_dim, hidden=c.hidden, pose_hidden=c.pose_hidden,
                                              num_heatmap_joints=c.channels),
@@ -85,4 +93,4 @@ LIFTERS: dict[str, Callable[[int, LifterConfig], nn.Module]] = {
 }
 
 __all__ = ["HeatmapNet", "HeatmapNetConfig", "DualBranchLifter", "CoordinateLifter", "LifterConfig", "LIFTERS",
-           "check_view_count", "check_views", "split_views", "stack_views"]
+           "check_view_count", "check_views", "lift_views", "split_views", "stack_views"]

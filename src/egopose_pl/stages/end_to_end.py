@@ -5,7 +5,7 @@ from __future__ import annotations
 import torch
 
 from ..metrics import PoseMetrics
-from ..models import HeatmapNetConfig, LifterConfig, split_views, stack_views
+from ..models import HeatmapNetConfig, LifterConfig, lift_views, stack_views
 from ..models.losses import LossWeights, heatmap_sse, lifting_loss
 from ..networks import load_heatmap_net, load_lifter
 from .base import EgoPoseStage, OptimConfig, StageOutput
@@ -71,9 +71,9 @@ class EndToEnd(EgoPoseStage):
 
     def forward(self, batch: dict, reconstruct: bool = True) -> StageOutput:
         heatmaps = self.heatmap_net(self.view_input(batch, "image"))
-        pose, recon = self.lifter(stack_views(heatmaps, self.views), reconstruct=reconstruct)
+        pose, recon = lift_views(self.lifter, heatmaps, self.views, reconstruct)
         return StageOutput(heatmaps=heatmaps, lifter_input=heatmaps, pose3d=pose,
-                           reconstructed_heatmaps=None if recon is None else split_views(recon, self.views))
+                           reconstructed_heatmaps=recon)
 
     def loss(self, batch: dict, out: StageOutput) -> tuple[torch.Tensor, dict]:
         loss2d = heatmap_sse(*(stack_views(x, self.views) for x in (out.heatmaps, batch["heatmaps"],

@@ -8,7 +8,7 @@ from typing import Literal
 import torch
 
 from ..metrics import PoseMetrics
-from ..models import HeatmapNetConfig, LifterConfig, split_views, stack_views
+from ..models import HeatmapNetConfig, LifterConfig, lift_views
 from ..models.losses import LossWeights, lifting_loss
 from ..networks import load_heatmap_net, load_lifter
 from .base import EgoPoseStage, OptimConfig, StageOutput
@@ -88,9 +88,9 @@ class LiftingStage(EgoPoseStage):
 
     def forward(self, batch: dict, reconstruct: bool = True) -> StageOutput:
         x = self.lifter_input(batch)
-        pose, recon = self.lifter(stack_views(x, self.views), reconstruct=reconstruct)
+        pose, recon = lift_views(self.lifter, x, self.views, reconstruct)
         return StageOutput(heatmaps=x if self.heatmap_net is not None else None, lifter_input=x, pose3d=pose,
-                           reconstructed_heatmaps=None if recon is None else split_views(recon, self.views))
+                           reconstructed_heatmaps=recon)
 
     def loss(self, batch: dict, out: StageOutput) -> tuple[torch.Tensor, dict]:
         return lifting_loss(out.pose3d, batch["pose3d"], batch["pose3d_mask"], batch["has_3d"],
