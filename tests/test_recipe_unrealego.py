@@ -303,3 +303,20 @@ def test_evaluate_protocol_unrealego_scores_a_two_view_model(mini, tmp_path, cap
     offset = np.mean([np.linalg.norm(samples[k].pelvis3d - samples[k].pose3d[hips].mean(0)) for k in keys])
     assert result["pelvis_offset_mm"] == pytest.approx(1000 * offset, rel=1e-5)
     assert "UnrealEgo protocol" in (out / "unrealego.md").read_text()
+
+
+def test_evaluate_protocol_unrealego_without_pelvis3d_is_a_named_error(tmp_path, capsys):
+    """Stereo shards whose samples hold no pelvis3d.npy: every sample counted, exit 2 naming the shards."""
+    from test_stereo_batches import write_stereo
+    from test_stereo_model import fit_and_save, make_stereo_batch, small
+
+    from egopose_pl import evaluate
+    from egopose_pl.stages import LiftingStage
+
+    shards = write_stereo(tmp_path / "st", images=False)
+    batch = {k: v for k, v in make_stereo_batch().items() if k != "image"}
+    _, checkpoint = fit_and_save(small(LiftingStage), tmp_path, "stereo", [batch])
+    assert evaluate.main([str(checkpoint), shards, "--out", str(tmp_path / "eval"), "--protocol", "unrealego",
+                          "--accelerator", "cpu"]) == 2
+    err = capsys.readouterr().err
+    assert "holds all 16 joints' 3D and pelvis3d.npy" in err and "'no 3D or no pelvis3d': 6" in err, err
