@@ -36,6 +36,8 @@ def test_table2_quick_writes_every_arm_and_seed_and_resumes(tmp_path):
     assert "## Paired differences" in report and "The paper (xR-EgoPose test set)" in report
     assert (out / "figures" / "table2.png").is_file() and "![table2](figures/table2.png)" in report
     assert f"egopose experiment table2 --quick --out {out}`: its {runs} training / test runs took" in report
+    fitted = runs - 2 * len(LIFTER_NAMES)  # the pose-only lifters' tests on stage-1 maps fit nothing
+    assert not list(out.rglob("last.ckpt")) and len(list(out.rglob("best.ckpt"))) == fitted
     ledger = json.loads((out / "run_seconds.json").read_text())
     assert len(ledger) == runs and abs(sum(ledger.values()) / 60 - results["run_minutes"]) < 1e-9
     again = ok(egopose("experiment", "table2", "--quick", "--out", str(out), cwd=tmp_path, timeout=600))
@@ -114,7 +116,9 @@ def test_run_log_keeps_each_runs_seconds_across_resumes(tmp_path, capsys):
     RESULTS = {"mpjpe_mm": 5.0, "upper_mm": 4.0, "lower_mm": 6.0, "pa_mpjpe_mm": 3.0}  # a test run's results.json
 
     def run(job, data, root, in_process):
-        root.mkdir(parents=True, exist_ok=True)
+        (root / "checkpoints").mkdir(parents=True, exist_ok=True)
+        for name in ("best.ckpt", "last.ckpt"):
+            (root / "checkpoints" / name).write_bytes(b"weights")
         (root / "results.json").write_text(json.dumps(RESULTS))
         return RESULTS
 
@@ -122,6 +126,8 @@ def test_run_log_keeps_each_runs_seconds_across_resumes(tmp_path, capsys):
     RunLog("t", 1, ledger)("a run", run, "job", "data", tmp_path / "a")
     first = json.loads(ledger.read_text())
     assert list(first) == [str(tmp_path / "a")] and "[t] 1/1 a run: 5.000" in capsys.readouterr().out
+    # a finished run keeps the best checkpoint the later steps read, not the one that only resumes it
+    assert sorted(p.name for p in (tmp_path / "a" / "checkpoints").iterdir()) == ["best.ckpt"]
     resumed = RunLog("t", 2, ledger)
     resumed("a run", run, "job", "data", tmp_path / "a")  # finished: skipped, its seconds kept
     resumed("b run", run, "job", "data", tmp_path / "b")

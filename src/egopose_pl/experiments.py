@@ -165,6 +165,14 @@ def cached(root: Path, run, *args) -> dict:
     return run(*args)
 
 
+def drop_resume_checkpoint(root: Path) -> None:
+    """Delete `root`/checkpoints/last.ckpt of a finished run that has its best.ckpt: last.ckpt only resumes an
+    unfinished run, and an experiment's tens of runs would otherwise hold twice the disk (GB at default sizes)."""
+    checkpoints = root / "checkpoints"
+    if (checkpoints / "best.ckpt").exists():
+        (checkpoints / "last.ckpt").unlink(missing_ok=True)
+
+
 class RunLog:
     """One progress line per run: `[name] i/total what: MPJPE mm or PCK (seconds)`; each run's seconds kept in
     the `ledger` JSON {run folder: seconds}, so a resumed experiment still reports what its runs cost."""
@@ -185,6 +193,7 @@ class RunLog:
         results = normalize_results(cached(args[2], timed, *args))
         elapsed = time.time() - start
         if ran:
+            drop_resume_checkpoint(Path(args[2]))
             self.seconds[str(args[2])] = elapsed
             self.ledger.parent.mkdir(parents=True, exist_ok=True)
             self.ledger.write_text(json.dumps(self.seconds, indent=1) + "\n")
