@@ -16,7 +16,13 @@ import pytest
 import torch
 from test_bad_input import write_tar
 
-from egopose_pl.camera import Equidistant, bisector_reflection, synthetic_equidistant_camera, transform_points
+from egopose_pl.camera import (
+    Equidistant,
+    bisector_reflection,
+    synthetic_equidistant_camera,
+    to_camera_frame,
+    transform_points,
+)
 from egopose_pl.data import sample as S
 from egopose_pl.data.augment import AugmentConfig, FisheyeAugment, RigGeometry, TopdownAugment
 from egopose_pl.data.batch import CAMERA_MODEL_IDS
@@ -259,6 +265,16 @@ def test_the_mirror_plane_bisects_the_camera_centres():
     np.testing.assert_allclose(transform_points(m, mid), mid, atol=1e-12)
     with pytest.raises(ValueError, match="coincide"):
         bisector_reflection(a, a)
+
+
+def test_to_camera_frame_undoes_the_camera_to_device_transform():
+    turn = np.array([[0.0, -1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, 1.0]])  # 90 degrees about z
+    camera_to_device = np.eye(4)
+    camera_to_device[:3, :3], camera_to_device[:3, 3] = turn, [0.06, 0.0, 0.02]
+    in_camera = np.array([[0.1, 0.2, 0.3], [0.0, 0.0, 0.0]])
+    in_device = transform_points(camera_to_device, in_camera)
+    np.testing.assert_allclose(in_device[1], [0.06, 0.0, 0.02])  # the camera centre, in the device frame
+    np.testing.assert_allclose(to_camera_frame(camera_to_device, in_device), in_camera, atol=1e-12)
 
 
 def test_a_flip_needs_two_views_and_is_a_bad_sample_otherwise():

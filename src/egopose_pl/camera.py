@@ -465,6 +465,12 @@ def transform_points(matrix: np.ndarray, points: np.ndarray) -> np.ndarray:
     return points @ matrix[:3, :3].T + matrix[:3, 3]
 
 
+def to_camera_frame(camera_to_device: np.ndarray, points: np.ndarray) -> np.ndarray:
+    """(..., 3) points of the device (rig) frame in the frame of the camera whose (4, 4) camera -> device
+    transform (a view's extrinsics) is given; metres in, metres out."""
+    return transform_points(np.linalg.inv(camera_to_device), points)
+
+
 def bisector_reflection(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     """(4, 4) reflection about the perpendicular bisector plane of the points a and b (3,) (normal along b - a,
     through their midpoint): it swaps a and b and is its own inverse (det -1). ValueError when they coincide."""

@@ -40,7 +40,7 @@ from typing import Any, Literal
 import cv2
 import numpy as np
 
-from ..camera import Camera, bisector_reflection, transform_points
+from ..camera import Camera, bisector_reflection, to_camera_frame, transform_points
 from ..skeleton import FLIP_PERM, HEATMAP_FLIP_PERM
 from .heatmaps import grid_affine
 
@@ -361,7 +361,7 @@ class RigGeometry:
         stored = {name: np.asarray(extrinsics[name], np.float64) for name in cameras}
         pose = None if pose3d is None else np.asarray(pose3d, np.float64)
         views = {name: Geometry(camera, kp2d[name],
-                                None if pose is None else transform_points(np.linalg.inv(stored[name]), pose),
+                                None if pose is None else to_camera_frame(stored[name], pose),
                                 pose3d_mask) for name, camera in cameras.items()}
         return cls(views, stored, pose3d, pose3d_mask)
 

@@ -49,7 +49,7 @@ import cv2
 import numpy as np
 
 from ..actions import CATEGORIES
-from ..camera import Camera, camera_from_dict, transform_points
+from ..camera import Camera, camera_from_dict, to_camera_frame
 from ..errors import InputError
 from ..skeleton import H36M_JOINTS, NUM_HEATMAP_JOINTS, NUM_JOINTS
 
@@ -157,10 +157,8 @@ class Sample:
         ValueError naming the sample's views when it has no view `name` (or is mono)."""
         if name not in self.views:
             raise ValueError(f"no view {name!r} (the sample's views: {', '.join(self.views) or 'none, a mono sample'})")
-        device_to_camera = np.linalg.inv(self.extrinsics[name])
-
         def moved(points: np.ndarray | None) -> np.ndarray | None:
-            return None if points is None else transform_points(device_to_camera, points).astype(np.float32)
+            return None if points is None else to_camera_frame(self.extrinsics[name], points).astype(np.float32)
 
         meta = {k: v for k, v in self.meta.items() if k != "views"}
         meta.update(camera=self.meta["views"][name]["camera"], view=name)
