@@ -42,12 +42,17 @@ def test_motion_experiment_quick(tmp_path):
     report = (out / "report.md").read_text()
     assert report.startswith("# What real motion buys a lifter")
     assert "egopose experiment motion --quick --seeds 1" in report and "Paired differences" in report
+    ledger = json.loads((out / "run_seconds.json").read_text())  # each arm's fit + evaluations, in seconds
+    assert sorted(ledger) == sorted(str(out / "runs" / a / "seed0") for a in
+                                    ("procedural", "bandai", "procedural_and_bandai", "wide_procedural"))
+    assert "its 4 training / test runs took" in report and not list(out.rglob("last.ckpt"))
     assert "| procedural + bandai |" in report and (out / "figures" / "motion.png").stat().st_size > 1000
     assert "- CMU clips: MPJPE: no difference between wide procedural and procedural" in report
     # a rerun finds every run done: no training, the same numbers
     again = _experiment(*args, cwd=tmp_path)
     assert again.returncode == 0 and "$ egopose fit" not in again.stdout and "$ egopose evaluate" not in again.stdout
-    assert json.loads((out / "results.json").read_text())["mpjpe_mm"] == results["mpjpe_mm"]
+    rerun = json.loads((out / "results.json").read_text())
+    assert rerun["mpjpe_mm"] == results["mpjpe_mm"] and rerun["run_minutes"] == results["run_minutes"]
     # the corpus must be there
     missing = _experiment("--quick", "--mocap", str(tmp_path / "nowhere"), "--out", str(tmp_path / "m2"), cwd=tmp_path)
     assert missing.returncode == 2 and "nowhere/bandai1: motion corpus not found" in missing.stderr

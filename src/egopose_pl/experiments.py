@@ -193,14 +193,18 @@ class RunLog:
         results = normalize_results(cached(args[2], timed, *args))
         elapsed = time.time() - start
         if ran:
-            drop_resume_checkpoint(Path(args[2]))
-            self.seconds[str(args[2])] = elapsed
-            self.ledger.parent.mkdir(parents=True, exist_ok=True)
-            self.ledger.write_text(json.dumps(self.seconds, indent=1) + "\n")
+            self.record(Path(args[2]), elapsed)
         self.done += 1
         value = results.get("mpjpe_mm") if results.get("mpjpe_mm") is not None else results.get("pck")
         print(f"[{self.name}] {self.done}/{self.total} {what}: {value:.3f} ({elapsed:.0f} s)", flush=True)
         return results
+
+    def record(self, root: Path, seconds: float) -> None:
+        """A run in folder `root` finished in `seconds`: into the ledger; its resume checkpoint dropped."""
+        drop_resume_checkpoint(root)
+        self.seconds[str(root)] = seconds
+        self.ledger.parent.mkdir(parents=True, exist_ok=True)
+        self.ledger.write_text(json.dumps(self.seconds, indent=1) + "\n")
 
     def timing(self, invocation_seconds: float) -> str:
         """A sentence for the report: the runs' minutes summed over every invocation, and this invocation's."""
@@ -586,11 +590,13 @@ def motion(out: Path, subjects: int = 40, frames: int = 160, epochs: int = 2, ba
               "--data.batch_size", str(batch_size), "--data.image_size", str(image_size), "--data.num_workers", "1",
               *_no_progress_bar(quiet)]
     runs = [(arm, seed) for seed in range(seeds) for arm in MOTION_ARMS]
+    log = RunLog("motion", len(runs), out / "run_seconds.json")  # its ledger and timing (motion prints its own lines)
     table: dict[str, dict[str, list[float]]] = {arm: {t: [] for t in MOTION_TESTS} for arm in MOTION_ARMS}
     for done, (arm, seed) in enumerate(runs, 1):
         root = out / "runs" / arm.replace(" + ", "_and_").replace(" ", "_") / f"seed{seed}"
         results = {t: root / "eval" / t.replace(" ", "_") / "results.json" for t in MOTION_TESTS}
         if not all(p.exists() for p in results.values()):
+            run_start = time.time()
             checkpoint = root / "checkpoints" / "best.ckpt"
             if not checkpoint.exists():
                 shutil.rmtree(root, ignore_errors=True)  # an interrupted fit starts again
@@ -605,6 +611,7 @@ def motion(out: Path, subjects: int = 40, frames: int = 160, epochs: int = 2, ba
                     "--batch-size", str(batch_size),
                     *(a for t, (d, pattern) in MOTION_TESTS.items()
                       for a in ("--set", f"{t.replace(' ', '_')}={shards / d / pattern}")))
+            log.record(root, time.time() - run_start)
         for t, path in results.items():
             table[arm][t].append(normalize_results(json.loads(path.read_text()))["mpjpe_mm"])
         elapsed = (time.time() - start) / 60
@@ -620,7 +627,8 @@ def motion(out: Path, subjects: int = 40, frames: int = 160, epochs: int = 2, ba
              for name, summary in data.items() if "motion" in summary}
     minutes = (time.time() - start) / 60
     (out / "results.json").write_text(json.dumps({
-        "config": config, "minutes": minutes, "mpjpe_mm": table, "clips": clips,
+        "config": config, "minutes": minutes, "run_minutes": sum(log.seconds.values()) / 60, "mpjpe_mm": table,
+        "clips": clips,
         "claims": {t: [c.as_dict() for c in cs] for t, cs in claims.items()}}, indent=1) + "\n")
     figure = out / "figures" / "motion.png"
     _motion_figure(figure, table)
@@ -630,7 +638,7 @@ def motion(out: Path, subjects: int = 40, frames: int = 160, epochs: int = 2, ba
         "# What real motion buys a lifter (dual-branch, pose-only, MPJPE mm)", "",
         f"`{command or f'egopose experiment motion --out {out}'}`: {subjects} subjects x {frames} frames per "
         f"dataset, {epochs} x {batches} steps of batch {batch_size} "
-        f"per model at {image_size} px, seeds 0-{seeds - 1}; {minutes:.1f} min.", "",
+        f"per model at {image_size} px, seeds 0-{seeds - 1}; {log.timing(minutes * 60)}.", "",
         f"Clips per split (train / val / test): Bandai-Namco {'/'.join(str(n) for n in clips['bandai'].values())}; "
         f"CMU: all {clips['cmu']['test']} clips, test only (never trained on).", "",
         "## Mean +- std over seeds (per seed in brackets)", "",
