@@ -1,14 +1,23 @@
 """`egopose experiment table2 / mixing / stereo --quick` end to end through the real CLI: every arm over every seed in
 results.json, the report with its paired claims and figures, and a rerun that skips every finished run."""
 
+import csv
 import json
 import math
+from pathlib import Path
 
 import pytest
 import torch
 from test_cli import egopose, ok
 
 from egopose_pl.experiments import BODY_PARTS, LAMBDA_HM_SWEEP, LIFTER_NAMES, MIXING_ARMS, STEREO_ARMS
+
+
+def fitted_steps(run: Path) -> int:
+    """Optimizer steps of a finished fit in folder `run`, from its metrics.csv (its last checkpoint is gone: an
+    experiment keeps best.ckpt only): Lightning logs the epoch-end validation at step global_step - 1."""
+    with (run / "metrics.csv").open() as f:
+        return 1 + max(int(row["step"]) for row in csv.DictReader(f) if row.get("val/loss"))
 
 
 @pytest.mark.slow
@@ -63,8 +72,7 @@ def test_mixing_quick_writes_every_arm_and_seed(tmp_path):
         for seed in per_seed.values():
             assert 0 <= seed["heatmap stage"]["pck"] <= 1 and math.isfinite(seed["end to end"]["mpjpe_mm"])
     # the doubled budget of the mixed arm and of its control: twice the heatmap-stage steps of the base arm
-    steps = {folder: torch.load(out / "seed0" / folder / "heatmap" / "checkpoints" / "last.ckpt",
-                                weights_only=True)["global_step"] for folder, _ in MIXING_ARMS.values()}
+    steps = {folder: fitted_steps(out / "seed0" / folder / "heatmap") for folder, _ in MIXING_ARMS.values()}
     assert steps["mixed"] == steps["3d_half_long"] == 2 * steps["3d_half"] > 0
     claims = {(c["metric"], c["a"], c["b"]) for c in results["claims"]}
     assert ("MPJPE", "3D half + 2D-only half", "3D half") in claims
@@ -88,11 +96,11 @@ def test_stereo_quick_writes_every_arm_seed_and_body_part(tmp_path):
     samples = {arm: per_seed["0"]["samples"] for arm, per_seed in results["arms"].items()}
     assert len(set(samples.values())) == 1, samples  # every arm tested on the same frames
     # the two-view arm's lifter reads both views' maps, the mono arms' one view's
-    lifters = {folder: torch.load(out / "seed0" / folder / "checkpoints" / "last.ckpt", weights_only=True)
+    lifters = {folder: torch.load(out / "seed0" / folder / "checkpoints" / "best.ckpt", weights_only=True)
                for folder in ("left", "right", "stereo")}
     first = {k: v["state_dict"]["lifter.encoder.0.weight"].shape[1] for k, v in lifters.items()}
     assert first == {"left": 15, "right": 15, "stereo": 30}
-    assert len({v["global_step"] for v in lifters.values()}) == 1  # equal steps
+    assert len({fitted_steps(out / "seed0" / folder) for folder in lifters}) == 1  # equal steps
     claims = {(c["metric"], c["a"], c["b"]) for c in results["claims"]}
     assert ("MPJPE", "stereo, both views", "mono, left view") in claims
     assert ("MPJPE, hands", "stereo, both views", "mono, right view") in claims

@@ -69,7 +69,7 @@ TOOL_COMMANDS = {
     "heatmaps": (_lazy("egopose_pl.stage1_heatmaps:main"), "a heatmap network's maps stored into image shards"),
     "demo": (_lazy("egopose_pl.experiments:demo_main"), "the whole method on generated synthetic data (make demo)"),
     "experiment": (_lazy("egopose_pl.experiments:experiment_main"),
-                   "table2 | mixing | motion: the experiments on synthetic (and mocap) data"),
+                   "table2 | mixing | motion | stereo: the experiments on synthetic (and mocap) data"),
 }
 
 

@@ -30,6 +30,7 @@ from typing import Sequence
 import numpy as np
 
 from .errors import InputError
+from .models.losses import LossWeights
 from .recipes.synthetic import generate
 from .report import PAPER_TABLE2, format_table2, markdown_table, normalize_results
 from .seed_stats import VERDICT_RULE, bar_figure, fmt_mean_std, fmt_per_seed, mean_std, paired
@@ -244,7 +245,7 @@ def _sources(name: str, root: Path, split: str, **kw) -> list[dict]:
 
 
 LIFTER_NAMES = {"coordinate": "Martinez-style (2D coords)", "single": "single-branch", "dual": "dual-branch"}
-LAMBDA_HM_SWEEP = (0.0, 1e-4, 1e-2)  # besides the default 1e-3 (models.losses.LossWeights)
+LAMBDA_HM_SWEEP = (0.0, 1e-4, 1e-2)  # besides the default LossWeights.lambda_hm, 1e-3
 
 
 def table2(out: Path, seeds: int = 3, detector_subjects: int = 8, subjects: int = 10, frames: int = 100,
@@ -301,8 +302,8 @@ def table2(out: Path, seeds: int = 3, detector_subjects: int = 8, subjects: int 
             record(f"{name}: pose-only, on stage-1 heatmaps", seed, log(
                 f"seed {seed} {name} pose-only on stage-1 heatmaps", test_only, "lifting_cpu.yaml",
                 "data/synthetic_stage1.yaml", runs / "pose_only_on_stage1", shards, pretrained, *lifter))
-            for lambda_hm in (1e-3, *LAMBDA_HM_SWEEP) if kind == "dual" else (None,):
-                suffix = "" if lambda_hm in (None, 1e-3) else f", lambda_hm {lambda_hm:g}"
+            for lambda_hm in (LossWeights.lambda_hm, *LAMBDA_HM_SWEEP) if kind == "dual" else (None,):
+                suffix = "" if lambda_hm in (None, LossWeights.lambda_hm) else f", lambda_hm {lambda_hm:g}"
                 weight = [] if lambda_hm is None else ["--model.init_args.loss.lambda_hm", str(lambda_hm)]
                 record(f"{name}: fine-tuned on stage-1 heatmaps{suffix}", seed, log(
                     f"seed {seed} {name} fine-tuned on stage-1 heatmaps{suffix}", fit_and_test, "lifting_cpu.yaml",
@@ -447,8 +448,12 @@ def _mixing_report(out: Path, mpjpe: dict, pck: dict, results: dict, seeds: int,
 
 
 # -- stereo: one view against both ----------------------------------------------------------------------
-STEREO_ARMS = {  # arm -> the view a mono lifter reads (None: the two-view lifter reads both)
-    "mono, left view": "left", "mono, right view": "right", "stereo, both views": None,
+STEREO_ARMS = {  # arm -> (run folder, the view a mono lifter reads (None: the two-view lifter reads both), lambda_hm)
+    "mono, left view": ("left", "left", LossWeights.lambda_hm),
+    "mono, right view": ("right", "right", LossWeights.lambda_hm),
+    "stereo, both views": ("stereo", None, LossWeights.lambda_hm),
+    # the control: the two-view reconstruction term sums twice the mono one's cells; halved, it weighs the same
+    "stereo, lambda_hm halved": ("stereo_lambda_hm_halved", None, LossWeights.lambda_hm / 2),
 }
 BODY_PARTS = {  # body part -> its joints (skeleton.JOINTS)
     "head, neck": ("Head", "Neck"), "shoulders, elbows": ("LeftArm", "RightArm", "LeftForeArm", "RightForeArm"),
@@ -464,9 +469,11 @@ def stereo(out: Path, seeds: int = 3, subjects: int = 20, frames: int = 1000, ep
     """One fisheye against the glasses' two (the synthetic stereo rig, pose-only): on the same generated stereo
     subjects (`--rig stereo --pose-only`), the dual-branch lifter (conf/lifting_cpu.yaml) reading one view as a
     mono sample (left, or right: its 2D, the 3D in its camera frame) against the two-view lifter
-    (conf/lifting_stereo_cpu.yaml: both views' maps stacked, the 3D in the device frame). Neck-relative MPJPE
-    is rotation-invariant, so the frames compare. Same frames, steps (`epochs` x 100 of batch 32), corruption
-    and augmentation profile for every arm; seeds 0..seeds-1 vary initialisation and data order. Tested on the
+    (conf/lifting_stereo_cpu.yaml: both views' maps stacked, the 3D in the device frame), and the two-view lifter
+    with lambda_hm halved (the control for its reconstruction term's doubled cells). Neck-relative MPJPE is the
+    same in any rigid frame the prediction and the truth share, so the frames compare. Same frames, steps
+    (`epochs` x 100 of batch 32), corruption and augmentation profile for every arm; seeds 0..seeds-1 vary
+    initialisation and data order. Tested on the
     held-apart test subjects, per body part (BODY_PARTS). Writes report.md, results.json (every arm, every
     seed) and figures/ under `out`; rerunning skips finished runs."""
     start = time.time()
@@ -481,8 +488,8 @@ def stereo(out: Path, seeds: int = 3, subjects: int = 20, frames: int = 1000, ep
     mpjpe: dict[str, dict[int, float]] = {}
     results: dict[str, dict[str, dict]] = {}
     for seed in range(seeds):
-        for arm, view in STEREO_ARMS.items():
-            runs = out / f"seed{seed}" / (view or "stereo")
+        for arm, (folder, view, lambda_hm) in STEREO_ARMS.items():
+            runs = out / f"seed{seed}" / folder
             if view is None:  # the two-view config layered over the mono one, its default_root_dir set back
                 args = ["--config", _conf("lifting_stereo_cpu.yaml"), "--trainer.default_root_dir", str(runs)]
             else:  # the data config's sources, each reading that one view
@@ -492,7 +499,8 @@ def stereo(out: Path, seeds: int = 3, subjects: int = 20, frames: int = 1000, ep
                     args += [f"--data.{split}_sources",
                              json.dumps(_sources("synthetic_stereo_pose", root, split, view=view, **kind))]
             res = log(f"seed {seed} {arm}", fit_and_test, "lifting_cpu.yaml", "data/synthetic_stereo_pose.yaml",
-                      runs, shards, *args, "--seed_everything", str(seed), "--data.seed", str(seed), *extra)
+                      runs, shards, *args, "--model.init_args.loss.lambda_hm", str(lambda_hm),
+                      "--seed_everything", str(seed), "--data.seed", str(seed), *extra)
             mpjpe.setdefault(arm, {})[seed] = res["mpjpe_mm"]
             results.setdefault(arm, {})[str(seed)] = res
     return _stereo_report(out, mpjpe, results, seeds, log, time.time() - start,
@@ -504,10 +512,11 @@ def _stereo_report(out: Path, mpjpe: dict, results: dict, seeds: int, log: RunLo
     parts = {part: {arm: {int(s): float(np.mean([r["per_joint"][j] for j in joints]))
                           for s, r in per_seed.items()} for arm, per_seed in results.items()}
              for part, joints in BODY_PARTS.items()}
-    left, right, both = STEREO_ARMS
-    claims = [paired(both, left, mpjpe), paired(both, right, mpjpe), paired(left, right, mpjpe)]
-    claims += [paired(both, mono, per_arm, metric=f"MPJPE, {part}") for part, per_arm in parts.items()
-               for mono in (left, right)]
+    left, right, both, control = STEREO_ARMS
+    claims = [paired(a, b, mpjpe) for a, b in ((both, left), (both, right), (left, right), (control, left),
+                                               (control, right), (control, both))]
+    claims += [paired(a, b, per_arm, metric=f"MPJPE, {part}") for part, per_arm in parts.items()
+               for a, b in ((both, left), (both, right), (control, both))]
     figure = bar_figure(out / "figures" / "stereo.png", mpjpe, f"One view against two ({seeds} seeds)")
     table = markdown_table(["arm", "MPJPE per seed", "MPJPE", *parts],
                            [[arm, fmt_per_seed(mpjpe[arm].values()), fmt_mean_std(list(mpjpe[arm].values())),
