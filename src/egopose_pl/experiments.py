@@ -452,8 +452,10 @@ STEREO_ARMS = {  # arm -> (run folder, the view a mono lifter reads (None: the t
     "mono, left view": ("left", "left", LossWeights.lambda_hm),
     "mono, right view": ("right", "right", LossWeights.lambda_hm),
     "stereo, both views": ("stereo", None, LossWeights.lambda_hm),
-    # the control: the two-view reconstruction term sums twice the mono one's cells; halved, it weighs the same
+    # the controls: the two-view reconstruction term sums twice the mono one's cells (halved, it weighs the same
+    # per sample), and the mono lifter with the same halved weight (the weight's own effect)
     "stereo, lambda_hm halved": ("stereo_lambda_hm_halved", None, LossWeights.lambda_hm / 2),
+    "mono, left view, lambda_hm halved": ("left_lambda_hm_halved", "left", LossWeights.lambda_hm / 2),
 }
 BODY_PARTS = {  # body part -> its joints (skeleton.JOINTS)
     "head, neck": ("Head", "Neck"), "shoulders, elbows": ("LeftArm", "RightArm", "LeftForeArm", "RightForeArm"),
@@ -469,13 +471,13 @@ def stereo(out: Path, seeds: int = 3, subjects: int = 20, frames: int = 1000, ep
     """One fisheye against the glasses' two (the synthetic stereo rig, pose-only): on the same generated stereo
     subjects (`--rig stereo --pose-only`), the dual-branch lifter (conf/lifting_cpu.yaml) reading one view as a
     mono sample (left, or right: its 2D, the 3D in its camera frame) against the two-view lifter
-    (conf/lifting_stereo_cpu.yaml: both views' maps stacked, the 3D in the device frame), and the two-view lifter
-    with lambda_hm halved (the control for its reconstruction term's doubled cells). Neck-relative MPJPE is the
-    same in any rigid frame the prediction and the truth share, so the frames compare. Same frames, steps
-    (`epochs` x 100 of batch 32), corruption and augmentation profile for every arm; seeds 0..seeds-1 vary
-    initialisation and data order. Tested on the
-    held-apart test subjects, per body part (BODY_PARTS). Writes report.md, results.json (every arm, every
-    seed) and figures/ under `out`; rerunning skips finished runs."""
+    (conf/lifting_stereo_cpu.yaml: both views' maps stacked, the 3D in the device frame). Controls for the
+    reconstruction term (the two-view one sums twice the cells): both the two-view and the left-view lifter with
+    lambda_hm halved, a 2 x 2 of views and weight. Neck-relative MPJPE is the same in any rigid frame the
+    prediction and the truth share, so the frames compare. Same frames, steps (`epochs` x 100 of batch 32),
+    corruption and augmentation profile for every arm; seeds 0..seeds-1 vary initialisation and data order.
+    Tested on the held-apart test subjects, per body part (BODY_PARTS). Writes report.md, results.json (every arm,
+    every seed) and figures/ under `out`; rerunning skips finished runs."""
     start = time.time()
     same_size(out, dict(experiment="stereo", subjects=subjects, frames=frames, epochs=epochs, extra=list(extra)))
     shards = out / "data"
@@ -512,11 +514,11 @@ def _stereo_report(out: Path, mpjpe: dict, results: dict, seeds: int, log: RunLo
     parts = {part: {arm: {int(s): float(np.mean([r["per_joint"][j] for j in joints]))
                           for s, r in per_seed.items()} for arm, per_seed in results.items()}
              for part, joints in BODY_PARTS.items()}
-    left, right, both, control = STEREO_ARMS
-    claims = [paired(a, b, mpjpe) for a, b in ((both, left), (both, right), (left, right), (control, left),
-                                               (control, right), (control, both))]
+    left, right, both, both_half, left_half = STEREO_ARMS
+    claims = [paired(a, b, mpjpe) for a, b in ((both, left), (both, right), (left, right), (both_half, left_half),
+                                               (both_half, both), (left_half, left), (both_half, left))]
     claims += [paired(a, b, per_arm, metric=f"MPJPE, {part}") for part, per_arm in parts.items()
-               for a, b in ((both, left), (both, right), (control, both))]
+               for a, b in ((both, left), (both, right), (both_half, left_half))]
     figure = bar_figure(out / "figures" / "stereo.png", mpjpe, f"One view against two ({seeds} seeds)")
     table = markdown_table(["arm", "MPJPE per seed", "MPJPE", *parts],
                            [[arm, fmt_per_seed(mpjpe[arm].values()), fmt_mean_std(list(mpjpe[arm].values())),
