@@ -104,6 +104,8 @@ def test_stereo_quick_writes_every_arm_seed_and_body_part(tmp_path):
     claims = {(c["metric"], c["a"], c["b"]) for c in results["claims"]}
     assert ("MPJPE", "stereo, both views", "mono, left view") in claims
     assert ("MPJPE, hands", "stereo, both views", "mono, right view") in claims
+    assert ("MPJPE", "stereo, lambda_hm halved", "mono, left view, lambda_hm halved") in claims  # the 2 x 2
+    assert ("MPJPE change", "stereo, both views, halving lambda_hm", "mono, left view, halving lambda_hm") in claims
     report = (out / "report.md").read_text()
     assert "## Paired differences" in report and (out / "figures" / "stereo.png").is_file()
 

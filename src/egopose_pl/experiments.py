@@ -517,6 +517,10 @@ def _stereo_report(out: Path, mpjpe: dict, results: dict, seeds: int, log: RunLo
     left, right, both, both_half, left_half = STEREO_ARMS
     claims = [paired(a, b, mpjpe) for a, b in ((both, left), (both, right), (left, right), (both_half, left_half),
                                                (both_half, both), (left_half, left), (both_half, left))]
+    # the interaction: does halving lambda_hm change the two-view lifter's error more than the mono one's?
+    drops = {f"{full}, halving lambda_hm": {s: mpjpe[half][s] - mpjpe[full][s] for s in mpjpe[full]}
+             for full, half in ((both, both_half), (left, left_half))}
+    claims.append(paired(*drops, drops, metric="MPJPE change"))
     claims += [paired(a, b, per_arm, metric=f"MPJPE, {part}") for part, per_arm in parts.items()
                for a, b in ((both, left), (both, right), (both_half, left_half))]
     figure = bar_figure(out / "figures" / "stereo.png", mpjpe, f"One view against two ({seeds} seeds)")
