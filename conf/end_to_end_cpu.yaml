@@ -30,13 +30,13 @@ model:
     # 40 steps gave 176.8 / 182.6 / 172.0 mm and PCK 0.72 / 0.72 / 0.77 with it, 177.7 / 166.5 / 206.5 mm and
     # PCK 0.70 / 0.82 / 0.61 without (README "The demo")
     freeze_batchnorm: true
-    optim: {lr: 1.0e-4}
+    optim: {lr: 1.0e-4, warmup_steps: 20}  # fresh Adam moments on warm-started stages
 data:
   image_size: 256
   sigma: 2.0
   batch_size: 8
   num_workers: 1
-  batches_per_epoch: 40
+  batches_per_epoch: 100
   shuffle_buffer: 200
   augment:  # 3D-supervised: no focal-length change (the lifter never sees the camera, so a zoom moves the 2D
             # while the 3D stays: an ambiguity it cannot resolve); rotation and flip keep 2D and 3D consistent

@@ -9,7 +9,6 @@ trainer:
   max_epochs: 8
   log_every_n_steps: 10
   num_sanity_val_steps: 0
-  limit_val_batches: 10
   callbacks:
     - class_path: egopose_pl.callbacks.HeatmapReconstructionLogger
       init_args: {every_n_steps: 0, num_samples: 2}

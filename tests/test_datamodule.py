@@ -17,6 +17,7 @@ from egopose_pl.data.datamodule import EgoPoseDataModule, SourceConfig
 from egopose_pl.data.heatmaps import HeatmapCodec
 from egopose_pl.data.sample import Sample, SampleError, encode
 from egopose_pl.data.streams import dist_info
+from egopose_pl.errors import InputError
 from egopose_pl.skeleton import HEATMAP_JOINTS, HEATMAP_TO_POSE, JOINTS, ROOT_IDX
 
 SMALL = dict(batch_size=4, num_workers=0, image_size=64, batches_per_epoch=3, shuffle_buffer=4)
@@ -105,6 +106,25 @@ def test_training_seeds_per_rank_and_epoch_repeat_and_resume(make_fisheye_shards
     _, (resumed,) = run(passes=1, state={"batches_drawn": 3})
     assert resumed == epoch1  # a resumed run continues the stream where the checkpoint left it
     assert dm.state_dict() == {"batches_drawn": 6}
+
+
+def test_open_shards_interleave_so_batches_mix_shards(make_fisheye_shards):
+    """Each shard stands for one subject (the synthetic recipe) or one sequence: with one shard read at a time a
+    batch holds one or two of them; with all six open, the iid expectation (8 of 48 frames drawn from 6
+    shards of 8: 4.6 distinct shards)."""
+    paths, keys = make_fisheye_shards("ego", n_shards=6, per_shard=8, size=48)
+    shard_of = {k: i // 8 for i, k in enumerate(keys)}
+
+    def distinct(open_shards):
+        dm = EgoPoseDataModule(train_sources=[SourceConfig("ego", paths)], seed=3, open_shards=open_shards,
+                               **dict(SMALL, image_size=48, pose_only=True, batch_size=8, batches_per_epoch=12,
+                                      shuffle_buffer=1))
+        return np.mean([len({shard_of[k] for k in batch["key"]}) for batch in dm.train_dataloader()])
+
+    one, six = distinct(1), distinct(6)
+    assert one <= 2.0 and six >= 0.8 * 4.6, (one, six)
+    with pytest.raises(InputError, match="open_shards"):
+        EgoPoseDataModule(train_sources=[SourceConfig("ego", paths)], open_shards=0, **SMALL).train_dataset()
 
 
 def test_ranks_draw_different_streams(make_fisheye_shards, monkeypatch):

@@ -174,3 +174,51 @@ def test_families_option(tmp_path):
                  "--families", "crawling", "dancing"]) == 0
     motions = {s.meta["motion"]: s.meta["action"] for s in _samples(tmp_path / "o", images=False)}
     assert motions == {"crawling": "crawling", "dancing": "dancing"}
+
+
+@pytest.mark.parametrize("experiment, subjects_arg", [("demo", "subjects"), ("table2", "detector_subjects")])
+def test_default_rendered_sets_hold_every_family_in_every_split(tmp_path, experiment, subjects_arg):
+    """The demo's and Table 2's rendered sets at their default sizes (read from the functions' signatures), at
+    64 px: every motion family in every split, in the samples' JSON and in summary.json alike."""
+    import inspect
+
+    from egopose_pl import experiments
+    from egopose_pl.data.synthetic.body import FAMILIES
+
+    defaults = inspect.signature(getattr(experiments, experiment)).parameters
+    subjects, frames = defaults[subjects_arg].default, defaults["frames"].default
+    summary = generate(tmp_path, subjects=subjects, frames_per_subject=frames, image_size=64, workers=2)
+    seen: dict[str, dict[str, int]] = {}
+    for s in _samples(tmp_path, images=False):
+        counts = seen.setdefault(s.meta["split"], dict.fromkeys(FAMILIES, 0))
+        counts[s.meta["motion"]] += 1
+    assert set(seen) == {"train", "val", "test"}
+    assert all(min(counts.values()) > 0 for counts in seen.values()), seen
+    assert json.loads((tmp_path / "summary.json").read_text())["frames_per_family"] == seen
+    assert summary.to_dict()["frames_per_family"] == seen
+
+
+def test_family_schedule_covers_every_family_per_subject():
+    from egopose_pl.recipes.synthetic import family_schedule
+
+    families = ["a", "b", "c", "d"]
+    schedule = family_schedule(families, 10, 90, seed=0, index=3)
+    assert sorted(f for f, _ in schedule) == families and sum(n for _, n in schedule) == 10
+    assert sorted(n for _, n in schedule) == [2, 2, 3, 3]  # near-equal lengths
+    assert family_schedule(families, 10, 90, 0, 3) == schedule  # deterministic per (seed, subject)
+    assert [f for f, _ in family_schedule(families, 10, 90, 0, 4)] != [f for f, _ in schedule] or \
+        [f for f, _ in family_schedule(families, 10, 90, 0, 5)] != [f for f, _ in schedule]  # orders differ
+    long = family_schedule(families, 1000, 90, 0, 0)  # 12 sequences of <= 90 frames: each family 3 times
+    assert len(long) == 12 and max(n for _, n in long) <= 90 and sum(n for _, n in long) == 1000
+    assert {f: sum(1 for g, _ in long if g == f) for f in families} == dict.fromkeys(families, 3)
+    assert len(family_schedule(families, 2, 90, 0, 0)) == 2  # fewer frames than families: one frame each
+
+
+def test_a_folder_of_the_old_schedule_refuses_to_resume(tmp_path):
+    generate(tmp_path, subjects=1, frames_per_subject=2, pose_only=True)
+    record = json.loads((tmp_path / "recipe.json").read_text())
+    assert record["options"]["schedule"] == "every-family-v1"
+    del record["options"]["schedule"], record["options"]["sequence_frames"]  # as a folder made before it
+    (tmp_path / "recipe.json").write_text(json.dumps(record))
+    with pytest.raises(InputError, match="schedule"):
+        generate(tmp_path, subjects=1, frames_per_subject=2, pose_only=True)

@@ -91,20 +91,23 @@ def _no_progress_bar(quiet: bool) -> list[str]:
 
 def demo(out: Path, subjects: int = 10, frames: int = 100, pose_subjects: int = 20, pose_frames: int = 1000,
          lifting_epochs: int = 4, heatmap_epochs: int = 8, finetune_epochs: int = 2, e2e_epochs: int = 1,
-         workers: int = 2, quiet: bool = False, extra: Sequence[str] = ()) -> dict[str, Path]:
+         workers: int = 2, quiet: bool = False, extra: Sequence[str] = (), seed: int = 0) -> dict[str, Path]:
     """The paper's chain on synthetic data: the lifter pre-trained pose-only -> the heatmap stage -> its
     heatmaps written over the rendered frames (`egopose heatmaps`) -> the lifter fine-tuned on them -> end to
-    end. Four 3D figures on the same rendered test frames (the lifter on label heatmaps, on stage-1 heatmaps
-    before and after fine-tuning, end to end) and PCK before / after end-to-end training. Returns the paths
-    of the report and the checkpoints. `extra`: CLI arguments appended to every `egopose fit` / `test`.
-    Rerunning into the same `out` skips the steps that finished (their results.json; delete `out` to start
-    over)."""
+    end. The lifter is fine-tuned on the stage-1 maps of a second rendered set of `subjects` (synthetic_heldout)
+    that stage 1 never trained on, so its training maps are as good as a test frame's. Four 3D figures on the
+    same rendered test frames (the lifter on label heatmaps, on stage-1 heatmaps before and after fine-tuning,
+    end to end) and PCK before / after end-to-end training. `seed`: the data's subjects (every set) and every
+    run's initialisation and order (--seed_everything, --data.seed). Returns the paths of the report and the
+    checkpoints. `extra`: CLI arguments appended to every `egopose fit` / `test`. Rerunning into the same `out`
+    skips the steps that finished (their results.json; delete `out` to start over)."""
     start = time.time()
     shards = out / "data"
     print(f"[demo] generating synthetic data under {shards}", flush=True)
-    generate(shards / "synthetic", subjects, frames, seed=0, workers=workers)
-    generate(shards / "synthetic_pose", pose_subjects, pose_frames, seed=1, pose_only=True, workers=workers)
-    extra = [*_no_progress_bar(quiet), *extra]
+    generate(shards / "synthetic", subjects, frames, seed=3 * seed, workers=workers)
+    generate(shards / "synthetic_pose", pose_subjects, pose_frames, seed=3 * seed + 1, pose_only=True, workers=workers)
+    generate(shards / "synthetic_heldout", subjects, frames, seed=3 * seed + 2, workers=workers)
+    extra = [*_no_progress_bar(quiet), "--seed_everything", str(seed), "--data.seed", str(seed), *extra]
     lifting_ckpt = out / "lifting" / "checkpoints" / "best.ckpt"
     heatmap_ckpt = out / "heatmap" / "checkpoints" / "best.ckpt"
     finetuned_ckpt = out / "lifting_finetuned" / "checkpoints" / "best.ckpt"
@@ -112,12 +115,14 @@ def demo(out: Path, subjects: int = 10, frames: int = 100, pose_subjects: int = 
            "--trainer.max_epochs", str(lifting_epochs), *extra)
     heatmap = cached(out / "heatmap", fit_and_test, "heatmap_cpu.yaml", "data/synthetic.yaml", out / "heatmap", shards,
                      "--trainer.max_epochs", str(heatmap_epochs), *extra)
-    egopose("heatmaps", str(heatmap_ckpt), str(shards / "synthetic"), "--out", str(shards / "synthetic_stage1"))
+    for folder in ("synthetic", "synthetic_heldout"):
+        egopose("heatmaps", str(heatmap_ckpt), str(shards / folder), "--out", str(shards / f"{folder}_stage1"))
     on_labels = cached(out / "lifting_on_labels", test_only, "lifting_cpu.yaml", "data/synthetic.yaml",
                        out / "lifting_on_labels", shards, lifting_ckpt, *extra)
     on_stage1 = cached(out / "lifting_on_stage1", test_only, "lifting_cpu.yaml", "data/synthetic_stage1.yaml",
                        out / "lifting_on_stage1", shards, lifting_ckpt, *extra)
-    finetuned = cached(out / "lifting_finetuned", fit_and_test, "lifting_cpu.yaml", "data/synthetic_stage1.yaml",
+    finetuned = cached(out / "lifting_finetuned", fit_and_test, "lifting_cpu.yaml",
+                       "data/synthetic_stage1_heldout.yaml",
                        out / "lifting_finetuned", shards, "--model.init_args.lifter_checkpoint", str(lifting_ckpt),
                        "--trainer.max_epochs", str(finetune_epochs), *extra)
     e2e = cached(out / "end_to_end", fit_and_test, "end_to_end_cpu.yaml", "data/synthetic.yaml", out / "end_to_end",
@@ -684,6 +689,8 @@ def demo_parser() -> argparse.ArgumentParser:
     parser.add_argument("--e2e-epochs", type=int, default=1, help="end-to-end epochs")
     parser.add_argument("--workers", type=int, default=2, help="processes generating the synthetic data")
     parser.add_argument("--quiet", action="store_true", help="no progress bars")
+    parser.add_argument("--seed", type=int, default=0,
+                        help="the generated subjects (every set) and every run's --seed_everything / --data.seed")
     return parser
 
 
@@ -692,7 +699,7 @@ def demo_main(argv: list[str]) -> int:
     cut = argv.index("--") if "--" in argv else len(argv)
     a, extra = parser.parse_args(argv[:cut]), argv[cut + 1:]
     paths = demo(Path(a.out), a.subjects, a.frames, a.pose_subjects, a.pose_frames, a.lifting_epochs,
-                 a.heatmap_epochs, a.finetune_epochs, a.e2e_epochs, a.workers, a.quiet, extra)
+                 a.heatmap_epochs, a.finetune_epochs, a.e2e_epochs, a.workers, a.quiet, extra, a.seed)
     chain = json.loads(paths["chain"].read_text())
     print("\n[demo] test MPJPE (mm) on the rendered test frames:")
     for name, value in chain["mpjpe_mm"].items():

@@ -1,8 +1,10 @@
 """Statistics over seeds for the experiments: per-arm mean +- std, paired per-seed differences with a verdict,
 and a bar figure. An arm's values are one number per seed, {seed: value}; two arms compared are paired by seed.
 
-A difference counts only when every seed moves the same way and the mean difference exceeds its standard
-deviation over seeds; otherwise it is reported as no difference (inside the spread).
+A difference counts only when both hold: every seed moves the same way with the mean difference beyond its
+standard deviation over seeds (the sign rule), and a two-sided paired t-test over the seeds gives p < ALPHA
+(its 95 % interval of the mean difference excludes 0); otherwise it is reported as no difference. The sign rule
+alone is about t > 1.7 at 3 seeds (p ~ 0.23): a 3-seed finding of it reversed at 5 seeds.
 """
 
 from __future__ import annotations
@@ -34,8 +36,26 @@ def fmt_per_seed(values: Sequence[float], digits: int = 1) -> str:
     return " / ".join(f"{v:.{digits}f}" for v in values)
 
 
-VERDICT_RULE = ("A difference counts when every seed moves the same way and the mean exceeds its std; else no "
-                "difference.")  # the rule paired() applies, stated in the reports
+ALPHA = 0.05  # the paired t-test's level
+VERDICT_RULE = ("A difference counts when every seed moves the same way, the mean exceeds its std, and a paired "
+                f"t-test over the seeds gives p < {ALPHA} (95 % CI excluding 0); else no difference.")  # paired()'s rule
+
+
+def t_interval(differences: Sequence[float], level: float = 0.95) -> tuple[float, float, float]:
+    """Two-sided one-sample t-test of the mean of `differences` against 0: (p, CI low, CI high) at `level`;
+    (1, -inf, inf) with fewer than 2 values, (0, mean, mean) when all are equal and non-zero."""
+    from scipy import stats
+
+    n = len(differences)
+    mean, std = mean_std(differences) if n else (0.0, 0.0)
+    if n < 2:
+        return 1.0, -math.inf, math.inf
+    if std == 0:
+        return (1.0 if mean == 0 else 0.0), mean, mean
+    sem = std / math.sqrt(n)
+    p = float(2 * stats.t.sf(abs(mean) / sem, n - 1))
+    half = float(stats.t.ppf(0.5 + level / 2, n - 1)) * sem
+    return p, mean - half, mean + half
 
 
 @dataclass
@@ -48,6 +68,8 @@ class Paired:
     mean: float
     std: float
     verdict: str  # "lower", "higher" (a's value against b's) or "no difference"
+    p: float = 1.0  # paired t-test over the seeds (t_interval)
+    ci: tuple[float, float] = (-math.inf, math.inf)  # its 95 % interval of the mean difference
     metric: str = "MPJPE"
     unit: str = "mm"
     digits: int = 1
@@ -58,7 +80,8 @@ class Paired:
         what = {"lower": f"{self.a} lower than {self.b}", "higher": f"{self.a} higher than {self.b}",
                 "no difference": f"no difference between {self.a} and {self.b}"}[self.verdict]
         unit = f" {self.unit}" if self.unit else ""
-        return f"{self.metric}: {what}: {self.mean:+.{f}f} +- {self.std:.{f}f}{unit} (per seed {per_seed})"
+        test = f"t-test p = {self.p:.3f}, 95 % CI [{self.ci[0]:+.{f}f}, {self.ci[1]:+.{f}f}]"
+        return f"{self.metric}: {what}: {self.mean:+.{f}f} +- {self.std:.{f}f}{unit} (per seed {per_seed}; {test})"
 
     def as_dict(self) -> dict:
         return {**asdict(self), "differences": {str(k): v for k, v in self.differences.items()}}
@@ -73,10 +96,11 @@ def paired(a: str, b: str, arms: Mapping[str, Mapping[int, float]], **metric) ->
     diffs = {s: arms[a][s] - arms[b][s] for s in seeds}
     mean, std = mean_std(list(diffs.values()))
     same_sign = all(d < 0 for d in diffs.values()) or all(d > 0 for d in diffs.values())
+    p, low, high = t_interval(list(diffs.values()))
     verdict = "no difference"
-    if len(seeds) > 1 and same_sign and abs(mean) > std:
+    if len(seeds) > 1 and same_sign and abs(mean) > std and p < ALPHA:
         verdict = "lower" if mean < 0 else "higher"
-    return Paired(a, b, diffs, mean, std, verdict, **metric)
+    return Paired(a, b, diffs, mean, std, verdict, p, (low, high), **metric)
 
 
 def bar_figure(path: Path, arms: Mapping[str, Mapping[int, float]], title: str, ylabel: str = "MPJPE (mm)") -> Path:

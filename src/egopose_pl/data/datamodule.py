@@ -62,6 +62,8 @@ class EgoPoseDataModule(L.LightningDataModule):
             heatmaps.npy of a source with lifter_input "stored".
         augment / corruption: probabilities and ranges of each part.
         shuffle_buffer: raw samples held per training source and worker for shuffling.
+        open_shards: training shards read at once per source and worker, their samples interleaved (a shard
+            holds one subject or sequence: batches then mix up to this many; benchmarks/batch_mixing.py).
         seed: base seed of every training random choice.
         pin_memory: pinned host batches; None (default): on when the trainer's device is a CUDA GPU.
     """
@@ -72,7 +74,7 @@ class EgoPoseDataModule(L.LightningDataModule):
                  pose_only: bool = False,
                  augment: AugmentConfig = AugmentConfig(), corruption: CorruptionConfig = CorruptionConfig(),
                  shuffle_buffer: int = 1000, seed: int = 0, eval_batch_size: int | None = None,
-                 pin_memory: bool | None = None):
+                 pin_memory: bool | None = None, open_shards: int = 16):
         super().__init__()
         self.train_sources = list(train_sources or [])
         self.val_sources = list(val_sources or [])
@@ -83,6 +85,7 @@ class EgoPoseDataModule(L.LightningDataModule):
         self.batches_per_epoch, self.pose_only = batches_per_epoch, pose_only
         self.augment, self.corruption = augment, corruption
         self.shuffle_buffer, self.seed, self.pin_memory = shuffle_buffer, seed, pin_memory
+        self.open_shards = open_shards
         names: list[str] = []
         for cfg in self.train_sources + self.val_sources + (self.test_sources or []):
             if cfg.name not in names:
@@ -156,7 +159,7 @@ class EgoPoseDataModule(L.LightningDataModule):
         if self._skipped is None:
             self._skipped = multiprocessing.Array("q", len(sources))
         return MixedTrainStream(sources, self.transform(True, views), self.batch_size, self.seed, rank,
-                                self.shuffle_buffer, self._skipped)
+                                self.shuffle_buffer, self._skipped, self.open_shards)
 
     def eval_dataset(self, sources: list[SourceConfig], rank: int | None = None,
                      world_size: int | None = None) -> OrderedSamples:

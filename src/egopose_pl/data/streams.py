@@ -1,7 +1,8 @@
 """Shard sets -> iterable datasets of Batch dicts: a seeded weighted training mix and exact eval passes.
 
-Training (MixedTrainStream, TrainLoader): one infinite stream per source (shards drawn with replacement,
-a shuffle buffer of raw samples), sources drawn by weight, a fixed number of batches per pass
+Training (MixedTrainStream, TrainLoader): one infinite stream per source (several shards open at once and
+interleaved, drawn in shuffled cycles, then a shuffle buffer of raw samples: near-iid batches from shards
+of one subject or sequence each), sources drawn by weight, a fixed number of batches per pass
 (`WebLoader.with_epoch(n).with_length(n)`). Every random choice (shard, buffer slot, source,
 augmentation, corruption) comes from a numpy SeedSequence of (seed, rank, worker, batches drawn before
 this pass): ranks and workers differ, passes differ (each starts n batches later), a rerun repeats, and a
@@ -139,13 +140,17 @@ class MixedTrainStream(IterableDataset):
     """Infinite stream of batches of `batch_size` transformed samples drawn from `sources` by weight.
 
     `sources`: (source id, config, shard urls) each. `start` (batches drawn before this pass) enters the
-    seed with (seed, rank, worker); `skipped` is a shared counter per source (multiprocessing Array) or None.
+    seed with (seed, rank, worker); `skipped` is a shared counter per source (multiprocessing Array) or None;
+    `open_shards`: shards read at once per source and worker, interleaved (_raw_stream).
     """
 
     def __init__(self, sources: list[tuple[int, SourceConfig, list[str]]], transform: SampleTransform,
-                 batch_size: int, seed: int = 0, rank: int = 0, shuffle_buffer: int = 1000, skipped=None):
+                 batch_size: int, seed: int = 0, rank: int = 0, shuffle_buffer: int = 1000, skipped=None,
+                 open_shards: int = 16):
+        if open_shards < 1:
+            raise InputError(f"open_shards must be >= 1, got {open_shards}")
         self.sources, self.transform, self.batch_size = sources, transform, batch_size
-        self.seed, self.rank = seed, rank
+        self.seed, self.rank, self.open_shards = seed, rank, open_shards
         self.shuffle_buffer, self.skipped, self.start = shuffle_buffer, skipped, 0
         weights = np.array([s.weight for _, s, _ in sources], np.float64)
         if len(weights) == 0 or (weights < 0).any() or weights.sum() <= 0:
@@ -153,27 +158,45 @@ class MixedTrainStream(IterableDataset):
         self.cumulative = (np.cumsum(weights) / weights.sum()).tolist()  # source i: uniform draw below entry i
 
     def _raw_stream(self, urls: list[str], name: str, index: int, rng: np.random.Generator) -> Iterator[dict]:
-        """Raw samples of shards drawn with replacement, through a shuffle buffer."""
+        """Raw samples interleaved from `open_shards` shards at a time (each next sample from a uniformly drawn
+        open shard; an exhausted shard is replaced by the next of a shuffled cycle over `urls`, so the open
+        shards are distinct while there are enough), then through a shuffle buffer. A shard holds one subject
+        or consecutive frames of one sequence: reading one at a time gives batches of one or two of them."""
+        cycle: list[str] = []
+        open_: list[Iterator[dict]] = []
         buffer: list[dict] = []
         failed_in_a_row = 0
+
+        def next_shard() -> Iterator[dict]:
+            if not cycle:
+                cycle.extend(urls[i] for i in rng.permutation(len(urls)))
+            return iter_raw_samples(cycle.pop())
+
         while True:
-            url = urls[int(rng.integers(len(urls)))]
+            while len(open_) < min(self.open_shards, len(urls)):
+                open_.append(next_shard())
+            slot = int(rng.integers(len(open_)))
             try:
-                for raw in iter_raw_samples(url):
-                    failed_in_a_row = 0
-                    if self.shuffle_buffer <= 1:
-                        yield raw
-                    elif len(buffer) < self.shuffle_buffer:
-                        buffer.append(raw)
-                    else:
-                        slot = int(rng.integers(len(buffer)))
-                        buffer[slot], raw = raw, buffer[slot]
-                        yield raw
+                raw = next(open_[slot])
+                failed_in_a_row = 0
+            except StopIteration:
+                open_[slot] = next_shard()
+                continue
             except SampleError as e:  # damaged tar: the rest of this shard is lost, count it once
+                open_[slot] = next_shard()
                 self._count(index, name, e)
                 failed_in_a_row += 1
                 if failed_in_a_row >= MAX_CONSECUTIVE_BAD:
                     raise InputError(f"source {name!r}: {failed_in_a_row} damaged shards in a row, last: {e}") from e
+                continue
+            if self.shuffle_buffer <= 1:
+                yield raw
+            elif len(buffer) < self.shuffle_buffer:
+                buffer.append(raw)
+            else:
+                slot = int(rng.integers(len(buffer)))
+                buffer[slot], raw = raw, buffer[slot]
+                yield raw
 
     def _count(self, index: int, name: str, error: Exception) -> None:
         total = None

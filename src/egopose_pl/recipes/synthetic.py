@@ -63,7 +63,8 @@ from ..skeleton import HEATMAP_TO_POSE, JOINTS
 from .common import check_options, recipe_main
 
 SOURCE = "synthetic"
-SEQUENCE_FRAMES = 90  # procedural sequence length (3 s at 30 fps)
+SEQUENCE_FRAMES = 90  # longest procedural sequence (3 s at 30 fps); --sequence-frames
+SCHEDULE = "every-family-v1"  # procedural subjects perform every family (family_schedule); recipe.json records it
 MONO = "camera"  # the mono rig's one camera, among the per-camera labels and images
 
 
@@ -85,18 +86,25 @@ def _place(motion: Motion, rng: np.random.Generator) -> Motion:
     return Motion(out, motion.fps, motion.action, head, motion.name)
 
 
+def family_schedule(families: Sequence[str], frames: int, sequence_frames: int, seed: int, index: int
+                    ) -> list[tuple[str, int]]:
+    """A procedural subject's (family, frames) sequences: max(len(families), ceil(frames / sequence_frames))
+    sequences (at most `frames`) of near-equal length, their families repeated shuffled cycles of `families`
+    (an order per subject, from (seed, index)), so a subject with at least as many frames as families performs
+    every family and every split holds every family whatever its subjects."""
+    count = min(frames, max(len(families), -(-frames // sequence_frames)))
+    rng = np.random.default_rng([seed, index, 1])  # apart from the subject's render stream
+    order = [families[i] for _ in range(-(-count // len(families))) for i in rng.permutation(len(families))]
+    lengths = np.full(count, frames // count) + (np.arange(count) < frames % count)
+    return list(zip(order[:count], lengths.tolist()))
+
+
 def _sequences(p: dict, body, rng) -> Iterator[tuple[str, Motion]]:
     """(family or file name, Motion) pieces totalling p["frames"] frames."""
     n = p["frames"]
     if not p["motion"]:
-        families = p["families"]
-        k = 0
-        while n > 0:
-            fam = families[(p["index"] + k) % len(families)]
-            length = min(n, SEQUENCE_FRAMES)
+        for fam, length in family_schedule(p["families"], n, p["sequence_frames"], p["seed"], p["index"]):
             yield fam, procedural_motion(body, fam, length, rng)
-            n -= length
-            k += 1
         return
     files = [p["motion"][i] for i in rng.permutation(len(p["motion"]))]
     for f_i, path in enumerate(files):
@@ -201,18 +209,19 @@ def resolve_families(names: Sequence[str]) -> list[str]:
 def generate(out, subjects: int, frames_per_subject: int, seed: int = 0, pose_only: bool = False,
              motion: Sequence[str] = (), workers: int = 1, image_size: int = 368,
              lens: str = "xr_egopose", units: str | None = None, joint_map: str | None = None,
-             families: Sequence[str] = ("default",), rig: str = "mono") -> RecipeSummary:
+             families: Sequence[str] = ("default",), rig: str = "mono",
+             sequence_frames: int = SEQUENCE_FRAMES) -> RecipeSummary:
     """Write the shards (see the module docstring) and return the run's summary.
 
     `motion`: files, directories and globs (data.synthetic.library), loaded once here first, so a bad file
     named directly fails before any work (MotionError); each subject draws clips from its own split.
     `units` / `joint_map`: for BVH files (motion_io.load_bvh). `families`: the procedural families subjects
-    cycle through (resolve_families). `rig`: mono (one camera) or stereo (glasses, multi-view samples; rig.py).
+    subjects perform (resolve_families, family_schedule; `sequence_frames` the longest sequence). `rig`: mono (one camera) or stereo (glasses, multi-view samples; rig.py).
     Rerunning into the same `out` resumes (finished subjects are kept) only
     with the same options (else ValueError).
     """
-    if subjects < 1 or frames_per_subject < 1:
-        raise InputError("subjects and frames_per_subject must be >= 1")
+    if subjects < 1 or frames_per_subject < 1 or sequence_frames < 1:
+        raise InputError("subjects, frames_per_subject and sequence_frames must be >= 1")
     if lens not in LENSES:
         raise InputError(f"unknown lens {lens!r} (choose from {LENSES})")
     if rig not in RIGS:
@@ -223,18 +232,32 @@ def generate(out, subjects: int, frames_per_subject: int, seed: int = 0, pose_on
     check_options(Path(out), "synthetic", argparse.Namespace(
         subjects=subjects, frames_per_subject=frames_per_subject, seed=seed, pose_only=pose_only,
         motion=library.clips if library else [], units=units, joint_map=joint_map, families=families,
-        image_size=image_size, lens=lens, rig=rig))  # a resumed run must not mix chunks made with other options
+        image_size=image_size, lens=lens, rig=rig,
+        **({} if library else {"schedule": SCHEDULE, "sequence_frames": sequence_frames})))  # a resumed run must
+    # not mix chunks made with other options; folders made before SCHEDULE lack its keys and refuse to resume
     splits = split_subjects(subjects)
     chunks = [Chunk(splits[i], f"s{i:04d}", {"index": i, "seed": seed, "frames": frames_per_subject,
                                                "pose_only": pose_only,
                                                "motion": library.clips[splits[i]] if library else [],
                                                "units": units, "joint_map": joint_map, "families": families,
-                                               "lens": lens, "rig": rig,
+                                               "lens": lens, "rig": rig, "sequence_frames": sequence_frames,
                                                "image_size": image_size})
               for i in range(subjects)]
-    info = {"motion": library.summary()} if library else {}
+    info = {"motion": library.summary()} if library else \
+        {"frames_per_family": frames_per_family(splits, families, frames_per_subject, sequence_frames, seed)}
     return run_recipe(out, chunks, produce, workers=workers, max_count=2000 if pose_only else 500,
                       desc="synthetic", info=info)
+
+
+def frames_per_family(splits: Sequence[str], families: Sequence[str], frames: int, sequence_frames: int,
+                      seed: int) -> dict[str, dict[str, int]]:
+    """{split: {family: frames}} of procedural subjects with these splits (family_schedule), for summary.json."""
+    out: dict[str, dict[str, int]] = {}
+    for index, split in enumerate(splits):
+        counts = out.setdefault(split, dict.fromkeys(families, 0))
+        for family, length in family_schedule(families, frames, sequence_frames, seed, index):
+            counts[family] += length
+    return out
 
 
 @recipe_main("synthetic.py")
@@ -251,6 +274,9 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--families", nargs="+", default=["default"], metavar="FAMILY",
                         help="procedural families: default (the original 11), wide (those plus sitting, crawling, "
                              "running, jumping, kicking, dancing) or names")
+    parser.add_argument("--sequence-frames", type=int, default=SEQUENCE_FRAMES, metavar="N",
+                        help="longest procedural sequence; a subject performs every family (in a shuffled order) "
+                             "in max(#families, frames / N) sequences of near-equal length")
     parser.add_argument("--units", choices=sorted(UNITS), default=None,
                         help="BVH length unit (default: detected from the skeleton's height, with a warning)")
     parser.add_argument("--joint-map", default=None, metavar="JSON",
@@ -264,6 +290,6 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     summary = generate(args.out, args.subjects, args.frames_per_subject, args.seed, args.pose_only,
                        args.motion, args.workers, args.image_size, args.lens, args.units, args.joint_map,
-                       args.families, args.rig)
+                       args.families, args.rig, args.sequence_frames)
     print_summary(summary, args.out)
     return 0

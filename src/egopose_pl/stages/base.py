@@ -43,13 +43,16 @@ class OptimConfig:
     to lr x gamma over the run's steps (Trainer.estimated_stepping_batches: max_steps, or max_epochs x
     batches_per_epoch); "none": constant lr. `lr` is for one device's batch (data.batch_size); under DDP with N
     ranks (global batch N x batch_size, data.batches_per_epoch split over them) Adam runs at lr x sqrt(N), the
-    square-root rule for adaptive optimisers (Malladi et al. 2022), gamma's floor with it."""
+    square-root rule for adaptive optimisers (Malladi et al. 2022), gamma's floor with it. `warmup_steps`: the lr
+    rises linearly from lr / warmup_steps to lr over the first optimiser steps (with "none" or "cosine"; Adam's
+    first steps from a fresh optimiser state are large, which a warm-started stage does not want)."""
 
     lr: float = 1e-3
     weight_decay: float = 0.0
     scheduler: Literal["none", "step", "cosine"] = "none"
     step_size: int = 1
     gamma: float = 0.1
+    warmup_steps: int = 0
 
 
 @dataclass
@@ -84,6 +87,13 @@ class StageOutput:
 def cosine_factor(step: int, steps: int, floor: float) -> float:
     """The learning-rate multiplier at `step` of a cosine decay from 1 to `floor` over `steps` (floor after)."""
     return floor + (1.0 - floor) * 0.5 * (1.0 + math.cos(math.pi * min(step, steps) / steps))
+
+
+def lr_factor(step: int, warmup: int, steps: int | None, floor: float) -> float:
+    """The learning-rate multiplier at optimiser `step`: a linear warm-up over `warmup` steps ((step + 1) /
+    warmup), times the cosine decay over `steps` (cosine_factor) when `steps` is not None."""
+    warm = min(1.0, (step + 1) / warmup) if warmup > 0 else 1.0
+    return warm * (1.0 if steps is None else cosine_factor(step, steps, floor))
 
 
 def broadcast_buffers(module: torch.nn.Module, src: int = 0) -> None:
@@ -188,18 +198,25 @@ class EgoPoseStage(L.LightningModule):
         lr = o.lr * math.sqrt(self.world_size)
         groups = [{"params": g["params"], "lr": lr * g.get("lr_scale", 1.0)} for g in self.parameter_groups()]
         opt = torch.optim.Adam(groups, lr=lr, weight_decay=o.weight_decay)
-        if o.scheduler == "none":
+        if o.warmup_steps < 0:
+            raise ValueError(f"warmup_steps must be >= 0, got {o.warmup_steps}")
+        if o.scheduler == "none" and o.warmup_steps == 0:
             return opt
         if o.scheduler == "step":
+            if o.warmup_steps:
+                raise ValueError("warmup_steps works with scheduler 'none' or 'cosine', not 'step'")
             sched = torch.optim.lr_scheduler.StepLR(opt, step_size=o.step_size, gamma=o.gamma)
             return {"optimizer": opt, "lr_scheduler": {"scheduler": sched, "interval": "epoch"}}
-        if o.scheduler == "cosine":
-            steps = self.trainer.estimated_stepping_batches
-            if not 0 < steps < float("inf"):
-                raise ValueError(f"scheduler 'cosine' needs a finite number of steps (max_steps or max_epochs), "
-                                 f"got {steps}")
-            sched = torch.optim.lr_scheduler.LambdaLR(opt, functools.partial(cosine_factor, steps=int(steps),
-                                                                             floor=o.gamma))
+        if o.scheduler in ("none", "cosine"):
+            steps = None
+            if o.scheduler == "cosine":
+                steps = self.trainer.estimated_stepping_batches
+                if not 0 < steps < float("inf"):
+                    raise ValueError(f"scheduler 'cosine' needs a finite number of steps (max_steps or max_epochs), "
+                                     f"got {steps}")
+                steps = int(steps)
+            sched = torch.optim.lr_scheduler.LambdaLR(opt, functools.partial(lr_factor, warmup=o.warmup_steps,
+                                                                             steps=steps, floor=o.gamma))
             return {"optimizer": opt, "lr_scheduler": {"scheduler": sched, "interval": "step"}}
         raise ValueError(f"scheduler must be 'none', 'step' or 'cosine', got {o.scheduler!r}")
 
