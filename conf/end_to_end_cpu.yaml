@@ -22,13 +22,11 @@ model:
     image_size: ${data.image_size}
     heatmap_net: {backbone_depth: 18}
     lifter: {kind: dual}
-    # lambda_2d x per-sample heatmap SSE ~ the 3D terms at the start of fine-tuning: benchmarks/loss_balance.py
-    # on the demo's stage checkpoints gave 0.0037 and 0.0009 by loss value, 0.0018 by gradient norm on stage 1
-    # (--gradients); at 0.004 the 2D term steers stage 1 (README "The demo")
+    # lambda_2d x per-sample heatmap SSE ~ the 3D terms at the start of fine-tuning (benchmarks/loss_balance.py,
+    # by loss value and by gradient norm on stage 1); the 2D term the larger on stage 1 (results/demo.md)
     lambda_2d: 0.004
-    # stage 1's BatchNorm statistics kept (batch 8): from the same demo stage checkpoints, three seeds of these
-    # 40 steps gave 176.8 / 182.6 / 172.0 mm and PCK 0.72 / 0.72 / 0.77 with it, 177.7 / 166.5 / 206.5 mm and
-    # PCK 0.70 / 0.82 / 0.61 without (README "The demo")
+    # stage 1's BatchNorm statistics kept: batches of 8 are too few to re-estimate them; it narrowed the spread
+    # over seeds (results/demo.md)
     freeze_batchnorm: true
     optim: {lr: 1.0e-4, warmup_steps: 20}  # fresh Adam moments on warm-started stages
 data:

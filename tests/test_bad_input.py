@@ -1,6 +1,6 @@
 """The bad inputs and faults of issue 16, each built here and run through the command that met it, with its
 expected outcome: a one-line error naming the file (and shard / key) with a non-zero exit, or a counted skip
-in training. README "Bad input and faults" lists the same cases."""
+in training. docs/training.md "Bad input and faults" lists the same cases."""
 
 from __future__ import annotations
 

@@ -533,7 +533,7 @@ def test_demo_runs_the_chain_and_writes_the_report(tmp_path):
     assert json.loads((out / "chain.json").read_text()) == chain
 
 
-# -- 7. what a newcomer meets: help, the README's DDP command, resume after max_steps, quiet logs ---------------
+# -- 7. what a newcomer meets: help, the documented DDP command, resume after max_steps, quiet logs ---------------
 def test_help_lists_every_command(tmp_path):
     from lightning.pytorch.cli import LightningCLI
 
@@ -562,10 +562,12 @@ def test_demo_and_experiment_help_show_each_option_with_default(command):
 
 
 def readme_command(marker: str) -> list[str]:
-    """The README's `egopose ...` command (continuation lines joined) that contains `marker`, as argv."""
+    """The documented `egopose ...` command (README.md or docs/*.md, continuation lines joined) that contains
+    `marker`, as argv."""
     import shlex
 
-    text = (REPO / "README.md").read_text().replace("\\\n", " ")
+    pages = [REPO / "README.md", *sorted((REPO / "docs").glob("*.md"))]
+    text = "\n".join(p.read_text() for p in pages).replace("\\\n", " ")
     found = [line for line in text.splitlines() if line.startswith("egopose ") and marker in line]
     assert len(found) == 1, found
     return shlex.split(found[0])[1:]
@@ -573,9 +575,10 @@ def readme_command(marker: str) -> list[str]:
 
 @pytest.mark.slow
 def test_readme_ddp_command_writes_only_its_own_run_dir(shards, tmp_path):
-    """The README's DDP-on-CPU command as written (2 processes, gloo), scaled down only by appended options, in a
-    checkout-like folder where the stage-2 run `runs/lifting_cpu` exists: it writes `runs/lifting_ddp` alone, ends
-    by naming its checkpoints, and prints none of the filtered library warnings (Python's default filters)."""
+    """The documented DDP-on-CPU command (docs/cluster.md) as written (2 processes, gloo), scaled down only by
+    appended options, in a checkout-like folder where the stage-2 run `runs/lifting_cpu` exists: it writes
+    `runs/lifting_ddp` alone, ends by naming its checkpoints, and prints none of the filtered library warnings
+    (Python's default filters)."""
     (tmp_path / "conf").symlink_to(CONF)
     (tmp_path / "data").symlink_to(shards)
     other = tmp_path / "runs/lifting_cpu/checkpoints"

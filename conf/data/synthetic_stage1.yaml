@@ -5,9 +5,8 @@
 # The heatmap network's input side must give the lifter's heatmap side (conf/lifting_cpu.yaml: 256 px -> 31x31).
 data:
   pose_only: true
-  # the rendered frames are few (the demo: 700 training frames of 7 subjects): alone they narrow the
-  # lifter's pose variety (demo test MPJPE 208.7 mm against 175.9 before fine-tuning), so half of each
-  # batch comes from the pose-only samples with rendered detector-like maps (177.4 mm; README "The demo")
+  # the rendered frames are few: alone they narrow the lifter's pose variety, so half of each batch comes from
+  # the pose-only samples with rendered detector-like maps (results/demo.md)
   train_sources:
     - {name: synthetic_stage1, shards: ["${shards_root}/synthetic_stage1/train-*.tar"], weight: 0.5,
        augmentation: fisheye, use_3d: true, lifter_input: stored}

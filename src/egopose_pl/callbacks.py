@@ -236,7 +236,7 @@ class WarmupEMA(WeightAveraging):
     the average. Lightning's EMAWeightAveraging has no warmup: from step 0 its average keeps the
     initialisation for ~1 / (1 - decay) steps, and started later a shorter run keeps the initial weights.
     Add it with `--trainer.callbacks+=egopose_pl.callbacks.WarmupEMA`; tried on the demo's heatmap stage and not
-    adopted (README "The demo")."""
+    adopted (results/demo.md)."""
 
     def __init__(self, decay: float = 0.999):
         super().__init__(avg_fn=functools.partial(warmup_ema_step, decay=decay))

@@ -561,7 +561,7 @@ def _motion_data(shards: Path, mocap: Path, subjects: int, frames: int, workers:
     """Generate the four pose-only datasets (resumable); their summaries."""
     for corpus in ("bandai1", "cmu"):
         if not (mocap / corpus).is_dir():
-            raise InputError(f"{mocap / corpus}: motion corpus not found (see README: egopose experiment motion)")
+            raise InputError(f"{mocap / corpus}: motion corpus not found (see results/motion.md)")
     made = {
         "procedural": generate(shards / "procedural", subjects, frames, seed=11, pose_only=True, workers=workers),
         "wide": generate(shards / "wide", subjects, frames, seed=11, pose_only=True, workers=workers,

@@ -37,8 +37,9 @@ def fmt_per_seed(values: Sequence[float], digits: int = 1) -> str:
 
 
 ALPHA = 0.05  # the paired t-test's level
+# paired()'s rule, stated in the reports
 VERDICT_RULE = ("A difference counts when every seed moves the same way, the mean exceeds its std, and a paired "
-                f"t-test over the seeds gives p < {ALPHA} (95 % CI excluding 0); else no difference.")  # paired()'s rule
+                f"t-test over the seeds gives p < {ALPHA} (95 % CI excluding 0); else no difference.")
 
 
 def t_interval(differences: Sequence[float], level: float = 0.95) -> tuple[float, float, float]:

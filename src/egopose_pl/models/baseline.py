@@ -33,8 +33,7 @@ class CoordinateLifter(nn.Module):
     The argmax is not differentiable: trained end to end, no gradient reaches the heatmap net from 3D.
     Same call signature as DualBranchLifter; it never reconstructs heatmaps. The MLP's output is in units of
     POSE_SCALE_M, as Martinez et al. standardise their targets: in metres the xavier-initialised network with
-    dropout 0.5 starts at outputs of std ~2.8 m and 200 Adam steps at lr 1e-3 left it at 580 mm validation
-    error; in decimetres 158 mm (the table2 experiment's pose-only data, README).
+    dropout 0.5 starts at outputs of std ~2.8 m, far from body scale, and trains far slower (results/table2.md).
     """
 
     def __init__(self, heatmap_size: int = 47, width: int = 1024, blocks: int = 2, dropout: float = 0.5,

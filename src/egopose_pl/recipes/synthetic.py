@@ -5,7 +5,9 @@
         [--joint-map JSON] [--workers N] [--image-size 368] [--lens xr_egopose|equidistant] [--rig mono|stereo]
 
 One chunk per subject; subjects are split train / val / test (~70 / 15 / 15, at least one subject per
-split from 3 subjects on). Every sample follows data/sample.py: kp2d in stored-image pixels with
+split from 3 subjects on), and every procedural subject performs every family of the set in shuffled
+sequences of at most --sequence-frames (family_schedule), so every split holds every motion (docs/synthetic.md).
+Every sample follows data/sample.py: kp2d in stored-image pixels with
 visibility (1 outside the image or image circle, x, y the true projection, or self-occluded; 2 visible),
 pose3d absolute camera-frame metres, the stored camera (for the default lens the xR-EgoPose
 Kannala-Brandt lens cropped 800x800 on the principal point and resized to --image-size; the renderer
@@ -215,10 +217,10 @@ def generate(out, subjects: int, frames_per_subject: int, seed: int = 0, pose_on
 
     `motion`: files, directories and globs (data.synthetic.library), loaded once here first, so a bad file
     named directly fails before any work (MotionError); each subject draws clips from its own split.
-    `units` / `joint_map`: for BVH files (motion_io.load_bvh). `families`: the procedural families subjects
-    subjects perform (resolve_families, family_schedule; `sequence_frames` the longest sequence). `rig`: mono (one camera) or stereo (glasses, multi-view samples; rig.py).
-    Rerunning into the same `out` resumes (finished subjects are kept) only
-    with the same options (else ValueError).
+    `units` / `joint_map`: for BVH files (motion_io.load_bvh). `families`: the procedural families every subject
+    performs (resolve_families, family_schedule; `sequence_frames` the longest sequence). `rig`: mono (one
+    camera) or stereo (glasses, multi-view samples; rig.py). Rerunning into the same `out` resumes (finished
+    subjects are kept) only with the same options (else ValueError).
     """
     if subjects < 1 or frames_per_subject < 1 or sequence_frames < 1:
         raise InputError("subjects, frames_per_subject and sequence_frames must be >= 1")
@@ -280,7 +282,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--units", choices=sorted(UNITS), default=None,
                         help="BVH length unit (default: detected from the skeleton's height, with a warning)")
     parser.add_argument("--joint-map", default=None, metavar="JSON",
-                        help="JSON {our joint: BVH joint} for rigs outside the known namings (README)")
+                        help="JSON {our joint: BVH joint} for rigs outside the known namings (docs/synthetic.md)")
     parser.add_argument("--workers", type=int, default=1)
     parser.add_argument("--image-size", type=int, default=368)
     parser.add_argument("--lens", choices=LENSES, default="xr_egopose")
