@@ -28,11 +28,16 @@ $(VENV)/.notebooks: $(STAMP)
 lint: setup
 	$(BIN)/ruff check .
 
+# the suite in parallel (one process per core, pytest-xdist), then the tests that must run alone (marker serial:
+# process groups and signals, several DDP processes); --durations keeps the slowest in view (docs/development.md)
+PYTEST_WORKERS ?= auto
 test: setup lint
-	$(BIN)/python -m pytest -q -x --durations=15
+	$(BIN)/python -m pytest -q -n $(PYTEST_WORKERS) -m "not serial" --durations=25
+	$(BIN)/python -m pytest -q -m serial --durations=10
 
+# the edit loop: unit and recipe tests
 test-fast: setup
-	$(BIN)/python -m pytest -q -m "not slow"
+	$(BIN)/python -m pytest -q -n $(PYTEST_WORKERS) tests/unit tests/recipes
 
 benchmarks: setup
 	$(BIN)/python benchmarks/data_pipeline.py

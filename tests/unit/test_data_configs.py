@@ -1,0 +1,62 @@
+"""conf/data for the MPI datasets: each parses into SourceConfigs that read the splits its recipe writes."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+import yaml
+
+from egopose_pl.data.streams import SourceConfig
+from egopose_pl.recipes import egopw, mo2cap2, sceneego
+
+CONF = Path(__file__).resolve().parents[2] / "conf"
+# source -> the splits its recipe writes
+RECIPE_SPLITS = {mo2cap2.SOURCE: {"test"}, sceneego.SOURCE: set(sceneego.SPLITS), egopw.SOURCE: {"train"},
+                 "xr_egopose": {"train", "val", "test"}}
+
+
+def sources(name: str) -> dict[str, list[SourceConfig]]:
+    data = yaml.safe_load((CONF / "data" / name).read_text())["data"]
+    return {k: [SourceConfig(**s) for s in v] for k, v in data.items()}
+
+
+def pointed(cfgs: list[SourceConfig]) -> list[tuple[str, str]]:
+    """(source name, split) each config's shard pattern reads: ${shards_root}/<source>/<split>-*.tar."""
+    out = []
+    for c in cfgs:
+        for pattern in c.shards:
+            root, source, split = pattern.split("/")
+            assert root == "${shards_root}" and source == c.name and split.endswith("-*.tar"), pattern
+            split = split.removesuffix("-*.tar")
+            assert split in RECIPE_SPLITS[source], f"{pattern}: the {source} recipe writes no {split} split"
+            out.append((source, split))
+    return out
+
+
+@pytest.mark.parametrize("name, want", [
+    ("mo2cap2.yaml", {"test_sources": [("mo2cap2", "test")]}),
+    ("sceneego.yaml", {"train_sources": [("sceneego", "train")], "val_sources": [("sceneego", "test")],
+                       "test_sources": [("sceneego", "test")]}),
+    ("egopw.yaml", {"train_sources": [("egopw", "train")]}),
+    ("egocentric_mix.yaml", {"train_sources": [("xr_egopose", "train"), ("egopw", "train")],
+                             "val_sources": [("xr_egopose", "val")],
+                             "test_sources": [("mo2cap2", "test"), ("sceneego", "test")]}),
+])
+def test_configs_point_to_their_recipes_splits(name, want):
+    got = sources(name)
+    assert {k: pointed(v) for k, v in got.items()} == want
+    assert all(c.augmentation == "fisheye" and c.use_3d for c in got.get("train_sources", []))
+
+
+def test_mix_config_resolves_through_the_cli(tmp_path):
+    cmd = [sys.executable, "-m", "egopose_pl", "fit", "--config", str(CONF / "end_to_end_cpu.yaml"), "--config",
+           str(CONF / "data" / "egocentric_mix.yaml"), "--shards_root", str(tmp_path), "--print_config"]
+    proc = subprocess.run(cmd, capture_output=True, text=True, timeout=180, cwd=tmp_path)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    data = yaml.safe_load(proc.stdout)["data"]
+    assert [s["shards"] for s in data["test_sources"]] == [[f"{tmp_path}/mo2cap2/test-*.tar"],
+                                                          [f"{tmp_path}/sceneego/test-*.tar"]]
+    assert [(s["name"], s["weight"]) for s in data["train_sources"]] == [("xr_egopose", 0.7), ("egopw", 0.3)]

@@ -1,0 +1,117 @@
+"""The training step of every stage (normalisation, forward, loss, logging, backward, optimiser step) builds no
+tensor from Python values and turns no tensor into a Python value: on a GPU each of those waits for the device
+(a host-device sync). Syncs cannot be observed on a CPU, so the calls that cause them are intercepted instead:
+torch.tensor / torch.as_tensor on data that is not already a tensor, and Tensor.item / tolist / __bool__ /
+__int__ / __float__, when called from this package's own code."""
+
+from __future__ import annotations
+
+import contextlib
+import sys
+from pathlib import Path
+
+import lightning.pytorch as pl
+import pytest
+import torch
+
+import egopose_pl
+from egopose_pl.models import HeatmapNetConfig, LifterConfig
+from egopose_pl.stages import EndToEnd, HeatmapStage, LiftingStage
+
+from helpers.stage_batches import loader, make_batch
+
+PACKAGE = str(Path(egopose_pl.__file__).parent)
+S = 64
+
+
+@contextlib.contextmanager
+def host_syncs():
+    """Yields a list that collects 'function (file:line)' for every intercepted call made by this package."""
+    calls: list[str] = []
+
+    def caller() -> str | None:
+        frame = sys._getframe(2)  # the code that called the patched function
+        name = frame.f_code.co_filename
+        return f"{frame.f_code.co_name} ({name}:{frame.f_lineno})" if name.startswith(PACKAGE) else None
+
+    def factory(name, original):
+        def patched(data, *args, **kwargs):
+            where = None if torch.is_tensor(data) else caller()
+            if where:
+                calls.append(f"torch.{name} <- {where}")
+            return original(data, *args, **kwargs)
+        return patched
+
+    def method(name, original):
+        def patched(self, *args, **kwargs):
+            where = caller()
+            if where:
+                calls.append(f"Tensor.{name} <- {where}")
+            return original(self, *args, **kwargs)
+        return patched
+
+    saved = {("torch", n): getattr(torch, n) for n in ("tensor", "as_tensor")}
+    saved.update({("Tensor", n): getattr(torch.Tensor, n) for n in ("item", "tolist", "__bool__", "__int__",
+                                                                     "__float__")})
+    try:
+        for (owner, name), original in saved.items():
+            if owner == "torch":
+                setattr(torch, name, factory(name, original))
+            else:
+                setattr(torch.Tensor, name, method(name, original))
+        yield calls
+    finally:
+        for (owner, name), original in saved.items():
+            setattr(torch if owner == "torch" else torch.Tensor, name, original)
+
+
+class RecordSecondStep(pl.Callback):
+    """Intercepts from the end of the first training step to the end of the second (the second batch's
+    transfer hook, forward, loss, logging, backward and optimiser step); the first fills per-device caches."""
+
+    def __init__(self):
+        self.context, self.calls = None, None
+
+    def on_train_batch_end(self, trainer, pl_module, outputs, batch, batch_idx) -> None:
+        if batch_idx == 0:
+            self.context = host_syncs()
+            self.calls = self.context.__enter__()
+        elif self.context is not None:
+            self.context.__exit__(None, None, None)
+            self.context = None
+
+
+def uint8_batch(seed: int) -> dict:
+    batch = make_batch(2, S, seed=seed)
+    batch["image"] = torch.randint(0, 256, (2, S, S, 3), dtype=torch.uint8).permute(0, 3, 1, 2)  # channels-last
+    return batch
+
+
+STAGES = {
+    "heatmap": lambda: HeatmapStage(image_size=S, heatmap_net=HeatmapNetConfig(18, 32)),
+    "lifting": lambda: LiftingStage(image_size=S, lifter=LifterConfig(hidden=64)),
+    "lifting_stage1": lambda: LiftingStage(image_size=S, lifter=LifterConfig(hidden=64), heatmap_source="stage1",
+                                           heatmap_net=HeatmapNetConfig(18, 32)),
+    "end_to_end": lambda: EndToEnd(image_size=S, heatmap_net=HeatmapNetConfig(18, 32), lifter=LifterConfig(hidden=64)),
+}
+
+
+@pytest.mark.parametrize("name", sorted(STAGES))
+def test_training_step_makes_no_host_sync(name, tmp_path):
+    recorder = RecordSecondStep()
+    trainer = pl.Trainer(accelerator="cpu", devices=1, max_steps=2, logger=False, enable_checkpointing=False,
+                         enable_progress_bar=False, enable_model_summary=False, num_sanity_val_steps=0,
+                         limit_val_batches=0, default_root_dir=tmp_path, callbacks=[recorder])
+    trainer.fit(STAGES[name](), loader([uint8_batch(0), uint8_batch(1)]))
+    assert recorder.calls is not None and trainer.global_step == 2
+    assert recorder.calls == [], "\n".join(recorder.calls)
+
+
+def test_the_interception_sees_a_sync_in_package_code():
+    """The check can fail: code compiled as if it were in the package, turning values into tensors and back."""
+    code = compile("x = torch.tensor([1.0, 2.0]); y = torch.as_tensor(x); z = float(x.sum()); w = bool(x.any())",
+                   f"{PACKAGE}/example.py", "exec")
+    with host_syncs() as calls:
+        exec(code, {"torch": torch})
+        torch.tensor([3.0])  # this test's own call is not the package's
+    assert [c.split(" <- ")[0] for c in calls] == ["torch.tensor", "Tensor.__float__", "Tensor.__bool__"]
