@@ -22,7 +22,6 @@ import lightning.pytorch as pl
 import numpy as np
 import pytest
 import torch
-from test_cli import egopose, lifting_args
 
 from egopose_pl import evaluate, safe_pickle
 from egopose_pl.camera import synthetic_equidistant_camera
@@ -37,7 +36,9 @@ from egopose_pl.recipes import coco, h36m
 from egopose_pl.skeleton import COCO_JOINTS, HEATMAP_TO_POSE
 from egopose_pl.stages import HeatmapStage, LiftingStage
 
+from helpers.cli import egopose, lifting_args
 from helpers.stage_batches import loader, make_batch
+from helpers.tars import write_tar
 
 REPO = Path(__file__).resolve().parents[2]
 SIZE = 64
@@ -57,16 +58,6 @@ def good_members(key: str, seed: int = 0) -> dict:
     return S.encode(S.Sample(key=key, kp2d=kp2d.astype(np.float32), meta=meta, image=image, pose3d=pose))
 
 
-def write_tar(path: Path, samples: list[dict]) -> Path:
-    """Members {ext: bytes} of each sample ("__key__" its key) as a plain tar."""
-    with tarfile.open(path, "w") as tar:
-        for raw in samples:
-            for ext, data in raw.items():
-                if ext != "__key__":
-                    info = tarfile.TarInfo(f"{raw['__key__']}.{ext}")
-                    info.size = len(data)
-                    tar.addfile(info, io.BytesIO(data))
-    return path
 
 
 def with_meta(raw: dict, key: str, **changes) -> dict:

@@ -18,40 +18,16 @@ import numpy as np
 import pytest
 import torch
 
-REPO = Path(__file__).resolve().parents[2]
-CONF = REPO / "conf"
+from helpers.cli import CONF, REPO, egopose, lifting_args, ok
+
 DDP_TIMEOUT = 150  # s; a hung rank is killed (SIGKILL) and the test fails
 
 
 # -- helpers -------------------------------------------------------------------------------------------
-def egopose(*args: str, cwd: Path, timeout: float = 180, env: dict | None = None) -> subprocess.CompletedProcess:
-    """`python -m egopose_pl ARGS` in `cwd`, in its own process group: after `timeout` s the whole group
-    (DDP ranks included) is killed with SIGKILL and the returned returncode is -9 (a hang fails the test)."""
-    full_env = {**os.environ, "PYTHONWARNINGS": "ignore", "OMP_NUM_THREADS": "1", **(env or {})}
-    cmd = [sys.executable, "-m", "egopose_pl", *args]
-    proc = subprocess.Popen(cmd, cwd=cwd, env=full_env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
-                            start_new_session=True)
-    try:
-        out, err = proc.communicate(timeout=timeout)
-    except subprocess.TimeoutExpired:
-        os.killpg(proc.pid, signal.SIGKILL)
-        out, err = proc.communicate()
-        err += f"\n[killed after {timeout} s: hung]"
-    return subprocess.CompletedProcess(cmd, proc.returncode, out, err)
 
 
-def ok(proc: subprocess.CompletedProcess) -> subprocess.CompletedProcess:
-    assert proc.returncode == 0, f"rc={proc.returncode}\nSTDOUT:\n{proc.stdout[-3000:]}\nSTDERR:\n{proc.stderr[-5000:]}"
-    return proc
 
 
-def lifting_args(shards_root: Path, run_dir: Path, *extra: str) -> list[str]:
-    """CPU lifting config on 64 px / 7x7 heatmaps, batch 8, no workers."""
-    return ["--config", str(CONF / "lifting_cpu.yaml"), "--config", str(CONF / "data/synthetic_pose.yaml"),
-            "--shards_root", str(shards_root), "--trainer.default_root_dir", str(run_dir),
-            "--data.image_size", "64", "--data.batch_size", "8",
-            "--data.num_workers", "0", "--data.shuffle_buffer", "20", "--trainer.enable_progress_bar", "false",
-            "--trainer.enable_model_summary", "false", *extra]
 
 
 def read_metrics(path: Path) -> list[dict[str, str]]:
@@ -553,16 +529,37 @@ def test_help_lists_every_command(tmp_path):
         assert line is not None and len(line.split()) > 3, f"{name} not listed with a description:\n{listing}"
 
 
-@pytest.mark.parametrize("command", ["demo", "experiment"])
-def test_demo_and_experiment_help_show_each_option_with_default(command):
+def test_demo_help_shows_each_option_with_default():
     from egopose_pl import experiments
 
-    parser = experiments.demo_parser() if command == "demo" else experiments.experiment_parser()
+    parser = experiments.demo_parser()
     text = " ".join(parser.format_help().split())
     options = [a for a in parser._actions if a.option_strings and a.dest != "help"]
     assert len(options) >= 5
     for action in options:
         assert action.help and f"{' '.join(action.help.split())} (default: {action.default})" in text, action.dest
+
+
+@pytest.mark.parametrize("name", ["table2", "mixing", "motion", "stereo"])
+def test_each_experiment_help_lists_its_own_options_with_defaults(name, capsys):
+    """`egopose experiment --help` lists the experiments; `egopose experiment NAME --help` that experiment's
+    options alone, each with its default (the experiment's run() defaults)."""
+    from egopose_pl import experiments
+
+    with pytest.raises(SystemExit):
+        experiments.experiment_parser().parse_args(["--help"])
+    listing = capsys.readouterr().out
+    assert all(n in listing for n in experiments.EXPERIMENTS)
+    with pytest.raises(SystemExit):
+        experiments.experiment_parser().parse_args([name, "--help"])
+    text = capsys.readouterr().out
+    packed = "".join(text.split())  # argparse wraps lines, at hyphens too
+    module, sizes = experiments.EXPERIMENTS[name], experiments.defaults(experiments.EXPERIMENTS[name])
+    for option, (_, help_text) in module.OPTIONS.items():
+        assert f"--{option.replace('_', '-')}" in text, option
+        assert "".join(f"{help_text} (default: {sizes[option]})".split()) in packed, option
+    others = {o for m in experiments.EXPERIMENTS.values() for o in m.OPTIONS} - set(module.OPTIONS)
+    assert not any(f"--{o.replace('_', '-')} " in text for o in others)
 
 
 def readme_command(marker: str) -> list[str]:

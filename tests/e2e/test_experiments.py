@@ -8,9 +8,12 @@ from pathlib import Path
 
 import pytest
 import torch
-from test_cli import egopose, ok
 
-from egopose_pl.experiments import BODY_PARTS, LAMBDA_HM_SWEEP, LIFTER_NAMES, MIXING_ARMS, STEREO_ARMS
+from egopose_pl.experiments.mixing import MIXING_ARMS
+from egopose_pl.experiments.stereo import BODY_PARTS, STEREO_ARMS
+from egopose_pl.experiments.table2 import LAMBDA_HM_SWEEP, LIFTER_NAMES
+
+from helpers.cli import egopose, ok
 
 
 def fitted_steps(run: Path) -> int:
@@ -112,7 +115,7 @@ def test_stereo_quick_writes_every_arm_seed_and_body_part(tmp_path):
 
 def test_same_size_refuses_to_resume_another_size(tmp_path):
     from egopose_pl.errors import InputError
-    from egopose_pl.experiments import same_size
+    from egopose_pl.experiments.runner import same_size
 
     same_size(tmp_path / "x", {"steps": 1, "subjects": 2})
     same_size(tmp_path / "x", {"steps": 1, "subjects": 2})  # the same size resumes
@@ -121,7 +124,7 @@ def test_same_size_refuses_to_resume_another_size(tmp_path):
 
 
 def test_run_log_keeps_each_runs_seconds_across_resumes(tmp_path, capsys):
-    from egopose_pl.experiments import RunLog
+    from egopose_pl.experiments.runner import RunLog
 
     RESULTS = {"mpjpe_mm": 5.0, "upper_mm": 4.0, "lower_mm": 6.0, "pa_mpjpe_mm": 3.0}  # a test run's results.json
 
@@ -148,7 +151,7 @@ def test_run_log_keeps_each_runs_seconds_across_resumes(tmp_path, capsys):
 
 
 def test_cached_reads_a_finished_step_and_reruns_an_unreadable_one(tmp_path, capsys):
-    from egopose_pl.experiments import cached
+    from egopose_pl.experiments.runner import cached
 
     def run(value):
         (tmp_path / "results.json").write_text(json.dumps({"mpjpe_mm": value}))

@@ -277,11 +277,11 @@ def test_evaluate_protocol_unrealego_scores_a_two_view_model(mini, tmp_path, cap
     """`egopose evaluate --protocol unrealego` of a (barely trained) two-view pose-only lifter on the recipe's
     shards: every sample scored, pelvis-relative, the predicted pelvis its hips' midpoint; the numbers equal the
     protocol recomputed from the written predictions and the shards."""
-    from test_stereo_model import fit_and_save, make_stereo_batch, small
-
     from egopose_pl import evaluate
     from egopose_pl.protocols import unrealego_errors
     from egopose_pl.stages import LiftingStage
+
+    from helpers.stereo import fit_and_save, make_stereo_batch, small
 
     assert run(mini, tmp_path / "o") == 0
     samples = read_all(tmp_path / "o")
@@ -308,11 +308,10 @@ def test_evaluate_protocol_unrealego_scores_a_two_view_model(mini, tmp_path, cap
 
 def test_evaluate_protocol_unrealego_without_pelvis3d_is_a_named_error(tmp_path, capsys):
     """Stereo shards whose samples hold no pelvis3d.npy: every sample counted, exit 2 naming the shards."""
-    from test_stereo_batches import write_stereo
-    from test_stereo_model import fit_and_save, make_stereo_batch, small
-
     from egopose_pl import evaluate
     from egopose_pl.stages import LiftingStage
+
+    from helpers.stereo import fit_and_save, make_stereo_batch, small, write_stereo
 
     shards = write_stereo(tmp_path / "st", images=False)
     batch = {k: v for k, v in make_stereo_batch().items() if k != "image"}

@@ -181,7 +181,8 @@ def test_default_rendered_sets_hold_every_family_in_every_split(tmp_path, experi
     from egopose_pl import experiments
     from egopose_pl.data.synthetic.body import FAMILIES
 
-    defaults = inspect.signature(getattr(experiments, experiment)).parameters
+    run = experiments.demo if experiment == "demo" else experiments.EXPERIMENTS[experiment].run
+    defaults = inspect.signature(run).parameters
     subjects, frames = defaults[subjects_arg].default, defaults["frames"].default
     summary = generate(tmp_path, subjects=subjects, frames_per_subject=frames, image_size=64, workers=2)
     seen: dict[str, dict[str, int]] = {}

@@ -221,10 +221,10 @@ def test_warmup_ema_step_follows_the_warmed_up_decay():
 def test_heatmap_figure_of_a_stereo_batch_stacks_one_named_row_per_view():
     """A stereo batch (data/batch.py: a view axis) gives one figure per sample, the views' rows stacked, each row
     the mono figure of that view's slices."""
-    from test_stereo_model import make_stereo_batch
-
     from egopose_pl.callbacks import _first
     from egopose_pl.data.batch import PER_VIEW_FIELDS
+
+    from helpers.stereo import make_stereo_batch
 
     batch = _first(make_stereo_batch(3), 2)
     assert batch["views"] == ["left", "right"]

@@ -7,19 +7,16 @@ from __future__ import annotations
 
 import io
 import json
-import math
 import zlib
 
 import cv2
 import numpy as np
 import pytest
 import torch
-from test_bad_input import write_tar
 
 from egopose_pl.camera import (
     Equidistant,
     bisector_reflection,
-    synthetic_equidistant_camera,
     to_camera_frame,
     transform_points,
 )
@@ -30,70 +27,25 @@ from egopose_pl.data.batching import SampleTransform
 from egopose_pl.data.corruption import CorruptionConfig, corrupt_heatmaps
 from egopose_pl.data.datamodule import EgoPoseDataModule, SourceConfig
 from egopose_pl.data.heatmaps import HeatmapCodec
-from egopose_pl.data.shards import ShardWriter
 from egopose_pl.errors import InputError
 from egopose_pl.skeleton import FLIP_PERM, HEATMAP_FLIP_PERM, HEATMAP_TO_POSE, ROOT_IDX
 
-STORED, SIZE = 96, 64  # px: stored views, model input
-CAMERA = synthetic_equidistant_camera(STORED, 190.0)
-VIEWS = ("left", "right")
+from helpers.stereo import CAMERA, SIZE, STORED, VIEWS, rig, stereo_sample, write_stereo
+from helpers.tars import write_tar
+
 FORCED = AugmentConfig(fisheye=FisheyeAugment(rotate_prob=1.0, max_rotate_deg=40.0, flip_prob=1.0, zoom_prob=1.0),
                        topdown=TopdownAugment(scale_prob=1.0, scale_range=(0.8, 1.2), rotate_prob=1.0,
                                               max_rotate_deg=30.0, flip_prob=1.0))
 
 
-def rotation(yaw: float, pitch: float, roll: float = 0.0) -> np.ndarray:
-    """(3, 3) Ry(yaw) @ Rx(pitch) @ Rz(roll), radians."""
-    cy, sy, cx, sx, cz, sz = (f(a) for a in (yaw, pitch, roll) for f in (math.cos, math.sin))
-    return (np.array([[cy, 0, sy], [0, 1, 0], [-sy, 0, cy]]) @ np.array([[1, 0, 0], [0, cx, -sx], [0, sx, cx]])
-            @ np.array([[cz, -sz, 0], [sz, cz, 0], [0, 0, 1]]))
 
 
-def rig(symmetric: bool = False) -> dict[str, np.ndarray]:
-    """{view: (4, 4) camera -> device} of two glasses cameras 12 cm apart on the device x axis (x right, y down,
-    z forward), looking down and a little forward. Symmetric: mirror images about x = 0 (toed out by +-8 deg);
-    otherwise the right one sits 1 cm lower and 2 cm forward, yawed 5 deg and rolled 3 deg."""
-    pitch = math.radians(-70.0)  # the optical axis 70 deg below the forward direction
-    left, right = np.eye(4), np.eye(4)
-    left[:3, :3], left[:3, 3] = rotation(math.radians(8.0), pitch), (-0.06, 0.0, 0.0)
-    if symmetric:
-        right[:3, :3], right[:3, 3] = rotation(math.radians(-8.0), pitch), (0.06, 0.0, 0.0)
-    else:
-        right[:3, :3], right[:3, 3] = rotation(math.radians(5.0), pitch, math.radians(3.0)), (0.06, 0.01, 0.02)
-    return {"left": left, "right": right}
 
 
-def body(rng: np.random.Generator) -> np.ndarray:
-    """(16, 3) float32 device-frame joints of a wearer below and in front of the glasses, the Neck first."""
-    pose = np.stack([rng.uniform(-0.35, 0.35, 16), rng.uniform(0.15, 1.5, 16), rng.uniform(0.05, 0.5, 16)], -1)
-    pose[ROOT_IDX] = (0.0, 0.18, 0.1)
-    return pose.astype(np.float32)
 
 
-def view_kp2d(camera, extrinsics: np.ndarray, pose: np.ndarray) -> np.ndarray:
-    """(15, 3) kp2d of the device-frame pose in one view: its projection, visibility 2 in the image, 1 outside."""
-    uv = camera.project(transform_points(np.linalg.inv(extrinsics), pose.astype(np.float64))[HEATMAP_TO_POSE])
-    return np.concatenate([uv, np.where(camera.in_image(uv), 2.0, 1.0)[:, None]], 1).astype(np.float32)
 
 
-def stereo_sample(key: str = "st0", seed: int = 0, symmetric: bool = False, images: bool = True,
-                  names: tuple[str, str] = VIEWS) -> S.Sample:
-    """A consistent stereo sample: each view's kp2d the projection of the device-frame pose, a random image
-    inside the image circle (black outside)."""
-    rng = np.random.default_rng(seed)
-    pose = body(rng)
-    yy, xx = np.mgrid[:STORED, :STORED]
-    circle = np.hypot(xx - CAMERA.cx, yy - CAMERA.cy) <= STORED / 2 - 1
-    views, extrinsics = {}, dict(zip(names, rig(symmetric).values()))
-    for name, ext in extrinsics.items():
-        image = None
-        if images:
-            image = rng.integers(20, 255, (STORED, STORED, 3), dtype=np.uint8)
-            image[~circle] = 0
-        views[name] = S.View(kp2d=view_kp2d(CAMERA, ext, pose), image=image, image_format="png")
-    meta = S.make_meta("stereo_unit", "train", None, frame=seed, action="walking", action_category=2,
-                       views=S.views_meta({name: (CAMERA, ext) for name, ext in extrinsics.items()}))
-    return S.Sample(key=key, kp2d=None, meta=meta, pose3d=pose, views=views)
 
 
 def mono_sample(key: str) -> S.Sample:
@@ -291,11 +243,6 @@ def test_a_flip_needs_two_views_and_is_a_bad_sample_otherwise():
 
 
 # -- the datamodule ------------------------------------------------------------------------------------------
-def write_stereo(directory, n: int = 6, images: bool = True, prefix: str = "st", **kw) -> str:
-    with ShardWriter(directory, "train", max_count=3) as w:
-        for i in range(n):
-            w.write(stereo_sample(f"{prefix}{i}", i, images=images, **kw))
-    return str(directory)
 
 
 def test_stereo_sources_give_stereo_train_val_and_test_batches(tmp_path):

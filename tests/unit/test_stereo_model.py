@@ -10,82 +10,23 @@ import torch
 
 from egopose_pl import export
 from egopose_pl.checkpoints import load_checkpoint
-from egopose_pl.data.heatmaps import encode, heatmap_size_for
+from egopose_pl.data.heatmaps import encode
 from egopose_pl.errors import InputError
 from egopose_pl.export import example_input, export_onnx, export_pt2, run_exported
-from egopose_pl.models import HeatmapNet, HeatmapNetConfig, LifterConfig
+from egopose_pl.models import HeatmapNet, LifterConfig
 from egopose_pl.networks import inference_model
-from egopose_pl.skeleton import HEATMAP_TO_POSE, NUM_JOINTS
-from egopose_pl.stages import EndToEnd, HeatmapStage, LiftingStage, OptimConfig, StageOutput, load_stage
+from egopose_pl.stages import EndToEnd, HeatmapStage, LiftingStage, StageOutput, load_stage
 
 from helpers.stage_batches import loader, losses_before_after, make_batch
+from helpers.stereo import S, V, fit_and_save, make_stereo_batch, small
 
-S = 64  # image px -> 7 x 7 heatmaps
 H = 7
-V = 2
-BASELINE_M = 0.12  # the two cameras' spacing along the device x axis
 
 
-def make_stereo_batch(batch_size: int = 4, image_size: int = S, views: int = V, n_3d: int | None = None,
-                      seed: int = 0) -> dict:
-    """A batch of the stereo contract: one device-frame pose per sample seen by `views` pinhole cameras spaced
-    BASELINE_M apart along x (extrinsics camera -> device: a translation), each view's 2D its projection,
-    Gaussian target heatmaps per view, noisy input_heatmaps, random normalised images (B, V, 3, S, S)."""
-    g = torch.Generator().manual_seed(seed)
-    b, h = batch_size, heatmap_size_for(image_size)
-    n_3d = b if n_3d is None else n_3d
-    pose = torch.randn(b, NUM_JOINTS, 3, generator=g) * 0.3
-    pose[:, 0] = 0.0
-    pose[:, :, 2] += 1.0  # device frame, the Neck 1 m ahead
-    extrinsics = torch.eye(4).repeat(b, views, 1, 1)
-    extrinsics[..., 0, 3] = BASELINE_M * (torch.arange(views) - (views - 1) / 2)
-    in_camera = pose[:, None] - extrinsics[:, :, None, :3, 3]  # (B, V, J, 3), rotation identity
-    joints = in_camera[:, :, HEATMAP_TO_POSE]
-    xy = (joints[..., :2] / joints[..., 2:]).clamp(-0.9, 0.9)
-    kp2d = torch.cat([(xy + 1) / 2 * (image_size - 1), torch.full((b, views, 15, 1), 2.0)], -1)
-    heatmaps, weight = encode(kp2d, image_size, h)
-    has_3d = torch.arange(b) < n_3d
-    pose = pose - pose[:, :1]
-    return {
-        "image": torch.randn(b, views, 3, image_size, image_size, generator=g),
-        "heatmaps": heatmaps,
-        "input_heatmaps": (heatmaps + 0.05 * torch.randn(heatmaps.shape, generator=g)).clamp_min(0),
-        "joint_weight": weight,
-        "kp2d": kp2d,
-        "camera_model": torch.full((b, views), 2, dtype=torch.long),
-        "camera": torch.zeros(b, views, 9),
-        "extrinsics": extrinsics,
-        "pose3d": pose * has_3d[:, None, None],
-        "pose3d_mask": has_3d[:, None].float().expand(b, NUM_JOINTS).clone(),
-        "root3d": torch.tensor([0.0, 0.0, 1.0]).repeat(b, 1),
-        "has_3d": has_3d,
-        "action": torch.arange(b) % 9,
-        "source": torch.zeros(b, dtype=torch.long),
-        "key": [f"st{seed}_{i}" for i in range(b)],
-        "views": ["left", "right"][:views] if views <= 2 else [f"view{v}" for v in range(views)],
-    }
 
 
-def small(cls, lifter="dual", views=V, **kw):
-    """A tiny stage of `views` views: ResNet-18 with 32 head channels, lifter hidden width 64, 64 px input."""
-    kw.setdefault("optim", OptimConfig())
-    if cls is HeatmapStage:
-        return HeatmapStage(image_size=S, heatmap_net=HeatmapNetConfig(18, 32), views=views, **kw)
-    config = LifterConfig(lifter, hidden=64, views=views)
-    if cls is LiftingStage:
-        return LiftingStage(image_size=S, lifter=config, **kw)
-    return EndToEnd(image_size=S, heatmap_net=HeatmapNetConfig(18, 32), lifter=config, **kw)
 
 
-def fit_and_save(model, tmp_path, name, batches, steps=1, full=False):
-    """Trainer.fit on `batches` for `steps` steps, then save_checkpoint (weights only unless `full`)."""
-    t = pl.Trainer(accelerator="cpu", max_steps=steps, logger=False, enable_checkpointing=False,
-                   enable_progress_bar=False, enable_model_summary=False, num_sanity_val_steps=0,
-                   default_root_dir=tmp_path)
-    t.fit(model, loader(batches))
-    path = tmp_path / f"{name}.ckpt"
-    t.save_checkpoint(path, weights_only=not full)
-    return t, path
 
 
 def assert_same_outputs(a: StageOutput, b: StageOutput) -> None:

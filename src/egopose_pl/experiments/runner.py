@@ -1,0 +1,176 @@
+"""What every experiment runs on: `egopose` runs in a subprocess or in this interpreter, a run's results cached by
+its folder (a rerun skips it), the run ledger with per-run seconds and progress lines (RunLog), the size record that
+refuses to mix runs of two sizes (same_size), and generated data sets. See docs/extending.md."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+from ..data.shards import write_json
+from ..errors import InputError
+from ..recipes.synthetic import generate
+from ..report import normalize_results
+
+CONF = Path(__file__).resolve().parents[3] / "conf"
+# the tiny size of every --quick run: 64 px, batches of 4, 2 steps an epoch, 2 validation batches
+QUICK_EXTRA = ["--data.image_size", "64", "--data.batch_size", "4", "--data.batches_per_epoch", "2",
+               "--data.num_workers", "0", "--trainer.limit_val_batches", "2"]
+
+
+def conf_path(name: str) -> str:
+    """The path of a config under conf/ (`lifting_cpu.yaml`, `data/synthetic.yaml`); FileNotFoundError naming it."""
+    path = CONF / name
+    if not path.exists():
+        raise FileNotFoundError(f"config {path} not found (run from a checkout of egopose_pl)")
+    return str(path)
+
+
+def egopose(*args: str, in_process: bool = False) -> None:
+    """Run one `egopose` command, in a subprocess (as a user types it) or, with in_process, through the same
+    entry point (egopose_pl.cli.main) in this interpreter, which saves each run the ~10 s of imports (the
+    experiments' many short runs); raise with the command line when it fails."""
+    print("\n$ egopose " + " ".join(map(str, args)), flush=True)
+    if in_process:
+        from .cli import main
+        try:
+            main(list(map(str, args)))
+            code = 0
+        except SystemExit as e:  # tool commands exit with their status, LightningCLI on a bad argument
+            code = e.code or 0
+    else:
+        code = subprocess.run([sys.executable, "-m", "egopose_pl", *map(str, args)]).returncode
+    if code != 0:
+        raise RuntimeError(f"command failed (exit {code}): egopose {' '.join(map(str, args))}")
+
+
+def fit_and_test(job: str, data: str, root: Path, shards_root: Path, *overrides: str, in_process: bool = False) -> dict:
+    """`egopose fit` then `egopose test` on the best checkpoint; returns the run's results.json."""
+    egopose("fit", *job_args(job, data, root, shards_root, *overrides), in_process=in_process)
+    return test_only(job, data, root, shards_root, root / "checkpoints" / "best.ckpt", *overrides,
+                     in_process=in_process)
+
+
+def test_only(job: str, data: str, root: Path, shards_root: Path, checkpoint: Path, *overrides: str,
+              in_process: bool = False) -> dict:
+    """`egopose test` of `checkpoint` on the test sources of `data`, writing into `root`; its results.json."""
+    egopose("test", *job_args(job, data, root, shards_root, *overrides), "--ckpt_path", str(checkpoint),
+            in_process=in_process)
+    return json.loads((root / "results.json").read_text())
+
+
+def job_args(job: str, data: str, root: Path, shards_root: Path, *overrides: str) -> list[str]:
+    """The arguments of an `egopose fit` / `test` run: the job and data configs, shards root, run folder, overrides."""
+    return ["--config", conf_path(job), "--config", conf_path(data), "--shards_root", str(shards_root),
+            "--trainer.default_root_dir", str(root), *overrides]
+
+
+def no_progress_bar(quiet: bool) -> list[str]:
+    """The override that turns the progress bar off when `quiet`."""
+    return ["--trainer.enable_progress_bar", "false"] if quiet else []
+
+
+def cached(root: Path, run, *args) -> dict:
+    """`root`/results.json when an earlier run of the experiment finished this step (a rerun skips it), else
+    run(*args)'s results."""
+    done = root / "results.json"
+    if done.exists():
+        try:
+            return json.loads(done.read_text())
+        except json.JSONDecodeError as e:  # a run killed while writing it: that step is not finished
+            print(f"{done}: unreadable ({e}), running the step again", flush=True)
+    return run(*args)
+
+
+def drop_resume_checkpoint(root: Path) -> None:
+    """Delete `root`/checkpoints/last.ckpt of a finished run that has its best.ckpt: last.ckpt only resumes an
+    unfinished run, and an experiment's tens of runs would otherwise hold twice the disk (GB at default sizes)."""
+    checkpoints = root / "checkpoints"
+    if (checkpoints / "best.ckpt").exists():
+        (checkpoints / "last.ckpt").unlink(missing_ok=True)
+
+
+class RunLog:
+    """One progress line per run: `[name] i/total what: MPJPE mm or PCK (seconds)`; each run's seconds kept in
+    the `ledger` JSON {run folder: seconds}, so a resumed experiment still reports what its runs cost."""
+
+    def __init__(self, name: str, total: int, ledger: Path):
+        self.name, self.total, self.done, self.ledger = name, total, 0, ledger
+        self.seconds: dict[str, float] = read_json(ledger, dict) if ledger.exists() else {}
+
+    def __call__(self, what: str, run, *args) -> dict:
+        """run(*args, in_process=True) (fit_and_test or test_only, their third argument the run folder) unless
+        cached."""
+        start, ran = time.time(), []
+
+        def timed(*a):
+            ran.append(True)
+            return run(*a, in_process=True)
+
+        results = normalize_results(cached(args[2], timed, *args))
+        elapsed = time.time() - start
+        if ran:
+            self.record(Path(args[2]), elapsed)
+        self.done += 1
+        value = results.get("mpjpe_mm") if results.get("mpjpe_mm") is not None else results.get("pck")
+        print(f"[{self.name}] {self.done}/{self.total} {what}: {value:.3f} ({elapsed:.0f} s)", flush=True)
+        return results
+
+    def record(self, root: Path, seconds: float) -> None:
+        """A run in folder `root` finished in `seconds`: into the ledger; its resume checkpoint dropped."""
+        drop_resume_checkpoint(root)
+        self.seconds[str(root)] = seconds
+        self.ledger.parent.mkdir(parents=True, exist_ok=True)
+        write_json(self.ledger, self.seconds, indent=1)
+
+    def timing(self, invocation_seconds: float) -> str:
+        """A sentence for the report: the runs' minutes summed over every invocation, and this invocation's."""
+        return (f"its {len(self.seconds)} training / test runs took {sum(self.seconds.values()) / 60:.1f} min in all "
+                f"(`{self.ledger.name}`, summed over the invocations that ran them), this invocation "
+                f"{invocation_seconds / 60:.1f} min with data generation")
+
+
+def same_size(out: Path, size: dict) -> None:
+    """Record the experiment's `size` (its options but the seeds: more seeds only add runs) in
+    `out`/experiment.json, or, resuming, refuse a different one: a rerun skips finished runs by folder, so runs of
+    two sizes would otherwise be reported together."""
+    path = out / "experiment.json"
+    if path.exists():
+        before = read_json(path, dict)
+        if before != size:
+            changed = ", ".join(f"{k} {before.get(k)!r} -> {size.get(k)!r}" for k in sorted(set(before) | set(size))
+                                if before.get(k) != size.get(k))
+            raise InputError(f"{out} holds runs of another size ({changed}; {path}): pass another --out, or delete it")
+        return
+    out.mkdir(parents=True, exist_ok=True)
+    write_json(path, size, indent=1)
+
+
+def read_json(path: Path, kind: type):
+    """The JSON of one of an experiment's bookkeeping files (written atomically by write_json); InputError naming
+    the file when it does not parse or is not a `kind` (e.g. a truncated copy)."""
+    try:
+        value = json.loads(path.read_text())
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as e:
+        raise InputError(f"{path}: unreadable ({e}); delete it to rerun what it recorded") from None
+    if not isinstance(value, kind):
+        raise InputError(f"{path}: not a JSON {kind.__name__}; delete it to rerun what it recorded")
+    return value
+
+
+def generate_sets(experiment: str, shards: Path, workers: int, **sets: tuple[int, int, int]) -> Path:
+    """Generate each named set {folder: (subjects, frames per subject, seed)} under `shards` (resumable); a
+    folder named synthetic_pose is pose-only, the others are rendered with images. Returns `shards`."""
+    print(f"[{experiment}] generating synthetic data under {shards}", flush=True)
+    for folder, (subjects, frames, seed) in sets.items():
+        generate(shards / folder, subjects, frames, seed=seed, pose_only=folder == "synthetic_pose",
+                 workers=workers)
+    return shards
+
+
+def split_sources(name: str, root: Path, split: str, **kw) -> list[dict]:
+    """A one-source list for --data.<split>_sources: `name` reading `root`/<split>-*.tar, with `kw` (weight, ...)."""
+    return [{"name": name, "shards": [str(root / f"{split}-*.tar")], **kw}]
