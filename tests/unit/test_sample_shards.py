@@ -267,6 +267,51 @@ def test_tar_reader_matches_tarfile_for_every_header_format(tmp_path, fmt):
         list(iter_raw_samples(str(tmp_path / "bad.tar")))
 
 
+def _one_member_tar(path, pax: dict | None = None, data: bytes = b"{}") -> bytes:
+    info = tarfile.TarInfo("k0.json")
+    info.size = len(data)
+    with tarfile.open(path, "w", format=tarfile.PAX_FORMAT if pax else tarfile.GNU_FORMAT) as tar:
+        if pax:
+            info.pax_headers = pax
+        tar.addfile(info, io.BytesIO(data))
+    return path.read_bytes()
+
+
+def test_a_bad_pax_record_is_a_damaged_shard_not_a_hang(tmp_path):
+    """A pax record's length frames it: 0 (which looped forever before), past the header's data or off its
+    newline is a damaged shard; a well-formed pax header reads."""
+    path = tmp_path / "x.tar"
+    data = _one_member_tar(path, pax={"comment": "abc"})
+    assert [raw["json"] for raw in iter_raw_samples(str(path))] == [b"{}"]
+    record = data.index(b" comment=abc\n")
+    start = data.rindex(b"\0", 0, record) + 1  # the record's length digits start after the padding
+    for length in (b"0", b"9", b"99"):  # 0: no progress; 9: off the newline; 99: past the data
+        bad = bytearray(data)
+        bad[start:record] = length.rjust(record - start, b"0")
+        header = bytearray(bad[:512])  # re-checksum the pax header block so only the record is wrong
+        header[148:156] = b" " * 8
+        header[148:156] = f"{sum(header):06o}\0 ".encode()
+        bad[:512] = header
+        (tmp_path / "bad.tar").write_bytes(bytes(bad))
+        with pytest.raises(S.SampleError, match="bad pax header record"):
+            list(iter_raw_samples(str(tmp_path / "bad.tar")))
+
+
+def test_data_after_the_end_of_archive_is_a_damaged_shard(tmp_path):
+    """Two archives in one file (or one pipe: a shell glob inside pipe:) used to lose the second silently; trailing
+    non-zero bytes are damage too; zero padding of any record size is fine."""
+    one = _one_member_tar(tmp_path / "a.tar")
+    (tmp_path / "padded.tar").write_bytes(one + bytes(10240 * 3))
+    assert len(list(iter_raw_samples(str(tmp_path / "padded.tar")))) == 1
+    for name, content in (("two.tar", one + one), ("junk.tar", one + b"garbage")):
+        (tmp_path / name).write_bytes(content)
+        with pytest.raises(S.SampleError, match="data after end of archive"):
+            list(iter_raw_samples(str(tmp_path / name)))
+        piped = f"pipe:cat {tmp_path / name}"
+        with pytest.raises(S.SampleError, match="data after end of archive"):
+            list(iter_raw_samples(piped))
+
+
 def _dir_info(name: str) -> tarfile.TarInfo:
     info = tarfile.TarInfo(name)
     info.type = tarfile.DIRTYPE

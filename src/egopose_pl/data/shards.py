@@ -437,15 +437,37 @@ def _tar_number(field: bytes) -> int:
 
 
 def _pax_records(data: bytes) -> dict[str, str]:
-    """pax extended header records ("<len> <key>=<value>\n") -> {key: value}."""
+    """pax extended header records ("<len> <key>=<value>\n", len counting the whole record) -> {key: value};
+    tarfile.ReadError for a record whose length does not frame it (zero, past the header's data, not ending in a
+    newline: a loop or a misread otherwise) or a non-numeric size."""
     out, pos = {}, 0
     while pos < len(data) and data[pos:pos + 1] != b"\0":
-        space = data.index(b" ", pos)
-        length = int(data[pos:space])
-        key, _, value = data[space + 1:pos + length - 1].partition(b"=")
+        space = data.find(b" ", pos, pos + 21)
+        digits = data[pos:space] if space > pos else b""
+        length = int(digits) if digits.isdigit() else 0
+        end = pos + length
+        if length <= len(digits) + 1 or end > len(data) or data[end - 1:end] != b"\n":
+            raise tarfile.ReadError(f"bad pax header record at byte {pos} of {len(data)}")
+        key, _, value = data[space + 1:end - 1].partition(b"=")
         out[key.decode("utf-8", "surrogateescape")] = value.decode("utf-8", "surrogateescape")
-        pos += length
+        pos = end
+    if "size" in out and not out["size"].isdigit():
+        raise tarfile.ReadError(f"bad pax size {out['size']!r}")
     return out
+
+
+_TAIL_LIMIT = 1 << 20  # bytes after the end-of-archive block read to check them (records pad to 10240)
+
+
+def _check_tail(f) -> None:
+    """After the end-of-archive block only zero padding may follow: tarfile.ReadError naming what does (a second
+    archive concatenated into one stream, a writer that keeps writing), read at most _TAIL_LIMIT bytes."""
+    tail = f.read(_TAIL_LIMIT + 1)
+    if len(tail) > _TAIL_LIMIT:
+        raise tarfile.ReadError(f"data after end of archive: more than {_TAIL_LIMIT} bytes follow it")
+    if tail.strip(b"\0"):
+        raise tarfile.ReadError(f"data after end of archive: {len(tail)} bytes, not zero padding (concatenated "
+                                "archives are read as one shard each, not one stream)")
 
 
 def _tar_files(f, file_size: int | None = None) -> Iterator[tuple[str, bytes]]:
@@ -526,6 +548,7 @@ def iter_raw_samples(shard: str) -> Iterator[dict[str, Any]]:
             if not current:
                 current = {"__key__": key, "__url__": shard}
             current[ext] = data
+        _check_tail(reader)
         stream, finished = None, stream
         _finish(finished)
     except (tarfile.TarError, EOFError, OSError, ValueError) as e:
