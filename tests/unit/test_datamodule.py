@@ -367,3 +367,18 @@ def test_augmented_batch_images_move_with_their_labels():
         np.testing.assert_allclose(centre, target, atol=0.7)
         checked += 1
     assert checked >= 8
+
+
+@pytest.mark.parametrize("weight", [float("nan"), float("inf"), -1.0])
+def test_a_non_finite_or_negative_source_weight_is_refused_naming_the_source(weight):
+    """A NaN weight made every cumulative weight NaN, so every batch came from the last source, silently."""
+    with pytest.raises(ValueError, match=r"source 'ego': weight must be a finite number >= 0"):
+        SourceConfig("ego", ["x.tar"], weight=weight)
+
+
+def test_a_shard_listed_twice_in_a_source_is_refused(make_fisheye_shards):
+    """Listed twice, its samples would be scored twice in evaluation (and drawn twice as often in training)."""
+    paths, _ = make_fisheye_shards("ego", n_shards=2, per_shard=2, size=48)
+    dm = EgoPoseDataModule(val_sources=[SourceConfig("ego", [paths[0], *paths])], **SMALL)
+    with pytest.raises(InputError, match=r"source 'ego': shard\(s\) listed more than once .*s-000000.tar$"):
+        dm.val_dataloader()

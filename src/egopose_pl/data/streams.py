@@ -25,6 +25,7 @@ from __future__ import annotations
 
 import bisect
 import json
+import math
 import os
 import warnings
 from collections.abc import Iterator
@@ -64,6 +65,8 @@ class SourceConfig:
     view: str | None = None
 
     def __post_init__(self):
+        if not (isinstance(self.weight, (int, float)) and math.isfinite(self.weight) and self.weight >= 0):
+            raise ValueError(f"source {self.name!r}: weight must be a finite number >= 0, got {self.weight!r}")
         if self.augmentation not in PROFILES:
             raise ValueError(f"source {self.name!r}: augmentation {self.augmentation!r} is none of {list(PROFILES)}")
         if self.lifter_input not in ("rendered", "stored"):
@@ -80,6 +83,10 @@ def source_urls(cfg: SourceConfig) -> list[str]:
         raise FileNotFoundError(f"source {cfg.name!r}: {e}") from None
     if not urls:
         raise FileNotFoundError(f"source {cfg.name!r}: no shards in {cfg.shards}")
+    twice = sorted({u for u in urls if urls.count(u) > 1})
+    if twice:  # read twice, its samples would be scored (or drawn) twice
+        raise InputError(f"source {cfg.name!r}: shard(s) listed more than once by {cfg.shards}: {', '.join(twice[:3])}"
+                         f"{', ...' if len(twice) > 3 else ''}")
     if not holds_samples(urls):
         raise InputError(f"source {cfg.name!r}: no samples in its {len(urls)} shard(s) ({', '.join(urls[:3])}"
                          f"{', ...' if len(urls) > 3 else ''})")
@@ -153,7 +160,7 @@ class MixedTrainStream(IterableDataset):
         self.seed, self.rank, self.open_shards = seed, rank, open_shards
         self.shuffle_buffer, self.skipped, self.start = shuffle_buffer, skipped, 0
         weights = np.array([s.weight for _, s, _ in sources], np.float64)
-        if len(weights) == 0 or (weights < 0).any() or weights.sum() <= 0:
+        if len(weights) == 0 or not np.isfinite(weights).all() or (weights < 0).any() or weights.sum() <= 0:
             raise ValueError(f"training sources need non-negative weights with a positive sum, got {weights}")
         self.cumulative = (np.cumsum(weights) / weights.sum()).tolist()  # source i: uniform draw below entry i
 
