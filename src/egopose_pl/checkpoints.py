@@ -39,7 +39,8 @@ def load_checkpoint(path: str | Path) -> dict:
     """torch.load(path, weights_only=True) on CPU with Lightning's AttributeDict allow-listed.
 
     Raises FileNotFoundError / InputError naming the file when it is missing, empty, refused by the
-    weights-only unpickler or not a checkpoint dict.
+    weights-only unpickler, not a checkpoint dict, or holding non-finite weights (a diverged run: test, evaluate,
+    infer and export would crash in the Procrustes SVD or write NaN poses).
     """
     path = Path(path)
     if not path.is_file():
@@ -53,6 +54,11 @@ def load_checkpoint(path: str | Path) -> dict:
         raise InputError(f"{path}: cannot read as a weights-only checkpoint: {_why(e)}") from e
     if not isinstance(ckpt, dict) or "state_dict" not in ckpt:
         raise InputError(f"{path}: not a Lightning checkpoint (no 'state_dict' entry)")
+    for name, value in ckpt["state_dict"].items():
+        if torch.is_tensor(value) and value.is_floating_point() and not torch.isfinite(value).all():
+            bad = int((~torch.isfinite(value)).sum())
+            raise InputError(f"{path}: non-finite weights in {name} ({bad} of {value.numel()} values NaN or inf): "
+                             "a diverged run; use an earlier checkpoint")
     return ckpt
 
 

@@ -110,6 +110,13 @@ def test_wrong_or_foreign_checkpoint_is_a_clear_error(tmp_path):
     torch.save({"state_dict": {}, "obj": torch.nn.Linear(1, 1)}, pickled)
     with pytest.raises(ValueError, match="pickled.ckpt: cannot read as a weights-only"):
         load_checkpoint(pickled)
+    # a diverged run's checkpoint: refused by every reader (test, evaluate, infer, export) with the tensor named
+    ckpt = load_checkpoint(path)
+    name = next(k for k, v in ckpt["state_dict"].items() if v.is_floating_point() and v.numel() > 1)
+    ckpt["state_dict"][name].view(-1)[0] = float("nan")
+    torch.save(ckpt, tmp_path / "diverged.ckpt")
+    with pytest.raises(ValueError, match=rf"diverged.ckpt: non-finite weights in {name} \(1 of \d+ values"):
+        load_stage(tmp_path / "diverged.ckpt")
 
 
 def test_resume_with_ckpt_path_weights_only(tmp_path):
