@@ -6,7 +6,7 @@ trainer:
   default_root_dir: runs/end_to_end_cpu
   accelerator: cpu
   devices: 1
-  max_epochs: 1
+  max_epochs: 4  # 4 x 25 steps, validated after each: the best of four is kept
   log_every_n_steps: 10
   num_sanity_val_steps: 0
   callbacks:
@@ -34,7 +34,7 @@ data:
   sigma: 2.0
   batch_size: 8
   num_workers: 1
-  batches_per_epoch: 100
+  batches_per_epoch: 25
   shuffle_buffer: 200
   augment:  # 3D-supervised: no focal-length change (the lifter never sees the camera, so a zoom moves the 2D
             # while the 3D stays: an ambiguity it cannot resolve); rotation and flip keep 2D and 3D consistent

@@ -16,12 +16,13 @@ from .runner import cached, egopose, fit_and_test, no_progress_bar, test_only
 
 
 def demo(out: Path, subjects: int = 10, frames: int = 100, pose_subjects: int = 20, pose_frames: int = 1000,
-         lifting_epochs: int = 4, heatmap_epochs: int = 8, finetune_epochs: int = 2, e2e_epochs: int = 1,
+         lifting_epochs: int = 4, heatmap_epochs: int = 8, finetune_epochs: int = 2, e2e_epochs: int = 4,
          workers: int = 2, quiet: bool = False, extra: Sequence[str] = (), seed: int = 0) -> dict[str, Path]:
     """The paper's chain on synthetic data: the lifter pre-trained pose-only -> the heatmap stage -> its
     heatmaps written over the rendered frames (`egopose heatmaps`) -> the lifter fine-tuned on them -> end to
     end. The lifter is fine-tuned on the stage-1 maps of a second rendered set of `subjects` (synthetic_heldout)
-    that stage 1 never trained on, so its training maps are as good as a test frame's. Four 3D figures on the
+    that stage 1 never trained on, so its training maps are as good as a test frame's; end to end trains on both
+    rendered sets (conf/data/synthetic_heldout.yaml) and keeps its best validation checkpoint. Four 3D figures on the
     same rendered test frames (the lifter on label heatmaps, on stage-1 heatmaps before and after fine-tuning,
     end to end) and PCK before / after end-to-end training. `seed`: the data's subjects (every set) and every
     run's initialisation and order (--seed_everything, --data.seed). Returns the paths of the report and the
@@ -51,7 +52,8 @@ def demo(out: Path, subjects: int = 10, frames: int = 100, pose_subjects: int = 
                        "data/synthetic_stage1_heldout.yaml",
                        out / "lifting_finetuned", shards, "--model.init_args.lifter_checkpoint", str(lifting_ckpt),
                        "--trainer.max_epochs", str(finetune_epochs), *extra)
-    e2e = cached(out / "end_to_end", fit_and_test, "end_to_end_cpu.yaml", "data/synthetic.yaml", out / "end_to_end",
+    e2e = cached(out / "end_to_end", fit_and_test, "end_to_end_cpu.yaml", "data/synthetic_heldout.yaml",
+                 out / "end_to_end",
                  shards, "--trainer.max_epochs", str(e2e_epochs), "--model.init_args.heatmap_checkpoint",
                  str(heatmap_ckpt), "--model.init_args.lifter_checkpoint", str(finetuned_ckpt), *extra)
     shutil.copy(out / "end_to_end" / "results.json", out / "results.json")
@@ -100,7 +102,7 @@ def demo_parser() -> argparse.ArgumentParser:
     parser.add_argument("--lifting-epochs", type=int, default=4, help="lifter epochs on pose-only heatmaps")
     parser.add_argument("--heatmap-epochs", type=int, default=8, help="heatmap-stage epochs")
     parser.add_argument("--finetune-epochs", type=int, default=2, help="lifter epochs on stage-1 heatmaps")
-    parser.add_argument("--e2e-epochs", type=int, default=1, help="end-to-end epochs")
+    parser.add_argument("--e2e-epochs", type=int, default=4, help="end-to-end epochs (x 25 steps, each validated)")
     parser.add_argument("--workers", type=int, default=2, help="processes generating the synthetic data")
     parser.add_argument("--quiet", action="store_true", help="no progress bars")
     parser.add_argument("--seed", type=int, default=0,

@@ -33,7 +33,7 @@ MIXING_ARMS = {
 
 
 def run(out: Path, seeds: int = 3, subjects: int = 10, subjects_2d: int = 8, frames: int = 100,
-           pose_subjects: int = 20, pose_frames: int = 1000, heatmap_epochs: int = 3, e2e_epochs: int = 1,
+           pose_subjects: int = 20, pose_frames: int = 1000, heatmap_epochs: int = 3, e2e_epochs: int = 4,
            image_size: int = 160, workers: int = 2, quiet: bool = True, extra: Sequence[str] = (),
            command: str | None = None) -> Path:
     """2D-only samples through the images, the paper's egocentric protocol on synthetic data. The training
@@ -41,7 +41,7 @@ def run(out: Path, seeds: int = 3, subjects: int = 10, subjects_2d: int = 8, fra
     with their 2D labels only (`subjects_2d`, their train split; use_3d false, so lambda_p is 0 for them).
     Per seed: a pose-only dual lifter (conf/lifting_cpu.yaml), then per arm a heatmap stage
     (conf/heatmap_cpu.yaml) and end to end (conf/end_to_end_cpu.yaml) from it and the lifter:
-    - "3D half": both stages on the 3D subjects alone (`heatmap_epochs` x 50 and `e2e_epochs` x 40 steps);
+    - "3D half": both stages on the 3D subjects alone (`heatmap_epochs` x 50 and `e2e_epochs` x 25 steps);
     - "3D half + 2D-only half": both stages on both halves at weight 0.5 each and twice the steps, so the 3D
       samples seen (and the 3D half's images) equal the first arm's in expectation;
     - "3D half, the mixed arm's steps": the 3D subjects alone with the doubled steps, the control that
