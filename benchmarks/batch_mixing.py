@@ -16,7 +16,7 @@ decoded; the shard layout is what matters), over the first `--batches` batches, 
   ratio          mean distinct / iid (the target: >= 0.8)
 Last line: one JSON object.
 
-    python benchmarks/batch_mixing.py [--batches 30] [--open-shards 1 4 16]
+    python benchmarks/batch_mixing.py [--batches 30] [--open-shards 1 4 16] [--frames-scale 1.0]
 """
 
 from __future__ import annotations
@@ -72,15 +72,18 @@ def measure(train: Path, group: str, batch: int, buffer: int, open_shards: int, 
     return [len({group_of(k, group) for k in b["key"]}) for b in data.train_dataloader()]
 
 
-def main() -> None:
+def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--batches", type=int, default=30)
     parser.add_argument("--open-shards", type=int, nargs="+", default=[1, 4, 16])
-    args = parser.parse_args()
+    parser.add_argument("--frames-scale", type=float, default=1.0, help="frames per subject x this (tests: small)")
+    args = parser.parse_args(argv)
     results = {}
     with tempfile.TemporaryDirectory() as tmp:
         for name, (subjects, frames, kwargs, batch, buffer, group, per_shard) in LAYOUTS.items():
             root = Path(tmp) / name
+            frames = max(1, round(frames * args.frames_scale))
+            kwargs = {k: min(v, frames) if k == "sequence_frames" else v for k, v in kwargs.items()}
             generate(root / "raw", subjects, frames, seed=1, pose_only=True, workers=2, **kwargs)
             train = reshard(root / "raw", root / "resharded", per_shard) if per_shard else root / "raw"
             sizes = Counter(group_of(decode(raw, url, decode_images=False).key, group)
@@ -96,7 +99,8 @@ def main() -> None:
                       f"(iid {iid:.2f}, ratio {np.mean(distinct) / iid:.2f})", flush=True)
             results[name] = row
     print(json.dumps(results))
+    return 0
 
 
 if __name__ == "__main__":
-    main()
+    raise SystemExit(main())

@@ -496,8 +496,12 @@ def test_demo_runs_the_chain_and_writes_the_report(tmp_path):
         assert (out / stage / "checkpoints/best.ckpt").is_file() and (out / stage / "results.json").is_file()
     for tested in ("lifting_on_labels", "lifting_on_stage1"):
         assert json.loads((out / tested / "results.json").read_text())["samples"] == 2
-    assert sorted(p.name for p in (out / "data" / "synthetic_stage1").glob("*.tar")) == \
-        sorted(p.name for p in (out / "data" / "synthetic").glob("*.tar"))
+    for folder in ("synthetic", "synthetic_heldout"):
+        assert sorted(p.name for p in (out / "data" / f"{folder}_stage1").glob("*.tar")) == \
+            sorted(p.name for p in (out / "data" / folder).glob("*.tar"))
+    # the lifter fine-tunes on the stage-1 maps of subjects stage 1 never trained on; end to end sees them too
+    assert "synthetic_heldout_stage1/train-" in (out / "lifting_finetuned" / "config.yaml").read_text()
+    assert "synthetic_heldout/train-" in (out / "end_to_end" / "config.yaml").read_text()
     results = json.loads((out / "results.json").read_text())
     assert results["samples"] == 2 and math.isfinite(results["mpjpe_mm"])  # the test subject's 2 frames
     chain = json.loads((out / "chain.json").read_text())

@@ -30,6 +30,17 @@ def test_data_pipeline_benchmark_reports_ratio_and_memory(capsys):
     assert set(out["albumentations_ms"]) == {"0:CLAHE", "1:GaussNoise"} and len(out["albumentations"]) == 2
 
 
+def test_batch_mixing_benchmark_reports_distinct_groups_against_iid(capsys):
+    bench = load("batch_mixing")
+    assert bench.iid_distinct([5, 5], 1) == pytest.approx(1.0) and bench.iid_distinct([1, 1], 2) == pytest.approx(2.0)
+    assert bench.main(["--batches", "2", "--open-shards", "1", "16", "--frames-scale", "0.05"]) == 0
+    out = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    assert set(out) == set(bench.LAYOUTS)
+    for row in out.values():
+        for k in ("open_shards_1", "open_shards_16"):
+            assert row[k]["ratio"] == pytest.approx(row[k]["distinct"] / row["iid"], abs=0.01)
+
+
 def test_training_benchmark_runs_model_only_and_fit(capsys):
     bench = load("training")
     assert bench.main(["--size", "64", "--batch", "2", "--steps", "2", "--warmup", "1", "--frames", "4", "--fit",
