@@ -1,6 +1,6 @@
 """How far the procedural motion families are from a real motion corpus, per family and per joint.
 
-    .venv/bin/python benchmarks/motion_distribution.py [--corpus ../shared/data/mocap/bandai1] [--units cm]
+    .venv/bin/python benchmarks/motion_distribution.py --corpus ../shared/data/mocap/bandai1 [--units cm]
         [--subjects 12] [--frames 150] [--seed 0]
 
 Both sides become the same features: joint angles (degrees; elbow / knee flexion, shoulder / hip elevation
@@ -16,14 +16,15 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import sys
+from pathlib import Path
 
 import numpy as np
 
 from egopose_pl.data.synthetic.body import FAMILIES, WIDE_FAMILIES, procedural_motion, random_body
 from egopose_pl.data.synthetic.library import expand_motion, load_clip
 from egopose_pl.data.synthetic.motion_io import UNITS, MotionError, stature
-from egopose_pl.experiments import MOCAP
 from egopose_pl.report import markdown_table
 from egopose_pl.skeleton import JOINTS
 
@@ -122,7 +123,8 @@ def corpus_clips(paths: list[str], units: str | None) -> tuple[dict[str | None, 
 
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    parser.add_argument("--corpus", nargs="+", default=[str(MOCAP / "bandai1")],
+    default = [str(Path(os.environ["EGOPOSE_MOCAP"]) / "bandai1")] if os.environ.get("EGOPOSE_MOCAP") else None
+    parser.add_argument("--corpus", nargs="+", default=default, required=default is None,
                         help="BVH / NPZ files, directories or globs of real motion")
     parser.add_argument("--units", choices=sorted(UNITS), default=None, help="BVH units (default: detected)")
     parser.add_argument("--subjects", type=int, default=12, help="random bodies per family")

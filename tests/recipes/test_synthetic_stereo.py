@@ -155,20 +155,22 @@ def test_resume_with_another_rig_is_refused(tmp_path, capsys):
         generate(tmp_path / "t", subjects=1, frames_per_subject=1, rig="trinocular")
 
 
-def test_mono_unchanged(tmp_path):
-    """Mono samples as before the stereo rig existed (values of the generator before it)."""
+def test_mono_samples_have_no_views_and_pinned_values(tmp_path):
+    """Mono samples hold no views; their values are pinned at the every-family schedule (recipe.json schedule
+    every-family-v1: 3 frames, so 3 one-frame sequences), so any change to the generator shows here."""
     generate(tmp_path, subjects=1, frames_per_subject=3, seed=2, pose_only=True)
     s = _samples(tmp_path, images=False)[-1]
-    assert s.key == "synth_0000_000_00002" and not s.views and "views" not in s.meta
+    assert s.key == "synth_0000_002_00000" and not s.views and "views" not in s.meta
     assert json.loads((tmp_path / "recipe.json").read_text())["options"]["rig"] == "mono"
-    want_pose = [[0.0065, -0.2017, 0.067], [-0.0006, -0.1544, -0.0195], [0.1838, -0.2199, 0.089],
-                 [0.2463, -0.2033, 0.3567], [0.2877, -0.0721, 0.5371], [-0.1644, -0.213, 0.1212],
-                 [-0.1798, -0.3726, 0.3451], [-0.1476, -0.4457, 0.5575], [0.1338, -0.3942, 0.5258],
-                 [0.1716, -0.5932, 0.8642], [0.1976, -0.8493, 1.1638], [0.222, -0.7679, 1.2645],
-                 [-0.0413, -0.3724, 0.5452], [0.0006, -0.2805, 0.9264], [0.0313, -0.2923, 1.32],
-                 [0.0497, -0.1742, 1.3756]]
-    want_kp2d = [[189.45, 1.53, 2], [302.1, 42.33, 2], [272.08, 111.09, 2], [261.8, 164.55, 2], [79.18, 48.82, 2],
-                 [124.68, 62.06, 1], [148.92, 79.44, 1], [217.59, 83.96, 1], [210.92, 89.62, 1], [206.65, 84.99, 1],
-                 [208.51, 97.92, 1], [173.05, 89.11, 1], [183.69, 136.7, 2], [187.36, 148.91, 2], [189.41, 163.75, 2]]
+    want_pose = [[0.004, -0.185, 0.0744], [-0.0006, -0.1544, -0.0195], [0.1803, -0.1807, 0.1082],
+                 [0.2358, -0.1323, 0.3736], [0.2608, 0.0121, 0.5468], [-0.169, -0.1892, 0.1224],
+                 [-0.1757, -0.1417, 0.3936], [-0.17, -0.0525, 0.6022], [0.1132, -0.1846, 0.5789],
+                 [0.1644, -0.0943, 0.9593], [0.2154, -0.0377, 1.3468], [0.2222, 0.0923, 1.3672],
+                 [-0.0643, -0.1846, 0.5772], [-0.1229, -0.0943, 0.9565], [-0.1814, -0.0377, 1.343],
+                 [-0.1886, 0.0923, 1.3633]]
+    want_kp2d = [[187.35, 8.41, 2], [306.15, 61.26, 2], [270.2, 135.56, 2], [254.94, 187.49, 2], [71.84, 59.04, 2],
+                 [118.87, 131.96, 2], [139.26, 170.48, 2], [213.71, 135.01, 1], [210.97, 168.45, 2],
+                 [209.26, 179.67, 2], [209.63, 194.99, 2], [166.25, 134.43, 1], [162.95, 168.33, 2],
+                 [161.84, 179.64, 2], [161.35, 195.05, 2]]
     assert np.abs(s.pose3d - want_pose).max() < 1e-4
     assert np.abs(s.kp2d - want_kp2d).max() < 1e-2

@@ -35,7 +35,7 @@ def egopose(*args: str, in_process: bool = False) -> None:
     experiments' many short runs); raise with the command line when it fails."""
     print("\n$ egopose " + " ".join(map(str, args)), flush=True)
     if in_process:
-        from .cli import main
+        from ..cli import main
         try:
             main(list(map(str, args)))
             code = 0
