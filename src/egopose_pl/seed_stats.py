@@ -48,9 +48,9 @@ def t_interval(differences: Sequence[float], level: float = 0.95) -> tuple[float
     from scipy import stats
 
     n = len(differences)
-    mean, std = mean_std(differences) if n else (0.0, 0.0)
     if n < 2:
         return 1.0, -math.inf, math.inf
+    mean, std = mean_std(differences)
     if std == 0:
         return (1.0 if mean == 0 else 0.0), mean, mean
     sem = std / math.sqrt(n)

@@ -276,6 +276,22 @@ def test_cosine_schedule_decays_per_step_to_lr_times_gamma(tmp_path):
                    enable_model_summary=False).fit(unbounded, loader(data))
 
 
+def test_warmup_rises_linearly_then_holds_or_decays():
+    """optim.warmup_steps: (step + 1) / warmup of the rate over the first steps, times the cosine when it is on;
+    with the 'step' scheduler (per epoch) or a negative count it is an error."""
+    from egopose_pl.stages.base import cosine_factor, lr_factor
+
+    assert [lr_factor(k, 4, None, 0.1) for k in range(6)] == [0.25, 0.5, 0.75, 1.0, 1.0, 1.0]
+    assert lr_factor(1, 4, 10, 0.1) == pytest.approx(0.5 * cosine_factor(1, 10, 0.1))
+    assert lr_factor(3, 0, None, 0.1) == 1.0
+    for bad, message in ((OptimConfig(scheduler="step", warmup_steps=2), "not 'step'"),
+                         (OptimConfig(warmup_steps=-1), "warmup_steps must be >= 0")):
+        model = small(LiftingStage)
+        model.optim = bad
+        with pytest.raises(ValueError, match=message):
+            model.configure_optimizers()
+
+
 def test_end_to_end_stage1_rate_and_frozen_batchnorm(tmp_path):
     """heatmap_lr_scale gives the heatmap network its own Adam rate; freeze_batchnorm keeps its BatchNorm
     running statistics through training while its weights still move."""

@@ -28,6 +28,7 @@ import json
 import math
 import os
 import warnings
+from collections import Counter
 from collections.abc import Iterator
 from dataclasses import dataclass
 from typing import Any, Literal
@@ -83,7 +84,7 @@ def source_urls(cfg: SourceConfig) -> list[str]:
         raise FileNotFoundError(f"source {cfg.name!r}: {e}") from None
     if not urls:
         raise FileNotFoundError(f"source {cfg.name!r}: no shards in {cfg.shards}")
-    twice = sorted({u for u in urls if urls.count(u) > 1})
+    twice = sorted(u for u, n in Counter(urls).items() if n > 1)
     if twice:  # read twice, its samples would be scored (or drawn) twice
         raise InputError(f"source {cfg.name!r}: shard(s) listed more than once by {cfg.shards}: {', '.join(twice[:3])}"
                          f"{', ...' if len(twice) > 3 else ''}")
@@ -160,7 +161,7 @@ class MixedTrainStream(IterableDataset):
         self.seed, self.rank, self.open_shards = seed, rank, open_shards
         self.shuffle_buffer, self.skipped, self.start = shuffle_buffer, skipped, 0
         weights = np.array([s.weight for _, s, _ in sources], np.float64)
-        if len(weights) == 0 or not np.isfinite(weights).all() or (weights < 0).any() or weights.sum() <= 0:
+        if len(weights) == 0 or (weights < 0).any() or weights.sum() <= 0:  # each finite: SourceConfig
             raise ValueError(f"training sources need non-negative weights with a positive sum, got {weights}")
         self.cumulative = (np.cumsum(weights) / weights.sum()).tolist()  # source i: uniform draw below entry i
 

@@ -10,9 +10,8 @@ import time
 from pathlib import Path
 from typing import Sequence
 
-from ..recipes.synthetic import generate
 from ..report import format_table2, normalize_results
-from .runner import cached, egopose, fit_and_test, no_progress_bar, test_only
+from .runner import cached, egopose, fit_and_test, generate_sets, no_progress_bar, test_only
 
 
 def demo(out: Path, subjects: int = 10, frames: int = 100, pose_subjects: int = 20, pose_frames: int = 1000,
@@ -29,11 +28,9 @@ def demo(out: Path, subjects: int = 10, frames: int = 100, pose_subjects: int = 
     checkpoints. `extra`: CLI arguments appended to every `egopose fit` / `test`. Rerunning into the same `out`
     skips the steps that finished (their results.json; delete `out` to start over)."""
     start = time.time()
-    shards = out / "data"
-    print(f"[demo] generating synthetic data under {shards}", flush=True)
-    generate(shards / "synthetic", subjects, frames, seed=3 * seed, workers=workers)
-    generate(shards / "synthetic_pose", pose_subjects, pose_frames, seed=3 * seed + 1, pose_only=True, workers=workers)
-    generate(shards / "synthetic_heldout", subjects, frames, seed=3 * seed + 2, workers=workers)
+    shards = generate_sets("demo", out / "data", workers, synthetic=(subjects, frames, 3 * seed),
+                           synthetic_pose=(pose_subjects, pose_frames, 3 * seed + 1),
+                           synthetic_heldout=(subjects, frames, 3 * seed + 2))
     extra = [*no_progress_bar(quiet), "--seed_everything", str(seed), "--data.seed", str(seed), *extra]
     lifting_ckpt = out / "lifting" / "checkpoints" / "best.ckpt"
     heatmap_ckpt = out / "heatmap" / "checkpoints" / "best.ckpt"
