@@ -30,8 +30,9 @@ from pathlib import Path
 import numpy as np
 
 from egopose_pl.data.datamodule import EgoPoseDataModule, SourceConfig
+from egopose_pl.data.recipe_runner import ShardWriter
 from egopose_pl.data.sample import decode
-from egopose_pl.data.shards import ShardWriter, expand_paths, iter_raw_samples
+from egopose_pl.data.shards import expand_paths, iter_raw_samples
 from egopose_pl.recipes.synthetic import generate
 
 LAYOUTS = {  # name -> (subjects, frames, generate kwargs, batch size, shuffle buffer, group, reshard to)

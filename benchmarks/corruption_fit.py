@@ -35,7 +35,7 @@ from egopose_pl.data import heatmaps as hm
 from egopose_pl.data.batch import normalise_images
 from egopose_pl.data.corruption import CorruptionConfig
 from egopose_pl.data.datamodule import EgoPoseDataModule, SourceConfig
-from egopose_pl.networks import load_heatmap_net
+from egopose_pl.inference.model import load_heatmap_net
 from egopose_pl.skeleton import HEATMAP_JOINTS, HEATMAP_TO_POSE, UPPER_BODY
 
 UPPER = np.array([n in UPPER_BODY for n in HEATMAP_JOINTS])  # (K,) Neck and arms

@@ -45,8 +45,9 @@ import yaml
 from egopose_pl.camera import xr_egopose_camera
 from egopose_pl.data.augment import AugmentConfig, PhotometricAugment, pixel_transforms
 from egopose_pl.data.datamodule import EgoPoseDataModule, SourceConfig
+from egopose_pl.data.recipe_runner import ShardWriter
 from egopose_pl.data.sample import Sample, decode_image, make_meta
-from egopose_pl.data.shards import ShardWriter, iter_raw_samples
+from egopose_pl.data.shards import iter_raw_samples
 from egopose_pl.skeleton import HEATMAP_TO_POSE
 
 SIZE = 368

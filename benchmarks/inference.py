@@ -26,9 +26,9 @@ import torch
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "src"))
 
 from egopose_pl.data.heatmaps import heatmap_size_for  # noqa: E402
-from egopose_pl.export import example_input  # noqa: E402
+from egopose_pl.inference.export import example_input
+from egopose_pl.inference.model import InferenceModel, inference_model
 from egopose_pl.models import DualBranchLifter, HeatmapNet  # noqa: E402
-from egopose_pl.networks import InferenceModel, inference_model  # noqa: E402
 
 
 def compile_runtime(module: torch.nn.Module, image_size: int, runtime: str, workdir: Path, name: str):

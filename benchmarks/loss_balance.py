@@ -26,8 +26,8 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "src"))
 
 from egopose_pl.data.datamodule import EgoPoseDataModule, SourceConfig  # noqa: E402
 from egopose_pl.data.heatmaps import DEFAULT_SIGMA  # noqa: E402
+from egopose_pl.inference.model import load_heatmap_net, load_lifter
 from egopose_pl.models.losses import heatmap_sse  # noqa: E402
-from egopose_pl.networks import load_heatmap_net, load_lifter  # noqa: E402
 from egopose_pl.stages import EndToEnd  # noqa: E402
 
 

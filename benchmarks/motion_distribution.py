@@ -25,7 +25,7 @@ import numpy as np
 from egopose_pl.data.synthetic.body import FAMILIES, WIDE_FAMILIES, procedural_motion, random_body
 from egopose_pl.data.synthetic.library import expand_motion, load_clip
 from egopose_pl.data.synthetic.motion_io import UNITS, MotionError, stature
-from egopose_pl.report import markdown_table
+from egopose_pl.evaluation.report import markdown_table
 from egopose_pl.skeleton import JOINTS
 
 J = {n: i for i, n in enumerate(JOINTS)}

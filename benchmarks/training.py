@@ -45,11 +45,11 @@ import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "src"))
 
-from egopose_pl.callbacks import StepTimer  # noqa: E402
 from egopose_pl.data.datamodule import EgoPoseDataModule, SourceConfig  # noqa: E402
 from egopose_pl.models import HeatmapNetConfig  # noqa: E402
 from egopose_pl.recipes.synthetic import generate  # noqa: E402
 from egopose_pl.stages import HeatmapStage  # noqa: E402
+from egopose_pl.training.callbacks import StepTimer
 
 AUTOCAST = {"32": None, "bf16-mixed": torch.bfloat16, "16-mixed": torch.float16}
 # dense bf16 / fp16 tensor-core peaks, TFLOP/s (vendor data sheets); first matching name wins
@@ -131,7 +131,7 @@ def config_run(args, extra: list[str], work: Path) -> dict:
     """`egopose fit` of exactly args.config on synthetic shards: images/s over the timed steps, FLOPs, MFU."""
     import yaml
 
-    from egopose_pl.lightning_cli import run_lightning_cli
+    from egopose_pl.cli.lightning import run_lightning_cli
 
     config = yaml.safe_load(Path(args.config).read_text())
     data, model = config.get("data", {}), config.get("model", {}).get("class_path", "")

@@ -3,6 +3,8 @@ folder's name (`-m unit`, `make test-fast` runs unit and recipes)."""
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import pytest
 import torch
 
@@ -35,3 +37,16 @@ def make_fisheye_shards(tmp_path):
         return write_fisheye_shards(tmp_path / name, **kw)
 
     return make
+
+
+@pytest.fixture(scope="session")
+def shards(tmp_path_factory) -> Path:
+    """Generated once per test process for the tests that train or test on them: pose-only shards of 4 subjects
+    x 41 frames (train 82, val 41, test 41 samples: an odd val count so two ranks get 21 / 20 samples) and image
+    shards of 3 subjects x 4 frames at 64 px."""
+    from egopose_pl.recipes.synthetic import generate
+
+    root = tmp_path_factory.mktemp("shards")
+    generate(root / "synthetic_pose", subjects=4, frames_per_subject=41, pose_only=True)
+    generate(root / "synthetic", subjects=3, frames_per_subject=4, image_size=64)
+    return root

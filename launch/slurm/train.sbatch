@@ -6,7 +6,7 @@
 #   HEATMAP_CKPT=runs/heatmap-123/checkpoints/best.ckpt LIFTER_CKPT=runs/lifting-124/checkpoints/best.ckpt \
 #     sbatch launch/slurm/train.sbatch conf/end_to_end.yaml --config conf/data/xr_egopose_mix.yaml
 #
-# SIGUSR1 arrives 90 s before the time limit (--signal); egopose (lightning_cli.SlurmRequeue) stops every rank at
+# SIGUSR1 arrives 90 s before the time limit (--signal); egopose (training/slurm.py SlurmRequeue) stops every rank at
 # the same training step, saves <run dir>/hpc_ckpt_N.ckpt and runs `scontrol requeue`; the requeued job resumes from
 # it by itself (do NOT pass --ckpt_path here, that disables the automatic resume). RUN_DIR (default
 # runs/<config>-<job id>) stays the same across requeues (same job id); give every experiment its own.

@@ -23,18 +23,20 @@ import numpy as np
 import pytest
 import torch
 
-from egopose_pl import evaluate, safe_pickle
+from egopose_pl import safe_pickle
 from egopose_pl.camera import synthetic_equidistant_camera
-from egopose_pl.checkpoints import load_checkpoint
-from egopose_pl.cli import data_main
+from egopose_pl.cli.data import data_main
 from egopose_pl.data import sample as S
 from egopose_pl.data.datamodule import EgoPoseDataModule, SourceConfig
-from egopose_pl.data.shards import ShardWriter, iter_raw_samples
+from egopose_pl.data.recipe_runner import ShardWriter
+from egopose_pl.data.shards import iter_raw_samples
 from egopose_pl.errors import InputError
+from egopose_pl.evaluation import evaluate
 from egopose_pl.models import HeatmapNetConfig, LifterConfig
 from egopose_pl.recipes import coco, h36m
 from egopose_pl.skeleton import COCO_JOINTS, HEATMAP_TO_POSE
 from egopose_pl.stages import HeatmapStage, LiftingStage
+from egopose_pl.training.checkpoints import load_checkpoint
 
 from helpers.cli import egopose, lifting_args
 from helpers.stage_batches import loader, make_batch

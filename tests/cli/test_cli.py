@@ -42,21 +42,9 @@ def last_value(rows: list[dict[str, str]], name: str) -> float:
 
 
 def ckpt(path: Path) -> dict:
-    from egopose_pl.checkpoints import load_checkpoint
+    from egopose_pl.training.checkpoints import load_checkpoint
 
     return load_checkpoint(path)
-
-
-@pytest.fixture(scope="module")
-def shards(tmp_path_factory) -> Path:
-    """Pose-only shards: 4 subjects x 41 frames (train 82, val 41, test 41 samples: an odd val count so
-    two ranks get 21 / 20 samples) and image shards: 3 subjects x 4 frames at 64 px."""
-    from egopose_pl.recipes.synthetic import generate
-
-    root = tmp_path_factory.mktemp("shards")
-    generate(root / "synthetic_pose", subjects=4, frames_per_subject=41, pose_only=True)
-    generate(root / "synthetic", subjects=3, frames_per_subject=4, image_size=64)
-    return root
 
 
 def shard_keys(pattern: str) -> list[str]:

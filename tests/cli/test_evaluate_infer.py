@@ -7,10 +7,11 @@ import numpy as np
 import pytest
 import torch
 
-from egopose_pl import evaluate, infer
 from egopose_pl.camera import synthetic_equidistant_camera
 from egopose_pl.data.datamodule import EgoPoseDataModule, SourceConfig
-from egopose_pl.metrics import mpjpe
+from egopose_pl.evaluation import evaluate
+from egopose_pl.evaluation.metrics import mpjpe
+from egopose_pl.inference import infer
 from egopose_pl.models import HeatmapNetConfig, LifterConfig
 from egopose_pl.skeleton import JOINTS
 from egopose_pl.stages import EndToEnd, HeatmapStage, LiftingStage, load_stage
@@ -239,7 +240,7 @@ def test_evaluate_mo2cap2_protocol(work, tmp_path, capsys):
     metrics on predictions.npz against the shards' own 3D; the options are checked."""
     from egopose_pl.data.sample import decode
     from egopose_pl.data.shards import expand_paths, iter_raw_samples
-    from egopose_pl.metrics import pa_mpjpe
+    from egopose_pl.evaluation.metrics import pa_mpjpe
     from egopose_pl.skeleton import MO2CAP2_JOINTS, MO2CAP2_MAP
 
     ref = tmp_path / "bones.json"

@@ -6,10 +6,10 @@ import lightning.pytorch as pl
 import pytest
 import torch
 
-from egopose_pl import export
-from egopose_pl.export import example_input, export_onnx, export_pt2, run_exported
+from egopose_pl.inference import export
+from egopose_pl.inference.export import example_input, export_onnx, export_pt2, run_exported
+from egopose_pl.inference.model import InferenceModel, inference_model
 from egopose_pl.models import HeatmapNetConfig, LifterConfig
-from egopose_pl.networks import InferenceModel, inference_model
 from egopose_pl.stages import EndToEnd, HeatmapStage, LiftingStage
 
 from helpers.stage_batches import loader, make_batch

@@ -1,4 +1,4 @@
-"""`egopose heatmaps` (stage1_heatmaps.py) on a tiny real HeatmapStage checkpoint and synthetic image shards:
+"""`egopose heatmaps` (inference/stored_heatmaps.py) on a tiny real HeatmapStage checkpoint and synthetic image shards:
 outputs equal the network on the evaluation loader's images, every input member is kept byte for byte,
 resume / refusals / ranks; stored heatmaps through the BatchBuilder move with the labels; a lifter fits on
 them through the real CLI and `egopose evaluate --lifter-input stored` tests it."""
@@ -18,21 +18,24 @@ import numpy as np
 import pytest
 import torch
 
-from egopose_pl import evaluate, stage1_heatmaps
 from egopose_pl.camera import synthetic_equidistant_camera
-from egopose_pl.checkpoints import load_checkpoint
 from egopose_pl.data.augment import AugmentConfig, FisheyeAugment
 from egopose_pl.data.batch import normalise_images
 from egopose_pl.data.batching import SampleTransform
+from egopose_pl.data.check import check_shards
 from egopose_pl.data.datamodule import EgoPoseDataModule, SourceConfig
 from egopose_pl.data.heatmaps import HeatmapCodec, encode
 from egopose_pl.data.sample import Sample, SampleError, decode, make_meta
-from egopose_pl.data.shards import TarWriter, check_shards, iter_raw_samples
+from egopose_pl.data.shards import iter_raw_samples
+from egopose_pl.data.tar import TarWriter
+from egopose_pl.evaluation import evaluate
+from egopose_pl.inference import stored_heatmaps
+from egopose_pl.inference.model import load_heatmap_net
 from egopose_pl.models import HeatmapNetConfig
-from egopose_pl.networks import load_heatmap_net
 from egopose_pl.recipes.synthetic import generate
 from egopose_pl.skeleton import HEATMAP_FLIP_PERM, HEATMAP_TO_POSE
 from egopose_pl.stages import HeatmapStage
+from egopose_pl.training.checkpoints import load_checkpoint
 
 from helpers.stage_batches import loader, make_batch
 
@@ -62,7 +65,7 @@ def work(tmp_path_factory):
 
 
 def run(ckpt, shards, out, *extra: str) -> int:
-    return stage1_heatmaps.main([str(ckpt), str(shards), "--out", str(out), "--batch-size", "2", "--workers", "0",
+    return stored_heatmaps.main([str(ckpt), str(shards), "--out", str(out), "--batch-size", "2", "--workers", "0",
                                  *extra])
 
 

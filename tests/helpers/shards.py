@@ -8,8 +8,9 @@ from pathlib import Path
 import numpy as np
 
 from egopose_pl.camera import synthetic_equidistant_camera
+from egopose_pl.data.recipe_runner import ShardWriter
 from egopose_pl.data.sample import Sample, decode, make_meta
-from egopose_pl.data.shards import ShardWriter, expand_paths, iter_raw_samples
+from egopose_pl.data.shards import expand_paths, iter_raw_samples
 from egopose_pl.skeleton import HEATMAP_TO_POSE
 
 

@@ -10,8 +10,8 @@ import torch
 
 from egopose_pl.camera import synthetic_equidistant_camera, transform_points
 from egopose_pl.data.heatmaps import encode, heatmap_size_for
+from egopose_pl.data.recipe_runner import ShardWriter
 from egopose_pl.data.sample import Sample, View, make_meta, views_meta
-from egopose_pl.data.shards import ShardWriter
 from egopose_pl.models import HeatmapNetConfig, LifterConfig
 from egopose_pl.skeleton import HEATMAP_TO_POSE, NUM_JOINTS, ROOT_IDX
 from egopose_pl.stages import EndToEnd, HeatmapStage, LiftingStage, OptimConfig

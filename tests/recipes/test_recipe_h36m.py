@@ -170,9 +170,9 @@ def test_evaluate_h36m_protocol_on_the_recipe_shards(fixture, tmp_path, capsys):
     kept 17 joints, equal to h36m_errors on the written predictions (the number is meaningless, the path is tested)."""
     import torch
 
-    from egopose_pl import evaluate
+    from egopose_pl.evaluation import evaluate
+    from egopose_pl.evaluation.protocols import h36m_errors, to_h36m
     from egopose_pl.models import HeatmapNetConfig, LifterConfig
-    from egopose_pl.protocols import h36m_errors, to_h36m
     from egopose_pl.stages import EndToEnd
 
     from helpers.stage_batches import make_batch, save_stage

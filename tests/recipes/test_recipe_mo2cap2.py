@@ -115,7 +115,7 @@ def test_evaluate_mo2cap2_and_sceneego_protocols_on_the_miniature(dataset, tmp_p
     shards: the ocam samples go through the datamodule; the number is meaningless, the path is what is tested."""
     import torch
 
-    from egopose_pl import evaluate
+    from egopose_pl.evaluation import evaluate
     from egopose_pl.models import HeatmapNetConfig, LifterConfig
     from egopose_pl.stages import EndToEnd
 

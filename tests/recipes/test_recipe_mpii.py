@@ -12,8 +12,9 @@ import numpy as np
 import pytest
 import scipy.io
 
+from egopose_pl.data.check import check_shards
 from egopose_pl.data.sample import decode
-from egopose_pl.data.shards import check_shards, expand_paths, iter_raw_samples
+from egopose_pl.data.shards import expand_paths, iter_raw_samples
 from egopose_pl.recipes.common import front_facing_camera
 from egopose_pl.recipes.mpii import main
 from egopose_pl.skeleton import HEATMAP_JOINTS, MPII_JOINTS

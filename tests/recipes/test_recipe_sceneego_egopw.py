@@ -174,7 +174,7 @@ def test_ocam_samples_train_through_the_fisheye_augmentation(scene, wild, tmp_pa
     Head (absent from the 15 joints) unknown in pose3d_mask and without a 2D target."""
     from egopose_pl.data.batch import CAMERA_MODEL_IDS
     from egopose_pl.data.datamodule import EgoPoseDataModule
-    from egopose_pl.data.streams import SourceConfig
+    from egopose_pl.data.sources import SourceConfig
     from egopose_pl.skeleton import JOINTS
 
     outs = {}

@@ -12,7 +12,7 @@ import cv2
 import numpy as np
 import pytest
 
-from egopose_pl.data.shards import check_shards
+from egopose_pl.data.check import check_shards
 from egopose_pl.recipes import unrealego
 from egopose_pl.skeleton import HEATMAP_JOINTS, JOINTS, UNREALEGO_JOINTS, UNREALEGO_MAP
 
@@ -256,7 +256,7 @@ def test_protocol_scores_the_written_samples_pelvis_relative(mini, tmp_path):
     """The UnrealEgo protocol on the recipe's samples: the ground truth pose3d - pelvis3d is the planted device pose
     relative to the planted pelvis; a prediction turned 10 degrees about the pelvis scores its known MPJPE and a
     PA-MPJPE of 0."""
-    from egopose_pl.protocols import unrealego_errors
+    from egopose_pl.evaluation.protocols import unrealego_errors
 
     *_, expected = mini
     assert run(mini, tmp_path / "o") == 0
@@ -277,8 +277,8 @@ def test_evaluate_protocol_unrealego_scores_a_two_view_model(mini, tmp_path, cap
     """`egopose evaluate --protocol unrealego` of a (barely trained) two-view pose-only lifter on the recipe's
     shards: every sample scored, pelvis-relative, the predicted pelvis its hips' midpoint; the numbers equal the
     protocol recomputed from the written predictions and the shards."""
-    from egopose_pl import evaluate
-    from egopose_pl.protocols import unrealego_errors
+    from egopose_pl.evaluation import evaluate
+    from egopose_pl.evaluation.protocols import unrealego_errors
     from egopose_pl.stages import LiftingStage
 
     from helpers.stereo import fit_and_save, make_stereo_batch, small
@@ -308,7 +308,7 @@ def test_evaluate_protocol_unrealego_scores_a_two_view_model(mini, tmp_path, cap
 
 def test_evaluate_protocol_unrealego_without_pelvis3d_is_a_named_error(tmp_path, capsys):
     """Stereo shards whose samples hold no pelvis3d.npy: every sample counted, exit 2 naming the shards."""
-    from egopose_pl import evaluate
+    from egopose_pl.evaluation import evaluate
     from egopose_pl.stages import LiftingStage
 
     from helpers.stereo import fit_and_save, make_stereo_batch, small, write_stereo

@@ -18,7 +18,7 @@ from egopose_pl.camera import (
     xr_egopose_camera,
     xr_egopose_world_to_camera,
 )
-from egopose_pl.data.shards import check_shards
+from egopose_pl.data.check import check_shards
 from egopose_pl.recipes.xr_egopose import main
 from egopose_pl.skeleton import HEATMAP_JOINTS, JOINTS
 

@@ -12,8 +12,9 @@ import numpy as np
 import pytest
 
 from egopose_pl.actions import action_category
+from egopose_pl.data.check import check_shards
 from egopose_pl.data.sample import decode
-from egopose_pl.data.shards import check_shards, expand_paths, iter_raw_samples
+from egopose_pl.data.shards import expand_paths, iter_raw_samples
 from egopose_pl.data.synthetic.body import bone_lengths, procedural_motion, random_body
 from egopose_pl.data.synthetic.motion_io import load_bvh
 from egopose_pl.errors import InputError

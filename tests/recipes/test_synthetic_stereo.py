@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from egopose_pl.camera import transform_points
-from egopose_pl.cli import data_main
+from egopose_pl.cli.data import data_main
 from egopose_pl.data.sample import decode
 from egopose_pl.data.shards import expand_paths, iter_raw_samples
 from egopose_pl.data.synthetic.body import rot_x, rot_y

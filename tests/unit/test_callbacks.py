@@ -12,10 +12,11 @@ from lightning.pytorch.loggers import CSVLogger, TensorBoardLogger
 from torch import nn
 from torch.utils.data import DataLoader, Dataset
 
-from egopose_pl import viz
-from egopose_pl.callbacks import HeatmapReconstructionLogger, PoseFigureLogger, PosePredictionWriter, ResultsReport
 from egopose_pl.data.heatmaps import HeatmapCodec, encode
-from egopose_pl.metrics import PoseMetrics, to_python
+from egopose_pl.evaluation import viz
+from egopose_pl.evaluation.callbacks import HeatmapReconstructionLogger, PoseFigureLogger, ResultsReport
+from egopose_pl.evaluation.metrics import PoseMetrics, to_python
+from egopose_pl.inference.writer import PosePredictionWriter
 from egopose_pl.skeleton import JOINTS
 from egopose_pl.stages import StageOutput
 
@@ -207,7 +208,7 @@ def test_callbacks_with_real_stages(tmp_path, stage):
 def test_warmup_ema_step_follows_the_warmed_up_decay():
     """Averaging a constant sequence 0, 1, 1, ...: after the first copy each update moves the average by
     (1 - d_n) towards 1 with d_n = min(decay, (1 + n) / (10 + n)), so 1 - average is the product of the d_n."""
-    from egopose_pl.callbacks import warmup_ema_step
+    from egopose_pl.training.callbacks import warmup_ema_step
     average, remaining = torch.zeros(3), 1.0
     for n in range(1, 400):
         average = warmup_ema_step(average, torch.ones(3), torch.tensor(n), decay=0.99)
@@ -221,8 +222,8 @@ def test_warmup_ema_step_follows_the_warmed_up_decay():
 def test_heatmap_figure_of_a_stereo_batch_stacks_one_named_row_per_view():
     """A stereo batch (data/batch.py: a view axis) gives one figure per sample, the views' rows stacked, each row
     the mono figure of that view's slices."""
-    from egopose_pl.callbacks import _first
     from egopose_pl.data.batch import PER_VIEW_FIELDS
+    from egopose_pl.evaluation.callbacks import _first
 
     from helpers.stereo import make_stereo_batch
 

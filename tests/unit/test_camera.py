@@ -267,7 +267,7 @@ def test_ocam_from_json_key_sets(tmp_path, calib, centre):
     assert cam == ocam(calib)
     back = C.camera_from_dict(json.loads(json.dumps(cam.to_dict())))  # the Sample schema's camera field
     assert back == cam
-    from egopose_pl.infer import load_camera
+    from egopose_pl.inference.infer import load_camera
 
     assert load_camera(str(path))[0] == cam  # `egopose infer --camera calib.json`
 

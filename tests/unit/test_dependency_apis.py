@@ -1,7 +1,7 @@
 """The dependency internals the package still relies on, checked directly so that a torch or Lightning release
 that changes them fails here, by name, rather than in a resume or a DataLoader worker: torch's shared-memory
 storage call (data/batching.py shared_empty), the loop state PeriodicCheckpoint edits in the checkpoints it
-saves and LightningCLI's _instantiate_trainer hook (lightning_cli.py). The rest goes through public APIs:
+saves and LightningCLI's _instantiate_trainer hook (cli/lightning.py). The rest goes through public APIs:
 RunCSVLogger (Logger), BestCheckpoint / PeriodicCheckpoint (ModelCheckpoint arguments, format_checkpoint_name,
 trainer.save_checkpoint) and the --ckpt_path stage check (LightningCLI.parse_arguments)."""
 
@@ -14,7 +14,8 @@ import lightning.pytorch as pl
 import torch
 from lightning.pytorch.callbacks import ModelCheckpoint
 
-from egopose_pl.lightning_cli import BestCheckpoint, PeriodicCheckpoint, RunCSVLogger
+from egopose_pl.training.checkpoints import BestCheckpoint, PeriodicCheckpoint
+from egopose_pl.training.csv_logger import RunCSVLogger
 
 
 def test_torch_typed_storage_new_shared_allocates_in_shared_memory():

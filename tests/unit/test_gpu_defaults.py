@@ -51,7 +51,7 @@ def test_pose_decoder_stays_float32_under_bf16_autocast():
 def test_channels_last_callback_converts_the_weights_before_training(tmp_path):
     import lightning.pytorch as pl
 
-    from egopose_pl.callbacks import ChannelsLast
+    from egopose_pl.training.callbacks import ChannelsLast
 
     model = HeatmapStage(image_size=64, heatmap_net=HeatmapNetConfig(18, 32))
     trainer = pl.Trainer(accelerator="cpu", max_steps=1, logger=False, enable_checkpointing=False,

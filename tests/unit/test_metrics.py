@@ -4,9 +4,9 @@ import numpy as np
 import pytest
 import torch
 
-from egopose_pl import metrics
 from egopose_pl.actions import CATEGORIES
-from egopose_pl.metrics import PCK, LossMeans, PoseMetrics, to_python
+from egopose_pl.evaluation import metrics
+from egopose_pl.evaluation.metrics import PCK, LossMeans, PoseMetrics, to_python
 from egopose_pl.skeleton import JOINTS, LOWER_IDX, UPPER_IDX
 
 J, C = len(JOINTS), len(CATEGORIES)

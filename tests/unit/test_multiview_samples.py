@@ -16,7 +16,10 @@ import pytest
 
 from egopose_pl.camera import synthetic_equidistant_camera
 from egopose_pl.data import sample as S
-from egopose_pl.data.shards import ShardWriter, TarWriter, check_shards, iter_raw_samples
+from egopose_pl.data.check import check_shards
+from egopose_pl.data.recipe_runner import ShardWriter
+from egopose_pl.data.shards import iter_raw_samples
+from egopose_pl.data.tar import TarWriter
 from egopose_pl.errors import InputError
 from egopose_pl.skeleton import HEATMAP_TO_POSE
 
@@ -160,7 +163,7 @@ def test_data_check_names_shard_key_and_member_of_bad_stereo_samples(tmp_path):
 
 def test_datamodule_refuses_stereo_sources_mixed_with_mono_ones_naming_them(tmp_path, make_fisheye_shards):
     from egopose_pl.data.datamodule import EgoPoseDataModule
-    from egopose_pl.data.streams import SourceConfig
+    from egopose_pl.data.sources import SourceConfig
 
     mono, _ = make_fisheye_shards("mono")
     with ShardWriter(tmp_path / "stereo", "train") as w:
@@ -186,7 +189,7 @@ def test_datamodule_refuses_stereo_sources_mixed_with_mono_ones_naming_them(tmp_
 def test_a_stereo_sample_inside_a_mono_source_is_a_bad_sample_named_by_shard_and_key(tmp_path, make_fisheye_shards):
     from egopose_pl.data.datamodule import EgoPoseDataModule
     from egopose_pl.data.sample import SampleError
-    from egopose_pl.data.streams import SourceConfig
+    from egopose_pl.data.sources import SourceConfig
 
     mono, keys = make_fisheye_shards("mono", n_shards=1, per_shard=2)
     with ShardWriter(tmp_path / "mono", "zz") as w:  # sorts after the mono shard: its first sample stays mono

@@ -5,8 +5,8 @@ import json
 import numpy as np
 import pytest
 
-from egopose_pl import protocols as P
 from egopose_pl import skeleton as sk
+from egopose_pl.evaluation import protocols as P
 
 RNG = np.random.default_rng(0)
 POSE = RNG.uniform(-0.5, 0.5, (15, 3))  # a Mo2Cap2-order pose in metres, no three joints collinear

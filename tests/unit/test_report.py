@@ -5,8 +5,8 @@ import pytest
 import torch
 
 from egopose_pl.actions import CATEGORIES
-from egopose_pl.metrics import PoseMetrics, to_python
-from egopose_pl.report import TABLE2_ORDER, format_table2, normalize_results, write_report
+from egopose_pl.evaluation.metrics import PoseMetrics, to_python
+from egopose_pl.evaluation.report import TABLE2_ORDER, format_table2, normalize_results, write_report
 from egopose_pl.skeleton import JOINTS, LOWER_IDX
 
 J = len(JOINTS)
@@ -95,7 +95,7 @@ def test_stage_results_nested_and_pck_only(tmp_path):
 
 
 def test_paper_rows_beside_ours():
-    from egopose_pl.report import PAPER_TABLE2
+    from egopose_pl.evaluation.report import PAPER_TABLE2
 
     table = format_table2({**PAPER_TABLE2, "ours": _results()})
     lines = table.strip().splitlines()

@@ -10,7 +10,9 @@ import pytest
 
 from egopose_pl.camera import xr_egopose_camera
 from egopose_pl.data import sample as S
-from egopose_pl.data.shards import Chunk, ShardWriter, Skip, check_shards, expand_paths, iter_raw_samples, run_recipe
+from egopose_pl.data.check import check_shards
+from egopose_pl.data.recipe_runner import Chunk, ShardWriter, Skip, run_recipe
+from egopose_pl.data.shards import expand_paths, iter_raw_samples
 
 
 def make_sample(key="s0", seed=0, with_3d=True, with_image=True, split="train", source="unit", heatmaps=None):

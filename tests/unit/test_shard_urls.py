@@ -13,10 +13,11 @@ import threading
 import pytest
 import torch
 
-from egopose_pl.cli import data_main
+from egopose_pl.cli.data import data_main
+from egopose_pl.data.check import check_shards
 from egopose_pl.data.datamodule import EgoPoseDataModule, SourceConfig
 from egopose_pl.data.sample import SampleError
-from egopose_pl.data.shards import check_shards, expand_paths, index_location, indexed_counts, iter_raw_samples
+from egopose_pl.data.shards import expand_paths, index_location, indexed_counts, iter_raw_samples
 from egopose_pl.errors import InputError
 
 SMALL = dict(batch_size=3, num_workers=0, image_size=64, batches_per_epoch=4, shuffle_buffer=4)

@@ -6,9 +6,9 @@ import pytest
 import torch
 from lightning.pytorch.callbacks import ModelCheckpoint
 
-from egopose_pl.checkpoints import STAGE_KEY, load_checkpoint
 from egopose_pl.models import HeatmapNetConfig, LifterConfig
 from egopose_pl.stages import EndToEnd, HeatmapStage, LiftingStage, OptimConfig, StageOutput, load_stage
+from egopose_pl.training.checkpoints import STAGE_KEY, load_checkpoint
 
 from helpers.stage_batches import loader, losses_before_after, make_batch
 
@@ -317,8 +317,8 @@ def test_weight_average_is_what_the_checkpoint_serves(tmp_path):
     """With WarmupEMA (a trainer callback) a checkpoint saved during training holds the
     averaged weights and BatchNorm statistics in state_dict, which load_heatmap_net (EndToEnd, `egopose heatmaps`)
     reads; the raw weights sit under current_model_state, from which a resumed fit continues."""
-    from egopose_pl.callbacks import WarmupEMA
-    from egopose_pl.networks import load_heatmap_net
+    from egopose_pl.inference.model import load_heatmap_net
+    from egopose_pl.training.callbacks import WarmupEMA
     data = [make_batch(4, S, seed=i) for i in range(3)]
     model = small(HeatmapStage)
     every_2 = ModelCheckpoint(dirpath=tmp_path, filename="step{step}", every_n_train_steps=2, save_top_k=-1)

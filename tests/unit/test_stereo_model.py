@@ -8,14 +8,14 @@ import lightning.pytorch as pl
 import pytest
 import torch
 
-from egopose_pl import export
-from egopose_pl.checkpoints import load_checkpoint
 from egopose_pl.data.heatmaps import encode
 from egopose_pl.errors import InputError
-from egopose_pl.export import example_input, export_onnx, export_pt2, run_exported
+from egopose_pl.inference import export
+from egopose_pl.inference.export import example_input, export_onnx, export_pt2, run_exported
+from egopose_pl.inference.model import inference_model
 from egopose_pl.models import HeatmapNet, LifterConfig
-from egopose_pl.networks import inference_model
 from egopose_pl.stages import EndToEnd, HeatmapStage, LiftingStage, StageOutput, load_stage
+from egopose_pl.training.checkpoints import load_checkpoint
 
 from helpers.stage_batches import loader, losses_before_after, make_batch
 from helpers.stereo import S, V, fit_and_save, make_stereo_batch, small
@@ -293,7 +293,7 @@ def test_stereo_lifter_behind_a_heatmap_checkpoint(tmp_path):
 
 
 def test_infer_refuses_a_stereo_model(stereo_e2e):
-    from egopose_pl.infer import InferError, load_model
+    from egopose_pl.inference.infer import InferError, load_model
 
     with pytest.raises(InferError, match=r"e2e\.ckpt: a stereo model \(2 views\).*one camera"):
         load_model(str(stereo_e2e), None, None)

@@ -22,7 +22,7 @@ from __future__ import annotations
 import math
 import zlib
 from collections.abc import Callable, Sequence
-from typing import TYPE_CHECKING, Any, NoReturn
+from typing import Any, NoReturn
 
 import numpy as np
 import torch
@@ -35,9 +35,7 @@ from .batch import CAMERA_MODEL_IDS, CAMERA_PARAMS
 from .corruption import CorruptionConfig, corrupt_heatmaps
 from .heatmaps import HeatmapCodec
 from .sample import Sample, SampleError
-
-if TYPE_CHECKING:
-    from .streams import SourceConfig
+from .sources import SourceConfig
 
 
 def camera_vector(camera: Camera, out: np.ndarray) -> int:

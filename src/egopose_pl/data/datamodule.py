@@ -30,15 +30,8 @@ from .augment import AugmentConfig
 from .batching import SampleTransform
 from .corruption import CorruptionConfig
 from .heatmaps import DEFAULT_SIGMA, HeatmapCodec
-from .streams import (
-    MixedTrainStream,
-    OrderedSamples,
-    SourceConfig,
-    TrainLoader,
-    dist_info,
-    run_views,
-    source_urls,
-)
+from .sources import SourceConfig, run_views, source_urls
+from .streams import MixedTrainStream, OrderedSamples, TrainLoader, dist_info
 
 
 class EgoPoseDataModule(L.LightningDataModule):
@@ -215,5 +208,5 @@ class EgoPoseDataModule(L.LightningDataModule):
 
 def init_loader_worker(worker_id: int) -> None:
     """Every DataLoader worker ignores SIGUSR1: SLURM signals every process of the job, the rank handles the
-    requeue (lightning_cli.SlurmRequeue), and a worker started by spawn / forkserver would die of it."""
+    requeue (training/slurm.py SlurmRequeue), and a worker started by spawn / forkserver would die of it."""
     signal.signal(signal.SIGUSR1, signal.SIG_IGN)

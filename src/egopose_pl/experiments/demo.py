@@ -10,7 +10,7 @@ import time
 from pathlib import Path
 from typing import Sequence
 
-from ..report import format_table2, normalize_results
+from ..evaluation.report import format_table2, normalize_results
 from .runner import cached, egopose, fit_and_test, generate_sets, no_progress_bar, test_only
 
 

@@ -7,9 +7,9 @@ import time
 from pathlib import Path
 from typing import Sequence
 
-from ..report import markdown_table
-from ..seed_stats import VERDICT_RULE, bar_figure, fmt_mean_std, fmt_per_seed, paired
+from ..evaluation.report import markdown_table
 from .runner import RunLog, fit_and_test, generate_sets, no_progress_bar, same_size, split_sources
+from .stats import VERDICT_RULE, bar_figure, fmt_mean_std, fmt_per_seed, paired
 
 HELP = "3D alone vs 3D + 2D-only samples through the images, with a steps control"
 OPTIONS = {

@@ -13,10 +13,10 @@ from typing import Sequence
 import numpy as np
 
 from ..errors import InputError
+from ..evaluation.report import markdown_table, normalize_results
 from ..recipes.synthetic import generate
-from ..report import markdown_table, normalize_results
-from ..seed_stats import VERDICT_RULE, fmt_mean_std, fmt_per_seed, mean_std, paired
 from .runner import RunLog, egopose, job_args, no_progress_bar, same_size
+from .stats import VERDICT_RULE, fmt_mean_std, fmt_per_seed, mean_std, paired
 
 HELP = "procedural vs real (Bandai-Namco) motion vs both vs the wide families, tested on CMU clips too"
 OPTIONS = {

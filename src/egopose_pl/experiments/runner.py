@@ -10,10 +10,10 @@ import sys
 import time
 from pathlib import Path
 
-from ..data.shards import write_json
+from ..data.recipe_runner import write_json
 from ..errors import InputError
+from ..evaluation.report import normalize_results
 from ..recipes.synthetic import generate
-from ..report import normalize_results
 
 CONF = Path(__file__).resolve().parents[3] / "conf"
 # the tiny size of every --quick run: 64 px, batches of 4, 2 steps an epoch, 2 validation batches

@@ -7,10 +7,10 @@ import time
 from pathlib import Path
 from typing import Sequence
 
+from ..evaluation.report import PAPER_TABLE2, format_table2, markdown_table
 from ..models.losses import LossWeights
-from ..report import PAPER_TABLE2, format_table2, markdown_table
-from ..seed_stats import VERDICT_RULE, bar_figure, fmt_mean_std, fmt_per_seed, paired
 from .runner import RunLog, egopose, fit_and_test, generate_sets, no_progress_bar, same_size, split_sources, test_only
+from .stats import VERDICT_RULE, bar_figure, fmt_mean_std, fmt_per_seed, paired
 
 HELP = ("coordinate / single / dual lifter on stage-1 heatmaps, a lambda_hm sweep, depth-leak controls")
 OPTIONS = {  # option -> (type, help); defaults: run()'s

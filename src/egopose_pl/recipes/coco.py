@@ -27,8 +27,8 @@ from pathlib import Path
 
 import numpy as np
 
+from ..data.recipe_runner import Chunk, Skip
 from ..data.sample import Sample, make_meta
-from ..data.shards import Chunk, Skip
 from ..errors import InputError
 from ..images import read_image
 from ..skeleton import COCO_JOINTS, COCO_MAP, map_keypoints

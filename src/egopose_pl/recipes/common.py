@@ -20,7 +20,7 @@ from pathlib import Path
 import numpy as np
 
 from ..camera import Camera, Pinhole
-from ..data.shards import print_summary, run_recipe, write_json
+from ..data.recipe_runner import print_summary, run_recipe, write_json
 from ..errors import InputError
 from ..images import crop_and_resize
 

@@ -23,8 +23,8 @@ from functools import partial
 from pathlib import Path
 from typing import Iterator
 
+from ..data.recipe_runner import Chunk, Skip
 from ..data.sample import Sample
-from ..data.shards import Chunk, Skip
 from ..errors import InputError
 from .common import chunked, recipe_main, recipe_parser, run_recipe_main, sample_key
 from .mpi_fisheye import MpiPipeline, add_mpi_arguments, load_entries, parse_mpi_arguments, pose15

@@ -41,8 +41,8 @@ import numpy as np
 
 from .. import safe_pickle
 from ..camera import Pinhole
+from ..data.recipe_runner import Chunk, Count, Skip
 from ..data.sample import Sample, make_meta
-from ..data.shards import Chunk, Count, Skip
 from ..errors import InputError
 from ..images import read_image
 from ..skeleton import H36M_JOINTS, H36M_MAP, HEATMAP_JOINTS, JOINTS, map_joints

@@ -30,8 +30,8 @@ from typing import Iterator
 import numpy as np
 import scipy.io
 
+from ..data.recipe_runner import Chunk, Count, Skip
 from ..data.sample import Sample
-from ..data.shards import Chunk, Count, Skip
 from ..errors import InputError
 from .common import chunked, recipe_main, recipe_parser, run_recipe_main, sample_key
 from .mpi_fisheye import MpiPipeline, add_mpi_arguments, parse_mpi_arguments, pose15

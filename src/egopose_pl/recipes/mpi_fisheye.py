@@ -22,8 +22,8 @@ import numpy as np
 
 from .. import safe_pickle
 from ..camera import OCam, ocam_from_json
+from ..data.recipe_runner import Skip
 from ..data.sample import Sample, make_meta
-from ..data.shards import Skip
 from ..errors import InputError
 from ..images import crop_and_resize, read_image
 from ..skeleton import HEATMAP_TO_POSE, JOINTS, MO2CAP2_JOINTS, MO2CAP2_MAP, map_joints

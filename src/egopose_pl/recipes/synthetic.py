@@ -36,8 +36,8 @@ from typing import Iterator, Sequence
 import numpy as np
 
 from ..actions import action_category
+from ..data.recipe_runner import Chunk, RecipeSummary, Skip, print_summary, run_recipe
 from ..data.sample import Sample, View, make_meta, views_meta
-from ..data.shards import Chunk, RecipeSummary, Skip, print_summary, run_recipe
 from ..data.synthetic.body import FAMILIES, WIDE_FAMILIES, Motion, procedural_motion, random_body, rot_x, rot_y
 from ..data.synthetic.library import load_clip, motion_library, split_subjects
 from ..data.synthetic.motion_io import UNITS, floor_lift

@@ -39,8 +39,8 @@ from typing import Iterator
 import numpy as np
 
 from ..camera import rigid_fit, transform_points
+from ..data.recipe_runner import Chunk, Count, Skip
 from ..data.sample import Sample, View, make_meta, views_meta
-from ..data.shards import Chunk, Count, Skip
 from ..errors import InputError
 from ..skeleton import JOINTS, UNREALEGO_JOINTS, UNREALEGO_MAP, UNREALEGO_ROOT, map_joints
 from .common import chunked, recipe_main, recipe_parser, run_recipe_main, sample_key

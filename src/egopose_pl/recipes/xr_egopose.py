@@ -38,20 +38,12 @@ import numpy as np
 
 from ..actions import action_category, clip_name
 from ..camera import XR_EGOPOSE_RAW, centered_crop_box
+from ..data.recipe_runner import Chunk, Count, Skip
 from ..data.sample import Sample, make_meta
-from ..data.shards import Chunk, Count, Skip
 from ..errors import InputError
 from ..images import crop_and_resize, read_image
 from ..skeleton import HEATMAP_JOINTS, HEATMAP_TO_POSE, JOINTS
-from .common import (
-    apply_affine,
-    chunked,
-    crop_camera,
-    recipe_main,
-    recipe_parser,
-    run_recipe_main,
-    sample_key,
-)
+from .common import apply_affine, chunked, crop_camera, recipe_main, recipe_parser, run_recipe_main, sample_key
 
 SOURCE = "xr_egopose"
 SET_SPLITS = {"TrainSet": "train", "TestSet": "test", "ValSet": "val"}

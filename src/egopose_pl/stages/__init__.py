@@ -11,8 +11,8 @@ from pathlib import Path
 
 import torch
 
-from ..checkpoints import STAGE_KEY, check_stage, load_checkpoint, saved_stage
 from ..errors import InputError
+from ..training.checkpoints import STAGE_KEY, check_stage, load_checkpoint, saved_stage
 from .base import EgoPoseStage, OptimConfig, StageOutput
 from .end_to_end import EndToEnd
 from .heatmap import HeatmapStage

@@ -28,13 +28,13 @@ from typing import Any, Literal
 import lightning as L
 import torch
 
-from ..checkpoints import STAGE_KEY, check_stage
 from ..data.batch import normalise_images
 from ..data.heatmaps import HeatmapCodec
 from ..errors import InputError
-from ..metrics import PCK, LossMeans, PoseMetrics, to_python
+from ..evaluation.metrics import PCK, LossMeans, PoseMetrics, to_python
 from ..models import check_view_count, check_views
 from ..models.losses import LOSS_NAMES
+from ..training.checkpoints import STAGE_KEY, check_stage
 
 
 @dataclass(frozen=True)

@@ -4,10 +4,10 @@ from __future__ import annotations
 
 import torch
 
-from ..metrics import PoseMetrics
+from ..evaluation.metrics import PoseMetrics
+from ..inference.model import load_heatmap_net, load_lifter
 from ..models import HeatmapNetConfig, LifterConfig, lift_views, stack_views
 from ..models.losses import LossWeights, heatmap_sse, lifting_loss
-from ..networks import load_heatmap_net, load_lifter
 from .base import EgoPoseStage, OptimConfig, StageOutput
 
 

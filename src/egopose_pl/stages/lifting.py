@@ -7,10 +7,10 @@ from typing import Literal
 
 import torch
 
-from ..metrics import PoseMetrics
+from ..evaluation.metrics import PoseMetrics
+from ..inference.model import load_heatmap_net, load_lifter
 from ..models import HeatmapNetConfig, LifterConfig, lift_views
 from ..models.losses import LossWeights, lifting_loss
-from ..networks import load_heatmap_net, load_lifter
 from .base import EgoPoseStage, OptimConfig, StageOutput
 
 

@@ -35,26 +35,17 @@ import torch
 from torch.utils.data import DataLoader, IterableDataset
 from tqdm import tqdm
 
-from .data.batch import normalise_images
-from .data.batching import SampleTransform
-from .data.heatmaps import HeatmapCodec
-from .data.sample import SampleError, decode, member_problem, npy_bytes
-from .data.shards import (
-    DONE_DIR,
-    RecipeSummary,
-    TarWriter,
-    expand_paths,
-    indexed_counts,
-    is_url,
-    iter_raw_samples,
-    print_summary,
-    shard_name,
-    write_index,
-    write_json,
-)
-from .data.streams import SourceConfig, dist_info, loader_worker
-from .networks import load_heatmap_net
-from .recipes.common import check_options
+from ..data.batch import normalise_images
+from ..data.batching import SampleTransform
+from ..data.heatmaps import HeatmapCodec
+from ..data.recipe_runner import DONE_DIR, RecipeSummary, print_summary, write_index, write_json
+from ..data.sample import SampleError, decode, member_problem, npy_bytes
+from ..data.shards import expand_paths, indexed_counts, is_url, iter_raw_samples, shard_name
+from ..data.sources import SourceConfig
+from ..data.streams import dist_info, loader_worker
+from ..data.tar import TarWriter
+from ..recipes.common import check_options
+from .model import load_heatmap_net
 
 
 class ShardBatches(IterableDataset):

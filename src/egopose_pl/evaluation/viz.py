@@ -11,8 +11,8 @@ from typing import Sequence
 import cv2
 import numpy as np
 
-from .data.batch import IMAGENET_MEAN, IMAGENET_STD
-from .skeleton import BONES, HEATMAP_BONES, HEATMAP_JOINTS
+from ..data.batch import IMAGENET_MEAN, IMAGENET_STD
+from ..skeleton import BONES, HEATMAP_BONES, HEATMAP_JOINTS
 
 GT_COLOR = (40, 200, 60)
 PRED_COLOR = (230, 40, 40)

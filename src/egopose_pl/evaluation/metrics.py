@@ -22,8 +22,8 @@ import numpy as np
 import torch
 from torchmetrics import Metric
 
-from .actions import CATEGORIES
-from .skeleton import HEATMAP_JOINTS, JOINTS, LOWER_IDX, ROOT_IDX, UPPER_IDX
+from ..actions import CATEGORIES
+from ..skeleton import HEATMAP_JOINTS, JOINTS, LOWER_IDX, ROOT_IDX, UPPER_IDX
 
 NUM_CATEGORIES = len(CATEGORIES)
 

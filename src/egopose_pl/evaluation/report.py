@@ -14,8 +14,8 @@ import math
 from pathlib import Path
 from typing import Any, Mapping, Sequence
 
-from .actions import CATEGORIES
-from .skeleton import HEATMAP_JOINTS, JOINTS
+from ..actions import CATEGORIES
+from ..skeleton import HEATMAP_JOINTS, JOINTS
 
 # Column order of the paper's Table 2 (alphabetical by display name).
 TABLE2_ORDER: tuple[str, ...] = tuple(sorted(CATEGORIES))

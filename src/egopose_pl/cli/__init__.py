@@ -6,40 +6,7 @@ Tool commands (argparse): `data check`, `evaluate`, `export`, `infer`, `heatmaps
 
 from __future__ import annotations
 
-import argparse
-import json
 import sys
-
-
-def data_main(argv: list[str]) -> int:
-    parser = argparse.ArgumentParser(prog="egopose data", description="Inspect shard sets.")
-    sub = parser.add_subparsers(dest="command", required=True)
-    check = sub.add_parser("check", help="validate every sample; exit 1 when any is bad or none is found")
-    check.add_argument("paths", nargs="+", help="shard files, directories, brace patterns or globs, or webdataset "
-                                                "URLs (pipe:CMD, http(s)://...; brace patterns only)")
-    check.add_argument("--json", action="store_true", help="print one JSON object instead of a table")
-    args = parser.parse_args(argv)
-
-    from .data.shards import check_shards
-
-    try:
-        report = check_shards(args.paths, progress=not args.json)
-    except FileNotFoundError as e:
-        parser.exit(2, f"egopose data check: {e}\n")
-    if args.json:
-        print(json.dumps(report.to_dict()))
-    else:
-        print(f"{report.samples} good samples, {len(report.errors)} bad")
-        for title, counts in (("source", report.by_source), ("split", report.by_split),
-                              ("action category", report.by_category)):
-            print(f"by {title}:")
-            for name, n in sorted(counts.items()):
-                print(f"  {name:>20}: {n}")
-        for err in report.errors:
-            print(f"BAD {err['shard']} {err['key']}: {err['reason']}")
-    if not report.samples:
-        print(f"egopose data check: no samples in {' '.join(args.paths)}", file=sys.stderr)
-    return 1 if report.errors or not report.samples else 0
 
 
 def _lazy(target: str):
@@ -62,11 +29,15 @@ LIGHTNING_COMMANDS = {
     "predict": "a checkpoint over the test sources; PosePredictionWriter writes predictions.npz",
 }
 TOOL_COMMANDS = {
-    "data": (data_main, "data check PATH...: validate every sample of shard sets, counts per source / split"),
-    "evaluate": (_lazy("egopose_pl.evaluate:main"), "any stage checkpoint on any shard set, no YAML: results.*"),
-    "infer": (_lazy("egopose_pl.infer:main"), "images, folders or videos -> 3D poses (poses.json, poses.npz)"),
-    "export": (_lazy("egopose_pl.export:main"), "the inference model (image -> 3D pose) as ONNX or .pt2"),
-    "heatmaps": (_lazy("egopose_pl.stage1_heatmaps:main"), "a heatmap network's maps stored into image shards"),
+    "data": (_lazy("egopose_pl.cli.data:data_main"),
+             "data check PATH...: validate every sample of shard sets, counts per source / split"),
+    "evaluate": (_lazy("egopose_pl.evaluation.evaluate:main"),
+                 "any stage checkpoint on any shard set, no YAML: results.*"),
+    "infer": (_lazy("egopose_pl.inference.infer:main"),
+              "images, folders or videos -> 3D poses (poses.json, poses.npz)"),
+    "export": (_lazy("egopose_pl.inference.export:main"), "the inference model (image -> 3D pose) as ONNX or .pt2"),
+    "heatmaps": (_lazy("egopose_pl.inference.stored_heatmaps:main"),
+                 "a heatmap network's maps stored into image shards"),
     "demo": (_lazy("egopose_pl.experiments:demo_main"), "the whole method on generated synthetic data (make demo)"),
     "experiment": (_lazy("egopose_pl.experiments:experiment_main"),
                    "table2 | mixing | motion | stereo: the experiments on synthetic (and mocap) data"),
@@ -115,6 +86,6 @@ def main(argv: list[str] | None = None) -> None:
         sys.exit(0 if argv else 2)
     if argv[0] in TOOL_COMMANDS:
         sys.exit(TOOL_COMMANDS[argv[0]][0](argv[1:]))
-    from .lightning_cli import run_lightning_cli
+    from .lightning import run_lightning_cli
 
     run_lightning_cli(argv)

@@ -22,13 +22,14 @@ category) against the samples' pelvis3d.npy, e.g. a two-view model on data_recip
 from __future__ import annotations
 
 import argparse
+import functools
 import json
 import sys
 from pathlib import Path
 
 import numpy as np
 
-from .data.heatmaps import DEFAULT_SIGMA
+from ..data.heatmaps import DEFAULT_SIGMA
 
 
 def load_reference(path: str | Path):
@@ -48,8 +49,8 @@ def load_reference(path: str | Path):
 def predicted_samples(model, urls: list[str], dm, trainer, writer):
     """Predict every sample of `urls` (`writer`: the trainer's PosePredictionWriter); yields (predicted (16, 3)
     pose, the decoded Sample without its image) per sample."""
-    from .data.sample import decode
-    from .data.shards import iter_raw_samples
+    from ..data.sample import decode
+    from ..data.shards import iter_raw_samples
 
     trainer.predict(model, datamodule=dm, return_predictions=False)
     with np.load(writer.path) as f:
@@ -64,8 +65,8 @@ def mo2cap2_protocol(model, checkpoint: Path, urls: list[str], dm, trainer, writ
                      bone_lengths=None, scale: bool = True, protocol: str = "mo2cap2") -> tuple[dict, dict[str, Path]]:
     """Score the Mo2Cap2 (or SceneEgo) protocol on every sample of `urls` against the samples' own 3D
     (Neck-relative), per the samples' `action` (`sequence`); write the report into `out_dir`."""
+    from ..skeleton import OURS_OF_MO2CAP2, ROOT_IDX
     from .protocols import PROTOCOL_GROUPS, mo2cap2_errors, to_mo2cap2, write_protocol_report
-    from .skeleton import OURS_OF_MO2CAP2, ROOT_IDX
 
     pred, target, actions, skipped = [], [], [], {"no 3D": 0, "a Mo2Cap2 joint unknown": 0}
     for predicted, sample in predicted_samples(model, urls, dm, trainer, writer):
@@ -120,8 +121,8 @@ def unrealego_protocol(model, checkpoint: Path, urls: list[str], dm, trainer, wr
     hold none). The ground truth's pelvis lies off its hips' midpoint (UnrealEgo's mannequin): `pelvis_offset_mm`,
     its mean distance, is an error MPJPE counts and PA-MPJPE (aligned per frame) does not. Writes unrealego.json
     and unrealego.md."""
+    from ..skeleton import JOINTS
     from .protocols import unrealego_errors, write_protocol_report
-    from .skeleton import JOINTS
 
     hips = [JOINTS.index("LeftUpLeg"), JOINTS.index("RightUpLeg")]
     pred, target, actions, offsets = [], [], [], []
@@ -147,6 +148,14 @@ def unrealego_protocol(model, checkpoint: Path, urls: list[str], dm, trainer, wr
     return result, {"predictions": writer.path, **paths}
 
 
+# --protocol NAME -> its scoring function (model, checkpoint, urls, dm, trainer, writer, out_dir, **options) ->
+# (result, paths); those in ALIGNED_PROTOCOLS also take bone_lengths and scale. xr_egopose is the stage's own test.
+PROTOCOLS = {"mo2cap2": functools.partial(mo2cap2_protocol, protocol="mo2cap2"),
+             "sceneego": functools.partial(mo2cap2_protocol, protocol="sceneego"),
+             "h36m": h36m_protocol, "unrealego": unrealego_protocol}
+ALIGNED_PROTOCOLS = ("mo2cap2", "sceneego")
+
+
 def evaluate(checkpoint: str | Path, shards: list[str], out_dir: str | Path | None = None, batch_size: int = 16,
              num_workers: int = 0, sigma: float = DEFAULT_SIGMA, official_counting: bool = False,
              accelerator: str = "auto", limit_batches: int | None = None,
@@ -163,12 +172,12 @@ def evaluate(checkpoint: str | Path, shards: list[str], out_dir: str | Path | No
     """
     import lightning.pytorch as pl
 
-    from .callbacks import PosePredictionWriter
-    from .data.datamodule import EgoPoseDataModule, SourceConfig
-    from .data.shards import expand_paths
+    from ..data.datamodule import EgoPoseDataModule, SourceConfig
+    from ..data.shards import expand_paths
+    from ..inference.writer import PosePredictionWriter
+    from ..stages import load_stage
     from .metrics import PoseMetrics
     from .report import normalize_results, write_report
-    from .stages import load_stage
 
     checkpoint = Path(checkpoint)
     model = load_stage(checkpoint)
@@ -192,13 +201,9 @@ def evaluate(checkpoint: str | Path, shards: list[str], out_dir: str | Path | No
                          enable_model_summary=False, enable_progress_bar=sys.stderr.isatty(),
                          default_root_dir=out_dir, limit_test_batches=limit_batches,
                          limit_predict_batches=limit_batches)
-    if protocol == "h36m":
-        return h36m_protocol(model, checkpoint, urls, dm, trainer, writer, out_dir)
-    if protocol == "unrealego":
-        return unrealego_protocol(model, checkpoint, urls, dm, trainer, writer, out_dir)
-    if protocol in ("mo2cap2", "sceneego"):
-        return mo2cap2_protocol(model, checkpoint, urls, dm, trainer, writer, out_dir, bone_lengths, procrustes_scale,
-                                protocol)
+    if protocol in PROTOCOLS:
+        options = dict(bone_lengths=bone_lengths, scale=procrustes_scale) if protocol in ALIGNED_PROTOCOLS else {}
+        return PROTOCOLS[protocol](model, checkpoint, urls, dm, trainer, writer, out_dir, **options)
     logged = trainer.test(model, datamodule=dm, verbose=False)
     losses = {k.replace("/", "_"): float(v) for k, v in (logged[0] if logged else {}).items()
               if "loss" in k or "mse" in k}
@@ -235,7 +240,7 @@ def main(argv: list[str]) -> int:
     parser.add_argument("--recenter", action="store_true",
                         help="move each predicted pose onto its own Neck before scoring (Neck error 0); default: the "
                              "prediction as output against the Neck-relative ground truth, as the paper's table")
-    parser.add_argument("--protocol", choices=("xr_egopose", "mo2cap2", "sceneego", "h36m", "unrealego"),
+    parser.add_argument("--protocol", choices=("xr_egopose", *PROTOCOLS),
                         default="xr_egopose",
                         help="mo2cap2: the 15 Mo2Cap2 joints by name, MPJPE / PA-MPJPE / BA-MPJPE per action, upper "
                              "0-6 / lower 7-14 (mo2cap2.json, mo2cap2.md); sceneego: the same per sequence "
@@ -260,11 +265,11 @@ def main(argv: list[str]) -> int:
             parser.error(f"--set takes NAME=SHARDS, got {bad[0]!r}")
         sets = {s.split("=", 1)[0]: s.split("=", 1)[1].split() for s in args.sets}
 
-    from .data.sample import SampleError
+    from ..data.sample import SampleError
 
     for name, shards in sets.items():
         try:
-            if args.protocol in ("xr_egopose", "h36m", "unrealego") and (args.bone_lengths or args.no_procrustes_scale):
+            if args.protocol not in ALIGNED_PROTOCOLS and (args.bone_lengths or args.no_procrustes_scale):
                 raise ValueError("--bone-lengths and --no-procrustes-scale belong to --protocol mo2cap2 or sceneego")
             reference = load_reference(args.bone_lengths) if args.bone_lengths else None
             out = Path(args.out) / name if name else args.out

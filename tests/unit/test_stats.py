@@ -1,9 +1,9 @@
-"""seed_stats: mean +- std, paired per-seed differences and their verdict, the bar figure."""
+"""experiments/stats.py: mean +- std, paired per-seed differences and their verdict, the bar figure."""
 
 import cv2
 import pytest
 
-from egopose_pl.seed_stats import bar_figure, fmt_mean_std, mean_std, paired, t_interval
+from egopose_pl.experiments.stats import bar_figure, fmt_mean_std, mean_std, paired, t_interval
 
 
 def test_mean_std_is_the_sample_std():

@@ -18,9 +18,9 @@ from pathlib import Path
 import torch
 from torch import nn
 
-from .checkpoints import load_checkpoint, saved_stage
-from .data.heatmaps import HeatmapCodec
-from .models import HeatmapNetConfig, LifterConfig, check_views, lift_views
+from ..data.heatmaps import HeatmapCodec
+from ..models import HeatmapNetConfig, LifterConfig, check_views, lift_views
+from ..training.checkpoints import load_checkpoint, saved_stage
 
 
 @dataclass

@@ -3,7 +3,7 @@
 Images, folders of images or videos (OpenCV) -> per-frame 3D poses: Neck-relative, metres, in the
 camera frame of the input (OpenCV axes: x right, y down, z forward), 16 joints in skeleton.JOINTS order.
 
-Model (networks.inference_model): `--checkpoint` an EndToEnd checkpoint (or a LiftingStage trained on stage-1
+Model (inference/model.py inference_model): `--checkpoint` an EndToEnd checkpoint (or a LiftingStage trained on stage-1
 heatmaps, which holds its heatmap net), or `--heatmap-checkpoint` (HeatmapStage) with `--lifter-checkpoint`
 (LiftingStage).
 Camera: a preset name (camera.CAMERA_PRESETS) or a JSON file in `Camera.to_dict` form; every frame must
@@ -30,11 +30,11 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
-from .camera import CAMERA_PRESETS, Camera, camera_from_dict, centered_crop_box, ocam_from_json
-from .data.batch import normalise_images
-from .images import crop_and_resize, read_image
-from .networks import InferenceModel, inference_model
-from .skeleton import HEATMAP_JOINTS, JOINTS
+from ..camera import CAMERA_PRESETS, Camera, camera_from_dict, centered_crop_box, ocam_from_json
+from ..data.batch import normalise_images
+from ..images import crop_and_resize, read_image
+from ..skeleton import HEATMAP_JOINTS, JOINTS
+from .model import InferenceModel, inference_model
 
 IMAGE_SUFFIXES = {".jpg", ".jpeg", ".png", ".bmp", ".tif", ".tiff", ".webp"}
 VIDEO_SUFFIXES = {".mp4", ".avi", ".mov", ".mkv", ".webm", ".m4v"}
@@ -164,7 +164,7 @@ class Preprocess:
 # -- figures -----------------------------------------------------------------------------------------
 def overlay_image(rgb: np.ndarray, kp2d: np.ndarray, pose3d: np.ndarray, height: int = 360) -> np.ndarray:
     """The frame with the predicted 2D skeleton beside the 3D views, `height` pixels tall."""
-    from . import viz
+    from ..evaluation import viz
 
     drawn = viz.draw_skeleton_2d(rgb, kp2d[:, :2], viz.PRED_COLOR, thickness=max(2, rgb.shape[0] // 200))
     left = viz.fit_height(drawn, height)
@@ -198,7 +198,7 @@ def infer(inputs: list[str], out_dir: str | Path, model: InferenceModel, camera:
           checkpoints: dict[str, str] | None = None) -> dict[str, Path]:
     """Run `model` on every frame of `inputs`; write poses.npz / poses.json (+ overlays). Returns paths.
     `checkpoints`: the files the model came from, recorded in poses.json."""
-    from . import viz
+    from ..evaluation import viz
 
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)

@@ -1,4 +1,4 @@
-"""Export of the inference-only model (networks.InferenceModel: image -> Neck-relative 3D pose).
+"""Export of the inference-only model (inference/model.py InferenceModel: image -> Neck-relative 3D pose).
 
 `egopose export CKPT --format pt2|onnx --out FILE` takes an EndToEnd checkpoint, or a LiftingStage
 checkpoint trained on stage-1 predictions (heatmap_source="stage1"), or a LiftingStage checkpoint plus
@@ -22,7 +22,7 @@ from pathlib import Path
 import torch
 from torch import nn
 
-from .networks import inference_model
+from .model import inference_model
 
 
 def example_input(image_size: int, batch: int = 2, seed: int = 0, views: int = 1) -> torch.Tensor:

@@ -35,8 +35,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .metrics import joint_errors, procrustes_align
-from .skeleton import (
+from ..skeleton import (
     H36M_JOINTS,
     H36M_MAP,
     JOINTS,
@@ -47,6 +46,7 @@ from .skeleton import (
     OURS_OF_MO2CAP2,
     indices,
 )
+from .metrics import joint_errors, procrustes_align
 
 # protocol -> the Sample json field its per-group rows are keyed by, and its report's description
 PROTOCOL_GROUPS: dict[str, str] = {"mo2cap2": "action", "sceneego": "sequence", "h36m": "action",
