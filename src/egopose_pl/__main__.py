@@ -1,3 +1,5 @@
+"""`python -m egopose_pl`: the `egopose` command line (cli.main)."""
+
 from .cli import main
 
 if __name__ == "__main__":

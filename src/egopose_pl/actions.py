@@ -58,4 +58,5 @@ def action_category(action: str | None) -> int | None:
 
 
 def category_name(category: int | None) -> str | None:
+    """The name (CATEGORIES) of an action category id; None for None."""
     return None if category is None else CATEGORIES[category]

@@ -79,6 +79,8 @@ def quiet_known_noise() -> None:
 
 
 def main(argv: list[str] | None = None) -> None:
+    """egopose ARGV (default sys.argv[1:]): a tool command runs and exits with its status, any other command goes to
+    LightningCLI; no command: the usage on stderr, exit status 2; -h / --help: the usage on stdout, 0."""
     argv = sys.argv[1:] if argv is None else argv
     quiet_known_noise()
     if not argv or argv[0] in ("-h", "--help"):

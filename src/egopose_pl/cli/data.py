@@ -8,6 +8,8 @@ import sys
 
 
 def data_main(argv: list[str]) -> int:
+    """egopose data check PATH...: validate every sample, print the counts and the bad ones (--json: one object); exit
+    status 0, 1 when a sample is bad or none is found, 2 when the paths hold no shard."""
     parser = argparse.ArgumentParser(prog="egopose data", description="Inspect shard sets.")
     sub = parser.add_subparsers(dest="command", required=True)
     check = sub.add_parser("check", help="validate every sample; exit 1 when any is bad or none is found")

@@ -66,6 +66,9 @@ def _one_line(message: str) -> str:
 
 
 class EgoPoseCLI(LightningCLI):
+    """LightningCLI plus --checkpoint_every_n_steps, --shards_root, --progress_bar_refresh_rate: a fixed log dir
+    (TensorBoard, metrics.csv), best / periodic checkpoints, weights-only checkpoint IO, SLURM requeue."""
+
     def add_arguments_to_parser(self, parser) -> None:
         parser.add_argument("--checkpoint_every_n_steps", type=int, default=500,
                             help="steps between two saves of checkpoints/last.ckpt")

@@ -40,6 +40,9 @@ CAMERA_PARAMS = 9
 
 
 class Batch(TypedDict, total=False):
+    """One batch as a dict of tensors: each field's shape, dtype and units beside it (multi-view: the module
+    docstring)."""
+
     image: torch.Tensor          # (B, 3, H, W) uint8 RGB from the loaders (4x less to move), channels-last
                                  # memory (a view of (B, H, W, 3)); the
                                  # stages' on_after_batch_transfer turn it, on the device, into float32

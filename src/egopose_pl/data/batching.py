@@ -129,6 +129,33 @@ class BatchBuilder:
         def fail(reason: str) -> NoReturn:
             raise SampleError(shard, sample.key, reason)
 
+        sample, views = self._checked(sample, source, fail)
+        profile = PROFILES[source.augmentation if transform.train else "none"]
+        geo, slots, pose3d, mask = self._geometry(sample, views, profile, rng, fail)
+        corruption_rng = None
+        if transform.pose_only and source.lifter_input == "rendered":
+            corruption_rng = rng if transform.train else np.random.default_rng(zlib.crc32(sample.key.encode()))
+        if views:
+            for slot, (name, view_geo, extrinsics) in enumerate(slots):
+                self._fill_view((row, slot), view_geo, sample.views[name].image, None, sample.cameras[name], source,
+                                rng, corruption_rng, photometric, profile, fail)
+                arrays["extrinsics"][row, slot] = extrinsics
+        else:
+            pose3d, mask = self._fill_view((row,), geo, sample.image, sample.heatmaps, sample.camera, source, rng,
+                                           corruption_rng, photometric, profile, fail)
+        self._fill_pose(row, pose3d, mask, source)
+        category = sample.meta.get("action_category")
+        arrays["action"][row] = -1 if category is None else int(category)
+        arrays["source"][row] = source_id
+        self.keys.append(sample.key)
+        self.count += 1
+
+    def _checked(self, sample: Sample, source: SourceConfig,
+                 fail: Callable[[str], NoReturn]) -> tuple[Sample, tuple[str, ...]]:
+        """`sample` as the batch takes it (its `source.view` alone, if set) and its view names (() mono); fails
+        when its kind (mono / multi-view, view names and order) is not the batch's, an image is missing outside
+        pose-only mode, or a multi-view source asks for stored heatmaps."""
+        transform = self.transform
         if source.view is not None:
             try:
                 sample = sample.one_view(source.view)
@@ -143,14 +170,23 @@ class BatchBuilder:
                 fail("no image (a pose-only sample; set pose_only=True)")
         if views and transform.pose_only and source.lifter_input == "stored":
             fail("a multi-view sample holds no heatmaps.npy: a stereo source's lifter_input is 'rendered'")
-        profile = PROFILES[source.augmentation if transform.train else "none"]
+        return sample, views
+
+    def _geometry(self, sample: Sample, views: tuple[str, ...], profile: Profile, rng: np.random.Generator,
+                  fail: Callable[[str], NoReturn]) -> tuple[Geometry | None, list | None, np.ndarray | None,
+                                                            np.ndarray | None]:
+        """The sample's geometry resized to the model input and augmented by `profile`: mono -> (Geometry, None,
+        None, None); multi-view -> (None, the rig's slots [(view, Geometry, (4, 4) extrinsics)], its device-frame
+        pose3d (16, 3) and pose3d_mask (16,) (or None)). A ValueError of the augmentation fails the sample."""
+        transform = self.transform
         size = transform.codec.image_size
+        geo, slots, pose3d, mask = None, None, None, None
         try:
             if views:
                 rig = RigGeometry.of(sample.cameras, {v: sample.views[v].kp2d for v in views}, sample.extrinsics,
                                      sample.pose3d, sample.pose3d_mask)
-                for geo in rig.views.values():
-                    _to_model_input(geo, size)
+                for view_geo in rig.views.values():
+                    _to_model_input(view_geo, size)
                 rig_geometry(rig, profile, transform.augment, rng)
                 slots = rig.slots()
                 pose3d, mask = rig.pose()
@@ -161,17 +197,12 @@ class BatchBuilder:
                     profile.geometry(geo, transform.augment, rng)
         except ValueError as e:  # e.g. a rotation asked of a lens that is not radially symmetric
             fail(f"augmentation: {e}")
-        corruption_rng = None
-        if transform.pose_only and source.lifter_input == "rendered":
-            corruption_rng = rng if transform.train else np.random.default_rng(zlib.crc32(sample.key.encode()))
-        if views:
-            for slot, (name, geo, extrinsics) in enumerate(slots):
-                self._fill_view((row, slot), geo, sample.views[name].image, None, sample.cameras[name], source, rng,
-                                corruption_rng, photometric, profile, fail)
-                arrays["extrinsics"][row, slot] = extrinsics
-        else:
-            pose3d, mask = self._fill_view((row,), geo, sample.image, sample.heatmaps, sample.camera, source, rng,
-                                           corruption_rng, photometric, profile, fail)
+        return geo, slots, pose3d, mask
+
+    def _fill_pose(self, row: int, pose3d: np.ndarray | None, mask: np.ndarray | None, source: SourceConfig) -> None:
+        """Row `row`'s 3D labels: root3d (3,) and the root-relative pose3d (16, 3) with its pose3d_mask (16,) when
+        the pose is there, the source uses 3D and the root is known; zeros (has_3d False) otherwise."""
+        arrays = self.arrays
         known = np.ones(NUM_JOINTS, bool) if mask is None else mask.astype(bool)
         has_3d = bool(pose3d is not None and source.use_3d and known[ROOT_IDX])
         if has_3d:
@@ -182,11 +213,6 @@ class BatchBuilder:
         else:
             arrays["root3d"][row], arrays["pose3d"][row], arrays["pose3d_mask"][row] = 0.0, 0.0, 0.0
         arrays["has_3d"][row] = has_3d
-        category = sample.meta.get("action_category")
-        arrays["action"][row] = -1 if category is None else int(category)
-        arrays["source"][row] = source_id
-        self.keys.append(sample.key)
-        self.count += 1
 
     def _fill_view(self, at: tuple[int, ...], geo: Geometry, image: np.ndarray | None, stored: np.ndarray | None,
                    camera: Camera, source: SourceConfig, rng: np.random.Generator,

@@ -17,6 +17,9 @@ from .shards import expand_paths, index_location, iter_raw_samples, read_index, 
 
 @dataclass
 class CheckReport:
+    """check_shards' result: good samples, in all and per source / split / action category, and the bad ones
+    ({"shard", "key", "reason"})."""
+
     samples: int = 0
     by_source: Counter = field(default_factory=Counter)
     by_split: Counter = field(default_factory=Counter)

@@ -120,6 +120,9 @@ class Chunk:
 
 @dataclass
 class RecipeSummary:
+    """A recipe run's totals (to_dict: summary.json): samples written per split, skipped per reason (with examples),
+    counted repairs per name and reason, samples per shard, chunks kept from an earlier run, the recipe's info."""
+
     written: Counter = field(default_factory=Counter)  # split -> samples
     skipped: Counter = field(default_factory=Counter)  # reason -> samples
     skipped_examples: list = field(default_factory=list)
@@ -244,6 +247,8 @@ def write_index(out_dir: str | os.PathLike, summary: RecipeSummary) -> None:
 
 
 def print_summary(summary: RecipeSummary, out_dir) -> None:
+    """Print a run's totals: samples and shards written to out_dir, chunks kept, then per split, per skip reason and
+    per counted repair."""
     d = summary.to_dict()
     print(f"wrote {d['samples']} samples in {d['shards']} shards to {out_dir} "
           f"({d['resumed_chunks']} chunks kept from an earlier run)")

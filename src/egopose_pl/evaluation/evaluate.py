@@ -217,6 +217,8 @@ def evaluate(checkpoint: str | Path, shards: list[str], out_dir: str | Path | No
 
 
 def main(argv: list[str]) -> int:
+    """egopose evaluate ARGV: parse, score the shards or each --set NAME=SHARDS (into OUT/NAME), print per set its
+    scores and results files; exit status 0, or 2 with one line on stderr."""
     parser = argparse.ArgumentParser(prog="egopose evaluate", description=(
         "Test any stage checkpoint (class read from the checkpoint) on any shard set, no YAML needed; writes "
         "results.json, results.md (the paper's Table 2 layout) and results.csv."))

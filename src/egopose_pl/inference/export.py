@@ -73,6 +73,8 @@ def run_exported(path: str | Path, image: torch.Tensor) -> torch.Tensor:
 
 
 def main(argv: list[str] | None = None) -> int:
+    """egopose export ARGV: a checkpoint's inference model -> --out (.pt2 / .onnx), --check against eager PyTorch;
+    one JSON report; exit status 0, 1 when --check differs by more than --tolerance, 2 with one line on stderr."""
     parser = argparse.ArgumentParser(prog="egopose export", description=__doc__.split("\n\n")[0])
     parser.add_argument("checkpoint", help="EndToEnd or LiftingStage checkpoint (.ckpt)")
     parser.add_argument("--format", choices=("pt2", "onnx"), required=True)

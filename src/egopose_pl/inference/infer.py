@@ -47,6 +47,9 @@ class InferError(ValueError):
 # -- inputs ------------------------------------------------------------------------------------------
 @dataclass
 class Frame:
+    """One input frame: its unique output name, source file, index in its video (0 for an image) and (H, W, 3) uint8
+    RGB image."""
+
     name: str       # unique output name: image stem, or <video stem>_<frame index>
     source: str     # the file it came from
     index: int      # frame index in a video, 0 for an image
@@ -273,6 +276,8 @@ def infer(inputs: list[str], out_dir: str | Path, model: InferenceModel, camera:
 
 
 def main(argv: list[str]) -> int:
+    """egopose infer ARGV: images, folders or videos -> Neck-relative 3D poses (metres, camera frame) in OUT/poses.json,
+    poses.npz (--overlay: figures, videos), one summary line; exit status 0, or 2 with one line on stderr."""
     parser = argparse.ArgumentParser(prog="egopose infer", description=(
         "Images, folders of images or videos -> per-frame Neck-relative 3D poses (metres, camera frame) in "
         "poses.json and poses.npz; --overlay adds figures / overlay videos."),

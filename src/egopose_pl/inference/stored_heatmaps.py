@@ -77,6 +77,7 @@ class ShardBatches(IterableDataset):
 
 
 def file_sha256(path: str | os.PathLike) -> str:
+    """Hex SHA-256 of a file's bytes (read in 1 MiB blocks)."""
     digest = hashlib.sha256()
     with open(path, "rb") as f:
         for block in iter(lambda: f.read(1 << 20), b""):
@@ -161,6 +162,8 @@ def write_heatmaps(checkpoint: str | os.PathLike, shards: list[str], out: str | 
 
 
 def main(argv: list[str]) -> int:
+    """egopose heatmaps ARGV: write_heatmaps into --out, then the summary (a rank that is not the last: a line saying
+    so); exit status 0, or 2 with one line on stderr."""
     parser = argparse.ArgumentParser(prog="egopose heatmaps", description=(
         "Run a trained heatmap network over image shards and write the shards again with each sample's "
         "heatmaps.npy added (the lifter's input at pose-only speed: data source lifter_input: stored)."))

@@ -105,6 +105,8 @@ def _check(ann: dict, names: tuple[str, ...], where: str) -> Skip | np.ndarray:
 
 def produce(chunk: Chunk, images_dir: str, names: tuple[str, ...], size: int, bbox_scale: float,
             image_format: str, annotations: str) -> Iterator[Sample | Skip]:
+    """A chunk's (image info, [(position, annotation)]) -> per good annotation a size x size person-crop Sample (15
+    keypoints, front-facing camera), else its Skip."""
     for info, anns in chunk.payload:
         if info is None:
             for pos, ann in anns:
@@ -148,6 +150,8 @@ def produce(chunk: Chunk, images_dir: str, names: tuple[str, ...], size: int, bb
 
 @recipe_main("coco.py")
 def main(argv: list[str] | None = None) -> int:
+    """coco.py ARGV: COCO person keypoints + images -> 2D-only person-crop shards in --out (split: --split, else from
+    the file name); exit status 0, or 2 on bad input (one line on stderr)."""
     p = recipe_parser("coco.py", "COCO person keypoints -> 2D-only person-crop shards.")
     p.add_argument("--annotations", required=True, type=Path, help="person_keypoints_*.json")
     p.add_argument("--images", required=True, type=Path, help="folder holding the images of file_name")

@@ -61,6 +61,8 @@ def plan_chunks(root: Path, chunk_size: int) -> list[Chunk]:
 
 
 def produce(chunk: Chunk, pipeline: MpiPipeline) -> Iterator[Sample | Skip]:
+    """A chunk's entries -> train Samples (MPI pipeline, kp2d the projection of the 3D, pseudo_gt), or the Skip of a
+    malformed pose or a bad image."""
     folder, identity, rows = chunk.payload
     folder = Path(folder)
     for i, image, pose in rows:
@@ -80,6 +82,8 @@ def produce(chunk: Chunk, pipeline: MpiPipeline) -> Iterator[Sample | Skip]:
 
 @recipe_main("egopw.py")
 def main(argv: list[str] | None = None) -> int:
+    """egopw.py ARGV: the pseudo_gt.pkl files under --root + images -> train shards with pseudo 3D in --out; exit
+    status 0, or 2 on bad input (one line on stderr)."""
     p = recipe_parser("egopw.py", "EgoPW in-the-wild pseudo ground truth -> training shards with 3D.")
     p.add_argument("--root", required=True, type=Path, help="folder holding <identity>/<sequence>/pseudo_gt.pkl")
     add_mpi_arguments(p)

@@ -173,6 +173,8 @@ def _split_of(subject: str, protocol: int) -> str | None:
 
 def produce(chunk: Chunk, images_dir: str, cameras: dict, size: int, box_scale: float, max_2d_error: float,
             image_format: str, protocol: int) -> Iterator[Sample | Skip | Count]:
+    """A chunk's planned skips, then per npz row a size x size person-box crop Sample (pinhole camera, 3D,
+    pose3d_h36m), or its Skip; InputError for a (subject, camera) without intrinsics."""
     for reason, detail in chunk.payload["skips"]:
         yield Skip(reason, detail)
     arrays = chunk.payload["rows"]
@@ -283,6 +285,8 @@ def plan_chunks(npz_files: list[Path], protocol: int, test_stride: int, chunk_si
 
 @recipe_main("h36m.py")
 def main(argv: list[str] | None = None) -> int:
+    """h36m.py ARGV: Human3.6M npz files + images + cameras -> shards with 3D in --out, split by --protocol; exit
+    status 0, or 2 on bad input (one line on stderr)."""
     p = recipe_parser("h36m.py", "Human3.6M npz + cameras -> front-facing shards with 3D (protocol splits).")
     p.add_argument("--npz", required=True, nargs="+", type=Path, help="npz files (imgname, center, scale, part, S)")
     p.add_argument("--images", required=True, type=Path, help="folder the imgname paths are relative to")

@@ -128,6 +128,8 @@ def plan_chunks(root: Path, pairing: str, first_frames: dict[str, int], chunk_si
 
 
 def produce(chunk: Chunk, pipeline: MpiPipeline, without_action: str) -> Iterator[Sample | Skip | Count]:
+    """A chunk's unpaired skips, then per (GT row, frame, image, pose mm) a test Sample (MPI pipeline; a frame
+    without action counted) or its Skip."""
     seq, pairs, unpaired = chunk.payload
     for reason, detail in unpaired:
         yield Skip(reason, detail)
@@ -161,6 +163,8 @@ def _first_frames(values: list[str]) -> dict[str, int]:
 
 @recipe_main("mo2cap2.py")
 def main(argv: list[str] | None = None) -> int:
+    """mo2cap2.py ARGV: the Mo2Cap2 TestSet under --root -> test shards with 3D in --out (GT rows paired by
+    --pairing); exit status 0, or 2 on bad input (one line on stderr)."""
     p = recipe_parser("mo2cap2.py", "Mo2Cap2 test set (weipeng_studio, olek_outdoor) -> test shards with 3D.")
     p.add_argument("--root", required=True, type=Path, help="the TestSet folder (sequence folders and *_gt.mat)")
     add_mpi_arguments(p)

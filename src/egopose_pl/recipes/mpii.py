@@ -164,6 +164,8 @@ def _check(rec: dict[str, Any]) -> Skip | tuple[np.ndarray, np.ndarray, float]:
 
 
 def produce(chunk: Chunk, images_dir: str, size: int, box_scale: float, image_format: str) -> Iterator[Sample | Skip]:
+    """A chunk's people -> per good record a size x size person-crop Sample (15 keypoints, front-facing camera), else
+    its Skip; consecutive records of one image read it once."""
     camera = front_facing_camera(size)
     cache: tuple[str, np.ndarray | None] = ("", None)
     for rec in chunk.payload:
@@ -193,6 +195,8 @@ def produce(chunk: Chunk, images_dir: str, size: int, box_scale: float, image_fo
 
 @recipe_main("mpii.py")
 def main(argv: list[str] | None = None) -> int:
+    """mpii.py ARGV: MPII annotations (JSON or .mat) + images -> 2D-only person-crop shards in --out, chunks per
+    split; exit status 0, or 2 on bad input (one line on stderr)."""
     p = recipe_parser("mpii.py", "MPII Human Pose (JSON re-encoding or original .mat) -> 2D-only person-crop shards.")
     p.add_argument("--annotations", required=True, type=Path, help="the JSON re-encoding or the RELEASE .mat")
     p.add_argument("--images", required=True, type=Path, help="folder holding the images")

@@ -53,6 +53,8 @@ def plan_chunks(root: Path, splits: list[str], chunk_size: int) -> list[Chunk]:
 
 
 def produce(chunk: Chunk, pipeline: MpiPipeline) -> Iterator[Sample | Skip]:
+    """A chunk's entries -> per frame a Sample (MPI pipeline, imgs/img_<frame>.jpg), or the Skip of a missing or
+    malformed ego_pose_gt or a bad image."""
     folder, rows = chunk.payload
     folder = Path(folder)
     for i, frame, gt in rows:
@@ -72,6 +74,8 @@ def produce(chunk: Chunk, pipeline: MpiPipeline) -> Iterator[Sample | Skip]:
 
 @recipe_main("sceneego.py")
 def main(argv: list[str] | None = None) -> int:
+    """sceneego.py ARGV: the SceneEgo sequences of --splits under --root -> shards with 3D in --out; exit status 0,
+    or 2 on bad input (one line on stderr)."""
     p = recipe_parser("sceneego.py", "SceneEgo sequences -> shards with 3D (test and train sequences).")
     p.add_argument("--root", required=True, type=Path, help="folder holding the sequence folders")
     add_mpi_arguments(p)

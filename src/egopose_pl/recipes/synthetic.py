@@ -264,6 +264,8 @@ def frames_per_family(splits: Sequence[str], families: Sequence[str], frames: in
 
 @recipe_main("synthetic.py")
 def main(argv: list[str] | None = None) -> int:
+    """data_recipes/synthetic.py ARGV: generate() the synthetic shards into --out, print the summary; exit status 0,
+    or 2 on bad input (one line on stderr)."""
     parser = argparse.ArgumentParser(prog="data_recipes/synthetic.py", description=__doc__.split("\n\n")[0])
     parser.add_argument("--out", required=True, help="output directory (resumable)")
     parser.add_argument("--subjects", type=int, required=True)

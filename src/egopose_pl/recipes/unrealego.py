@@ -198,6 +198,8 @@ def _errors_2d(labels: dict[str, np.ndarray], view: str, pipeline: MpiPipeline, 
 
 def produce(chunk: Chunk, pipeline: MpiPipeline, max_2d_error: float,
             calibration: str) -> Iterator[Sample | Skip | Count]:
+    """A chunk's skips, then per frame a multi-view Sample (left / right, kp2d from the 3D, device-frame pose3d,
+    pelvis3d) or its Skip; 2D labels over max_2d_error px are counted."""
     parts, folder, json_folder, frames, skips = chunk.payload
     rel = "/".join(parts)
     for reason, detail in skips:
@@ -233,6 +235,8 @@ def produce(chunk: Chunk, pipeline: MpiPipeline, max_2d_error: float,
 
 @recipe_main("unrealego.py")
 def main(argv: list[str] | None = None) -> int:
+    """unrealego.py ARGV: the UnrealEgo / UnrealEgo2 sequences of --splits -> multi-view shards with device-frame 3D
+    in --out; exit status 0, or 2 on bad input (one line on stderr)."""
     p = recipe_parser("unrealego.py", "UnrealEgo / UnrealEgo2 stereo sequences -> multi-view shards with 3D in the "
                                       "device frame.")
     p.add_argument("--root", required=True, type=Path,

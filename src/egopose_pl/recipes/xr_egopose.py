@@ -65,6 +65,9 @@ _FRAME_PNG = re.compile(r"^(?P<char>.+)\.rgba\.(?P<frame>\d+)\.png$")
 
 @dataclass(frozen=True)
 class Options:
+    """Per-frame settings: crop side and stored size (px), image format, and the bad-2D thresholds far_outside and
+    max_2d_error (px)."""
+
     crop: int = 800
     size: int = 368
     image_format: str = "jpg"
@@ -180,6 +183,8 @@ def parse_frame(d: dict, path: Path, opts: Options,
 
 
 def produce(chunk: Chunk, opts: Options) -> Iterator[Sample | Skip | Count]:
+    """A chunk's frame ids -> per paired png / json a Sample (crop on the principal point resized to size, pose3d
+    metres) after its repair Counts, or its Skip."""
     cam_dir, set_name, char, env, frames = chunk.payload
     cam_dir = Path(cam_dir)
     raw = XR_EGOPOSE_RAW
@@ -234,6 +239,8 @@ def produce(chunk: Chunk, opts: Options) -> Iterator[Sample | Skip | Count]:
 
 @recipe_main("xr_egopose.py")
 def main(argv: list[str] | None = None) -> int:
+    """xr_egopose.py ARGV: the --sets under --root -> shards in --out (split by set folder, official character splits
+    checked); exit status 0, or 2 on bad input (one line on stderr)."""
     p = recipe_parser("xr_egopose.py", "xR-EgoPose released layout -> shards (official character splits).")
     p.add_argument("--root", required=True, type=Path, help="dataset root holding TrainSet/ TestSet/ ValSet/")
     p.add_argument("--sets", nargs="+", default=list(SET_SPLITS), choices=list(SET_SPLITS))

@@ -7,6 +7,7 @@ whose columns are the head's left, up and forward axes in world coordinates.
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -50,12 +51,14 @@ def rot_x(a):
 
 
 def rot_y(a):
+    """(..., 3, 3) rotations about y by angles a (radians, any shape)."""
     a = np.asarray(a, np.float64)
     c, s, o, z = np.cos(a), np.sin(a), np.ones_like(a), np.zeros_like(a)
     return np.stack([np.stack([c, z, s], -1), np.stack([z, o, z], -1), np.stack([-s, z, c], -1)], -2)
 
 
 def rot_z(a):
+    """(..., 3, 3) rotations about z by angles a (radians, any shape)."""
     a = np.asarray(a, np.float64)
     c, s, o, z = np.cos(a), np.sin(a), np.ones_like(a), np.zeros_like(a)
     return np.stack([np.stack([c, -s, z], -1), np.stack([s, c, z], -1), np.stack([z, z, o], -1)], -2)
@@ -150,6 +153,21 @@ def _osc(rng, t, amp, f_lo=0.2, f_hi=0.8):
 def family_angles(family: str, t: np.ndarray, rng: np.random.Generator) -> dict[str, np.ndarray]:
     """Joint-angle trajectories (degrees, each (T,)) for one motion family at times t (s). The families that
     leave the floor (running, jumping) also give "lift": (T,) metres the body rises above the floor."""
+    a = _relaxed_stance(t, rng)
+    side = "L" if rng.random() < 0.5 else "R"
+    other = "R" if side == "L" else "L"
+    if family in _FAMILY_MOTIONS:
+        _FAMILY_MOTIONS[family](family, t, rng, a, side, other)
+    elif family in EXTRA_FAMILIES:
+        _extra_family(family, t, rng, a, side, other)
+    elif family != "standing":
+        raise ValueError(f"unknown motion family {family!r} (known: {sorted(WIDE_FAMILIES)})")
+    _clip_to_limits(a)
+    return a
+
+
+def _relaxed_stance(t: np.ndarray, rng: np.random.Generator) -> dict[str, np.ndarray]:
+    """Every DOF's angles (degrees, (T,)) of a relaxed standing wearer: looking down, small random sway."""
     T = t.shape[0]
     z = np.zeros(T)
     a = {d: z.copy() for d in DOFS}
@@ -169,101 +187,131 @@ def family_angles(family: str, t: np.ndarray, rng: np.random.Generator) -> dict[
         a[f"hip_abd_{s}"] = rng.uniform(2, 9) + _osc(rng, t, 2)
         a[f"knee_{s}"] = rng.uniform(2, 10) + _osc(rng, t, 3)
         a[f"ankle_{s}"] = _osc(rng, t, 3)
-    side = "L" if rng.random() < 0.5 else "R"
-    other = "R" if side == "L" else "L"
-    if family == "walking":
-        f = rng.uniform(0.8, 1.0)  # strides per second
-        ph = 2 * np.pi * f * t + rng.uniform(0, 2 * np.pi)
-        for s, sign in (("L", 1), ("R", -1)):
-            p = ph if sign > 0 else ph + np.pi
-            a[f"hip_flex_{s}"] = 8 + 22 * np.sin(p)
-            a[f"knee_{s}"] = 8 + 28 * np.clip(np.sin(p + 1.6), 0, None) ** 1.5 + 10 * np.clip(np.sin(p + 0.6), 0, None)
-            a[f"ankle_{s}"] = 8 * np.sin(p - 0.8)
-            a[f"sh_flex_{s}"] = 5 - 20 * np.sin(p)
-            a[f"elbow_{s}"] = 20 + 12 * np.clip(-np.sin(p), 0, None)
-        a["twist"] = 6 * np.sin(ph)
-    elif family in ("gesticulating", "talking"):
-        amp = 35 if family == "gesticulating" else 15
-        for s in ("LR" if rng.random() < 0.6 else side):
-            a[f"sh_flex_{s}"] = rng.uniform(20, 50) + _osc(rng, t, amp, 0.4, 1.5)
-            a[f"sh_abd_{s}"] = rng.uniform(10, 35) + _osc(rng, t, amp * 0.6, 0.4, 1.5)
-            a[f"elbow_{s}"] = rng.uniform(60, 100) + _osc(rng, t, amp, 0.4, 1.5)
-            a[f"sh_rot_{s}"] = rng.uniform(10, 45) + _osc(rng, t, 15, 0.3, 1.0)
-        if family == "talking":
-            a["head_pitch"] += _osc(rng, t, 6, 0.8, 2.0)
-    elif family in ("greeting", "waving"):
-        a[f"sh_flex_{side}"] = rng.uniform(60, 110) + _osc(rng, t, 10)
-        a[f"sh_abd_{side}"] = rng.uniform(40, 80) + _osc(rng, t, 8)
-        a[f"sh_rot_{side}"] = rng.uniform(-40, -10) + _osc(rng, t, 5)
-        a[f"elbow_{side}"] = rng.uniform(60, 90) + 25 * np.sin(2 * np.pi * rng.uniform(1.5, 2.5) * t)
-        if family == "greeting":
-            a["pitch"] += 12 * np.clip(np.sin(2 * np.pi * 0.3 * t), 0, None)
-    elif family == "reaching":
-        reach = 0.5 - 0.5 * np.cos(2 * np.pi * rng.uniform(0.25, 0.5) * t)
-        a[f"sh_flex_{side}"] = 20 + reach * rng.uniform(50, 110)
-        a[f"sh_abd_{side}"] = 10 + reach * rng.uniform(-10, 40)
-        a[f"elbow_{side}"] = 70 * (1 - reach) + 10
-        a["pitch"] += reach * rng.uniform(0, 35)
-        a["head_pitch"] += reach * 10
-    elif family == "upper_stretching":
-        lift = 0.5 - 0.5 * np.cos(2 * np.pi * rng.uniform(0.15, 0.35) * t)
-        for s in "LR":
-            a[f"sh_flex_{s}"] = 10 + lift * rng.uniform(120, 170)
-            a[f"sh_abd_{s}"] = 10 + lift * rng.uniform(0, 40)
-            a[f"elbow_{s}"] = 20 + 30 * (1 - lift)
-        a["roll"] += lift * rng.uniform(-18, 18)
-        a["twist"] += _osc(rng, t, 20, 0.1, 0.3)
-    elif family in ("lower_stretching", "crouching"):
-        down = 0.5 - 0.5 * np.cos(2 * np.pi * rng.uniform(0.15, 0.4) * t)
-        if family == "crouching" or rng.random() < 0.5:  # squat / crouch
-            depth = rng.uniform(60, 115)
-            for s in "LR":
-                a[f"hip_flex_{s}"] = 5 + down * depth
-                a[f"knee_{s}"] = 5 + down * depth * 1.25
-                a[f"ankle_{s}"] = -down * depth * 0.35
-                a[f"hip_abd_{s}"] = 8 + down * 10
-                a[f"sh_flex_{s}"] = 10 + down * rng.uniform(30, 80)
-            a["pitch"] += down * depth * 0.35
-        else:  # lunge on one side, or toe touch
-            a[f"hip_flex_{side}"] = 5 + down * 70
-            a[f"knee_{side}"] = 5 + down * 85
-            a[f"hip_flex_{other}"] = -down * 20
-            a[f"knee_{other}"] = 5 + down * 30
-            a["pitch"] += down * rng.uniform(10, 60)
-            for s in "LR":
-                a[f"sh_flex_{s}"] = 10 + down * 50
-    elif family == "patting":
-        a["pitch"] += rng.uniform(15, 40)
-        a[f"sh_flex_{side}"] = rng.uniform(45, 75) + 6 * np.sin(2 * np.pi * rng.uniform(1.5, 3.0) * t)
-        a[f"elbow_{side}"] = rng.uniform(20, 50) + 15 * np.sin(2 * np.pi * rng.uniform(1.5, 3.0) * t)
-        a["head_pitch"] += 10
-        for s in "LR":
-            a[f"knee_{s}"] += rng.uniform(5, 25)
-            a[f"hip_flex_{s}"] += rng.uniform(5, 20)
-    elif family == "boxing":
-        f = rng.uniform(0.8, 1.6)
-        for s, phase in (("L", 0.0), ("R", np.pi)):
-            punch = np.clip(np.sin(2 * np.pi * f * t + phase), 0, None) ** 2
-            a[f"sh_flex_{s}"] = 45 + punch * 40
-            a[f"sh_abd_{s}"] = 25 - punch * 15
-            a[f"sh_rot_{s}"] = 50 + _osc(rng, t, 8)
-            a[f"elbow_{s}"] = 120 - punch * 105
-            a[f"knee_{s}"] = 15 + _osc(rng, t, 6, 0.5, 1.5)
-            a[f"hip_flex_{s}"] = 10 + _osc(rng, t, 6, 0.5, 1.5)
-        a["hip_abd_L"] += 8
-        a["hip_abd_R"] += 8
-        a["twist"] = 20 * np.sin(2 * np.pi * f * t)
-        a["pitch"] += 8
-    elif family in EXTRA_FAMILIES:
-        _extra_family(family, t, rng, a, side, other)
-    elif family != "standing":
-        raise ValueError(f"unknown motion family {family!r} (known: {sorted(WIDE_FAMILIES)})")
+    return a
+
+
+def _clip_to_limits(a: dict[str, np.ndarray]) -> None:
+    """Every DOF but heading clipped in place to its anatomical LIMITS (degrees)."""
     for d in DOFS:
         if d == "heading":
             continue
         lo, hi = LIMITS[d.rsplit("_", 1)[0] if d[-2:] in ("_L", "_R") else d]
         a[d] = np.clip(a[d], lo, hi)
-    return a
+
+
+def _walking(family: str, t: np.ndarray, rng: np.random.Generator, a: dict, side: str, other: str) -> None:
+    """Walking at 0.8-1.0 strides/s: the legs in antiphase, each arm swinging against its leg, the trunk twisting."""
+    f = rng.uniform(0.8, 1.0)  # strides per second
+    ph = 2 * np.pi * f * t + rng.uniform(0, 2 * np.pi)
+    for s, sign in (("L", 1), ("R", -1)):
+        p = ph if sign > 0 else ph + np.pi
+        a[f"hip_flex_{s}"] = 8 + 22 * np.sin(p)
+        a[f"knee_{s}"] = 8 + 28 * np.clip(np.sin(p + 1.6), 0, None) ** 1.5 + 10 * np.clip(np.sin(p + 0.6), 0, None)
+        a[f"ankle_{s}"] = 8 * np.sin(p - 0.8)
+        a[f"sh_flex_{s}"] = 5 - 20 * np.sin(p)
+        a[f"elbow_{s}"] = 20 + 12 * np.clip(-np.sin(p), 0, None)
+    a["twist"] = 6 * np.sin(ph)
+
+
+def _gesticulating(family: str, t: np.ndarray, rng: np.random.Generator, a: dict, side: str, other: str) -> None:
+    """Gesticulating / talking: one or both arms (60 %) gesture at 0.4-1.5 Hz, 35 / 15 degrees; talking nods."""
+    amp = 35 if family == "gesticulating" else 15
+    for s in ("LR" if rng.random() < 0.6 else side):
+        a[f"sh_flex_{s}"] = rng.uniform(20, 50) + _osc(rng, t, amp, 0.4, 1.5)
+        a[f"sh_abd_{s}"] = rng.uniform(10, 35) + _osc(rng, t, amp * 0.6, 0.4, 1.5)
+        a[f"elbow_{s}"] = rng.uniform(60, 100) + _osc(rng, t, amp, 0.4, 1.5)
+        a[f"sh_rot_{s}"] = rng.uniform(10, 45) + _osc(rng, t, 15, 0.3, 1.0)
+    if family == "talking":
+        a["head_pitch"] += _osc(rng, t, 6, 0.8, 2.0)
+
+
+def _greeting(family: str, t: np.ndarray, rng: np.random.Generator, a: dict, side: str, other: str) -> None:
+    """Greeting / waving: one arm raised, its elbow waving at 1.5-2.5 Hz; greeting also bows at 0.3 Hz."""
+    a[f"sh_flex_{side}"] = rng.uniform(60, 110) + _osc(rng, t, 10)
+    a[f"sh_abd_{side}"] = rng.uniform(40, 80) + _osc(rng, t, 8)
+    a[f"sh_rot_{side}"] = rng.uniform(-40, -10) + _osc(rng, t, 5)
+    a[f"elbow_{side}"] = rng.uniform(60, 90) + 25 * np.sin(2 * np.pi * rng.uniform(1.5, 2.5) * t)
+    if family == "greeting":
+        a["pitch"] += 12 * np.clip(np.sin(2 * np.pi * 0.3 * t), 0, None)
+
+
+def _reaching(family: str, t: np.ndarray, rng: np.random.Generator, a: dict, side: str, other: str) -> None:
+    """Reaching: one arm reaches out and back at 0.25-0.5 Hz, the trunk leaning and the head looking down with it."""
+    reach = 0.5 - 0.5 * np.cos(2 * np.pi * rng.uniform(0.25, 0.5) * t)
+    a[f"sh_flex_{side}"] = 20 + reach * rng.uniform(50, 110)
+    a[f"sh_abd_{side}"] = 10 + reach * rng.uniform(-10, 40)
+    a[f"elbow_{side}"] = 70 * (1 - reach) + 10
+    a["pitch"] += reach * rng.uniform(0, 35)
+    a["head_pitch"] += reach * 10
+
+
+def _upper_stretching(family: str, t: np.ndarray, rng: np.random.Generator, a: dict, side: str, other: str) -> None:
+    """Upper stretching: both arms raised overhead and lowered at 0.15-0.35 Hz, the trunk rolling and twisting."""
+    lift = 0.5 - 0.5 * np.cos(2 * np.pi * rng.uniform(0.15, 0.35) * t)
+    for s in "LR":
+        a[f"sh_flex_{s}"] = 10 + lift * rng.uniform(120, 170)
+        a[f"sh_abd_{s}"] = 10 + lift * rng.uniform(0, 40)
+        a[f"elbow_{s}"] = 20 + 30 * (1 - lift)
+    a["roll"] += lift * rng.uniform(-18, 18)
+    a["twist"] += _osc(rng, t, 20, 0.1, 0.3)
+
+
+def _lower_stretching(family: str, t: np.ndarray, rng: np.random.Generator, a: dict, side: str, other: str) -> None:
+    """Lower stretching / crouching: a squat (always when crouching), else a lunge or toe touch, at 0.15-0.4 Hz."""
+    down = 0.5 - 0.5 * np.cos(2 * np.pi * rng.uniform(0.15, 0.4) * t)
+    if family == "crouching" or rng.random() < 0.5:  # squat / crouch
+        depth = rng.uniform(60, 115)
+        for s in "LR":
+            a[f"hip_flex_{s}"] = 5 + down * depth
+            a[f"knee_{s}"] = 5 + down * depth * 1.25
+            a[f"ankle_{s}"] = -down * depth * 0.35
+            a[f"hip_abd_{s}"] = 8 + down * 10
+            a[f"sh_flex_{s}"] = 10 + down * rng.uniform(30, 80)
+        a["pitch"] += down * depth * 0.35
+    else:  # lunge on one side, or toe touch
+        a[f"hip_flex_{side}"] = 5 + down * 70
+        a[f"knee_{side}"] = 5 + down * 85
+        a[f"hip_flex_{other}"] = -down * 20
+        a[f"knee_{other}"] = 5 + down * 30
+        a["pitch"] += down * rng.uniform(10, 60)
+        for s in "LR":
+            a[f"sh_flex_{s}"] = 10 + down * 50
+
+
+def _patting(family: str, t: np.ndarray, rng: np.random.Generator, a: dict, side: str, other: str) -> None:
+    """Patting: bent forward 15-40 degrees, one hand patting at 1.5-3 Hz, the knees and hips a little bent."""
+    a["pitch"] += rng.uniform(15, 40)
+    a[f"sh_flex_{side}"] = rng.uniform(45, 75) + 6 * np.sin(2 * np.pi * rng.uniform(1.5, 3.0) * t)
+    a[f"elbow_{side}"] = rng.uniform(20, 50) + 15 * np.sin(2 * np.pi * rng.uniform(1.5, 3.0) * t)
+    a["head_pitch"] += 10
+    for s in "LR":
+        a[f"knee_{s}"] += rng.uniform(5, 25)
+        a[f"hip_flex_{s}"] += rng.uniform(5, 20)
+
+
+def _boxing(family: str, t: np.ndarray, rng: np.random.Generator, a: dict, side: str, other: str) -> None:
+    """Boxing: alternating punches at 0.8-1.6 Hz from a guard, the knees bent, the trunk twisting with them."""
+    f = rng.uniform(0.8, 1.6)
+    for s, phase in (("L", 0.0), ("R", np.pi)):
+        punch = np.clip(np.sin(2 * np.pi * f * t + phase), 0, None) ** 2
+        a[f"sh_flex_{s}"] = 45 + punch * 40
+        a[f"sh_abd_{s}"] = 25 - punch * 15
+        a[f"sh_rot_{s}"] = 50 + _osc(rng, t, 8)
+        a[f"elbow_{s}"] = 120 - punch * 105
+        a[f"knee_{s}"] = 15 + _osc(rng, t, 6, 0.5, 1.5)
+        a[f"hip_flex_{s}"] = 10 + _osc(rng, t, 6, 0.5, 1.5)
+    a["hip_abd_L"] += 8
+    a["hip_abd_R"] += 8
+    a["twist"] = 20 * np.sin(2 * np.pi * f * t)
+    a["pitch"] += 8
+
+
+# family -> its angles (written into the relaxed stance); EXTRA_FAMILIES go to _extra_family
+_FAMILY_MOTIONS: dict[str, Callable[..., None]] = {
+    "walking": _walking, "gesticulating": _gesticulating, "talking": _gesticulating, "greeting": _greeting,
+    "waving": _greeting, "reaching": _reaching, "upper_stretching": _upper_stretching,
+    "lower_stretching": _lower_stretching, "crouching": _lower_stretching, "patting": _patting, "boxing": _boxing,
+}
 
 
 def _extra_family(family: str, t: np.ndarray, rng: np.random.Generator, a: dict, side: str, other: str) -> None:

@@ -74,59 +74,78 @@ class MotionError(InputError):
 def _parse_bvh(text: str, path) -> tuple[list, np.ndarray, float]:
     """-> joints [(name, parent index, offset (3,), channels [str])], motion (F, C) floats, frame time (s)."""
     tokens = re.findall(r"[^\s{}]+|[{}]", text)
-    joints: list = []
-    stack: list[int] = []  # joint index per open bracket (-1 for an End Site)
-    i = 0
-    pending: str | None = None
-    current: int = -1  # joint whose OFFSET / CHANNELS come next (-1: an End Site)
     try:
         if tokens[0] != "HIERARCHY":
             raise MotionError(path, "not a BVH file (no HIERARCHY)")
-        i = 1
-        while tokens[i] != "MOTION":
-            tok = tokens[i]
-            if tok in ("ROOT", "JOINT"):
-                pending = tokens[i + 1]
-                i += 2
-            elif tok == "End":
-                pending = None
-                i += 2  # "End Site"
-            elif tok == "{":
-                if pending is None:
-                    current = -1
-                else:
-                    parents = [k for k in stack if k >= 0]
-                    joints.append([pending, parents[-1] if parents else -1, np.zeros(3), []])
-                    current = len(joints) - 1
-                stack.append(current)
-                pending = None
-                i += 1
-            elif tok == "}":
-                stack.pop()
-                i += 1
-            elif tok == "OFFSET":
-                if current >= 0:
-                    joints[current][2] = np.array([float(v) for v in tokens[i + 1:i + 4]])
-                i += 4
-            elif tok == "CHANNELS":
-                n = int(tokens[i + 1])
-                if current < 0:
-                    raise MotionError(path, "CHANNELS inside an End Site")
-                channels = tokens[i + 2:i + 2 + n]
-                bad = [c for c in channels if c[:1].upper() + c[1:].lower() not in _CHANNELS]
-                if bad:
-                    raise MotionError(path, f"joint {joints[current][0]}: unknown channel {bad[0]!r}")
-                joints[current][3] = channels
-                i += 2 + n
-            else:
-                raise MotionError(path, f"unexpected token {tok!r} in HIERARCHY")
+        joints, i = _parse_hierarchy(tokens, path)
         if tokens[i + 1] != "Frames:" or tokens[i + 3:i + 5] != ["Frame", "Time:"]:
             raise MotionError(path, "MOTION section lacks 'Frames:' / 'Frame Time:'")
         n_frames = int(tokens[i + 2])
         frame_time = float(tokens[i + 5])
     except (IndexError, ValueError) as e:
         raise MotionError(path, f"malformed BVH: {e}") from None
-    raw = tokens[i + 6:]
+    motion = _parse_motion(tokens[i + 6:], joints, n_frames, path)
+    if frame_time <= 0:
+        raise MotionError(path, f"bad Frame Time {frame_time}")
+    return joints, motion, frame_time
+
+
+def _parse_hierarchy(tokens: list[str], path) -> tuple[list, int]:
+    """The HIERARCHY section from tokens[1] on -> (joints [(name, parent index, offset (3,), channels [str])],
+    index of the "MOTION" token). IndexError / ValueError where the tokens run out or a number is malformed."""
+    joints: list = []
+    stack: list[int] = []  # joint index per open bracket (-1 for an End Site)
+    pending: str | None = None
+    current: int = -1  # joint whose OFFSET / CHANNELS come next (-1: an End Site)
+    i = 1
+    while tokens[i] != "MOTION":
+        tok = tokens[i]
+        if tok in ("ROOT", "JOINT"):
+            pending = tokens[i + 1]
+            i += 2
+        elif tok == "End":
+            pending = None
+            i += 2  # "End Site"
+        elif tok == "{":
+            if pending is None:
+                current = -1
+            else:
+                parents = [k for k in stack if k >= 0]
+                joints.append([pending, parents[-1] if parents else -1, np.zeros(3), []])
+                current = len(joints) - 1
+            stack.append(current)
+            pending = None
+            i += 1
+        elif tok == "}":
+            stack.pop()
+            i += 1
+        elif tok == "OFFSET":
+            if current >= 0:
+                joints[current][2] = np.array([float(v) for v in tokens[i + 1:i + 4]])
+            i += 4
+        elif tok == "CHANNELS":
+            i = _parse_channels(tokens, i, joints, current, path)
+        else:
+            raise MotionError(path, f"unexpected token {tok!r} in HIERARCHY")
+    return joints, i
+
+
+def _parse_channels(tokens: list[str], i: int, joints: list, current: int, path) -> int:
+    """The CHANNELS statement at tokens[i] -> joint `current`'s channel names; returns the index after it."""
+    n = int(tokens[i + 1])
+    if current < 0:
+        raise MotionError(path, "CHANNELS inside an End Site")
+    channels = tokens[i + 2:i + 2 + n]
+    bad = [c for c in channels if c[:1].upper() + c[1:].lower() not in _CHANNELS]
+    if bad:
+        raise MotionError(path, f"joint {joints[current][0]}: unknown channel {bad[0]!r}")
+    joints[current][3] = channels
+    return i + 2 + n
+
+
+def _parse_motion(raw: list[str], joints: list, n_frames: int, path) -> np.ndarray:
+    """The MOTION values (the tokens after "Frame Time: t") -> (n_frames, channels) float64, checked: the count,
+    numbers, finite."""
     n_ch = sum(len(j[3]) for j in joints)
     if n_frames < 1 or len(raw) != n_frames * n_ch:
         raise MotionError(path, f"truncated or overlong MOTION: {len(raw)} values, expected {n_frames} frames x "
@@ -140,9 +159,7 @@ def _parse_bvh(text: str, path) -> tuple[list, np.ndarray, float]:
                                 f"{names[k % n_ch]}") from None
     if not np.isfinite(values).all():
         raise MotionError(path, "MOTION has non-finite values")
-    if frame_time <= 0:
-        raise MotionError(path, f"bad Frame Time {frame_time}")
-    return joints, values.reshape(n_frames, n_ch), frame_time
+    return values.reshape(n_frames, n_ch)
 
 
 def _is_float(token: str) -> bool:
