@@ -475,10 +475,11 @@ def test_demo_runs_the_chain_and_writes_the_report(tmp_path):
     out = tmp_path / "demo"
     typo = egopose("demo", "--out", str(out), "--frams", "2", cwd=tmp_path)
     assert typo.returncode == 2 and "unrecognized arguments: --frams 2" in typo.stderr and not out.exists()
+    epochs = ["--lifting-epochs", "1", "--heatmap-epochs", "1", "--finetune-epochs", "1", "--e2e-epochs", "1"]
     proc = ok(egopose("demo", "--out", str(out), "--subjects", "3", "--frames", "2", "--pose-subjects", "3",
-                      "--pose-frames", "8", "--lifting-epochs", "1", "--heatmap-epochs", "1", "--finetune-epochs",
-                      "1", "--workers", "1", "--quiet", "--", "--data.image_size", "64", "--data.batch_size",
-                      "2", "--data.batches_per_epoch", "2", "--data.num_workers", "0", cwd=tmp_path, timeout=600))
+                      "--pose-frames", "8", *epochs, "--workers", "1", "--quiet", "--", "--data.image_size", "64",
+                      "--data.batch_size", "2", "--data.batches_per_epoch", "2", "--data.num_workers", "0",
+                      cwd=tmp_path, timeout=600))
     assert "[demo]   end to end (image -> 3D):" in proc.stdout and "[demo] PCK@0.1: heatmap stage" in proc.stdout
     for stage in ("lifting", "heatmap", "lifting_finetuned", "end_to_end"):
         assert (out / stage / "checkpoints/best.ckpt").is_file() and (out / stage / "results.json").is_file()

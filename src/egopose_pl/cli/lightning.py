@@ -69,6 +69,17 @@ class EgoPoseCLI(LightningCLI):
     """LightningCLI plus --checkpoint_every_n_steps, --shards_root, --progress_bar_refresh_rate: a fixed log dir
     (TensorBoard, metrics.csv), best / periodic checkpoints, weights-only checkpoint IO, SLURM requeue."""
 
+    def __init__(self, *args, subcommand: str | None = None, **kwargs):
+        self.requested_subcommand = subcommand
+        super().__init__(*args, **kwargs)
+
+    def subcommands(self) -> dict[str, set[str]]:
+        """LightningCLI's subcommands, or only the one `egopose` was asked for: each builds its own parser of every
+        trainer, model and data argument, about a second of every start."""
+        every = LightningCLI.subcommands()
+        wanted = self.requested_subcommand
+        return {wanted: every[wanted]} if wanted in every else every
+
     def add_arguments_to_parser(self, parser) -> None:
         parser.add_argument("--checkpoint_every_n_steps", type=int, default=500,
                             help="steps between two saves of checkpoints/last.ckpt")
@@ -175,7 +186,7 @@ def _configuration_error(error: ValueError) -> ValueError | None:
     checkpoint of the wrong stage, sizes that do not match, a geometric albumentations transform, ...), that
     ValueError; else None. jsonargparse wraps it in its own ValueError listing every Union subtype it tried, or
     lets it through as it is (a dataclass argument group)."""
-    package = str(Path(__file__).parent)
+    package = str(Path(__file__).parents[1])  # egopose_pl/
     if _raised_in(error).startswith(package) and any("jsonargparse" in f for f in _frames(error)):
         return error
     if "jsonargparse" not in _raised_in(error):
@@ -202,4 +213,5 @@ def _make_cli(argv: list[str]) -> EgoPoseCLI:
         trainer_defaults={"default_root_dir": "runs/default", "callbacks": [ResultsReport()]},
         args=None if argv == sys.argv[1:] else argv,  # None: LightningCLI reads sys.argv without a warning
         auto_configure_optimizers=False,
+        subcommand=argv[0] if argv else None,
     )

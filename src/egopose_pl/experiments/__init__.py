@@ -50,6 +50,8 @@ def experiment_parser() -> argparse.ArgumentParser:
 
 
 def experiment_main(argv: list[str]) -> int:
+    """`egopose experiment NAME [options] [-- FIT/TEST ARGS]`: run NAME at its sizes (--quick: a test's) and print
+    its report; exit 0, or 2 with one line on stderr."""
     cut = argv.index("--") if "--" in argv else len(argv)
     a, extra = experiment_parser().parse_args(argv[:cut]), argv[cut + 1:]
     module = EXPERIMENTS[a.name]

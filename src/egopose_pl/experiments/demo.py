@@ -1,5 +1,5 @@
-"""`egopose demo` (`make demo`): the paper's chain on generated data, every step a real `egopose` run in a
-subprocess, exactly as a user runs it (results/demo.md)."""
+"""`egopose demo` (`make demo`): the paper's chain on generated data, every step a real `egopose` command run
+through the CLI's entry point, exactly as a user runs it (results/demo.md)."""
 
 from __future__ import annotations
 
@@ -40,7 +40,8 @@ def demo(out: Path, subjects: int = 10, frames: int = 100, pose_subjects: int = 
     heatmap = cached(out / "heatmap", fit_and_test, "heatmap_cpu.yaml", "data/synthetic.yaml", out / "heatmap", shards,
                      "--trainer.max_epochs", str(heatmap_epochs), *extra)
     for folder in ("synthetic", "synthetic_heldout"):
-        egopose("heatmaps", str(heatmap_ckpt), str(shards / folder), "--out", str(shards / f"{folder}_stage1"))
+        egopose("heatmaps", str(heatmap_ckpt), str(shards / folder), "--out", str(shards / f"{folder}_stage1"),
+                in_process=True)
     on_labels = cached(out / "lifting_on_labels", test_only, "lifting_cpu.yaml", "data/synthetic.yaml",
                        out / "lifting_on_labels", shards, lifting_ckpt, *extra)
     on_stage1 = cached(out / "lifting_on_stage1", test_only, "lifting_cpu.yaml", "data/synthetic_stage1.yaml",
@@ -85,6 +86,7 @@ def demo(out: Path, subjects: int = 10, frames: int = 100, pose_subjects: int = 
 
 
 def demo_parser() -> argparse.ArgumentParser:
+    """`egopose demo`'s options, each with its default (the sizes of results/demo.md)."""
     parser = argparse.ArgumentParser(prog="egopose demo", description=(
         "The paper's chain on generated synthetic data: lifting stage (pose-only) -> heatmap stage -> its heatmaps "
         "-> lifter fine-tuned on them -> end to end -> tests -> <out>/report.md."),
@@ -108,6 +110,7 @@ def demo_parser() -> argparse.ArgumentParser:
 
 
 def demo_main(argv: list[str]) -> int:
+    """`egopose demo ARGV [-- FIT/TEST ARGS]`: run the chain, print its MPJPE and PCK lines and the paths; exit 0."""
     parser = demo_parser()
     cut = argv.index("--") if "--" in argv else len(argv)
     a, extra = parser.parse_args(argv[:cut]), argv[cut + 1:]

@@ -21,7 +21,8 @@ OPTIONS = {
     "heatmap_epochs": (int, "heatmap-stage epochs (x 50 steps) of the base arm, doubled in the others"),
     "image_size": (int, "model input side (px) of every run"),
 }
-QUICK = dict(seeds=2, subjects=3, subjects_2d=3, frames=4, pose_subjects=3, pose_frames=16, heatmap_epochs=1)
+QUICK = dict(seeds=2, subjects=3, subjects_2d=3, frames=4, pose_subjects=3, pose_frames=16, heatmap_epochs=1,
+             e2e_epochs=1)
 QUICK_ARGS = True
 
 

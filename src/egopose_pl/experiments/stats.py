@@ -27,6 +27,7 @@ def mean_std(values: Sequence[float]) -> tuple[float, float]:
 
 
 def fmt_mean_std(values: Sequence[float], digits: int = 1) -> str:
+    """'mean +- std' of `values` (sample std, 0 for one value) with `digits` decimals."""
     mean, std = mean_std(values)
     return f"{mean:.{digits}f} +- {std:.{digits}f}"
 
