@@ -485,6 +485,34 @@ def test_recipe_killed_leaves_no_worker_and_a_rerun_succeeds(tmp_path, capsys, v
     assert code == 0 and report["samples"] == 240
 
 
+LOADER_SCRIPT = """
+import sys
+from egopose_pl.data.datamodule import EgoPoseDataModule, SourceConfig
+dm = EgoPoseDataModule(train_sources=[SourceConfig("ego", [sys.argv[1]])], batch_size=2, num_workers=2,
+                       image_size=64, batches_per_epoch=1000000)
+for batch in dm.train_dataloader():
+    print("batch", flush=True)
+"""
+
+
+@pytest.mark.serial  # signals, process groups
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="workers follow their parent through prctl")
+def test_loader_workers_die_with_a_killed_trainer(shards, tmp_path):
+    """A training process killed with SIGKILL (a node's OOM killer, `kill -9`) leaves no DataLoader worker
+    behind (they held ~540 MB each after a killed `egopose heatmaps`)."""
+    cmd = [sys.executable, "-c", LOADER_SCRIPT, str(shards / "synthetic" / "train-*.tar")]
+    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True, start_new_session=True)
+    assert proc.stdout.readline() == "batch\n"  # the workers are up and loading
+    workers = [pid for pid in session_alive(proc.pid) if pid != proc.pid]
+    assert len(workers) >= 2
+    os.kill(proc.pid, signal.SIGKILL)
+    proc.wait(timeout=30)
+    deadline = time.time() + 2  # the kernel ends them at once; torch's own watchdog only polls every 5 s, when idle
+    while session_alive(proc.pid) and time.time() < deadline:
+        time.sleep(0.05)
+    assert session_alive(proc.pid) == []
+
+
 # -- row 13: a malformed index.json, an empty checkpoint, a bad sample in an evaluate worker -----------------
 def test_malformed_index_json_is_reported_by_data_check(corpus, tmp_path, capsys):
     folder = tmp_path / "shards"

@@ -19,6 +19,7 @@ import pytest
 import torch
 
 from helpers.cli import CONF, REPO, egopose, lifting_args, ok
+from helpers.stored import stored_checkpoint
 
 DDP_TIMEOUT = 150  # s; a hung rank is killed (SIGKILL) and the test fails
 
@@ -272,19 +273,22 @@ def test_error_missing_ckpt_path(shards, tmp_path):
     assert "Traceback" not in err
 
 
-@pytest.mark.slow
-def test_error_wrong_stage_checkpoint(shards, tmp_path):
-    run = tmp_path / "lift"
-    ok(egopose("fit", *lifting_args(shards, run, "--data.batches_per_epoch", "1", "--trainer.max_epochs", "1"),
-               cwd=tmp_path))
-    lifting_ckpt = run / "checkpoints/last.ckpt"
-    err = failed(egopose("fit", "--config", str(CONF / "end_to_end_cpu.yaml"), "--config",
-                         str(CONF / "data/synthetic.yaml"), "--shards_root", str(shards), "--data.image_size", "64",
-                         "--trainer.default_root_dir", str(tmp_path / "e2e"),
-                         "--model.init_args.heatmap_checkpoint", str(lifting_ckpt),
-                         "--model.init_args.lifter_checkpoint", "null", cwd=tmp_path),
-                 f"egopose: error: {lifting_ckpt}: this LiftingStage holds no heatmap_net")
-    assert "Traceback" not in err and "Union subtypes" not in err
+def test_error_wrong_or_missing_stage_checkpoint(tmp_path):
+    """A lifter's checkpoint given as the heatmap stage's, or a stage checkpoint not trained yet (README's step 4
+    before step 3): one line naming the file (and the init argument), exit 2."""
+    lifting_ckpt = stored_checkpoint("lifting", tmp_path)
+    e2e = ["fit", "--config", str(CONF / "end_to_end_cpu.yaml"), "--config", str(CONF / "data/synthetic.yaml"),
+           "--shards_root", str(tmp_path), "--data.image_size", "64", "--trainer.default_root_dir",
+           str(tmp_path / "e2e")]
+    wrong = egopose(*e2e, "--model.init_args.heatmap_checkpoint", str(lifting_ckpt),
+                    "--model.init_args.lifter_checkpoint", "null", cwd=tmp_path)
+    err = failed(wrong, f"egopose: error: {lifting_ckpt}: this LiftingStage holds no heatmap_net")
+    assert wrong.returncode == 2 and "Traceback" not in err and "Union subtypes" not in err
+    missing = tmp_path / "runs/heatmap_cpu/checkpoints/best.ckpt"
+    untrained = egopose(*e2e, "--model.init_args.heatmap_checkpoint", str(missing), cwd=tmp_path)
+    err = failed(untrained, f"egopose: error: model.init_args.heatmap_checkpoint: checkpoint not found: {missing} "
+                 "(train that stage first, or give its checkpoint)")
+    assert untrained.returncode == 2 and "Traceback" not in err
 
 
 # -- 5. SLURM script -----------------------------------------------------------------------------------

@@ -4,10 +4,6 @@ from the stored lifter checkpoint through the real CLI (Lightning restores its c
 
 from __future__ import annotations
 
-import gzip
-import shutil
-from pathlib import Path
-
 import pytest
 import torch
 
@@ -16,16 +12,9 @@ from egopose_pl.stages import EndToEnd, HeatmapStage, LiftingStage, load_stage
 from egopose_pl.training.checkpoints import load_checkpoint
 
 from helpers.cli import egopose, lifting_args, ok
+from helpers.stored import stored_checkpoint as unpack
 
-STORED = Path(__file__).resolve().parents[1] / "fixtures" / "checkpoints"
 STAGES = {"heatmap": HeatmapStage, "lifting": LiftingStage, "end_to_end": EndToEnd}
-
-
-def unpack(name: str, into: Path) -> Path:
-    path = into / f"{name}.ckpt"
-    with gzip.open(STORED / f"{name}.ckpt.gz", "rb") as f, open(path, "wb") as out:
-        shutil.copyfileobj(f, out)
-    return path
 
 
 @pytest.mark.parametrize("name", sorted(STAGES))

@@ -181,11 +181,11 @@ def _raised_in(error: BaseException) -> str:
     return (_frames(error) or [""])[-1]
 
 
-def _configuration_error(error: ValueError) -> ValueError | None:
+def _configuration_error(error: ValueError) -> Exception | None:
     """When jsonargparse failed to build a class because this package's code rejected its arguments (a
-    checkpoint of the wrong stage, sizes that do not match, a geometric albumentations transform, ...), that
-    ValueError; else None. jsonargparse wraps it in its own ValueError listing every Union subtype it tried, or
-    lets it through as it is (a dataclass argument group)."""
+    checkpoint of the wrong stage or a missing one, sizes that do not match, a geometric albumentations
+    transform, ...), that ValueError or FileNotFoundError; else None. jsonargparse wraps it in its own ValueError
+    listing every Union subtype it tried, or lets it through as it is (a dataclass argument group)."""
     package = str(Path(__file__).parents[1])  # egopose_pl/
     if _raised_in(error).startswith(package) and any("jsonargparse" in f for f in _frames(error)):
         return error
@@ -194,7 +194,7 @@ def _configuration_error(error: ValueError) -> ValueError | None:
     seen, cause = set(), error.__cause__ or error.__context__
     while cause is not None and id(cause) not in seen:
         seen.add(id(cause))
-        if isinstance(cause, ValueError) and _raised_in(cause).startswith(package):
+        if isinstance(cause, (ValueError, FileNotFoundError)) and _raised_in(cause).startswith(package):
             return cause
         cause = cause.__cause__ or cause.__context__
     return None

@@ -14,8 +14,10 @@ ceil(batches_per_epoch / N) batches per epoch, so an epoch covers the same numbe
 
 from __future__ import annotations
 
+import functools
 import math
 import multiprocessing
+import os
 import signal
 from collections.abc import Sequence
 from typing import Any
@@ -26,6 +28,7 @@ from lightning.pytorch.utilities import rank_zero_warn
 from torch.utils.data import DataLoader
 
 from ..errors import InputError
+from ..processes import end_with_parent
 from .augment import AugmentConfig
 from .batching import SampleTransform
 from .corruption import CorruptionConfig
@@ -129,7 +132,8 @@ class EgoPoseDataModule(L.LightningDataModule):
             # seen in a resumed DDP run); the main process does no OpenCV work of its own when workers load
             cv2.setNumThreads(1)
         return dict(batch_size=None, num_workers=self.num_workers, pin_memory=pin, persistent_workers=False,
-                    worker_init_fn=init_loader_worker if self.num_workers > 0 else None)
+                    worker_init_fn=functools.partial(init_loader_worker, parent=os.getpid())
+                    if self.num_workers > 0 else None)
 
     @property
     def rank_batches_per_epoch(self) -> int:
@@ -206,7 +210,9 @@ class EgoPoseDataModule(L.LightningDataModule):
             self._train_loader.drawn = self._batches_drawn
 
 
-def init_loader_worker(worker_id: int) -> None:
-    """Every DataLoader worker ignores SIGUSR1: SLURM signals every process of the job, the rank handles the
-    requeue (training/slurm.py SlurmRequeue), and a worker started by spawn / forkserver would die of it."""
+def init_loader_worker(worker_id: int, parent: int) -> None:
+    """Every DataLoader worker dies with the process that started it (`parent`, processes.end_with_parent) and
+    ignores SIGUSR1: SLURM signals every process of the job, the rank handles the requeue (training/slurm.py
+    SlurmRequeue), and a worker started by spawn / forkserver would die of it."""
+    end_with_parent(parent)
     signal.signal(signal.SIGUSR1, signal.SIG_IGN)

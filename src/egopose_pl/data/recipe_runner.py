@@ -11,11 +11,9 @@ it redoes. See docs/datasets.md.
 
 from __future__ import annotations
 
-import ctypes
 import json
 import multiprocessing
 import os
-import signal
 from collections import Counter
 from concurrent.futures import ProcessPoolExecutor, as_completed
 from concurrent.futures.process import BrokenProcessPool
@@ -26,6 +24,7 @@ from typing import Any, Callable, Iterable, Sequence
 from tqdm import tqdm
 
 from ..errors import InputError
+from ..processes import end_with_parent
 from .sample import Sample, encode
 from .shards import INDEX_FILE
 from .tar import TarWriter
@@ -168,16 +167,6 @@ def _run_chunk(args) -> dict[str, Any]:
     return {**result, "resumed": False}
 
 
-def _end_with_parent(parent: int) -> None:
-    """Recipe worker initializer: the kernel kills the worker when the recipe process dies (Linux
-    prctl(PR_SET_PDEATHSIG)); a worker whose parent is already gone exits at once."""
-    libc = ctypes.CDLL(None)
-    if hasattr(libc, "prctl"):
-        libc.prctl(1, signal.SIGKILL)  # 1: PR_SET_PDEATHSIG
-    if os.getppid() != parent:
-        os._exit(1)
-
-
 def run_recipe(out_dir: str | os.PathLike, chunks: Sequence[Chunk],
                produce: Callable[[Chunk], Iterable[Sample | Skip | Count]],
                workers: int = 1, max_count: int = 1000, max_size: float = 256e6, desc: str = "recipe",
@@ -196,7 +185,7 @@ def run_recipe(out_dir: str | os.PathLike, chunks: Sequence[Chunk],
     summary = RecipeSummary(info=dict(info or {}))
     jobs = [(str(out_dir), c, produce, max_count, max_size) for c in chunks]
     bar = tqdm(total=len(jobs), desc=desc, unit="chunk")
-    pool = ProcessPoolExecutor(workers, multiprocessing.get_context("fork"), _end_with_parent,
+    pool = ProcessPoolExecutor(workers, multiprocessing.get_context("fork"), end_with_parent,
                                (os.getpid(),)) if workers > 1 else None
     try:
         results = (f.result() for f in as_completed([pool.submit(_run_chunk, job) for job in jobs])) if pool \

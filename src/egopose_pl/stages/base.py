@@ -22,6 +22,7 @@ import dataclasses
 import functools
 import inspect
 import math
+from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any, Literal
 
@@ -353,3 +354,13 @@ class EgoPoseStage(L.LightningModule):
     def predict_step(self, batch: dict, batch_idx: int, dataloader_idx: int = 0) -> StageOutput:
         """The forward outputs without the heatmap reconstruction, float32 on the CPU."""
         return self(batch, reconstruct=False).detached()
+
+
+def read_init_weights(argument: str, path: str, load: Callable[[str], Any]) -> Any:
+    """load(path) for the stage's init argument `argument` (a checkpoint file); a missing file is a
+    FileNotFoundError naming the argument, which `egopose fit` prints as one line."""
+    try:
+        return load(path)
+    except FileNotFoundError as e:
+        raise FileNotFoundError(f"model.init_args.{argument}: {e} (train that stage first, or give its "
+                                "checkpoint)") from None

@@ -8,7 +8,7 @@ from ..evaluation.metrics import PoseMetrics
 from ..inference.model import load_heatmap_net, load_lifter
 from ..models import HeatmapNetConfig, LifterConfig, lift_views, stack_views
 from ..models.losses import LossWeights, heatmap_sse, lifting_loss
-from .base import EgoPoseStage, OptimConfig, StageOutput
+from .base import EgoPoseStage, OptimConfig, StageOutput, read_init_weights
 
 
 class EndToEnd(EgoPoseStage):
@@ -49,10 +49,11 @@ class EndToEnd(EgoPoseStage):
         self.heatmap_lr_scale, self.freeze_batchnorm = heatmap_lr_scale, freeze_batchnorm
         self.heatmap_net = heatmap_net.build(pretrained)
         self.lifter = lifter.build(self.heatmap_size)
-        for path, target, load, config in ((heatmap_checkpoint, self.heatmap_net, load_heatmap_net, heatmap_net),
-                                           (lifter_checkpoint, self.lifter, load_lifter, lifter)):
+        for name, path, target, load, config in (
+                ("heatmap_checkpoint", heatmap_checkpoint, self.heatmap_net, load_heatmap_net, heatmap_net),
+                ("lifter_checkpoint", lifter_checkpoint, self.lifter, load_lifter, lifter)):
             if path is not None:
-                saved = load(path)
+                saved = read_init_weights(name, path, load)
                 saved.check(config, image_size)
                 target.load_state_dict(saved.net.state_dict())
         self.add_pck(pck_threshold)

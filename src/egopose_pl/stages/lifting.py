@@ -11,7 +11,7 @@ from ..evaluation.metrics import PoseMetrics
 from ..inference.model import load_heatmap_net, load_lifter
 from ..models import HeatmapNetConfig, LifterConfig, lift_views
 from ..models.losses import LossWeights, lifting_loss
-from .base import EgoPoseStage, OptimConfig, StageOutput
+from .base import EgoPoseStage, OptimConfig, StageOutput, read_init_weights
 
 
 class LiftingStage(EgoPoseStage):
@@ -45,7 +45,7 @@ class LiftingStage(EgoPoseStage):
         self.loss_weights = loss
         self.lifter = lifter.build(self.heatmap_size)
         if lifter_checkpoint is not None:
-            saved = load_lifter(lifter_checkpoint)
+            saved = read_init_weights("lifter_checkpoint", lifter_checkpoint, load_lifter)
             saved.check(lifter, image_size)
             self.lifter.load_state_dict(saved.net.state_dict())
         self.heatmap_net = None
@@ -64,7 +64,7 @@ class LiftingStage(EgoPoseStage):
                 raise ValueError("LiftingStage(heatmap_source='stage1') needs heatmap_checkpoint (a HeatmapStage "
                                  "checkpoint), or heatmap_net when a saved LiftingStage holds the weights")
             return config.build()
-        saved = load_heatmap_net(checkpoint)
+        saved = read_init_weights("heatmap_checkpoint", checkpoint, load_heatmap_net)
         saved.check(config or saved.config, self.image_size)
         self.hparams["heatmap_net"] = dataclasses.asdict(saved.config)
         return saved.net
