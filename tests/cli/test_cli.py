@@ -151,6 +151,36 @@ def test_sigterm_then_resume_reaches_same_step(shards, tmp_path):
     assert dm_state["batches_drawn"] == steps_per_epoch * epochs
 
 
+def with_test_helpers() -> dict:
+    """The environment that lets a config name a callback of tests/helpers (helpers.cluster_signal...)."""
+    return {"PYTHONPATH": os.pathsep.join([str(Path(__file__).resolve().parents[1]), os.environ.get("PYTHONPATH", "")])}
+
+
+SIGNAL_AT_STEP_1 = ["--trainer.callbacks+=helpers.cluster_signal.SignalAtStep", "--trainer.callbacks.step", "1"]
+
+
+@pytest.mark.slow
+@pytest.mark.serial  # signals
+def test_ctrl_c_stops_fit_with_130_and_one_line(shards, tmp_path):
+    proc = egopose("fit", *lifting_args(shards, tmp_path / "run", "--data.batches_per_epoch", "4"),
+                   *SIGNAL_AT_STEP_1, "--trainer.callbacks.signal_name", "SIGINT", cwd=tmp_path,
+                   env=with_test_helpers())
+    assert proc.returncode == 130, proc.stderr[-3000:]
+    assert "egopose: stopped by SIGINT (resume with --ckpt_path last)" in proc.stderr and "Traceback" not in proc.stderr
+
+
+@pytest.mark.slow
+@pytest.mark.serial  # signals
+def test_sigterm_stops_an_experiment_with_143_and_one_line(tmp_path):
+    """SIGTERM inside one of an experiment's runs (in process): the run stops, so does the experiment, with 143
+    (it exited 1 with a traceback), saying how to resume."""
+    proc = egopose("experiment", "mixing", "--quick", "--out", str(tmp_path / "m"), "--", *SIGNAL_AT_STEP_1,
+                   "--trainer.callbacks.signal_name", "SIGTERM", cwd=tmp_path, env=with_test_helpers(), timeout=300)
+    assert proc.returncode == 143, proc.stderr[-3000:]
+    assert "[experiment] stopped by SIGTERM: rerun the same command to resume" in proc.stderr
+    assert "Traceback" not in proc.stderr
+
+
 @pytest.mark.slow
 def test_resume_at_epoch_boundary_is_exact(shards, tmp_path):
     common = ["--data.batches_per_epoch", "3", "--checkpoint_every_n_steps", "100", "--trainer.deterministic", "true"]

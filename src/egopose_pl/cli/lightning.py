@@ -8,11 +8,11 @@
 - A missing shard pattern or checkpoint file, a wrong config key or a bad value, or bad input
   (errors.InputError: a bad sample, a source with no samples, an unreadable checkpoint or one of another
   stage) ends the command with one line on stderr (a config error adds a hint) and exit code 2. SIGTERM
-  saves nothing beyond the periodic checkpoints and exits with 143. Under SLURM (srun, not torchrun), SIGUSR1
-  (`#SBATCH --signal=SIGUSR1@90`) stops every rank at the same training step after an hpc checkpoint and
-  `scontrol requeue` (SlurmRequeue); the requeued job resumes from it by itself. `fit` ends by printing where its
-  checkpoints and logs are.
-- Checkpoints are read with `weights_only=True` (checkpoints.load_checkpoint, whatever the environment
+  saves nothing beyond the periodic checkpoints and exits with 143, SIGINT (Ctrl-C) with 130. Under SLURM
+  (srun, not torchrun), SIGUSR1 (`#SBATCH --signal=SIGUSR1@90`) stops every rank at the same training step after
+  an hpc checkpoint and `scontrol requeue` (SlurmRequeue); the requeued job resumes from it by itself. `fit` ends
+  by printing where its checkpoints and logs are.
+- Checkpoints are read with `weights_only=True` (training/checkpoints.py load_checkpoint, whatever the environment
   says); `--ckpt_path last` resumes model, optimiser, scheduler, loop counters and the data stream of the
   same run. A `--ckpt_path` of another stage than the configured model is an error. Stage weights for
   another stage come in through init arguments (e.g. EndToEnd.heatmap_checkpoint), never through --ckpt_path.
@@ -156,6 +156,11 @@ def run_lightning_cli(argv: list[str]) -> EgoPoseCLI:
     except SIGTERMException:  # Lightning stops at the next step and would exit 0: a scheduler must see it stopped
         print("egopose: stopped by SIGTERM (resume with --ckpt_path last)", file=sys.stderr)
         sys.exit(128 + signal.SIGTERM)
+    except SystemExit as e:  # Lightning ends a run stopped by Ctrl-C / SIGINT with exit(1): say so, exit 130
+        if e.code == 1 and isinstance(e.__context__, KeyboardInterrupt):
+            print("egopose: stopped by SIGINT (resume with --ckpt_path last)", file=sys.stderr)
+            sys.exit(128 + signal.SIGINT)
+        raise
     except (FileNotFoundError, InputError) as e:  # a missing file or bad input: one line, no traceback
         print(f"egopose: error: {e}", file=sys.stderr)
         sys.exit(2)

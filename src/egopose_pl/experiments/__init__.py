@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import argparse
 import inspect
+import signal
 import sys
 from pathlib import Path
 
@@ -65,6 +66,9 @@ def experiment_main(argv: list[str]) -> int:
     except InputError as e:  # another size in `out`, a missing corpus or a bad motion file, named
         print(f"egopose experiment {a.name}: {e}", file=sys.stderr)
         return 2
+    except KeyboardInterrupt:  # Ctrl-C between two runs (inside one, the run's own handler ends it)
+        print(f"egopose experiment {a.name}: interrupted: rerun the same command to resume", file=sys.stderr)
+        return 128 + signal.SIGINT
     print(report.read_text())
     print(f"[experiment] report: {report}")
     return 0

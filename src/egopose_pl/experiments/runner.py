@@ -5,6 +5,7 @@ refuses to mix runs of two sizes (same_size), and generated data sets. See docs/
 from __future__ import annotations
 
 import json
+import signal
 import subprocess
 import sys
 import time
@@ -29,6 +30,9 @@ def conf_path(name: str) -> str:
     return str(path)
 
 
+STOPPED = {128 + signal.SIGTERM: "SIGTERM", 128 + signal.SIGINT: "SIGINT"}  # exit status -> the signal behind it
+
+
 def egopose(*args: str, in_process: bool = False) -> None:
     """Run one `egopose` command, in a subprocess (as a user types it) or, with in_process, through the same
     entry point (egopose_pl.cli.main) in this interpreter, which saves each run the ~10 s of imports (the
@@ -43,6 +47,11 @@ def egopose(*args: str, in_process: bool = False) -> None:
             code = e.code or 0
     else:
         code = subprocess.run([sys.executable, "-m", "egopose_pl", *map(str, args)]).returncode
+        code = 128 - code if code < 0 else code  # killed by signal N: the shell's 128 + N
+    if code in STOPPED:  # the command was stopped, not failed: the experiment stops with the same status
+        print(f"[experiment] stopped by {STOPPED[code]}: rerun the same command to resume (finished runs are kept)",
+              file=sys.stderr, flush=True)
+        raise SystemExit(code)
     if code != 0:
         raise RuntimeError(f"command failed (exit {code}): egopose {' '.join(map(str, args))}")
 
