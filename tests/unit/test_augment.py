@@ -367,6 +367,16 @@ def test_albumentations_entries_that_are_no_transform_are_named():
         AugmentConfig(albumentations=[{"class_path": "os.path"}])
 
 
+@pytest.mark.parametrize("name", ["ToFloat", "Normalize"])
+def test_albumentations_transforms_that_change_dtype_are_refused_at_configuration_time(name):
+    """Each transform is probed on an RGB uint8 image when the config is read; one that returns another dtype or
+    shape (it would kill training at the first sample it fires on) is refused naming the entry."""
+    with pytest.raises(ValueError, match=rf"albumentations\[1\]: {name} turns an RGB uint8 image of "
+                                         r"\(64, 64, 3\) into float32"):
+        AugmentConfig(albumentations=[{"class_path": "albumentations.CLAHE"}, {"class_path": f"albumentations.{name}"}])
+    AugmentConfig(albumentations=[{"class_path": "albumentations.CLAHE"}, {"class_path": "albumentations.GaussNoise"}])
+
+
 def test_egopose_fit_refuses_a_geometric_albumentations_transform_in_one_line(tmp_path):
     import subprocess
     import sys

@@ -151,8 +151,29 @@ def pixel_transforms(specs: Sequence[Mapping[str, Any]]) -> list:
                     "the 2D / 3D labels and the lens (camera), so a fisheye sample's 3D would no longer project onto "
                     "its 2D; only pixel-level transforms (albumentations.ImageOnlyTransform) apply here. Lens-"
                     "consistent geometry is data.augment.fisheye / data.augment.topdown")
+            _probe(leaf, where)
         out.append(transform)
     return out
+
+
+PROBE_IMAGE = np.random.default_rng(0).integers(0, 256, (64, 64, 3), dtype=np.uint8)  # an RGB uint8 frame
+
+
+def _probe(leaf, where: str) -> None:
+    """Apply `leaf` (always, p = 1) to an RGB uint8 image: ValueError naming the entry unless it returns one of the
+    same dtype and shape (ToFloat, Normalize and resizes would fail at the first sample they fire on, hours in)."""
+    import copy
+
+    probe = copy.deepcopy(leaf)
+    probe.p = 1.0
+    try:
+        image = probe(image=PROBE_IMAGE.copy())["image"]
+    except Exception as e:  # the transform's own error, named with the entry
+        raise ValueError(f"{where}: {type(leaf).__name__} fails on an RGB uint8 image: {e}") from None
+    if not isinstance(image, np.ndarray) or image.dtype != np.uint8 or image.shape != PROBE_IMAGE.shape:
+        got = f"{image.dtype} {image.shape}" if isinstance(image, np.ndarray) else type(image).__name__
+        raise ValueError(f"{where}: {type(leaf).__name__} turns an RGB uint8 image of {PROBE_IMAGE.shape} into {got}: "
+                         "only transforms that keep the image's dtype and shape apply here")
 
 
 def _leaves(transform) -> list:
