@@ -218,6 +218,11 @@ def test_infer_errors(work, tmp_path, capsys):
     assert "no such file" in capsys.readouterr().err
     assert infer.main([img, "--lifter-checkpoint", str(work["ckpt"]["lift"])]) == 2
     assert "both --heatmap-checkpoint and --lifter-checkpoint" in capsys.readouterr().err
+    (tmp_path / "a_file").write_text("kept")
+    assert infer.main([img, "--checkpoint", e2e, "--camera", str(work["camera"]),
+                       "--out", str(tmp_path / "a_file")]) == 2
+    assert f"--out {tmp_path / 'a_file'}: a file; --out names the folder" in capsys.readouterr().err
+    assert (tmp_path / "a_file").read_text() == "kept"
 
 
 def test_infer_raw_xr_egopose_frame_default_camera(work, tmp_path):

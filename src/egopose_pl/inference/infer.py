@@ -204,8 +204,10 @@ def infer(inputs: list[str], out_dir: str | Path, model: InferenceModel, camera:
     from ..evaluation import viz
 
     out_dir = Path(out_dir)
-    out_dir.mkdir(parents=True, exist_ok=True)
+    if out_dir.exists() and not out_dir.is_dir():
+        raise InferError(f"--out {out_dir}: a file; --out names the folder poses.json and poses.npz go into")
     files = input_files(inputs)
+    out_dir.mkdir(parents=True, exist_ok=True)
     prep = Preprocess(camera, model.image_size)
     device = next(model.parameters()).device
     names, sources, indices, poses, kps = [], [], [], [], []
