@@ -26,15 +26,16 @@ def fitted_steps(run: Path) -> int:
 @pytest.mark.slow
 def test_table2_quick_writes_every_arm_and_seed_and_resumes(tmp_path):
     out = tmp_path / "table2"
-    proc = ok(egopose("experiment", "table2", "--quick", "--out", str(out), cwd=tmp_path, timeout=1200))
-    runs = 1 + 2 * (4 * len(LIFTER_NAMES) + len(LAMBDA_HM_SWEEP))
+    proc = ok(egopose("experiment", "table2", "--quick", "--seeds", "1", "--out", str(out), cwd=tmp_path,
+                      timeout=1200))  # one seed: the seed loop is the stereo test's (two seeds)
+    runs = 1 + 4 * len(LIFTER_NAMES) + len(LAMBDA_HM_SWEEP)
     assert f"[table2] {runs}/{runs} " in proc.stdout
     results = json.loads((out / "results.json").read_text())
-    assert results["seeds"] == 2 and 0 <= results["detector_pck"] <= 1
+    assert results["seeds"] == 1 and 0 <= results["detector_pck"] <= 1
     arms = results["arms"]
     assert len(arms) == 4 * len(LIFTER_NAMES) + len(LAMBDA_HM_SWEEP)
     for arm, per_seed in arms.items():
-        assert sorted(per_seed) == ["0", "1"], arm
+        assert sorted(per_seed) == ["0"], arm
         assert all(math.isfinite(r["mpjpe_mm"]) and r["samples"] > 0 for r in per_seed.values()), arm
     # the fine-tuned and the pose-only-on-stage-1 arms are tested on the same stage-1 test frames
     dual = LIFTER_NAMES["dual"]
@@ -47,17 +48,18 @@ def test_table2_quick_writes_every_arm_and_seed_and_resumes(tmp_path):
     report = (out / "report.md").read_text()
     assert "## Paired differences" in report and "The paper (xR-EgoPose test set)" in report
     assert (out / "figures" / "table2.png").is_file() and "![table2](figures/table2.png)" in report
-    assert f"egopose experiment table2 --quick --out {out}`: its {runs} training / test runs took" in report
-    fitted = runs - 2 * len(LIFTER_NAMES)  # the pose-only lifters' tests on stage-1 maps fit nothing
+    assert f"egopose experiment table2 --quick --seeds 1 --out {out}`: its {runs} training / test runs took" in report
+    fitted = runs - len(LIFTER_NAMES)  # the pose-only lifters' tests on stage-1 maps fit nothing
     assert not list(out.rglob("last.ckpt")) and len(list(out.rglob("best.ckpt"))) == fitted
     ledger = json.loads((out / "run_seconds.json").read_text())
     assert len(ledger) == runs and abs(sum(ledger.values()) / 60 - results["run_minutes"]) < 1e-9
-    again = ok(egopose("experiment", "table2", "--quick", "--out", str(out), cwd=tmp_path, timeout=600))
+    again = ok(egopose("experiment", "table2", "--quick", "--seeds", "1", "--out", str(out), cwd=tmp_path,
+                       timeout=600))
     assert "$ egopose fit" not in again.stdout and "$ egopose test" not in again.stdout
     rerun = json.loads((out / "results.json").read_text())
     assert rerun["arms"] == arms and rerun["run_minutes"] == results["run_minutes"]  # skipped runs keep their cost
-    other = egopose("experiment", "table2", "--quick", "--out", str(out), "--", "--trainer.max_steps", "3",
-                    cwd=tmp_path)  # another size into the same folder: refused before any run
+    other = egopose("experiment", "table2", "--quick", "--seeds", "1", "--out", str(out), "--",
+                    "--trainer.max_steps", "3", cwd=tmp_path)  # another size into the same folder: refused first
     assert other.returncode == 2 and "holds runs of another size" in other.stderr, other.stderr[-2000:]
     assert "Traceback" not in other.stderr and "$ egopose" not in other.stdout
 
@@ -65,13 +67,14 @@ def test_table2_quick_writes_every_arm_and_seed_and_resumes(tmp_path):
 @pytest.mark.slow
 def test_mixing_quick_writes_every_arm_and_seed(tmp_path):
     out = tmp_path / "mixing"
-    proc = ok(egopose("experiment", "mixing", "--quick", "--out", str(out), cwd=tmp_path, timeout=1200))
-    runs = 2 * (1 + 2 * len(MIXING_ARMS))
+    proc = ok(egopose("experiment", "mixing", "--quick", "--seeds", "1", "--out", str(out), cwd=tmp_path,
+                      timeout=1200))
+    runs = 1 + 2 * len(MIXING_ARMS)
     assert f"[mixing] {runs}/{runs} " in proc.stdout
     results = json.loads((out / "results.json").read_text())
-    assert set(results["arms"]) == set(MIXING_ARMS) and results["seeds"] == 2
+    assert set(results["arms"]) == set(MIXING_ARMS) and results["seeds"] == 1
     for arm, per_seed in results["arms"].items():
-        assert sorted(per_seed) == ["0", "1"], arm
+        assert sorted(per_seed) == ["0"], arm
         for seed in per_seed.values():
             assert 0 <= seed["heatmap stage"]["pck"] <= 1 and math.isfinite(seed["end to end"]["mpjpe_mm"])
     # the doubled budget of the mixed arm and of its control: twice the heatmap-stage steps of the base arm
