@@ -339,7 +339,7 @@ def test_ckpt_path_of_another_stage_is_an_error_naming_file_and_classes(pose_sha
 # -- rows 8 and 9: SIGTERM / SIGINT; weights-only whatever the environment says -----------------------------
 @pytest.mark.slow
 @pytest.mark.serial  # signals, process groups
-@pytest.mark.parametrize("name, code", [("SIGTERM", 143), ("SIGINT", 1)])
+@pytest.mark.parametrize("name, code", [("SIGTERM", 143), ("SIGINT", 130)])
 def test_a_stopped_fit_exits_non_zero_with_its_checkpoint(pose_shards, tmp_path, name, code):
     run = tmp_path / "run"
     env = {**os.environ, "PYTHONWARNINGS": "ignore", "OMP_NUM_THREADS": "1"}
@@ -362,8 +362,7 @@ def test_a_stopped_fit_exits_non_zero_with_its_checkpoint(pose_shards, tmp_path,
             proc.kill()
     assert proc.returncode == code, err[-3000:]
     assert load_checkpoint(last)["global_step"] >= 2
-    if name == "SIGTERM":
-        one_line_error(err, "egopose: stopped by SIGTERM")
+    one_line_error(err, f"egopose: stopped by {name}")
 
 
 def evil_checkpoint(path: Path, marker: Path) -> Path:

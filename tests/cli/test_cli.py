@@ -161,16 +161,6 @@ SIGNAL_AT_STEP_1 = ["--trainer.callbacks+=helpers.cluster_signal.SignalAtStep", 
 
 @pytest.mark.slow
 @pytest.mark.serial  # signals
-def test_ctrl_c_stops_fit_with_130_and_one_line(shards, tmp_path):
-    proc = egopose("fit", *lifting_args(shards, tmp_path / "run", "--data.batches_per_epoch", "4"),
-                   *SIGNAL_AT_STEP_1, "--trainer.callbacks.signal_name", "SIGINT", cwd=tmp_path,
-                   env=with_test_helpers())
-    assert proc.returncode == 130, proc.stderr[-3000:]
-    assert "egopose: stopped by SIGINT (resume with --ckpt_path last)" in proc.stderr and "Traceback" not in proc.stderr
-
-
-@pytest.mark.slow
-@pytest.mark.serial  # signals
 def test_sigterm_stops_an_experiment_with_143_and_one_line(tmp_path):
     """SIGTERM inside one of an experiment's runs (in process): the run stops, so does the experiment, with 143
     (it exited 1 with a traceback), saying how to resume."""
