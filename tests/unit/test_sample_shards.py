@@ -13,6 +13,8 @@ from egopose_pl.data import sample as S
 from egopose_pl.data.check import check_shards
 from egopose_pl.data.recipe_runner import Chunk, ShardWriter, Skip, run_recipe
 from egopose_pl.data.shards import expand_paths, iter_raw_samples
+from egopose_pl.errors import InputError
+from egopose_pl.recipes.common import sample_key
 
 
 def make_sample(key="s0", seed=0, with_3d=True, with_image=True, split="train", source="unit", heatmaps=None):
@@ -130,6 +132,15 @@ def produce(chunk):
             yield Skip("odd frame", f"{chunk.name}/{i}")
         else:
             yield make_sample(f"{chunk.name}_{i}", i, split=chunk.split)
+
+
+def test_two_inputs_of_one_chunk_name_are_refused_before_anything_is_written(tmp_path):
+    """EgoPW's 'a_b/c' and 'a/b_c', UnrealEgo's 'Lab Scene' and 'Lab_Scene' become one sample key: the recipe
+    would write and resume one chunk's shards for both."""
+    keys = [sample_key("a_b", "c", "0000"), sample_key("a", "b_c", "0000")]
+    with pytest.raises(InputError, match=rf"{tmp_path}: two inputs map to the chunk name 'a_b_c_0000'"):
+        run_recipe(tmp_path, [Chunk("train", k, 1) for k in keys], produce)
+    assert not list(tmp_path.iterdir())
 
 
 def test_run_recipe_resumes_and_summarises(tmp_path):

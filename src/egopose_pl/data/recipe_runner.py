@@ -179,9 +179,13 @@ def run_recipe(out_dir: str | os.PathLike, chunks: Sequence[Chunk],
     """
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
-    names = [c.name for c in chunks]
-    if len(set(names)) != len(names) or any("-" in n or "." in n for n in names):
-        raise ValueError("chunk names must be unique and contain no '-' or '.'")
+    names = Counter(c.name for c in chunks)
+    twice = [n for n, k in names.items() if k > 1]
+    if twice:  # two inputs would write (and resume) the same shards
+        raise InputError(f"{out_dir}: two inputs map to the chunk name {twice[0]!r} (a name keeps only letters, digits "
+                         "and '_': 'a_b/c' and 'a/b_c', 'Lab Scene' and 'Lab_Scene' meet); rename one of them")
+    if any("-" in n or "." in n for n in names):
+        raise ValueError("chunk names contain no '-' or '.'")
     summary = RecipeSummary(info=dict(info or {}))
     jobs = [(str(out_dir), c, produce, max_count, max_size) for c in chunks]
     bar = tqdm(total=len(jobs), desc=desc, unit="chunk")
