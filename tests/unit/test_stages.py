@@ -332,3 +332,27 @@ def test_weight_average_is_what_the_checkpoint_serves(tmp_path):
         torch.testing.assert_close(value, ckpt["state_dict"]["heatmap_net." + name])
     moved = [k for k, v in ckpt["state_dict"].items() if not torch.equal(v, ckpt["current_model_state"][k])]
     assert any(k.endswith("running_mean") for k in moved) and any(k.endswith("weight") for k in moved)
+
+
+@pytest.mark.parametrize("change, reason", [
+    ({"image_size": "256"}, r"hyper-parameter image_size is '256': an integer in \[16, 4096\] expected"),
+    ({"image_size": 10 ** 9}, r"hyper-parameter image_size is 1000000000: an integer in \[16, 4096\] expected"),
+    ({"lifter": {"kind": "dual", "no_such_field": 1}}, r"hyper-parameter lifter: .*no_such_field"),
+    ({"lifter": {"kind": "dual", "latent_dim": 7}}, r"its weights do not fit the LiftingStage its hyper-parameters "
+                                                    r"describe: size mismatch for lifter\."),
+], ids=["size_a_string", "size_absurd", "unknown_group_field", "weights_of_another_shape"])
+def test_a_checkpoint_whose_hyper_parameters_are_wrong_is_refused_naming_file_and_key(change, reason, tmp_path):
+    """`evaluate`, `infer`, `export` and the stages' init arguments rebuild a stage from its checkpoint's recorded
+    hyper-parameters: a nonsense or disagreeing one is an InputError naming the file before anything large is
+    allocated (an image_size of 1e9 would have been built)."""
+    from egopose_pl.errors import InputError
+    from egopose_pl.stages import load_stage
+
+    from helpers.stored import stored_checkpoint
+
+    path = stored_checkpoint("lifting", tmp_path)
+    ckpt = torch.load(path, weights_only=True)
+    ckpt["hyper_parameters"].update(change)
+    torch.save(ckpt, path)
+    with pytest.raises(InputError, match=rf"{path}: .*{reason}"):
+        load_stage(path)
