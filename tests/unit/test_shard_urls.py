@@ -114,7 +114,8 @@ def test_a_failing_url_is_named(shards, scheme, capsys):
     with pytest.raises(SampleError) as raised:  # validation: an error naming the URL
         list(EgoPoseDataModule(val_sources=[val], **SMALL).val_dataloader())
     assert raised.value.shard == missing
-    with pytest.raises(InputError, match=f"source 'ego': no samples in its 1 shard\\(s\\) \\({missing}\\)"):
+    # a source of that URL alone: the damage (URL, exit status), not "no samples"
+    with pytest.raises(InputError, match=f"source 'ego': no sample could be read from its 1 shard\\(s\\): {failed}"):
         EgoPoseDataModule(val_sources=[SourceConfig("ego", [missing])], **SMALL).val_dataloader()
     assert data_main(["check", missing]) == 1
     assert f"BAD {missing} <start>: damaged tar" in capsys.readouterr().out

@@ -232,21 +232,20 @@ def indexed_counts(shards: Sequence[str]) -> dict[str, int | None]:
 
 
 def first_raw_sample(urls: Sequence[str]) -> dict[str, Any] | None:
-    """The first raw sample of the first shard holding one, None when none does; each shard is read only up to
-    its first sample (a damaged one holds none)."""
+    """The first raw sample of the first shard holding one; each shard is read only up to its first sample. None
+    when every shard is empty; when none holds a readable sample and one is damaged (a 404, a failing `pipe:`, a
+    tar cut inside its first sample), the SampleError of the first damaged one."""
+    damage = None
     for url in urls:
         samples = iter_raw_samples(url)
         try:
             raw = next(samples, None)
             if raw is not None:
                 return raw
-        except SampleError:
-            continue
+        except SampleError as e:
+            damage = damage or e
         finally:
             samples.close()
+    if damage is not None:
+        raise damage
     return None
-
-
-def holds_samples(urls: Sequence[str]) -> bool:
-    """Whether any of the shards holds a sample (first_raw_sample)."""
-    return first_raw_sample(urls) is not None

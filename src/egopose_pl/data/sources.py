@@ -12,7 +12,8 @@ from typing import Literal
 
 from ..errors import InputError
 from .augment import PROFILES, ProfileName
-from .shards import expand_paths, first_raw_sample, holds_samples
+from .sample import SampleError
+from .shards import expand_paths, first_raw_sample
 
 
 @dataclass
@@ -56,7 +57,11 @@ def source_urls(cfg: SourceConfig) -> list[str]:
     if twice:  # read twice, its samples would be scored (or drawn) twice
         raise InputError(f"source {cfg.name!r}: shard(s) listed more than once by {cfg.shards}: {', '.join(twice[:3])}"
                          f"{', ...' if len(twice) > 3 else ''}")
-    if not holds_samples(urls):
+    try:
+        first = first_raw_sample(urls)
+    except SampleError as e:  # every shard damaged or empty: the damage is the news, not "no samples"
+        raise InputError(f"source {cfg.name!r}: no sample could be read from its {len(urls)} shard(s): {e}") from None
+    if first is None:
         raise InputError(f"source {cfg.name!r}: no samples in its {len(urls)} shard(s) ({', '.join(urls[:3])}"
                          f"{', ...' if len(urls) > 3 else ''})")
     return urls
