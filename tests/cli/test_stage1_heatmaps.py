@@ -9,6 +9,7 @@ import hashlib
 import json
 import math
 import os
+import shutil
 import subprocess
 import sys
 from pathlib import Path
@@ -104,10 +105,20 @@ def test_outputs_are_the_network_on_the_eval_images_and_keep_every_member(work):
     assert json.loads((work["out"] / "index.json").read_text())["shards"] == {p.name: 3 for p in outputs}
     assert json.loads((work["out"] / "summary.json").read_text())["written"] == {"train": 3, "val": 3, "test": 3}
     options = json.loads((work["out"] / "recipe.json").read_text())["options"]
-    assert options["checkpoint"] == {"path": str(work["ckpt"].resolve()),
+    assert options["checkpoint"] == {"path": "../hm.ckpt",  # relative to the output folder
                                      "sha256": hashlib.sha256(work["ckpt"].read_bytes()).hexdigest()}
-    assert options["image_size"] == S and options["shards"] == [str(p.resolve()) for p in inputs]
+    assert options["image_size"] == S and options["shards"] == [f"../synthetic/{p.name}" for p in inputs]
     assert options["batch_size"] == 2 and options["device"] == "cpu"
+
+
+def test_a_copied_experiment_folder_resumes(work, tmp_path):
+    """The checkpoint and the input shards are recorded relative to the output folder: a copy of the whole folder
+    (inputs, checkpoint, outputs) resumes with nothing redone, where absolute paths made it refuse."""
+    copy = tmp_path / "copy"
+    shutil.copytree(work["root"], copy)
+    before = {p.name: p.stat().st_mtime_ns for p in (copy / "synthetic_stage1").glob("*.tar")}
+    assert run(copy / "hm.ckpt", copy / "synthetic", copy / "synthetic_stage1") == 0
+    assert {p.name: p.stat().st_mtime_ns for p in (copy / "synthetic_stage1").glob("*.tar")} == before
 
 
 def test_killed_or_damaged_runs_resume_to_the_same_bytes(work, tmp_path, monkeypatch):

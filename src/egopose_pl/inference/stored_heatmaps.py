@@ -87,6 +87,11 @@ def file_sha256(path: str | os.PathLike) -> str:
     return digest.hexdigest()
 
 
+def _relative(path: str | os.PathLike, out: Path) -> str:
+    """`path` relative to the output folder `out` (both resolved)."""
+    return os.path.relpath(Path(path).resolve(), out.resolve())
+
+
 def _marker(out: Path, name: str) -> Path:
     return out / DONE_DIR / f"{name}.json"
 
@@ -113,10 +118,11 @@ def write_heatmaps(checkpoint: str | os.PathLike, shards: list[str], out: str | 
     if any(not is_url(u) and Path(u).resolve().parent == out.resolve() for u in urls):
         raise ValueError(f"--out {out} holds input shards: the outputs would replace them")
     codec = HeatmapCodec(saved.image_size)
+    # local paths relative to DIR: a copied or moved experiment folder (its data and checkpoints with it) resumes
     check_options(out, "heatmaps", argparse.Namespace(
-        checkpoint={"path": str(Path(checkpoint).resolve()), "sha256": file_sha256(checkpoint)},
+        checkpoint={"path": _relative(checkpoint, out), "sha256": file_sha256(checkpoint)},
         image_size=codec.image_size, heatmap_size=codec.heatmap_size,
-        shards=[u if is_url(u) else str(Path(u).resolve()) for u in urls],
+        shards=[u if is_url(u) else _relative(u, out) for u in urls],
         batch_size=batch_size, device=device))
     rank, world = dist_info()
     mine = [(i, u) for i, u in enumerate(urls) if i % world == rank]
