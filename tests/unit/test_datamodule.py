@@ -376,6 +376,15 @@ def test_a_non_finite_or_negative_source_weight_is_refused_naming_the_source(wei
         SourceConfig("ego", ["x.tar"], weight=weight)
 
 
+def test_all_zero_source_weights_are_an_input_error_naming_them(make_fisheye_shards):
+    """An InputError (one line from `egopose fit`), not a bare ValueError's traceback."""
+    paths, _ = make_fisheye_shards("ego", n_shards=1, per_shard=2, size=48)
+    zero = [SourceConfig("ego", paths, weight=0.0), SourceConfig("coco", paths, weight=0)]
+    dm = EgoPoseDataModule(train_sources=zero, **SMALL)
+    with pytest.raises(InputError, match=r"positive sum, got \{'ego': 0.0, 'coco': 0\}"):
+        next(iter(dm.train_dataloader()))
+
+
 def test_a_shard_listed_twice_in_a_source_is_refused(make_fisheye_shards):
     """Listed twice, its samples would be scored twice in evaluation (and drawn twice as often in training)."""
     paths, _ = make_fisheye_shards("ego", n_shards=2, per_shard=2, size=48)

@@ -75,7 +75,8 @@ class MixedTrainStream(IterableDataset):
         self.shuffle_buffer, self.skipped, self.start = shuffle_buffer, skipped, 0
         weights = np.array([s.weight for _, s, _ in sources], np.float64)
         if len(weights) == 0 or (weights < 0).any() or weights.sum() <= 0:  # each finite: SourceConfig
-            raise ValueError(f"training sources need non-negative weights with a positive sum, got {weights}")
+            named = ", ".join(f"{s.name!r}: {s.weight}" for _, s, _ in sources)
+            raise InputError(f"training sources need non-negative weights with a positive sum, got {{{named}}}")
         self.cumulative = (np.cumsum(weights) / weights.sum()).tolist()  # source i: uniform draw below entry i
 
     def _raw_stream(self, urls: list[str], name: str, index: int, rng: np.random.Generator) -> Iterator[dict]:
