@@ -156,3 +156,34 @@ def test_url_patterns_expand_by_braces_only(tmp_path):
     (tmp_path / "one.tar").write_bytes(buf.getvalue())
     raw = list(iter_raw_samples(f"pipe:cat {tmp_path}/one.tar"))
     assert raw == [{"__key__": "k", "__url__": f"pipe:cat {tmp_path}/one.tar", "json": b"{}"}]
+
+
+def test_the_index_lookup_never_runs_a_rewritten_command_with_shell_operators(shards, tmp_path):
+    """`pipe:cat SRC/x.tar | tee CACHE/x.tar`: rewriting its last *.tar gave `... | tee CACHE/index.json`, which
+    wrote the shard over the cache's index; such a command (or a URL naming two shards) has no index lookup, its
+    samples are counted in one pass, and nothing is written."""
+    cache = tmp_path / "cache"
+    cache.mkdir()
+    (cache / "index.json").write_text('{"shards": {}}')
+    teed = f"pipe:cat {shards['root']}/val/val-000000.tar | tee {cache}/val-000000.tar"
+    assert index_location(teed) is None and indexed_counts([teed]) == {teed: None}
+    assert (cache / "index.json").read_text() == '{"shards": {}}'
+    assert check_shards([teed], progress=False).samples == 3  # counted in its pass
+    plain = f"pipe:cat {shards['root']}/val/val-000000.tar"
+    assert index_location(plain) == f"pipe:cat {shards['root']}/val/index.json"
+
+
+@pytest.mark.parametrize("command", ["sleep 30; cat INDEX", "yes"], ids=["stalls", "endless"])
+def test_an_index_command_that_stalls_or_never_ends_is_given_up(command, shards, monkeypatch):
+    """The index fetch is bounded in time (INDEX_TIMEOUT) and bytes: a stalled command is killed, an endless one
+    stops at the byte bound; either leaves no index (the samples are counted in one pass), instead of hanging
+    or reading 1.8 GB into memory in 10 s."""
+    import time
+
+    from egopose_pl.data import shards as shard_io
+
+    monkeypatch.setattr(shard_io, "INDEX_TIMEOUT", 1.0)
+    index = shards["root"] / "val" / "index.json"
+    start = time.monotonic()
+    assert shard_io.read_index("pipe:" + command.replace("INDEX", str(index))) == {}
+    assert time.monotonic() - start < 10

@@ -9,9 +9,12 @@ import glob
 import json
 import os
 import re
+import select
+import signal
 import subprocess
 import sys
 import tarfile
+import time
 from pathlib import Path
 from typing import Any, BinaryIO, Iterable, Iterator, Sequence
 from urllib.parse import urlparse
@@ -76,17 +79,24 @@ def shard_name(shard: str) -> str:
     return names[-1] if names else shard
 
 
+_SHELL_OPERATORS = re.compile(r"[|;&<>`$]")  # a pipe: command holding one is never rewritten (and run) for an index
+
+
 def index_location(shard: str) -> str | None:
     """Where the index.json beside a shard would be: its folder's for a local path; for a URL the same URL
-    with the shard's file name replaced (`pipe:aws s3 cp s3://b/x/index.json -`); None when a URL names no
-    `*.tar`."""
+    with the shard's file name replaced (`pipe:aws s3 cp s3://b/x/index.json -`). None (no index: the samples
+    are counted in one pass) where that is not a plain substitution: a URL naming no `*.tar` or more than one, a
+    `pipe:` command with a shell operator (`cat SRC/x.tar | tee CACHE/x.tar` would write over CACHE/index.json)."""
     if not is_url(shard):
         return str(Path(shard).parent / INDEX_FILE)
     found = list(_TAR_NAME.finditer(shard))
-    return None if not found else shard[:found[-1].start()] + INDEX_FILE + shard[found[-1].end():]
+    if len(found) != 1 or (shard.startswith("pipe:") and _SHELL_OPERATORS.search(shard)):
+        return None
+    return shard[:found[0].start()] + INDEX_FILE + shard[found[0].end():]
 
 
 _MAX_INDEX_BYTES = 1 << 26
+INDEX_TIMEOUT = 30.0  # s: an index fetch that has not finished by then is given up (the samples are counted instead)
 
 
 def open_shard(shard: str) -> BinaryIO:
@@ -204,8 +214,7 @@ def _fetch(location: str) -> bytes | None:
     if not is_url(location):  # an unreadable local file is an OSError
         return Path(location).read_bytes() if os.path.exists(location) else None
     if location.startswith("pipe:"):
-        done = subprocess.run(location[5:], shell=True, capture_output=True)
-        return done.stdout[:_MAX_INDEX_BYTES] if done.returncode == 0 and done.stdout else None
+        return _command_output(location[5:], _MAX_INDEX_BYTES, INDEX_TIMEOUT)
     stream = None
     try:
         stream = open_shard(location)
@@ -218,6 +227,32 @@ def _fetch(location: str) -> bytes | None:
     finally:
         if stream is not None:
             _abandon(stream)
+
+
+def _command_output(command: str, limit: int, timeout: float) -> bytes | None:
+    """stdout of a shell command; None when it fails, writes nothing or more than `limit` bytes, or has not
+    finished after `timeout` s (then it is killed, with its process group)."""
+    proc = subprocess.Popen(command, shell=True, stdout=subprocess.PIPE, stderr=subprocess.DEVNULL,
+                            start_new_session=True)
+    out, deadline = bytearray(), time.monotonic() + timeout
+    try:
+        while len(out) <= limit:
+            left = deadline - time.monotonic()
+            if left <= 0 or not select.select([proc.stdout], [], [], left)[0]:
+                return None  # stalled
+            piece = os.read(proc.stdout.fileno(), 1 << 16)
+            if not piece:
+                code = proc.wait(timeout=max(deadline - time.monotonic(), 0.0))
+                return bytes(out) if code == 0 and out else None
+            out += piece
+        return None  # larger than any index
+    except subprocess.TimeoutExpired:
+        return None
+    finally:
+        if proc.poll() is None:
+            os.killpg(proc.pid, signal.SIGKILL)
+            proc.wait()
+        proc.stdout.close()
 
 
 def indexed_counts(shards: Sequence[str]) -> dict[str, int | None]:
