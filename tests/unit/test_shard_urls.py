@@ -7,6 +7,7 @@ import functools
 import http.server
 import io
 import json
+import re
 import tarfile
 import threading
 
@@ -187,3 +188,17 @@ def test_an_index_command_that_stalls_or_never_ends_is_given_up(command, shards,
     start = time.monotonic()
     assert shard_io.read_index("pipe:" + command.replace("INDEX", str(index))) == {}
     assert time.monotonic() - start < 10
+
+
+def test_a_stream_that_stalls_is_a_damaged_shard_naming_the_url(shards, monkeypatch):
+    """A `pipe:` command (or an http server: curl is one) that stops sending mid-shard: after STREAM_TIMEOUT s
+    without a byte the shard is damaged, named with its URL and the last key read, instead of a silent hang."""
+    from egopose_pl.data import shards as shard_io
+
+    monkeypatch.setattr(shard_io, "STREAM_TIMEOUT", 1.0)
+    shard = shards["root"] / "val" / "val-000000.tar"
+    stalled = f"pipe:head -c {shard.stat().st_size // 2} {shard}; sleep 60"
+    with pytest.raises(SampleError, match=rf"{re.escape(stalled)}: sample '.*': damaged tar: no data for 1 s: "
+                                          "a stalled stream"):
+        list(iter_raw_samples(stalled))
+    assert len(list(iter_raw_samples(f"pipe:cat {shard}"))) == 3  # a stream that keeps coming is read whole

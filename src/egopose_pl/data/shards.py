@@ -154,6 +154,29 @@ def _abandon(stream) -> None:
         pass
 
 
+STREAM_TIMEOUT = 120.0  # s without a byte from a pipe: or http stream: the shard is damaged (a stalled source)
+
+
+class _TimedStream:
+    """A command's output read straight from its file descriptor, each read waiting at most `timeout` s for the
+    next bytes (TimeoutError then: a stalled pipe or server would otherwise hang every reader silently)."""
+
+    def __init__(self, stream, timeout: float):
+        self.fd, self.timeout = stream.fileno(), timeout
+
+    def read(self, size: int = -1) -> bytes:
+        parts, left = [], size
+        while left != 0:
+            if not select.select([self.fd], [], [], self.timeout)[0]:
+                raise TimeoutError(f"no data for {self.timeout:g} s: a stalled stream")
+            piece = os.read(self.fd, left if left > 0 else 1 << 20)
+            if not piece:
+                break
+            parts.append(piece)
+            left -= len(piece) if left > 0 else 0
+        return b"".join(parts)
+
+
 def _known_size(stream) -> int | None:
     """Bytes of a regular file, None for a pipe or a network stream."""
     try:
@@ -171,6 +194,8 @@ def iter_raw_samples(shard: str) -> Iterator[dict[str, Any]]:
     try:
         stream = open_shard(shard)
         reader = getattr(stream, "stream", stream)  # a Pipe's own pipe: its status is checked once, at the end
+        if _pipe(stream) is not None:
+            reader = _TimedStream(reader, STREAM_TIMEOUT)
         for member, data in tar_files(reader, _known_size(reader)):
             key, _, ext = os.path.basename(member).partition(".")
             if current and current["__key__"] != key:
