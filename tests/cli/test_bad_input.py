@@ -245,6 +245,12 @@ def test_data_check_with_no_samples_exits_non_zero(corpus, tmp_path, capsys):
     with pytest.raises(SystemExit) as exited:
         data_main(["check", str(tmp_path / "nothing")])
     assert exited.value.code == 2 and "no shards in" in capsys.readouterr().err
+    unbalanced = f"{tmp_path}/train-{{0000..0001.tar"
+    with pytest.raises(SystemExit) as exited:
+        data_main(["check", unbalanced])
+    err = capsys.readouterr().err
+    assert exited.value.code == 2 and err == (f"egopose data check: shard pattern {unbalanced!r}: unbalanced braces "
+                                              "(it matches no file)\n")
 
 
 # -- rows 5 and 6: COCO keys and boxes; the writer refuses a duplicate key ------------------------------------

@@ -40,12 +40,16 @@ def is_url(shard: str) -> bool:
 
 def expand_paths(paths: Iterable[str], suffix: str = ".tar") -> list[str]:
     """Files, directories (all *.tar below, sorted), brace patterns ({000..009}), globs and '::' joins;
-    URLs by brace pattern only. FileNotFoundError naming a local path or glob that matches nothing, or a URL
-    of a scheme nothing reads."""
+    URLs by brace pattern only. FileNotFoundError naming a local path or glob that matches nothing, a pattern
+    with unbalanced braces, or a URL of a scheme nothing reads."""
     out: list[str] = []
     for path in paths:
         for part in str(path).split("::"):
-            for p in braceexpand.braceexpand(part):
+            try:
+                expanded = list(braceexpand.braceexpand(part))
+            except braceexpand.UnbalancedBracesError:
+                raise FileNotFoundError(f"shard pattern {part!r}: unbalanced braces (it matches no file)") from None
+            for p in expanded:
                 if is_url(p):
                     from webdataset.gopen import gopen_schemes
 
