@@ -143,6 +143,18 @@ def test_two_inputs_of_one_chunk_name_are_refused_before_anything_is_written(tmp
     assert not list(tmp_path.iterdir())
 
 
+@pytest.mark.parametrize("damage", ['{"split": "train", "sha', '[1, 2]', '\xff\xfe'], ids=["cut", "shape", "bytes"])
+def test_a_damaged_done_marker_redoes_its_chunk(tmp_path, damage):
+    """A `.done/<chunk>.json` cut short, of another shape, or not text: the chunk is redone (its shards rewritten
+    to the same samples), not a traceback."""
+    chunks = [Chunk("train", "a", 4), Chunk("val", "c", 2)]
+    first = run_recipe(tmp_path, chunks, produce, max_count=2)
+    (tmp_path / ".done" / "a.json").write_bytes(damage.encode("latin-1"))
+    again = run_recipe(tmp_path, chunks, produce, max_count=2)
+    assert again.resumed_chunks == 1 and again.written == first.written
+    assert check_shards([str(tmp_path)], progress=False).samples == sum(first.written.values())
+
+
 def test_run_recipe_resumes_and_summarises(tmp_path):
     chunks = [Chunk("train", "a", 4), Chunk("train", "b", 3), Chunk("val", "c", 2)]
     s1 = run_recipe(tmp_path, chunks, produce, workers=2, max_count=2)

@@ -138,12 +138,24 @@ class RecipeSummary:
                 "skipped_examples": self.skipped_examples[:50]}
 
 
+def _read_marker(marker: Path) -> dict[str, Any] | None:
+    """A finished chunk's record, None when there is none or it is unreadable (damaged by hand or by the disk):
+    the chunk is then redone, as if it had never finished."""
+    try:
+        done = json.loads(marker.read_text())
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError):  # missing, or cut short
+        return None
+    keys = {"split", "shards", "skipped", "counted", "skipped_examples"}
+    return done if isinstance(done, dict) and keys <= set(done) and isinstance(done["shards"], dict) else None
+
+
 def _run_chunk(args) -> dict[str, Any]:
     out_dir, chunk, produce, max_count, max_size = args
     out_dir = Path(out_dir)
     marker = out_dir / DONE_DIR / f"{chunk.name}.json"
-    if marker.exists():
-        return {**json.loads(marker.read_text()), "resumed": True}
+    done = _read_marker(marker)
+    if done is not None:
+        return {**done, "resumed": True}
     prefix = f"{chunk.split}-{chunk.name}"
     for stale in out_dir.glob(f"{prefix}-*.tar*"):
         stale.unlink()
