@@ -168,6 +168,27 @@ def test_infer_images_end_to_end(work, tmp_path, capsys):
     np.testing.assert_allclose(npz["pose3d"][1], direct, atol=1e-5)
 
 
+def test_infer_writes_valid_json_when_a_prediction_is_not_finite(work, tmp_path, capsys, monkeypatch):
+    """A frame whose pose comes out NaN (finite weights can still overflow): poses.json stays valid JSON (no
+    bare NaN tokens), the frame's pose is null and named in `non_finite_frames` and on stderr."""
+    from egopose_pl.inference.model import InferenceModel
+
+    predict = InferenceModel.predict
+
+    def nan_for_the_first(self, image):
+        heatmaps, pose = predict(self, image)
+        return heatmaps, torch.cat([torch.full_like(pose[:1], float("nan")), pose[1:]])
+
+    monkeypatch.setattr(InferenceModel, "predict", nan_for_the_first)
+    out = tmp_path / "nan"
+    assert infer.main([str(work["images"]), "--checkpoint", str(work["ckpt"]["e2e"]), "--camera", str(work["camera"]),
+                       "--out", str(out), "--batch-size", "3"]) == 0
+    doc = json.loads((out / "poses.json").read_text(), parse_constant=lambda c: pytest.fail(f"{c} in poses.json"))
+    assert doc["non_finite_frames"] == ["f0"] and doc["frames"][0]["pose3d"] is None
+    assert doc["frames"][1]["pose3d"] is not None
+    assert "1 frame(s) with a non-finite prediction, written as null: f0" in capsys.readouterr().err
+
+
 def test_infer_video_with_heatmap_and_lifter_pair(work, tmp_path):
     video = tmp_path / "clip.mp4"
     writer = cv2.VideoWriter(str(video), cv2.VideoWriter_fourcc(*"mp4v"), 10, (S, S))

@@ -196,6 +196,11 @@ def load_model(checkpoint: str | None, heatmap_checkpoint: str | None, lifter_ch
     return model.to(device), names
 
 
+def _finite_or_none(values: np.ndarray, digits: int) -> list | None:
+    """`values` rounded, as lists, or None when any is NaN or infinite (JSON has no NaN)."""
+    return values.round(digits).tolist() if np.isfinite(values).all() else None
+
+
 def infer(inputs: list[str], out_dir: str | Path, model: InferenceModel, camera: Camera, camera_desc: str = "",
           overlay: bool = False, batch_size: int = 8, fps: float | None = None,
           checkpoints: dict[str, str] | None = None) -> dict[str, Path]:
@@ -269,11 +274,15 @@ def infer(inputs: list[str], out_dir: str | Path, model: InferenceModel, camera:
         "joints": list(JOINTS), "heatmap_joints": list(HEATMAP_JOINTS), **(checkpoints or {}),
         "camera": camera.to_dict(), "model_camera": prep.model_camera.to_dict(),
         "crop": {"x0": prep.x0, "y0": prep.y0, "side": prep.side, "resize": model.image_size},
-        "frames": [{"name": n, "source": s, "frame_index": i, "pose3d": p.round(6).tolist(),
-                    "kp2d": k.round(3).tolist()} for n, s, i, p, k in zip(names, sources, indices, poses, kps)],
+        "frames": [{"name": n, "source": s, "frame_index": i, "pose3d": _finite_or_none(p, 6),
+                    "kp2d": _finite_or_none(k, 3)} for n, s, i, p, k in zip(names, sources, indices, poses, kps)],
     }
+    doc["non_finite_frames"] = [f["name"] for f in doc["frames"] if f["pose3d"] is None or f["kp2d"] is None]
+    if doc["non_finite_frames"]:
+        print(f"egopose infer: {len(doc['non_finite_frames'])} frame(s) with a non-finite prediction, written as "
+              f"null: {', '.join(doc['non_finite_frames'][:5])}", file=sys.stderr)
     js = out_dir / "poses.json"
-    js.write_text(json.dumps(doc, indent=1) + "\n")
+    js.write_text(json.dumps(doc, indent=1, allow_nan=False) + "\n")  # valid JSON: no NaN tokens
     return {"npz": npz, "json": js, **written}
 
 
