@@ -60,3 +60,11 @@ def test_no_import_cycles():
         if m not in state:
             visit(m)
     assert len(graph) > 30  # the walk saw the whole package
+
+
+def test_top_level_modules_are_entry_points_and_small_shared_ones():
+    """Each concern lives in its package (cli/, training/, evaluation/, inference/, data/, ...); the top level
+    holds the entry points, the callbacks' class-path face and small shared modules only (docs/design.md)."""
+    allowed = {"__init__", "__main__", "callbacks", "actions", "camera", "constants", "errors", "images", "processes",
+               "safe_pickle", "skeleton"}
+    assert {p.stem for p in PACKAGE.glob("*.py")} == allowed
