@@ -10,6 +10,7 @@ import json
 import re
 import tarfile
 import threading
+import time
 
 import pytest
 import torch
@@ -179,8 +180,6 @@ def test_an_index_command_that_stalls_or_never_ends_is_given_up(command, shards,
     """The index fetch is bounded in time (INDEX_TIMEOUT) and bytes: a stalled command is killed, an endless one
     stops at the byte bound; either leaves no index (the samples are counted in one pass), instead of hanging
     or reading 1.8 GB into memory in 10 s."""
-    import time
-
     from egopose_pl.data import shards as shard_io
 
     monkeypatch.setattr(shard_io, "INDEX_TIMEOUT", 1.0)
@@ -202,3 +201,36 @@ def test_a_stream_that_stalls_is_a_damaged_shard_naming_the_url(shards, monkeypa
                                           "a stalled stream"):
         list(iter_raw_samples(stalled))
     assert len(list(iter_raw_samples(f"pipe:cat {shard}"))) == 3  # a stream that keeps coming is read whole
+
+
+class _StallingHandler(http.server.BaseHTTPRequestHandler):
+    """Answers every GET with the start of a body, then sends nothing more for 30 s."""
+
+    def do_GET(self):
+        self.send_response(200)
+        self.send_header("Content-Length", "1000")
+        self.end_headers()
+        self.wfile.write(b'{"shards": ')
+        self.wfile.flush()
+        time.sleep(30)
+
+    def log_message(self, *args):
+        pass
+
+
+def test_an_http_index_that_stalls_is_given_up(monkeypatch):
+    """An http server that stops sending the index.json beside a shard: after INDEX_TIMEOUT s without a byte the
+    lookup gives up (no index: the samples are counted in one pass) instead of hanging."""
+    from egopose_pl.data import shards as shard_io
+
+    monkeypatch.setattr(shard_io, "INDEX_TIMEOUT", 1.0)
+    server = http.server.ThreadingHTTPServer(("127.0.0.1", 0), _StallingHandler)
+    server.daemon_threads = True
+    threading.Thread(target=server.serve_forever, daemon=True).start()
+    try:
+        start = time.monotonic()
+        assert shard_io.read_index(f"http://127.0.0.1:{server.server_address[1]}/set/index.json") == {}
+        assert time.monotonic() - start < 10
+    finally:
+        server.shutdown()
+        server.server_close()

@@ -239,7 +239,8 @@ def read_index(location: str | os.PathLike) -> dict[str, int] | str:
 
 def _fetch(location: str) -> bytes | None:
     """The bytes of a small file at a path or URL (at most _MAX_INDEX_BYTES), None when it is not there: a
-    missing file, a command that fails (its stderr kept quiet) or a URL that does not answer."""
+    missing file, a command that fails (its stderr kept quiet), a URL that does not answer, stalls for
+    INDEX_TIMEOUT s or sends more than the bound."""
     if not is_url(location):  # an unreadable local file is an OSError
         return Path(location).read_bytes() if os.path.exists(location) else None
     if location.startswith("pipe:"):
@@ -247,7 +248,10 @@ def _fetch(location: str) -> bytes | None:
     stream = None
     try:
         stream = open_shard(location)
-        data = stream.read(_MAX_INDEX_BYTES)
+        reader = _TimedStream(stream.stream, INDEX_TIMEOUT) if _pipe(stream) is not None else stream
+        data = reader.read(_MAX_INDEX_BYTES + 1)
+        if len(data) > _MAX_INDEX_BYTES:
+            return None  # larger than any index: abandoned (killed), not drained
         stream, finished = None, stream
         _finish(finished)
         return data or None
