@@ -25,12 +25,6 @@ DDP_TIMEOUT = 150  # s; a hung rank is killed (SIGKILL) and the test fails
 
 
 # -- helpers -------------------------------------------------------------------------------------------
-
-
-
-
-
-
 def read_metrics(path: Path) -> list[dict[str, str]]:
     with open(path, newline="") as f:
         return list(csv.DictReader(f))
@@ -59,10 +53,13 @@ def shard_keys(pattern: str) -> list[str]:
 def test_fit_then_test_writes_run_dir(shards, tmp_path):
     run = tmp_path / "run"
     args = lifting_args(shards, run, "--data.batches_per_epoch", "3", "--trainer.max_epochs", "2",
-                        "--checkpoint_every_n_steps", "2")
+                        "--checkpoint_every_n_steps", "2", "--trainer.log_every_n_steps", "2")
     fit = ok(egopose("fit", *args, cwd=tmp_path))
     for name in ("config.yaml", "metrics.csv", "checkpoints/best.ckpt", "checkpoints/last.ckpt"):
         assert (run / name).is_file(), name
+    with (run / "metrics.csv").open() as f:  # the effective learning rate is logged (LearningRateMonitor)
+        lrs = [float(row["lr-Adam"]) for row in csv.DictReader(f) if row.get("lr-Adam")]
+    assert lrs and all(lr == pytest.approx(1e-3) for lr in lrs), lrs
     assert list((run / "figures").rglob("*.png")), "no figures"
     assert ckpt(run / "checkpoints/last.ckpt")["global_step"] == 6
     # the last lines name the outputs

@@ -26,7 +26,7 @@ from pathlib import Path
 
 from lightning.fabric.plugins.environments import SLURMEnvironment
 from lightning.pytorch import LightningModule, Trainer
-from lightning.pytorch.callbacks import TQDMProgressBar
+from lightning.pytorch.callbacks import LearningRateMonitor, TQDMProgressBar
 from lightning.pytorch.cli import LightningArgumentParser, LightningCLI
 from lightning.pytorch.loggers import TensorBoardLogger
 from lightning.pytorch.utilities.exceptions import SIGTERMException
@@ -101,6 +101,9 @@ class EgoPoseCLI(LightningCLI):
         monitor, mode = getattr(self.model, "monitor", ("val/loss", "min"))  # the stage's own (instantiated first)
         every = own.get("checkpoint_every_n_steps", 500)
         callbacks = [*callbacks, BestCheckpoint(monitor, mode), PeriodicCheckpoint(every)]
+        configured = [*callbacks, *(config.get("callbacks") or [])]
+        if config.get("logger") is not False and not any(isinstance(c, LearningRateMonitor) for c in configured):
+            callbacks.append(LearningRateMonitor(logging_interval="step"))  # the effective lr (warm-up, schedule)
         plugins = config.get("plugins")
         plugins = [*(plugins if isinstance(plugins, list) else [plugins] if plugins else []), WeightsOnlyCheckpointIO()]
         if under_slurm() and not any(isinstance(p, SLURMEnvironment) for p in plugins):
