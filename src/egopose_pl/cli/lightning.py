@@ -89,8 +89,9 @@ class EgoPoseCLI(LightningCLI):
                             help="steps between progress-bar refreshes; 0: no bar (the default under SLURM), "
                                  "None: 1 elsewhere")
 
-    # A private LightningCLI hook (tests/test_dependency_apis.py checks it): the public instantiate_trainer(**kwargs)
-    # replaces the configured callbacks / plugins instead of adding to them, and the stage's monitor is known only here.
+    # A private LightningCLI hook (tests/unit/test_dependency_apis.py checks it): the public
+    # instantiate_trainer(**kwargs) replaces the configured callbacks / plugins instead of adding to them, and the
+    # stage's monitor is known only here.
     def _instantiate_trainer(self, config: dict, callbacks: list) -> Trainer:
         root = Path(config.get("default_root_dir") or "runs/default")
         config["default_root_dir"] = str(root)
@@ -137,7 +138,7 @@ class EgoPoseCLI(LightningCLI):
 
     def parse_arguments(self, parser: LightningArgumentParser, args) -> None:
         """After parsing, a --ckpt_path file is read weights-only and must hold the configured stage: LightningCLI
-        would next switch the run to the checkpoint's class (tests/test_bad_input.py, the wrong-stage case)."""
+        would next switch the run to the checkpoint's class (tests/cli/test_bad_input.py, the wrong-stage case)."""
         super().parse_arguments(parser, args)
         config = self.config.get(self.config.get("subcommand") or "", {})
         path, model = config.get("ckpt_path"), config.get("model")

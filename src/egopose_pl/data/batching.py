@@ -59,7 +59,7 @@ def shared_empty(shape: tuple[int, ...], dtype: torch.dtype) -> torch.Tensor:
         return torch.empty(shape, dtype=dtype)
     elem = torch.empty(0, dtype=dtype)
     # Private torch call, as default_collate makes: the public share_memory_() copies the buffer into shared memory
-    # (+0.6 ms a sample at 368 px); tests/test_dependency_apis.py fails when torch changes it.
+    # (+0.6 ms a sample at 368 px); tests/unit/test_dependency_apis.py fails when torch changes it.
     return elem.new(elem._typed_storage()._new_shared(math.prod(shape))).view(shape)
 
 

@@ -19,7 +19,7 @@ import math
 import multiprocessing
 import os
 import signal
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from typing import Any
 
 import cv2
@@ -132,8 +132,7 @@ class EgoPoseDataModule(L.LightningDataModule):
             # seen in a resumed DDP run); the main process does no OpenCV work of its own when workers load
             cv2.setNumThreads(1)
         return dict(batch_size=None, num_workers=self.num_workers, pin_memory=pin, persistent_workers=False,
-                    worker_init_fn=functools.partial(init_loader_worker, parent=os.getpid())
-                    if self.num_workers > 0 else None)
+                    worker_init_fn=loader_worker_init(self.num_workers))
 
     @property
     def rank_batches_per_epoch(self) -> int:
@@ -208,6 +207,12 @@ class EgoPoseDataModule(L.LightningDataModule):
         self._batches_drawn = int(state.get("batches_drawn", 0))
         if self._train_loader is not None:
             self._train_loader.drawn = self._batches_drawn
+
+
+def loader_worker_init(num_workers: int) -> Callable[[int], None] | None:
+    """The worker_init_fn of a DataLoader with `num_workers` workers started from this process: init_loader_worker
+    bound to its pid; None without workers."""
+    return functools.partial(init_loader_worker, parent=os.getpid()) if num_workers > 0 else None
 
 
 def init_loader_worker(worker_id: int, parent: int) -> None:

@@ -23,7 +23,6 @@ writes DIR/index.json and DIR/summary.json, the others leave that to it.
 from __future__ import annotations
 
 import argparse
-import functools
 import hashlib
 import json
 import os
@@ -38,7 +37,7 @@ from tqdm import tqdm
 
 from ..data.batch import normalise_images
 from ..data.batching import SampleTransform
-from ..data.datamodule import init_loader_worker
+from ..data.datamodule import loader_worker_init
 from ..data.heatmaps import HeatmapCodec
 from ..data.recipe_runner import DONE_DIR, RecipeSummary, print_summary, write_index, write_json
 from ..data.sample import SampleError, decode, member_problem, npy_bytes
@@ -132,7 +131,7 @@ def write_heatmaps(checkpoint: str | os.PathLike, shards: list[str], out: str | 
     counts = indexed_counts([u for _, u in todo])
     total = None if None in counts.values() else sum(counts.values())
     loader = DataLoader(ShardBatches(todo, codec.image_size, batch_size), batch_size=None, num_workers=workers,
-                        worker_init_fn=functools.partial(init_loader_worker, parent=os.getpid()) if workers else None)
+                        worker_init_fn=loader_worker_init(workers))
     writers: dict[int, TarWriter] = {}
     written: dict[int, Counter] = {}
     bar = tqdm(total=total, desc=f"heatmaps (rank {rank})" if world > 1 else "heatmaps", unit="sample",
