@@ -315,10 +315,10 @@ SBATCH = REPO / "launch/slurm/train.sbatch"
 @pytest.mark.slow
 @pytest.mark.serial  # signals, process groups
 def test_slurm_signal_saves_hpc_checkpoint_requeues_and_resumes(shards, tmp_path):
-    """Under SLURM variables, SIGUSR1 at step 5 (what `--signal=SIGUSR1@90` sends) makes Lightning save
-    hpc_ckpt_1.ckpt and call `scontrol requeue <job id>`; a fake scontrol records that and kills the job
-    (as SLURM does). The same command run again (the requeued job) resumes from the hpc checkpoint by
-    itself and finishes the run with one stream of batches."""
+    """Under SLURM variables, SIGUSR1 after step 5 (what `--signal=SIGUSR1@90` sends), the flag read every step:
+    SlurmRequeue saves hpc_ckpt_1.ckpt at step 5 and calls `scontrol requeue <job id>`; a fake scontrol records
+    that and kills the job (as SLURM does). The same command run again (the requeued job) resumes from the hpc
+    checkpoint by itself and finishes the run with one stream of batches."""
     bin_dir, calls = tmp_path / "bin", tmp_path / "scontrol.args"
     bin_dir.mkdir()
     (bin_dir / "scontrol").write_text(f'#!/bin/bash\necho "$@" > {calls}\nkill -9 $PPID\n')
@@ -328,17 +328,16 @@ def test_slurm_signal_saves_hpc_checkpoint_requeues_and_resumes(shards, tmp_path
              "SLURM_NODEID": "0", "SLURM_NODELIST": "127.0.0.1"}
     run = tmp_path / "run"
     args = lifting_args(shards, run, "--data.batches_per_epoch", "8", "--trainer.max_epochs", "2",
-                        "--checkpoint_every_n_steps", "100")
+                        "--checkpoint_every_n_steps", "100", "--requeue_check_every_n_steps", "1")
     first = egopose("fit", *args, "--trainer.callbacks+=helpers.cluster_signal.SignalAtStep",
-                    "--trainer.callbacks.step", "5", cwd=tmp_path,
-                    env={**slurm, "PYTHONPATH": os.pathsep.join([str(Path(__file__).resolve().parents[1]),
-                                                                 os.environ.get("PYTHONPATH", "")])})
+                    "--trainer.callbacks.step", "5", cwd=tmp_path, env={**slurm, **with_test_helpers()})
     assert first.returncode == -signal.SIGKILL, first.stderr[-3000:]
     assert calls.read_text().split() == ["requeue", "4242"]
     hpc = run / "hpc_ckpt_1.ckpt"
     saved = ckpt(hpc)
     assert saved["global_step"] == 5 and saved["egopose_stage"] == "LiftingStage"
     second = ok(egopose("fit", *args, cwd=tmp_path, env=slurm))
+    assert f"SLURM job 4242 (restart 0): resuming from {hpc} (step 5)" in second.stderr
     assert f"Restored all states from the checkpoint at {hpc}" in second.stdout + second.stderr
     final = ckpt(run / "checkpoints/last.ckpt")
     assert final["global_step"] == 16 and final["EgoPoseDataModule"]["batches_drawn"] == 16
@@ -377,42 +376,104 @@ def srun_like(args: list[str], cwd: Path, env: dict, tasks: int = 2, timeout: fl
     return done
 
 
+def weights_equal(a: dict, b: dict) -> bool:
+    return a.keys() == b.keys() and all(torch.equal(a[k], b[k]) for k in a)
+
+
+def signal_group_at(step: int, name: str) -> list[str]:
+    return ["--trainer.callbacks+=helpers.cluster_signal.SignalAtStep", "--trainer.callbacks.step", str(step),
+            "--trainer.callbacks.signal_name", name, "--trainer.callbacks.group", "true"]
+
+
 @pytest.mark.slow
 @pytest.mark.serial  # signals, process groups
-def test_slurm_requeue_under_ddp_with_workers(shards, tmp_path):
-    """2 ranks started as srun starts them (gloo), 2 DataLoader workers each; after step 3 rank 0 sends SIGUSR1
-    to the job's whole process group, ranks and workers (what `--signal=SIGUSR1@90` does). The ranks agree at the
-    batch boundary, save hpc_ckpt_1.ckpt at step 3 and stop together (exit 0, no hang); the fake scontrol records
-    one `requeue <job id>` from rank 0. The same two tasks again (the requeued job) resume from it by themselves
-    and end at the uninterrupted run's step: 2 epochs x 12 / 2 batches per rank."""
+def test_slurm_requeue_and_preemption_under_ddp_with_workers(shards, tmp_path):
+    """2 ranks started as srun starts them (gloo), 2 DataLoader workers each, the flag read every 2 steps.
+    1. After step 3 rank 0 sends SIGUSR1 to the job's whole process group, ranks and workers (what
+       `--signal=SIGUSR1@90` does): at step 4 the ranks save hpc_ckpt_1.ckpt and stop together (exit 0, no
+       hang); the fake scontrol records one `requeue <job id>` from rank 0.
+    2. The same two tasks again (the requeued job) resume from it by themselves; after step 7 the group gets
+       SIGTERM (preemption): hpc_ckpt_2.ckpt at step 8 (newer than the epoch end's last.ckpt at step 6), exit
+       143 on both ranks, no requeue call (SLURM requeues a preempted job itself).
+    3. Requeued again: resumes from hpc_ckpt_2 (the newest), not last.ckpt, and ends at the uninterrupted run's
+       step (2 epochs x 12 / 2 batches per rank) with its weights, to the bit."""
     bin_dir, calls = tmp_path / "bin", tmp_path / "scontrol.calls"
     bin_dir.mkdir()
     (bin_dir / "scontrol").write_text(f'#!/bin/bash\necho "$@" >> {calls}\n')
     (bin_dir / "scontrol").chmod(0o755)
     env = {"PATH": f"{bin_dir}:{os.environ['PATH']}", "SLURM_JOB_ID": "4243", "SLURM_JOB_NAME": "egopose",
-           "PYTHONPATH": os.pathsep.join([str(Path(__file__).resolve().parents[1]), os.environ.get("PYTHONPATH", "")])}
+           **with_test_helpers()}
     run = tmp_path / "run"
-    args = ["fit", *lifting_args(shards, run, "--data.batches_per_epoch", "12", "--trainer.max_epochs", "2",
-                                 "--data.num_workers", "2", "--data.eval_batch_size", "41",
-                                 "--checkpoint_every_n_steps", "100"), *ddp_args(2)]
-    first = srun_like([*args, "--trainer.callbacks+=helpers.cluster_signal.SignalAtStep",
-                       "--trainer.callbacks.step", "3", "--trainer.callbacks.group", "true"], tmp_path, env,
-                      timeout=2 * DDP_TIMEOUT)
-    hpc = run / "hpc_ckpt_1.ckpt"
-    for rank, proc in enumerate(first):
-        assert proc.returncode == 0, f"rank {rank}: rc={proc.returncode}\n{proc.stderr[-4000:]}"
-        assert f"egopose: requeued after saving {hpc}" in proc.stderr, proc.stderr[-3000:]
+
+    def args(root: Path) -> list[str]:
+        return ["fit", *lifting_args(shards, root, "--data.batches_per_epoch", "12", "--trainer.max_epochs", "2",
+                                     "--data.num_workers", "2", "--data.eval_batch_size", "41",
+                                     "--checkpoint_every_n_steps", "100", "--requeue_check_every_n_steps", "2"),
+                *ddp_args(2)]
+
+    def all_exit(procs, code: int) -> None:
+        for rank, proc in enumerate(procs):
+            assert proc.returncode == code, f"rank {rank}: rc={proc.returncode}\n{proc.stderr[-4000:]}"
+
+    first = srun_like([*args(run), *signal_group_at(3, "SIGUSR1")], tmp_path, env, timeout=2 * DDP_TIMEOUT)
+    all_exit(first, 0)
+    hpc1 = run / "hpc_ckpt_1.ckpt"
+    for proc in first:
+        assert f"egopose: SIGUSR1 (time limit): saved {hpc1} at step 4; job 4243 requeued" in proc.stderr
     assert calls.read_text().splitlines() == ["requeue 4243"]
-    saved = ckpt(hpc)
-    assert saved["global_step"] == 3 and saved["EgoPoseDataModule"]["batches_drawn"] == 3
+    saved = ckpt(hpc1)
+    assert saved["global_step"] == 4 and saved["EgoPoseDataModule"]["batches_drawn"] == 4
     assert not (run / "checkpoints/last.ckpt").exists()  # stopped before any epoch end or validation
-    second = srun_like(args, tmp_path, env, timeout=2 * DDP_TIMEOUT)  # two ranks importing on a shared CPU
-    for rank, proc in enumerate(second):
-        assert proc.returncode == 0, f"rank {rank}: rc={proc.returncode}\n{proc.stderr[-4000:]}"
-    assert f"Restored all states from the checkpoint at {hpc}" in second[0].stdout + second[0].stderr
-    final = ckpt(run / "checkpoints/last.ckpt")
-    assert final["global_step"] == 12 and final["EgoPoseDataModule"]["batches_drawn"] == 12
+
+    second = srun_like([*args(run), *signal_group_at(7, "SIGTERM")], tmp_path, env, timeout=2 * DDP_TIMEOUT)
+    all_exit(second, 143)
+    assert f"resuming from {hpc1} (step 4)" in second[0].stderr
+    hpc2 = run / "hpc_ckpt_2.ckpt"
+    assert f"egopose: SIGTERM: saved {hpc2} at step 8" in second[1].stderr
+    assert not hpc1.exists() and ckpt(hpc2)["global_step"] == 8
+    assert ckpt(run / "checkpoints/last.ckpt")["global_step"] == 6
     assert calls.read_text().splitlines() == ["requeue 4243"]
+
+    third = srun_like(args(run), tmp_path, env, timeout=2 * DDP_TIMEOUT)
+    all_exit(third, 0)
+    assert f"resuming from {hpc2} (step 8)" in third[0].stderr
+    assert f"Restored all states from the checkpoint at {hpc2}" in third[0].stdout + third[0].stderr
+    straight = tmp_path / "straight"
+    all_exit(srun_like(args(straight), tmp_path, {**env, "SLURM_JOB_ID": "4244"}, timeout=2 * DDP_TIMEOUT), 0)
+    final, reference = ckpt(run / "checkpoints/last.ckpt"), ckpt(straight / "checkpoints/last.ckpt")
+    assert final["global_step"] == reference["global_step"] == 12
+    assert final["EgoPoseDataModule"]["batches_drawn"] == 12
+    assert weights_equal(final["state_dict"], reference["state_dict"])
+
+
+@pytest.mark.slow
+@pytest.mark.serial  # signals
+def test_slurm_job_killed_mid_step_resumes_from_the_last_complete_checkpoint(shards, tmp_path):
+    """SIGKILL inside step 6 (a node failure: nothing can be saved); last.ckpt was saved at step 4. The requeued
+    job, with no --ckpt_path, resumes from it, says so, and ends with the uninterrupted run's step and weights."""
+    slurm = {"SLURM_JOB_ID": "4245", "SLURM_JOB_NAME": "egopose", "SLURM_NTASKS": "1", "SLURM_NTASKS_PER_NODE": "1",
+             "SLURM_PROCID": "0", "SLURM_LOCALID": "0", "SLURM_NODEID": "0", "SLURM_NODELIST": "127.0.0.1",
+             "SLURM_RESTART_COUNT": "1", **with_test_helpers()}
+
+    def args(root: Path) -> list[str]:
+        return lifting_args(shards, root, "--data.batches_per_epoch", "8", "--trainer.max_epochs", "2",
+                            "--checkpoint_every_n_steps", "2")
+
+    run = tmp_path / "run"
+    killed = egopose("fit", *args(run), "--trainer.callbacks+=helpers.cluster_signal.SignalAtStep",
+                     "--trainer.callbacks.step", "5", "--trainer.callbacks.signal_name", "SIGKILL",
+                     "--trainer.callbacks.mid_step", "true", cwd=tmp_path, env=slurm)
+    assert killed.returncode == -signal.SIGKILL, killed.stderr[-3000:]
+    last = run / "checkpoints/last.ckpt"
+    assert ckpt(last)["global_step"] == 4
+    resumed = ok(egopose("fit", *args(run), cwd=tmp_path, env=slurm))
+    assert f"SLURM job 4245 (restart 1): resuming from {last} (step 4)" in resumed.stderr
+    straight = tmp_path / "straight"
+    ok(egopose("fit", *args(straight), cwd=tmp_path, env=slurm))
+    final, reference = ckpt(last), ckpt(straight / "checkpoints/last.ckpt")
+    assert final["global_step"] == reference["global_step"] == 16
+    assert final["EgoPoseDataModule"]["batches_drawn"] == 16
+    assert weights_equal(final["state_dict"], reference["state_dict"])
 
 
 def test_sbatch_syntax_and_directives():

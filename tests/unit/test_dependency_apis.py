@@ -1,9 +1,9 @@
 """The dependency internals the package still relies on, checked directly so that a torch or Lightning release
 that changes them fails here, by name, rather than in a resume or a DataLoader worker: torch's shared-memory
 storage call (data/batching.py shared_empty), the loop state PeriodicCheckpoint edits in the checkpoints it
-saves and LightningCLI's _instantiate_trainer hook (cli/lightning.py). The rest goes through public APIs:
-RunCSVLogger (Logger), BestCheckpoint / PeriodicCheckpoint (ModelCheckpoint arguments, format_checkpoint_name,
-trainer.save_checkpoint) and the --ckpt_path stage check (LightningCLI.parse_arguments)."""
+saves and LightningCLI's _instantiate_trainer and _parse_ckpt_path hooks (cli/lightning.py). The rest goes through
+public APIs: RunCSVLogger (Logger), BestCheckpoint / PeriodicCheckpoint (ModelCheckpoint arguments,
+format_checkpoint_name, trainer.save_checkpoint)."""
 
 from __future__ import annotations
 
@@ -101,3 +101,18 @@ def test_lightning_cli_instantiate_trainer_hook_keeps_its_signature_and_role():
     assert list(inspect.signature(LightningCLI._instantiate_trainer).parameters) == ["self", "config", "callbacks"]
     assert "self._instantiate_trainer(trainer_config, extra_callbacks)" in inspect.getsource(
         LightningCLI.instantiate_trainer)
+
+
+def test_lightning_cli_parse_ckpt_path_hook_runs_between_parsing_and_instantiation():
+    """EgoPoseCLI overrides LightningCLI._parse_ckpt_path() (the resume point under SLURM, a memory-mapped read,
+    the stage check, the hyper-parameter merge): LightningCLI.__init__ must still call it after parse_arguments
+    and before instantiate_classes, and its own must still merge `hyper_parameters` as `{subcommand: {"model":
+    ...}}` through parser.parse_object (what the override does)."""
+    from lightning.pytorch.cli import LightningCLI
+
+    assert list(inspect.signature(LightningCLI._parse_ckpt_path).parameters) == ["self"]
+    init = inspect.getsource(LightningCLI.__init__)
+    assert init.index("self.parse_arguments(") < init.index("self._parse_ckpt_path()") < init.index(
+        "self.instantiate_classes()")
+    own = inspect.getsource(LightningCLI._parse_ckpt_path)
+    assert '"hyper_parameters"' in own and "_class_path" in own and "self.parser.parse_object(hparams" in own

@@ -8,10 +8,11 @@
 - A missing shard pattern or checkpoint file, a wrong config key or a bad value, or bad input
   (errors.InputError: a bad sample, a source with no samples, an unreadable checkpoint or one of another
   stage) ends the command with one line on stderr (a config error adds a hint) and exit code 2. SIGTERM
-  saves nothing beyond the periodic checkpoints and exits with 143, SIGINT (Ctrl-C) with 130. Under SLURM
-  (srun, not torchrun), SIGUSR1 (`#SBATCH --signal=SIGUSR1@90`) stops every rank at the same training step after
-  an hpc checkpoint and `scontrol requeue` (SlurmRequeue); the requeued job resumes from it by itself. `fit` ends
-  by printing where its checkpoints and logs are.
+  stops at the next step, saves checkpoints/last.ckpt there (one process) and exits with 143, SIGINT (Ctrl-C)
+  with 130. Under SLURM (srun, not torchrun), SIGUSR1 (`#SBATCH --signal=SIGUSR1@90`) or SIGTERM (preemption)
+  stops every rank at the same training step after an hpc checkpoint (and `scontrol requeue` for SIGUSR1;
+  SlurmRequeue), and a `fit` with no --ckpt_path resumes from the run directory's newest checkpoint (hpc or
+  last), so a requeued job goes on by itself. `fit` ends by printing where its checkpoints and logs are.
 - Checkpoints are read with `weights_only=True` (training/checkpoints.py load_checkpoint, whatever the environment
   says); `--ckpt_path last` resumes model, optimiser, scheduler, loop counters and the data stream of the
   same run. A `--ckpt_path` of another stage than the configured model is an error. Stage weights for
@@ -20,6 +21,7 @@
 
 from __future__ import annotations
 
+import os
 import signal
 import sys
 from pathlib import Path
@@ -40,9 +42,12 @@ from ..training.checkpoints import (
     WeightsOnlyCheckpointIO,
     check_stage,
     load_checkpoint,
+    newest_checkpoint,
 )
 from ..training.csv_logger import RunCSVLogger
-from ..training.slurm import Requeued, SlurmRequeue, under_slurm
+from ..training.slurm import Requeued, SlurmRequeue, resume_point, under_slurm
+
+DEFAULT_ROOT = "runs/default"  # trainer.default_root_dir when a config names none
 
 
 class ShortErrorParser(LightningArgumentParser):
@@ -85,6 +90,9 @@ class EgoPoseCLI(LightningCLI):
                             help="steps between two saves of checkpoints/last.ckpt")
         parser.add_argument("--shards_root", type=str, default="data",
                             help="folder holding one shard folder per source; conf/data/*.yaml use ${shards_root}")
+        parser.add_argument("--requeue_check_every_n_steps", type=int, default=10,
+                            help="under SLURM: steps between two checks for SIGUSR1 / SIGTERM (one all-reduce each); "
+                                 "the signal's lead must cover them and the hpc save")
         parser.add_argument("--progress_bar_refresh_rate", type=int | None, default=None,
                             help="steps between progress-bar refreshes; 0: no bar (the default under SLURM), "
                                  "None: 1 elsewhere")
@@ -93,7 +101,7 @@ class EgoPoseCLI(LightningCLI):
     # instantiate_trainer(**kwargs) replaces the configured callbacks / plugins instead of adding to them, and the
     # stage's monitor is known only here.
     def _instantiate_trainer(self, config: dict, callbacks: list) -> Trainer:
-        root = Path(config.get("default_root_dir") or "runs/default")
+        root = Path(config.get("default_root_dir") or DEFAULT_ROOT)
         config["default_root_dir"] = str(root)
         if config.get("logger") in (None, True):
             # fixed log dir (no version_N): a resumed or requeued run keeps writing into the same place
@@ -109,7 +117,7 @@ class EgoPoseCLI(LightningCLI):
         plugins = [*(plugins if isinstance(plugins, list) else [plugins] if plugins else []), WeightsOnlyCheckpointIO()]
         if under_slurm() and not any(isinstance(p, SLURMEnvironment) for p in plugins):
             plugins.append(SLURMEnvironment(auto_requeue=False))  # SlurmRequeue replaces Lightning's handler
-            callbacks.append(SlurmRequeue())
+            callbacks.append(SlurmRequeue(own.get("requeue_check_every_n_steps", 10)))
         config["plugins"] = plugins
         refresh = own.get("progress_bar_refresh_rate")
         refresh = (0 if under_slurm() else 1) if refresh is None else refresh
@@ -136,14 +144,41 @@ class EgoPoseCLI(LightningCLI):
         print(f"checkpoints: {', '.join(saved) or 'none saved'}")
         print(f"logs: {Path(root) / 'metrics.csv'}, {Path(root) / 'config.yaml'}, tensorboard --logdir {root}")
 
-    def parse_arguments(self, parser: LightningArgumentParser, args) -> None:
-        """After parsing, a --ckpt_path file is read weights-only and must hold the configured stage: LightningCLI
-        would next switch the run to the checkpoint's class (tests/cli/test_bad_input.py, the wrong-stage case)."""
-        super().parse_arguments(parser, args)
-        config = self.config.get(self.config.get("subcommand") or "", {})
+    # A private LightningCLI hook (tests/unit/test_dependency_apis.py checks it): Lightning's own reads the whole
+    # --ckpt_path file on every rank (torch.load, no mmap) to take its hyper-parameters, before any check; no public
+    # hook runs between parsing and that read.
+    def _parse_ckpt_path(self) -> None:
+        """The checkpoint to start from: on a `fit` under SLURM with no --ckpt_path, the run directory's newest
+        (training/slurm.py resume_point); its metadata read memory-mapped; its stage checked against the
+        configured model (LightningCLI would next switch the run to the checkpoint's class); its init arguments
+        merged into the model's config, as LightningCLI does."""
+        subcommand = self.config.get("subcommand")
+        if not subcommand:
+            return
+        config = self.config[subcommand]
+        root = config.get("trainer", {}).get("default_root_dir") or DEFAULT_ROOT
+        if subcommand == "fit" and config.get("ckpt_path") is None:
+            config["ckpt_path"] = resume_point(root) if under_slurm() else warn_if_overwriting(root)
         path, model = config.get("ckpt_path"), config.get("model")
-        if path and Path(path).is_file() and model is not None and model.get("class_path"):
-            check_stage(path, load_checkpoint(path).get(STAGE_KEY), [model.class_path.rsplit(".", 1)[-1]])
+        if not (path and Path(path).is_file()):
+            return
+        ckpt = load_checkpoint(path, metadata_only=True)
+        if model is not None and model.get("class_path"):
+            check_stage(path, ckpt.get(STAGE_KEY), [model.class_path.rsplit(".", 1)[-1]])
+        hparams = {k: v for k, v in ckpt.get("hyper_parameters", {}).items() if k != "_instantiator"}
+        if "_class_path" in hparams:
+            hparams = {"class_path": hparams.pop("_class_path"), "dict_kwargs": hparams}
+        if hparams:
+            self.config = self.parser.parse_object({subcommand: {"model": hparams}}, self.config)
+
+
+def warn_if_overwriting(root: str | Path) -> None:
+    """A `fit` without --ckpt_path outside SLURM starts from the beginning: say so when `root` already holds a
+    checkpoint it will overwrite. Returns None (the --ckpt_path it leaves)."""
+    found = newest_checkpoint(root)
+    if found is not None and os.environ.get("LOCAL_RANK", "0") == "0" and os.environ.get("RANK", "0") == "0":
+        print(f"egopose: {root} holds {found[0]} (step {found[1]}): this fit starts from the beginning and "
+              "overwrites it; --ckpt_path last resumes instead", file=sys.stderr)
 
 
 def run_lightning_cli(argv: list[str]) -> EgoPoseCLI:
@@ -155,10 +190,11 @@ def run_lightning_cli(argv: list[str]) -> EgoPoseCLI:
     try:
         return _make_cli(argv)
     except Requeued as e:  # every rank, at the same step; SLURM restarts the job, which resumes from it
-        print(f"egopose: requeued after saving {e}", file=sys.stderr)
-        sys.exit(0)
+        print(f"egopose: {e}", file=sys.stderr)
+        sys.exit(e.exit_code)
     except SIGTERMException:  # Lightning stops at the next step and would exit 0: a scheduler must see it stopped
-        print("egopose: stopped by SIGTERM (resume with --ckpt_path last)", file=sys.stderr)
+        print("egopose: stopped by SIGTERM after saving checkpoints/last.ckpt (resume with --ckpt_path last)",
+              file=sys.stderr)
         sys.exit(128 + signal.SIGTERM)
     except SystemExit as e:  # Lightning ends a run stopped by Ctrl-C / SIGINT with exit(1): say so, exit 130
         if e.code == 1 and isinstance(e.__context__, KeyboardInterrupt):
@@ -219,7 +255,7 @@ def _make_cli(argv: list[str]) -> EgoPoseCLI:
         subclass_mode_model=True,
         parser_kwargs={"parser_mode": "omegaconf+", "default_env": False, "prog": "egopose"},
         save_config_kwargs={"overwrite": True},
-        trainer_defaults={"default_root_dir": "runs/default", "callbacks": [ResultsReport()]},
+        trainer_defaults={"default_root_dir": DEFAULT_ROOT, "callbacks": [ResultsReport()]},
         args=None if argv == sys.argv[1:] else argv,  # None: LightningCLI reads sys.argv without a warning
         auto_configure_optimizers=False,
         subcommand=argv[0] if argv else None,

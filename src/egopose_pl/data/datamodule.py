@@ -217,7 +217,8 @@ def loader_worker_init(num_workers: int) -> Callable[[int], None] | None:
 
 def init_loader_worker(worker_id: int, parent: int) -> None:
     """Every DataLoader worker dies with the process that started it (`parent`, processes.end_with_parent) and
-    ignores SIGUSR1: SLURM signals every process of the job, the rank handles the requeue (training/slurm.py
-    SlurmRequeue), and a worker started by spawn / forkserver would die of it."""
+    ignores SIGUSR1 and SIGTERM: SLURM signals every process of the job (time limit, preemption), the rank stops
+    at an agreed step after saving (training/slurm.py SlurmRequeue) and still needs its workers until then."""
     end_with_parent(parent)
     signal.signal(signal.SIGUSR1, signal.SIG_IGN)
+    signal.signal(signal.SIGTERM, signal.SIG_IGN)

@@ -9,6 +9,7 @@ rebuilt from a checkpoint without unpickling anything but tensors and plain cont
 from __future__ import annotations
 
 import collections
+import sys
 from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
@@ -17,6 +18,7 @@ import torch
 from lightning.pytorch import LightningModule, Trainer
 from lightning.pytorch.callbacks import ModelCheckpoint
 from lightning.pytorch.plugins.io import TorchCheckpointIO
+from lightning.pytorch.utilities.exceptions import SIGTERMException
 
 from ..errors import InputError
 
@@ -38,12 +40,14 @@ def _why(error: Exception) -> str:
     return (refused or lines or [f"{type(error).__name__} (a truncated file?)"])[0]
 
 
-def load_checkpoint(path: str | Path) -> dict:
+def load_checkpoint(path: str | Path, metadata_only: bool = False) -> dict:
     """torch.load(path, weights_only=True) on CPU with Lightning's AttributeDict allow-listed.
 
     Raises FileNotFoundError / InputError naming the file when it is missing, empty, refused by the
     weights-only unpickler, not a checkpoint dict, or holding non-finite weights (a diverged run: test, evaluate,
-    infer and export would crash in the Procrustes SVD or write NaN poses).
+    infer and export would crash in the Procrustes SVD or write NaN poses). `metadata_only`: the tensors are
+    memory-mapped, not read, and not checked (global step, stage and hyper-parameters of a 570 MB file in
+    milliseconds: every rank of a job reads them).
     """
     path = Path(path)
     if not path.is_file():
@@ -52,11 +56,13 @@ def load_checkpoint(path: str | Path) -> dict:
         raise InputError(f"{path}: cannot read as a weights-only checkpoint: an empty file")
     try:
         with torch.serialization.safe_globals(_safe_types()):
-            ckpt = torch.load(path, map_location="cpu", weights_only=True)
+            ckpt = torch.load(path, map_location="cpu", weights_only=True, mmap=metadata_only)
     except Exception as e:  # unpickling errors name the refused global; keep the file in the message
         raise InputError(f"{path}: cannot read as a weights-only checkpoint: {_why(e)}") from e
     if not isinstance(ckpt, dict) or "state_dict" not in ckpt:
         raise InputError(f"{path}: not a Lightning checkpoint (no 'state_dict' entry)")
+    if metadata_only:
+        return ckpt
     for name, value in ckpt["state_dict"].items():
         if torch.is_tensor(value) and value.is_floating_point() and not torch.isfinite(value).all():
             bad = int((~torch.isfinite(value)).sum())
@@ -77,6 +83,28 @@ def saved_stage(ckpt: dict) -> tuple[str | None, dict[str, Any]]:
     hparams = {k: v for k, v in ckpt.get("hyper_parameters", {}).items() if not k.startswith("_")}
     return ckpt.get(STAGE_KEY), hparams
 
+
+def newest_checkpoint(root: str | Path) -> tuple[Path, int] | None:
+    """(path, global step) of the run directory's newest complete checkpoint to resume from: the highest global
+    step of `hpc_ckpt_*.ckpt` (SLURM requeue / preemption saves) and `checkpoints/last.ckpt` (periodic saves), the
+    later file on a tie; None when there is none. A file that cannot be read (a save cut short) is skipped with a
+    line on stderr naming it."""
+    root = Path(root)
+    found = []
+    for path in [*root.glob("hpc_ckpt_*.ckpt"), root / "checkpoints" / "last.ckpt"]:
+        if not path.is_file():
+            continue
+        try:
+            step = load_checkpoint(path, metadata_only=True).get("global_step")
+        except InputError as e:
+            print(f"egopose: skipped as a resume point: {e}", file=sys.stderr)
+            continue
+        if isinstance(step, int):
+            found.append((step, path.stat().st_mtime, path))
+    if not found:
+        return None
+    step, _, path = max(found)
+    return path, step
 
 
 class BestCheckpoint(ModelCheckpoint):
@@ -135,6 +163,14 @@ class PeriodicCheckpoint(ModelCheckpoint):
 
     def on_train_end(self, trainer: Trainer, pl_module: LightningModule) -> None:
         if not self._saved:
+            self._save(trainer)
+
+    def on_exception(self, trainer: Trainer, pl_module: LightningModule, exception: BaseException) -> None:
+        """SIGTERM outside SLURM (Lightning stops at the next step boundary): last.ckpt at that step, so
+        `--ckpt_path last` goes on from where it stopped. One process only: under torchrun-style DDP the ranks
+        may stop at different steps and a save (a collective) could hang; under SLURM SlurmRequeue saves."""
+        if (isinstance(exception, SIGTERMException) and trainer.world_size == 1 and trainer.training
+                and trainer.global_step != self._saved_step):
             self._save(trainer)
 
     def on_save_checkpoint(self, trainer: Trainer, pl_module: LightningModule, checkpoint: dict) -> None:
