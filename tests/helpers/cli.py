@@ -43,3 +43,11 @@ def lifting_args(shards_root: Path, run_dir: Path, *extra: str) -> list[str]:
             "--data.num_workers", "0", "--data.shuffle_buffer", "20", "--trainer.enable_progress_bar", "false",
             "--trainer.enable_model_summary", "false", *extra]
 
+
+def free_port() -> int:
+    """A TCP port free on 127.0.0.1 now (MASTER_PORT of a DDP test)."""
+    import socket
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]

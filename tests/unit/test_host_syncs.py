@@ -2,7 +2,8 @@
 tensor from Python values and turns no tensor into a Python value: on a GPU each of those waits for the device
 (a host-device sync). Syncs cannot be observed on a CPU, so the calls that cause them are intercepted instead:
 torch.tensor / torch.as_tensor on data that is not already a tensor, and Tensor.item / tolist / __bool__ /
-__int__ / __float__, when called from this package's own code."""
+__int__ / __float__, when called from this package's own code (or, under a SLURM-like environment, Lightning's too),
+and every torch.distributed collective called from Python."""
 
 from __future__ import annotations
 
@@ -24,15 +25,21 @@ PACKAGE = str(Path(egopose_pl.__file__).parent)
 S = 64
 
 
+LIGHTNING = str(Path(pl.__file__).parents[1])  # lightning/ (pytorch and fabric)
+COLLECTIVES = ("all_reduce", "broadcast", "all_gather", "barrier", "reduce", "all_gather_object",
+               "broadcast_object_list", "gather", "scatter")
+
+
 @contextlib.contextmanager
-def host_syncs():
-    """Yields a list that collects 'function (file:line)' for every intercepted call made by this package."""
+def host_syncs(packages: tuple[str, ...] = (PACKAGE,)):
+    """Yields a list that collects 'function (file:line)' for every intercepted call made by code under
+    `packages`, and for every torch.distributed collective wherever it is called from."""
     calls: list[str] = []
 
     def caller() -> str | None:
         frame = sys._getframe(2)  # the code that called the patched function
         name = frame.f_code.co_filename
-        return f"{frame.f_code.co_name} ({name}:{frame.f_lineno})" if name.startswith(PACKAGE) else None
+        return f"{frame.f_code.co_name} ({name}:{frame.f_lineno})" if name.startswith(packages) else None
 
     def factory(name, original):
         def patched(data, *args, **kwargs):
@@ -50,31 +57,40 @@ def host_syncs():
             return original(self, *args, **kwargs)
         return patched
 
+    def collective(name, original):
+        def patched(*args, **kwargs):
+            frame = sys._getframe(1)
+            calls.append(f"torch.distributed.{name} <- {frame.f_code.co_name} ({frame.f_code.co_filename}:"
+                         f"{frame.f_lineno})")
+            return original(*args, **kwargs)
+        return patched
+
+    owners = {"torch": torch, "Tensor": torch.Tensor, "dist": torch.distributed}
     saved = {("torch", n): getattr(torch, n) for n in ("tensor", "as_tensor")}
     saved.update({("Tensor", n): getattr(torch.Tensor, n) for n in ("item", "tolist", "__bool__", "__int__",
                                                                      "__float__")})
+    saved.update({("dist", n): getattr(torch.distributed, n) for n in COLLECTIVES})
+    wrap = {"torch": factory, "Tensor": method, "dist": collective}
     try:
         for (owner, name), original in saved.items():
-            if owner == "torch":
-                setattr(torch, name, factory(name, original))
-            else:
-                setattr(torch.Tensor, name, method(name, original))
+            setattr(owners[owner], name, wrap[owner](name, original))
         yield calls
     finally:
         for (owner, name), original in saved.items():
-            setattr(torch if owner == "torch" else torch.Tensor, name, original)
+            setattr(owners[owner], name, original)
 
 
 class RecordSecondStep(pl.Callback):
     """Intercepts from the end of the first training step to the end of the second (the second batch's
-    transfer hook, forward, loss, logging, backward and optimiser step); the first fills per-device caches."""
+    transfer hook, forward, loss, logging, backward and optimiser step, the other callbacks' batch-end hooks);
+    the first fills per-device caches."""
 
-    def __init__(self):
-        self.context, self.calls = None, None
+    def __init__(self, packages: tuple[str, ...] = (PACKAGE,)):
+        self.context, self.calls, self.packages = None, None, packages
 
     def on_train_batch_end(self, trainer, pl_module, outputs, batch, batch_idx) -> None:
         if batch_idx == 0:
-            self.context = host_syncs()
+            self.context = host_syncs(self.packages)
             self.calls = self.context.__enter__()
         elif self.context is not None:
             self.context.__exit__(None, None, None)
@@ -105,6 +121,70 @@ def test_training_step_makes_no_host_sync(name, tmp_path):
     trainer.fit(STAGES[name](), loader([uint8_batch(0), uint8_batch(1)]))
     assert recorder.calls is not None and trainer.global_step == 2
     assert recorder.calls == [], "\n".join(recorder.calls)
+
+
+SLURM_TASK = {"SLURM_JOB_ID": "7", "SLURM_JOB_NAME": "egopose", "SLURM_NTASKS": "1", "SLURM_NTASKS_PER_NODE": "1",
+              "SLURM_PROCID": "0", "SLURM_LOCALID": "0", "SLURM_NODEID": "0", "SLURM_NODELIST": "127.0.0.1",
+              "MASTER_ADDR": "127.0.0.1"}
+
+
+def slurm_ddp_trainer(tmp_path, callbacks: list) -> pl.Trainer:
+    """The trainer the CLI builds under srun (cli/lightning.py): SLURM environment without Lightning's requeue,
+    SlurmRequeue, no progress bar, DDP (gloo, one rank: the process group and DDP wrapper exist), the CSV logger
+    and the lr monitor."""
+    from lightning.fabric.plugins.environments import SLURMEnvironment
+    from lightning.pytorch.callbacks import LearningRateMonitor
+    from lightning.pytorch.strategies import DDPStrategy
+
+    from egopose_pl.training.csv_logger import RunCSVLogger
+    from egopose_pl.training.slurm import SlurmRequeue
+
+    return pl.Trainer(accelerator="cpu", devices=1, max_steps=2, logger=RunCSVLogger(tmp_path),
+                      strategy=DDPStrategy(process_group_backend="gloo", forward_sync_buffers=False),
+                      plugins=[SLURMEnvironment(auto_requeue=False)], enable_checkpointing=False,
+                      enable_progress_bar=False, enable_model_summary=False, num_sanity_val_steps=0,
+                      limit_val_batches=0, default_root_dir=tmp_path,
+                      callbacks=[*callbacks, SlurmRequeue(10), LearningRateMonitor(logging_interval="step")])
+
+
+@pytest.mark.parametrize("name", sorted(STAGES))
+def test_training_step_under_slurm_makes_no_host_sync_or_collective(name, tmp_path, monkeypatch):
+    """What the CLI adds under srun (the requeue check every 10 steps, the logger, the lr monitor, DDP) and
+    Lightning's own code in the step: no sync and no collective in a step that is not a check or log step. (At
+    world size > 1 Lightning adds one broadcast of its SIGTERM flag per step, training_epoch_loop.py
+    _broadcast_sigterm_tensor: not seen here, with one rank.)"""
+    from helpers.cli import free_port
+
+    for key, value in {**SLURM_TASK, "MASTER_PORT": str(free_port())}.items():
+        monkeypatch.setenv(key, value)
+    recorder = RecordSecondStep(packages=(PACKAGE, LIGHTNING))
+    trainer = slurm_ddp_trainer(tmp_path, [recorder])
+    try:
+        trainer.fit(STAGES[name](), loader([uint8_batch(0), uint8_batch(1)]))
+    finally:
+        if torch.distributed.is_initialized():
+            torch.distributed.destroy_process_group()
+    assert trainer.world_size == 1 and recorder.calls is not None and trainer.global_step == 2
+    assert recorder.calls == [], "\n".join(recorder.calls)
+
+
+def test_the_interception_sees_the_requeue_check(tmp_path, monkeypatch):
+    """The check can fail: with the requeue flag read every step, step 2 makes an all-reduce and a host sync."""
+    from egopose_pl.training.slurm import SlurmRequeue
+
+    from helpers.cli import free_port
+
+    for key, value in {**SLURM_TASK, "MASTER_PORT": str(free_port())}.items():
+        monkeypatch.setenv(key, value)
+    recorder = RecordSecondStep(packages=(PACKAGE, LIGHTNING))
+    trainer = slurm_ddp_trainer(tmp_path, [recorder, SlurmRequeue(1)])
+    try:
+        trainer.fit(STAGES["lifting"](), loader([uint8_batch(0), uint8_batch(1)]))
+    finally:
+        if torch.distributed.is_initialized():
+            torch.distributed.destroy_process_group()
+    seen = [c.split(" <- ")[0] for c in recorder.calls]
+    assert "torch.distributed.all_reduce" in seen and "Tensor.tolist" in seen, recorder.calls
 
 
 def test_the_interception_sees_a_sync_in_package_code():
