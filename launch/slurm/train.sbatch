@@ -6,10 +6,12 @@
 #   HEATMAP_CKPT=runs/heatmap-123/checkpoints/best.ckpt LIFTER_CKPT=runs/lifting-124/checkpoints/best.ckpt \
 #     sbatch launch/slurm/train.sbatch conf/end_to_end.yaml --config conf/data/xr_egopose_mix.yaml
 #
-# SIGUSR1 arrives 90 s before the time limit (--signal); egopose (training/slurm.py SlurmRequeue) stops every rank at
-# the same training step, saves <run dir>/hpc_ckpt_N.ckpt and runs `scontrol requeue`; the requeued job resumes from
-# it by itself (do NOT pass --ckpt_path here, that disables the automatic resume). RUN_DIR (default
-# runs/<config>-<job id>) stays the same across requeues (same job id); give every experiment its own.
+# SIGUSR1 arrives 90 s before the time limit (--signal), SIGTERM on preemption; egopose (training/slurm.py
+# SlurmRequeue) stops every rank at the same training step and saves <run dir>/hpc_ckpt_N.ckpt (and runs `scontrol
+# requeue` for SIGUSR1); a requeued job (time limit, preemption, node failure) resumes from the run directory's
+# newest checkpoint, hpc or checkpoints/last.ckpt, by itself (do NOT pass --ckpt_path here, that disables it).
+# RUN_DIR (default runs/<config>-<job id>) stays the same across requeues (same job id); give every experiment its
+# own. See docs/cluster.md.
 # The log is <submit dir>/<job name>-<job id>.out: SLURM opens it before this script runs, so it must be in a
 # folder that exists then. One CPU per DataLoader worker plus one for the rank: --data.num_workers is set to
 # SLURM_CPUS_PER_TASK - 1.

@@ -65,6 +65,6 @@ def test_no_import_cycles():
 def test_top_level_modules_are_entry_points_and_small_shared_ones():
     """Each concern lives in its package (cli/, training/, evaluation/, inference/, data/, ...); the top level
     holds the entry points, the callbacks' class-path face and small shared modules only (docs/design.md)."""
-    allowed = {"__init__", "__main__", "callbacks", "actions", "camera", "constants", "errors", "images", "processes",
-               "safe_pickle", "skeleton"}
+    allowed = {"__init__", "__main__", "callbacks", "actions", "camera", "configs", "constants", "errors", "images",
+               "processes", "safe_pickle", "skeleton"}
     assert {p.stem for p in PACKAGE.glob("*.py")} == allowed

@@ -8,6 +8,9 @@ from __future__ import annotations
 
 import sys
 
+from ..configs import expand_config_names
+from ..errors import InputError
+
 
 def _lazy(target: str):
     """A tool command `module:function` imported only when called (keeps `egopose --help` fast)."""
@@ -90,4 +93,9 @@ def main(argv: list[str] | None = None) -> None:
         sys.exit(TOOL_COMMANDS[argv[0]][0](argv[1:]))
     from .lightning import run_lightning_cli
 
+    try:
+        argv = expand_config_names(argv)
+    except InputError as e:
+        print(f"egopose: error: {e}", file=sys.stderr)
+        sys.exit(2)
     run_lightning_cli(argv)

@@ -11,23 +11,15 @@ import sys
 import time
 from pathlib import Path
 
+from ..configs import conf_path
 from ..data.recipe_runner import write_json
 from ..errors import InputError
 from ..evaluation.report import normalize_results
 from ..recipes.synthetic import generate
 
-CONF = Path(__file__).resolve().parents[3] / "conf"
 # the tiny size of every --quick run: 64 px, batches of 4, 2 steps an epoch, 2 validation batches
 QUICK_EXTRA = ["--data.image_size", "64", "--data.batch_size", "4", "--data.batches_per_epoch", "2",
                "--data.num_workers", "0", "--trainer.limit_val_batches", "2"]
-
-
-def conf_path(name: str) -> str:
-    """The path of a config under conf/ (`lifting_cpu.yaml`, `data/synthetic.yaml`); FileNotFoundError naming it."""
-    path = CONF / name
-    if not path.exists():
-        raise FileNotFoundError(f"config {path} not found (run from a checkout of egopose_pl)")
-    return str(path)
 
 
 STOPPED = {128 + signal.SIGTERM: "SIGTERM", 128 + signal.SIGINT: "SIGINT"}  # exit status -> the signal behind it

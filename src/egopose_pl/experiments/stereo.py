@@ -9,11 +9,12 @@ from typing import Sequence
 
 import numpy as np
 
+from ..configs import conf_path
 from ..evaluation.report import markdown_table
 from ..models.losses import LossWeights
 from ..recipes.synthetic import generate
 from ..skeleton import JOINTS
-from .runner import RunLog, conf_path, fit_and_test, no_progress_bar, same_size, split_sources
+from .runner import RunLog, fit_and_test, no_progress_bar, same_size, split_sources
 from .stats import VERDICT_RULE, bar_figure, fmt_mean_std, fmt_per_seed, paired
 
 HELP = "a lifter on one fisheye (left or right) vs on both views of the glasses"
