@@ -69,8 +69,8 @@ def test_the_wheel_fits_with_a_shipped_config_outside_a_checkout(shards, tmp_pat
                            env=env, check=True, capture_output=True, text=True).stdout.strip()
     assert Path(where).is_relative_to(site), where
     run = elsewhere / "runs/lifting"
-    fit = subprocess.run([str(venv / "bin/egopose"), "fit", "--config", "lifting_cpu", "--config", "data/synthetic_pose",
-                          "--shards_root", str(shards), "--trainer.default_root_dir", str(run),
+    fit = subprocess.run([str(venv / "bin/egopose"), "fit", "--config", "lifting_cpu",
+                          "--config", "data/synthetic_pose", "--shards_root", str(shards), "--trainer.default_root_dir", str(run),
                           "--data.image_size", "64", "--data.batch_size", "8", "--data.num_workers", "0",
                           "--data.batches_per_epoch", "2", "--trainer.max_epochs", "1",
                           "--trainer.limit_val_batches", "1", "--trainer.enable_progress_bar", "false"],
