@@ -10,6 +10,11 @@ then measures in ONE process (what one DataLoader worker does, 1 thread):
                         on_after_batch_transfer, data/batch.py, and is not timed here)
   decode_samples_per_s  bare JPEG decode (cv2.imdecode + BGR->RGB) of the same shards' images
   ratio                 samples_per_s / decode_samples_per_s (target >= 0.5); also without photometric
+  device_samples_per_s  the same stream with augment_on: device (the workers decode, draw and move the labels;
+                        warp, photometric and targets are left to the device), and its ratio to decode
+                        (target >= 0.9)
+  device_step_ms        what the device half adds to each training step (data/device_augment.py finish_batch
+                        on a batch of 16 of that stream, on --device: cpu, or cuda where there is a GPU)
   photometric_part_ms   with --parts: what each photometric part adds at its default probability
                         (the path with all parts minus the path without that one), ms/sample
   albumentations_ms     with --parts and --albumentations: the same for each configured albumentations
@@ -18,10 +23,11 @@ then measures in ONE process (what one DataLoader worker does, 1 thread):
                         from 10 shards and from 100 shards (same samples, x10 shard count): flat is good
 Last line: one JSON object.
 
-    python benchmarks/data_pipeline.py [--samples 600] [--per-shard 40] [--repeats 3] [--parts]
+    python benchmarks/data_pipeline.py [--samples 600] [--per-shard 40] [--repeats 3] [--parts] [--device cpu]
         [--albumentations "[{class_path: albumentations.CLAHE, init_args: {p: 0.2}}]" | FILE.yaml]
 The albumentations list is `data.augment.albumentations` of a data config (inline YAML or a file holding it);
-when given, every timed training path applies it after the built-in set ("without photometric": neither).
+when given, every timed host path applies it after the built-in set ("without photometric": neither); the device
+path runs the built-in set alone (albumentations transforms run on the host only).
 """
 
 from __future__ import annotations
@@ -45,6 +51,8 @@ import yaml
 from egopose_pl.camera import xr_egopose_camera
 from egopose_pl.data.augment import AugmentConfig, PhotometricAugment, pixel_transforms
 from egopose_pl.data.datamodule import EgoPoseDataModule, SourceConfig
+from egopose_pl.data.device_augment import finish_batch
+from egopose_pl.data.heatmaps import HeatmapCodec
 from egopose_pl.data.recipe_runner import ShardWriter
 from egopose_pl.data.sample import Sample, decode_image, make_meta
 from egopose_pl.data.shards import iter_raw_samples
@@ -100,16 +108,17 @@ def load_albumentations(text: str) -> list[dict]:
     return specs
 
 
-def make_datamodule(shards: list[str], batch_size: int = 16, augment: AugmentConfig | None = None) -> EgoPoseDataModule:
+def make_datamodule(shards: list[str], batch_size: int = 16, augment: AugmentConfig | None = None,
+                    augment_on: str = "host") -> EgoPoseDataModule:
     return EgoPoseDataModule(train_sources=[SourceConfig("bench", shards)], batch_size=batch_size, num_workers=0,
                              image_size=SIZE, batches_per_epoch=10**9, shuffle_buffer=200,
-                             augment=augment or AugmentConfig())
+                             augment=augment or AugmentConfig(), augment_on=augment_on)
 
 
 def pipeline_rate(shards: list[str], samples: int, warmup: int = 48, augment: AugmentConfig | None = None,
-                  batch_size: int = 16) -> float:
+                  batch_size: int = 16, augment_on: str = "host") -> float:
     """Samples/s of what one DataLoader worker does: the training stream's batches."""
-    stream = iter(make_datamodule(shards, batch_size, augment).train_dataset(rank=0))
+    stream = iter(make_datamodule(shards, batch_size, augment, augment_on).train_dataset(rank=0))
     batches = -(-samples // batch_size)
     for _ in range(warmup // batch_size):
         next(stream)
@@ -129,6 +138,23 @@ def decode_rate(shards: list[str], samples: int) -> float:
     for data in jpegs:
         decode_image(data)
     return samples / (time.perf_counter() - t)
+
+
+def device_step_ms(shards: list[str], batches: int, device: str, batch_size: int = 16) -> float:
+    """Milliseconds per batch of the device half (finish_batch) of augment_on: device, the batch already on
+    `device`; the fastest of `batches` timed calls after one warm-up."""
+    stream = iter(make_datamodule(shards, batch_size, augment_on="device").train_dataset(rank=0))
+    codec, times = HeatmapCodec(SIZE), []
+    for _ in range(batches + 1):
+        batch = {k: v.to(device) if torch.is_tensor(v) else v for k, v in next(stream).items()}
+        if device.startswith("cuda"):
+            torch.cuda.synchronize()
+        t = time.perf_counter()
+        finish_batch(batch, codec)
+        if device.startswith("cuda"):
+            torch.cuda.synchronize()
+        times.append(time.perf_counter() - t)
+    return 1e3 * min(times[1:])
 
 
 def probe(directory: str, batches: int) -> None:
@@ -153,6 +179,8 @@ def main(argv: list[str] | None = None) -> int:
                     help="also time the training path without each photometric part in turn (its cost, ms/sample)")
     ap.add_argument("--albumentations", default="[]",
                     help="data.augment.albumentations: a YAML list inline or a file holding one (default: none)")
+    ap.add_argument("--device", default="cpu", help="where the device half of augment_on: device is timed")
+    ap.add_argument("--device-batches", type=int, default=5, help="batches of 16 timed on --device")
     ap.add_argument("--probe", help=argparse.SUPPRESS)
     ap.add_argument("--probe-batches", type=int, default=40, help=argparse.SUPPRESS)
     args = ap.parse_args(argv)
@@ -180,17 +208,21 @@ def main(argv: list[str] | None = None) -> int:
         if args.parts:
             without.update({name: AugmentConfig(albumentations=albu[:i] + albu[i + 1:])
                             for i, name in enumerate(names)})
-        rates, decs, plains = [], [], []
+        rates, decs, plains, devs = [], [], [], []
         part_rates: dict[str, list[float]] = {part: [] for part in without}
         for _ in range(args.repeats):  # interleaved, best of each: robust to other load on the machine
             rates.append(pipeline_rate(small, args.samples, augment=base))
             decs.append(decode_rate(small, args.samples))
             plains.append(pipeline_rate(small, args.samples, augment=NO_PHOTOMETRIC))
+            devs.append(pipeline_rate(small, args.samples, augment_on="device"))
             for part, augment in without.items():
                 part_rates[part].append(pipeline_rate(small, args.samples, augment=augment))
-        rate, dec, plain = max(rates), max(decs), max(plains)
+        rate, dec, plain, dev = max(rates), max(decs), max(plains), max(devs)
         print(f"training path: {rate:.1f} samples/s ({plain:.1f} without photometric); "
               f"bare JPEG decode: {dec:.1f} samples/s; ratio {rate / dec:.2f} ({plain / dec:.2f})")
+        step_ms = device_step_ms(small, args.device_batches, args.device)
+        print(f"augment_on device: host side {dev:.1f} samples/s, ratio {dev / dec:.2f} to decode; the device half "
+              f"adds {step_ms:.1f} ms per batch of 16 on {args.device} ({torch.get_num_threads()} thread(s))")
         part_ms = {part: round(1e3 / rate - 1e3 / max(r), 3) for part, r in part_rates.items()}
         for part, ms in part_ms.items():
             what = f"albumentations[{part}] at its configured" if part in names else f"{part} at its default"
@@ -208,7 +240,9 @@ def main(argv: list[str] | None = None) -> int:
         shutil.rmtree(work, ignore_errors=True)
     print(json.dumps({"samples_per_s": round(rate, 1), "decode_samples_per_s": round(dec, 1),
                       "ratio": round(rate / dec, 3), "samples_per_s_no_photometric": round(plain, 1),
-                      "ratio_no_photometric": round(plain / dec, 3), "peak_rss_mb": memory, "image_size": SIZE,
+                      "ratio_no_photometric": round(plain / dec, 3), "device_samples_per_s": round(dev, 1),
+                      "ratio_device": round(dev / dec, 3), "device_step_ms": round(step_ms, 2),
+                      "step_device": args.device, "peak_rss_mb": memory, "image_size": SIZE,
                       "samples": args.samples, "repeats": args.repeats, "threads": 1,
                       **({"photometric_part_ms": {p: part_ms[p] for p in PARTS}} if part_ms else {}),
                       **({"albumentations_ms": {p: part_ms[p] for p in names}} if part_ms and names else {}),

@@ -458,13 +458,23 @@ def tint_matrix(gains: np.ndarray, hue_rad: float, saturation: float) -> np.ndar
     return np.asarray(gains)[:, None] * (sat @ hue)
 
 
+# augment_on: device (data/device_augment.py): one image's photometric draw as a vector of DEVICE_PARAMS float32,
+# each part's slots holding its parameters, or the identity where it did not happen; JPEG has no slot (it is not
+# applied on the device); KEEP_BLACK_SLOT is 1 where the black area is re-applied afterwards
+DEVICE_SLOTS = {"tone": slice(0, 2), "tint": slice(2, 11), "noise": slice(11, 14), "blur": slice(14, 16)}
+KEEP_BLACK_SLOT = 16
+DEVICE_PARAMS = 17
+DEVICE_IDENTITY = np.array([1.0, 1.0, *np.eye(3).ravel(), 0.0, 0.0, 0.0, 0.0, 0.0, 0.0], np.float32)
+
+
 class Photometric:
     """Photometric augmentation in OpenCV: which parts happen comes from the Generator given to each
     call, the parts' own parameters from a Generator seeded by `seed`. Then the configured albumentations
     transforms (`albumentations`: AugmentConfig.albumentations entries), one albumentations Compose seeded
     by `seed` that draws their probabilities and parameters itself.
 
-    __call__(image (H, W, 3) uint8 RGB, rng, keep_black) changes the image in place.
+    __call__(image (H, W, 3) uint8 RGB, rng, keep_black) changes the image in place; `device_params` makes the
+    same draws for the device path and returns them instead.
     """
 
     def __init__(self, cfg: PhotometricAugment, seed: int | None = None,
@@ -478,27 +488,38 @@ class Photometric:
             self.extra = A.Compose(extra, seed=seed, strict=True)
         else:
             self.extra = None
-        # (probability, part, whether it can lift black pixels: then the black area is re-applied)
-        self.parts = [(p, f, lifts) for p, f, lifts in (
-            (cfg.color_prob, self._tone, False), (cfg.tint_prob, self._tint, False),
-            (cfg.noise_prob, self._noise, True), (cfg.blur_prob, self._blur, True),
-            (cfg.jpeg_prob, self._jpeg, True)) if p > 0]
+        # (probability, name, draw(h, w) -> parameters, apply(image, parameters), whether it can lift black
+        # pixels: then the black area is re-applied)
+        self.parts = [part for part in (
+            (cfg.color_prob, "tone", self._draw_tone, self._tone, False),
+            (cfg.tint_prob, "tint", self._draw_tint, self._tint, False),
+            (cfg.noise_prob, "noise", self._draw_noise, self._noise, True),
+            (cfg.blur_prob, "blur", self._draw_blur, self._blur, True),
+            (cfg.jpeg_prob, "jpeg", self._draw_jpeg, self._jpeg, True)) if part[0] > 0]
         self._noise_banks: dict[tuple[int, int], np.ndarray] = {}
 
-    # -- the parts: change the (H, W, 3) uint8 RGB image in place -------------------------------
-    def _tone(self, image: np.ndarray) -> None:
-        """v -> gain * 255 * (v / 255) ** gamma, rounded and clipped, the same table for every channel."""
+    # -- the parts: draw(h, w) -> parameters (from self.params); apply(image, parameters) changes the (H, W, 3)
+    # uint8 RGB image in place ------------------------------------------------------------------------------
+    def _draw_tone(self, h: int, w: int) -> tuple[float, float]:
         cfg, r = self.cfg, self.params
-        gain, gamma = r.uniform(1 - cfg.brightness, 1 + cfg.brightness), r.uniform(*cfg.gamma)
+        return r.uniform(1 - cfg.brightness, 1 + cfg.brightness), r.uniform(*cfg.gamma)
+
+    def _tone(self, image: np.ndarray, params: tuple[float, float]) -> None:
+        """v -> gain * 255 * (v / 255) ** gamma, rounded and clipped, the same table for every channel."""
+        gain, gamma = params
         table = np.clip(gain * 255.0 * _LEVELS ** gamma + 0.5, 0, 255).astype(np.uint8)
         cv2.LUT(image, table, dst=image)
 
-    def _tint(self, image: np.ndarray) -> None:
-        """Per-channel gain, hue rotation and saturation as one colour matrix (cv2.transform, saturating)."""
+    def _draw_tint(self, h: int, w: int) -> np.ndarray:
+        """The (9,) row-major colour matrix of tint_matrix (float32)."""
         cfg, r = self.cfg, self.params
         matrix = tint_matrix(r.uniform(1 - cfg.channel_gain, 1 + cfg.channel_gain, 3),
                              math.radians(r.uniform(-cfg.hue_deg, cfg.hue_deg)), r.uniform(*cfg.saturation))
-        cv2.transform(image, matrix.astype(np.float32), dst=image)
+        return matrix.astype(np.float32).ravel()
+
+    def _tint(self, image: np.ndarray, matrix: np.ndarray) -> None:
+        """Per-channel gain, hue rotation and saturation as one colour matrix (cv2.transform, saturating)."""
+        cv2.transform(image, matrix.reshape(3, 3), dst=image)
 
     def _noise_bank(self, h: int, w: int) -> np.ndarray:
         """(2h, 2w, 3) uint8: 128 + NOISE_BANK_SCALE * Gaussian noise drawn at half resolution and
@@ -509,37 +530,56 @@ class Photometric:
             self._noise_banks[(h, w)] = cv2.resize(noise, (2 * w, 2 * h), interpolation=cv2.INTER_LINEAR)
         return self._noise_banks[(h, w)]
 
-    def _noise(self, image: np.ndarray) -> None:
-        """Additive Gaussian noise, std a fraction of 255 (a window of the noise bank, scaled)."""
-        h, w = image.shape[:2]
+    def _draw_noise(self, h: int, w: int) -> tuple[float, int, int]:
+        """(std in grey levels, window row, window column); the bank of this size is made on first use (the
+        device path makes it too: its draws stay the host path's)."""
         y, x = int(self.params.integers(h + 1)), int(self.params.integers(w + 1))
-        scale = 255.0 * self.params.uniform(*self.cfg.noise_std) / NOISE_BANK_SCALE
+        std = 255.0 * self.params.uniform(*self.cfg.noise_std)
+        self._noise_bank(h, w)
+        return std, y, x
+
+    def _noise(self, image: np.ndarray, params: tuple[float, int, int]) -> None:
+        """Additive Gaussian noise, std a fraction of 255 (a window of the noise bank, scaled)."""
+        (h, w), (std, y, x) = image.shape[:2], params
+        scale = std / NOISE_BANK_SCALE
         cv2.addWeighted(image, 1.0, self._noise_bank(h, w)[y:y + h, x:x + w], scale, -128.0 * scale, dst=image,
                         dtype=cv2.CV_8U)
 
-    def _blur(self, image: np.ndarray) -> None:
-        """Gaussian blur, kernel 3 or 5, sigma 0.3..1.2 px."""
-        k = 3 + 2 * int(self.params.integers(2))
-        cv2.GaussianBlur(image, (k, k), float(self.params.uniform(0.3, 1.2)), dst=image)
+    def _draw_blur(self, h: int, w: int) -> tuple[int, float]:
+        """(kernel size 3 or 5, sigma 0.3..1.2 px)."""
+        return 3 + 2 * int(self.params.integers(2)), float(self.params.uniform(0.3, 1.2))
 
-    def _jpeg(self, image: np.ndarray) -> None:
-        """JPEG re-compression (encode + decode) at a quality drawn from jpeg_quality."""
+    def _blur(self, image: np.ndarray, params: tuple[int, float]) -> None:
+        """Gaussian blur."""
+        k, sigma = params
+        cv2.GaussianBlur(image, (k, k), sigma, dst=image)
+
+    def _draw_jpeg(self, h: int, w: int) -> int:
         lo, hi = self.cfg.jpeg_quality
-        ok, buf = cv2.imencode(".jpg", cv2.cvtColor(image, cv2.COLOR_RGB2BGR),
-                               [cv2.IMWRITE_JPEG_QUALITY, int(self.params.integers(lo, hi + 1))])
+        return int(self.params.integers(lo, hi + 1))
+
+    def _jpeg(self, image: np.ndarray, quality: int) -> None:
+        """JPEG re-compression (encode + decode) at a quality drawn from jpeg_quality."""
+        ok, buf = cv2.imencode(".jpg", cv2.cvtColor(image, cv2.COLOR_RGB2BGR), [cv2.IMWRITE_JPEG_QUALITY, quality])
         if ok:
             cv2.cvtColor(cv2.imdecode(buf, cv2.IMREAD_COLOR), cv2.COLOR_BGR2RGB, dst=image)
+
+    def _chosen(self, rng: np.random.Generator, h: int, w: int) -> list[tuple[str, Callable, Any, bool]]:
+        """The parts that happen (drawn from `rng`) on an h x w image, in order: (name, apply, parameters, lifts)."""
+        return [(name, apply, draw(h, w), lifts) for p, name, draw, apply, lifts in self.parts if _chance(rng, p)]
+
+    def _masks(self, chosen: list, keep_black: bool) -> bool:
+        """Whether the black area is re-applied after the `chosen` parts (and the albumentations transforms)."""
+        return keep_black and self.cfg.keep_black_mask and (self.extra is not None or any(c[3] for c in chosen))
 
     def __call__(self, image: np.ndarray, rng: np.random.Generator, keep_black: bool = False) -> np.ndarray:
         """Change the (H, W, 3) uint8 image in place (and return it). keep_black: pixels black before
         (every channel <= 3: the area outside a fisheye image circle, warp borders) are black after, also
         after the albumentations transforms."""
-        chosen = [(part, lifts) for p, part, lifts in self.parts if _chance(rng, p)]
-        black = None
-        if keep_black and self.cfg.keep_black_mask and (self.extra or any(lifts for _, lifts in chosen)):
-            black = cv2.inRange(image, (0, 0, 0), (3, 3, 3))
-        for part, _ in chosen:
-            part(image)
+        chosen = self._chosen(rng, *image.shape[:2])
+        black = cv2.inRange(image, (0, 0, 0), (3, 3, 3)) if self._masks(chosen, keep_black) else None
+        for _, apply, params, _ in chosen:
+            apply(image, params)
         if self.extra is not None:
             out = self.extra(image=image)["image"]
             if out.shape != image.shape or out.dtype != image.dtype:
@@ -550,3 +590,17 @@ class Photometric:
         if black is not None:  # 255 where every channel was <= 3: those pixels go back to 0 (saturating)
             cv2.subtract(image, (255, 255, 255, 0), dst=image, mask=black)
         return image
+
+    def device_params(self, rng: np.random.Generator, size: int, keep_black: bool = False) -> np.ndarray:
+        """The draws __call__ makes on a size x size image, as the (DEVICE_PARAMS,) float32 vector of the device
+        path (DEVICE_SLOTS; a JPEG draw is made and dropped). ValueError with albumentations transforms (they
+        run on the host only)."""
+        if self.extra is not None:
+            raise ValueError(f"{ALBUMENTATIONS_KEY} runs on the host only (augment_on: host)")
+        out = DEVICE_IDENTITY.copy()
+        chosen = self._chosen(rng, size, size)
+        for name, _, params, _ in chosen:
+            if name in DEVICE_SLOTS:
+                out[DEVICE_SLOTS[name]] = params
+        out[KEEP_BLACK_SLOT] = self._masks(chosen, keep_black)
+        return out

@@ -10,6 +10,11 @@ the batch axis (data/batch.py): each view is filled as a mono sample is (the sam
 geometry from augment.RigGeometry; a batch holds one kind, so a mono sample in a stereo batch, a stereo one in
 a mono batch, or a sample with other views (names or order) is a SampleError.
 
+`augment_on: device` (data/device_augment.py): every draw and every label, camera and 3D update is made here
+as on the host path, but each image only goes into its slot as decoded (resized when stored at another size),
+with the affine of its geometric draw (`warp`) and its photometric draw (`photometric`); no heatmap targets.
+The stages' on_after_batch_transfer does the rest on the device.
+
 Pose-only mode decodes no images; `input_heatmaps` are detector-like maps from the 2D labels
 (corruption.py), drawn from the training random stream in training and seeded by the sample key
 otherwise (the same maps on every pass), or, for a source with `lifter_input: stored`, the sample's
@@ -24,13 +29,24 @@ import zlib
 from collections.abc import Callable, Sequence
 from typing import Any, NoReturn
 
+import cv2
 import numpy as np
 import torch
 from torch.utils.data import get_worker_info
 
 from ..camera import Camera, KannalaBrandt, OCam, Pinhole
 from ..skeleton import NUM_HEATMAP_JOINTS, NUM_JOINTS, ROOT_IDX
-from .augment import PROFILES, AugmentConfig, Geometry, Photometric, Profile, RigGeometry, rig_geometry
+from .augment import (
+    DEVICE_IDENTITY,
+    DEVICE_PARAMS,
+    PROFILES,
+    AugmentConfig,
+    Geometry,
+    Photometric,
+    Profile,
+    RigGeometry,
+    rig_geometry,
+)
 from .batch import CAMERA_MODEL_IDS, CAMERA_PARAMS
 from .corruption import CorruptionConfig, corrupt_heatmaps
 from .heatmaps import HeatmapCodec
@@ -65,14 +81,16 @@ def shared_empty(shape: tuple[int, ...], dtype: torch.dtype) -> torch.Tensor:
 
 class SampleTransform:
     """What happens to every sample: the heatmap codec (model input side, heatmap side, sigma), pose-only
-    or images, augmentation (`train`: the profile of each sample's source) and corruption settings, and
-    `views`: the view names of a multi-view (stereo) run, in batch order (() for mono samples).
+    or images, augmentation (`train`: the profile of each sample's source) and corruption settings,
+    `views`: the view names of a multi-view (stereo) run, in batch order (() for mono samples), and
+    `augment_on`: "host" (images augmented and targets rendered here) or "device" (data/device_augment.py).
     Picklable (it travels to the DataLoader workers); `batch(capacity)` starts a BatchBuilder that
     applies it."""
 
     def __init__(self, codec: HeatmapCodec, pose_only: bool = False, augment: AugmentConfig | None = None,
-                 corruption: CorruptionConfig | None = None, train: bool = False, views: Sequence[str] = ()):
-        self.codec, self.pose_only, self.train = codec, pose_only, train
+                 corruption: CorruptionConfig | None = None, train: bool = False, views: Sequence[str] = (),
+                 augment_on: str = "host"):
+        self.codec, self.pose_only, self.train, self.augment_on = codec, pose_only, train, augment_on
         self.augment = augment or AugmentConfig()
         self.corruption = corruption or CorruptionConfig()
         self.views = tuple(views)
@@ -90,7 +108,9 @@ class BatchBuilder:
     all rows at once and returns the Batch; its `image` is the (n, 3, S, S) channels-last view of the
     buffer (torch.channels_last: what GPU convolutions prefer; pinning and .to(device) keep it). Inside a
     DataLoader worker the image and heatmap buffers are in shared memory. A multi-view transform's buffers
-    have a view axis after the row: (capacity, V, S, S, 3) images, (n, V, 3, S, S) in the Batch.
+    have a view axis after the row: (capacity, V, S, S, 3) images, (n, V, 3, S, S) in the Batch. On the device
+    path (augment_on "device") `add` copies the decoded image into its slot with its draws beside it and `build`
+    renders no targets (data/device_augment.py).
     """
 
     def __init__(self, transform: SampleTransform, capacity: int):
@@ -99,8 +119,10 @@ class BatchBuilder:
         v = len(transform.views)
         lead = (n, v) if v else (n,)  # the per-view fields' leading axes
         self.transform, self.capacity, self.count, self.keys = transform, capacity, 0, []
+        self.on_device = transform.augment_on == "device"
         # the large buffers are tensors (shared memory in a worker), the small ones numpy until `build`
-        self.tensors: dict[str, torch.Tensor] = {"heatmaps": shared_empty((*lead, k, h, h), torch.float32)}
+        self.tensors: dict[str, torch.Tensor] = {} if self.on_device else {
+            "heatmaps": shared_empty((*lead, k, h, h), torch.float32)}
         if transform.pose_only:
             self.tensors["input_heatmaps"] = shared_empty((*lead, k, h, h), torch.float32)
         else:
@@ -114,6 +136,9 @@ class BatchBuilder:
             source=np.zeros(n, np.int64))
         if v:
             self.arrays["extrinsics"] = np.zeros((n, v, 4, 4), np.float32)
+        if self.on_device and not transform.pose_only:
+            self.arrays.update(warp=np.zeros((*lead, 2, 3), np.float32),
+                               photometric=np.zeros((*lead, DEVICE_PARAMS), np.float32))
 
     def __len__(self) -> int:
         return self.count
@@ -234,6 +259,8 @@ class BatchBuilder:
         elif transform.pose_only:
             arrays["input_heatmaps"][at] = corrupt_heatmaps(kp2d, geo.camera, pose3d, transform.codec,
                                                             transform.corruption, corruption_rng)
+        elif self.on_device:
+            self._device_view(at, geo, image, camera, rng, photometric, profile)
         else:
             slot = arrays["image"][at]
             geo.warp(image, out=slot)
@@ -243,13 +270,34 @@ class BatchBuilder:
         arrays["camera_model"][at] = camera_vector(geo.camera, arrays["camera"][at])
         return pose3d, mask
 
+    def _device_view(self, at: tuple[int, ...], geo: Geometry, image: np.ndarray, camera: Camera,
+                     rng: np.random.Generator, photometric: Photometric | None, profile: Profile) -> None:
+        """The device path's image of slot `at`: the stored image (of `camera`) into it, resized to the model input
+        when of another size, its `warp` (the geometry's affine after that resize) and `photometric` draw (the
+        identity without one)."""
+        size, arrays = self.transform.codec.image_size, self.arrays
+        slot = arrays["image"][at]
+        if image.shape[:2] == (size, size):
+            slot[...] = image
+        else:
+            cv2.resize(image, (size, size), dst=slot, interpolation=cv2.INTER_LINEAR)
+        resize = np.concatenate([camera.resize_affine(size, size), [[0.0, 0.0, 1.0]]])
+        arrays["warp"][at] = (geo.affine @ np.linalg.inv(resize))[:2]
+        arrays["photometric"][at] = DEVICE_IDENTITY if photometric is None or not profile.photometric else \
+            photometric.device_params(rng, size, profile.keep_black)
+
     def build(self) -> dict[str, Any]:
         """The Batch of the rows added so far (n of them; views of the buffers)."""
         n, arrays = self.count, self.arrays
-        _, weight = self.transform.codec.encode(arrays["kp2d"][:n], out=arrays["heatmaps"][:n])
         batch: dict[str, Any] = {k: torch.from_numpy(v[:n]) for k, v in arrays.items() if k not in self.tensors}
-        batch.update({k: v[:n] for k, v in self.tensors.items()}, joint_weight=torch.from_numpy(weight),
-                     key=list(self.keys))
+        batch.update({k: v[:n] for k, v in self.tensors.items()}, key=list(self.keys))
+        if self.on_device:  # targets rendered on the device (data/device_augment.py)
+            batch["heatmap_sigma"] = torch.full((n,), self.transform.codec.sigma, dtype=torch.float32)
+            if "photometric" in arrays:
+                batch["noise_seed"] = zlib.crc32(arrays["photometric"][:n].tobytes())
+        else:
+            _, weight = self.transform.codec.encode(arrays["kp2d"][:n], out=arrays["heatmaps"][:n])
+            batch["joint_weight"] = torch.from_numpy(weight)
         if "image" in batch:
             batch["image"] = batch["image"].movedim(-1, -3)  # (..., S, S, 3) -> (..., 3, S, S), channels-last views
         if self.transform.views:

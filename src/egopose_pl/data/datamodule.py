@@ -20,7 +20,7 @@ import multiprocessing
 import os
 import signal
 from collections.abc import Callable, Sequence
-from typing import Any
+from typing import Any, Literal
 
 import cv2
 import lightning as L
@@ -62,6 +62,10 @@ class EgoPoseDataModule(L.LightningDataModule):
             holds one subject or sequence: batches then mix up to this many; benchmarks/batch_mixing.py).
         seed: base seed of every training random choice.
         pin_memory: pinned host batches; None (default): on when the trainer's device is a CUDA GPU.
+        augment_on: "host" (default): the workers augment the images and render the heatmap targets; "device":
+            they only decode (and make every draw and the label, camera and 3D updates), the stages'
+            on_after_batch_transfer warps, changes and renders on the device (data/device_augment.py; no JPEG
+            re-compression, no albumentations transforms; docs/training.md says when to choose which).
     """
 
     def __init__(self, train_sources: list[SourceConfig] | None = None, val_sources: list[SourceConfig] | None = None,
@@ -70,8 +74,15 @@ class EgoPoseDataModule(L.LightningDataModule):
                  pose_only: bool = False,
                  augment: AugmentConfig = AugmentConfig(), corruption: CorruptionConfig = CorruptionConfig(),
                  shuffle_buffer: int = 1000, seed: int = 0, eval_batch_size: int | None = None,
-                 pin_memory: bool | None = None, open_shards: int = 16):
+                 pin_memory: bool | None = None, open_shards: int = 16,
+                 augment_on: Literal["host", "device"] = "host"):
         super().__init__()
+        if augment_on not in ("host", "device"):
+            raise InputError(f"data.augment_on must be 'host' or 'device', got {augment_on!r}")
+        if augment_on == "device" and augment.albumentations:
+            raise InputError("data.augment.albumentations runs on the host only: with data.augment_on: device, "
+                             "leave it empty (or use augment_on: host)")
+        self.augment_on = augment_on
         self.train_sources = list(train_sources or [])
         self.val_sources = list(val_sources or [])
         self.test_sources = list(test_sources) if test_sources is not None else None
@@ -109,7 +120,8 @@ class EgoPoseDataModule(L.LightningDataModule):
     # -- pieces ----------------------------------------------------------------------------------
     def transform(self, train: bool, views: Sequence[str] = ()) -> SampleTransform:
         """The SampleTransform of a training (`train`) or evaluation loader; `views`: a multi-view run's views."""
-        return SampleTransform(self.codec, self.pose_only, self.augment, self.corruption, train, views)
+        return SampleTransform(self.codec, self.pose_only, self.augment, self.corruption, train, views,
+                               self.augment_on)
 
     def _views(self, sources: list[tuple[SourceConfig, list[str]]]) -> tuple[str, ...]:
         """The views of a loader's (config, shard urls) sources (streams.run_views); InputError naming the

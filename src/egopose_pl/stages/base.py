@@ -30,6 +30,7 @@ import lightning as L
 import torch
 
 from ..data.batch import normalise_images
+from ..data.device_augment import finish_batch
 from ..data.heatmaps import HeatmapCodec
 from ..errors import InputError
 from ..evaluation.metrics import PCK, LossMeans, PoseMetrics, to_python
@@ -222,9 +223,13 @@ class EgoPoseStage(L.LightningModule):
         raise ValueError(f"scheduler must be 'none', 'step' or 'cosine', got {o.scheduler!r}")
 
     def on_after_batch_transfer(self, batch: Any, dataloader_idx: int) -> Any:
-        """The loaders' uint8 batch["image"] -> float32 IMAGENET-normalised, on the device (data/batch.py)."""
-        if isinstance(batch, dict) and torch.is_tensor(batch.get("image")) and batch["image"].dtype == torch.uint8:
-            batch = {**batch, "image": normalise_images(batch["image"])}
+        """On the device: a batch of `data.augment_on: device` warped, changed and given its heatmap targets
+        (data/device_augment.py), then the loaders' uint8 batch["image"] -> float32 IMAGENET-normalised
+        (data/batch.py)."""
+        if isinstance(batch, dict):
+            batch = finish_batch(batch, self.codec)
+            if torch.is_tensor(batch.get("image")) and batch["image"].dtype == torch.uint8:
+                batch = {**batch, "image": normalise_images(batch["image"])}
         return batch
 
     def on_validation_start(self) -> None:
