@@ -279,10 +279,11 @@ class BatchBuilder:
         slot = arrays["image"][at]
         if image.shape[:2] == (size, size):
             slot[...] = image
+            arrays["warp"][at] = geo.affine[:2]
         else:
             cv2.resize(image, (size, size), dst=slot, interpolation=cv2.INTER_LINEAR)
-        resize = np.concatenate([camera.resize_affine(size, size), [[0.0, 0.0, 1.0]]])
-        arrays["warp"][at] = (geo.affine @ np.linalg.inv(resize))[:2]
+            resize = np.concatenate([camera.resize_affine(size, size), [[0.0, 0.0, 1.0]]])
+            arrays["warp"][at] = (geo.affine @ np.linalg.inv(resize))[:2]
         arrays["photometric"][at] = DEVICE_IDENTITY if photometric is None or not profile.photometric else \
             photometric.device_params(rng, size, profile.keep_black)
 
