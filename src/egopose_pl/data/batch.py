@@ -18,6 +18,10 @@ in the samples' json `views` order) give each per-view field a view axis after t
   views          list[str] the V view names (one list for the batch)
 pose3d_mask, has_3d, action, source and key are as mono. A view's camera-frame pose is
 inverse(extrinsics[:, v]) applied to root3d + pose3d, and its camera projects that onto kp2d[:, v].
+
+A loader of `augment_on: device` (data/device_augment.py) delivers the image unwarped, with `warp` (B, [V,] 2, 3)
+and `photometric` (B, [V,] DEVICE_PARAMS) float32, `heatmap_sigma` (B,) float32 and `noise_seed` (int) in place of
+`heatmaps` and `joint_weight`; the stages' on_after_batch_transfer turns it into the batch described here.
 """
 
 from __future__ import annotations
@@ -30,7 +34,7 @@ from ..constants import device_constant
 
 # a multi-view batch's fields with a view axis after the batch axis (the docstring above)
 PER_VIEW_FIELDS = ("image", "heatmaps", "input_heatmaps", "joint_weight", "kp2d", "camera_model", "camera",
-                   "extrinsics")
+                   "extrinsics", "warp", "photometric")
 
 # Camera parameters in one fixed-width vector so fisheye and pinhole samples collate together.
 CAMERA_MODEL_IDS = {"kannala_brandt": 0, "equidistant": 1, "pinhole": 2, "ocam": 3}
