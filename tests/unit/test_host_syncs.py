@@ -115,3 +115,29 @@ def test_the_interception_sees_a_sync_in_package_code():
         exec(code, {"torch": torch})
         torch.tensor([3.0])  # this test's own call is not the package's
     assert [c.split(" <- ")[0] for c in calls] == ["torch.tensor", "Tensor.__float__", "Tensor.__bool__"]
+
+
+def test_the_device_half_of_augment_on_device_makes_no_host_sync():
+    """data/device_augment.py finish_batch (warp, photometric parts, black mask, targets) on a stereo batch of the
+    device path, every photometric part drawn."""
+    import numpy as np
+
+    from egopose_pl.data.augment import AugmentConfig, Photometric, PhotometricAugment
+    from egopose_pl.data.batching import SampleTransform
+    from egopose_pl.data.device_augment import finish_batch
+    from egopose_pl.data.heatmaps import HeatmapCodec
+    from egopose_pl.data.sources import SourceConfig
+
+    from helpers.stereo import VIEWS, stereo_sample
+
+    every = PhotometricAugment(color_prob=1.0, tint_prob=1.0, noise_prob=1.0, blur_prob=1.0, jpeg_prob=1.0)
+    builder = SampleTransform(HeatmapCodec(S), augment=AugmentConfig(photometric=every), train=True, views=VIEWS,
+                              augment_on="device").batch(2)
+    rng, photometric = np.random.default_rng(0), Photometric(every, 0)
+    for i in range(2):
+        builder.add(stereo_sample(f"st{i}", i), SourceConfig("ue", ["unused"]), 0, rng, photometric)
+    batch = builder.build()
+    finish_batch(batch, HeatmapCodec(S))  # per-device caches
+    with host_syncs() as calls:
+        finish_batch(batch, HeatmapCodec(S))
+    assert calls == [], "\n".join(calls)
