@@ -202,12 +202,14 @@ def test_ddp_cpu_two_processes(shards, tmp_path):
     val = ["--data.eval_batch_size", "10"]
     fit_dir = tmp_path / "ddp_fit"
     ok(egopose("fit", *lifting_args(shards, fit_dir, "--data.batches_per_epoch", "4", "--trainer.max_epochs", "1",
-                                    *val), *ddp_args(2), cwd=tmp_path, timeout=DDP_TIMEOUT))
+                                    "--trainer.log_every_n_steps", "1", *val), *ddp_args(2), cwd=tmp_path,
+               timeout=DDP_TIMEOUT))
     best = fit_dir / "checkpoints/best.ckpt"
     saved = ckpt(best)
     assert saved["global_step"] == 2  # 4 batches per epoch split over 2 ranks, stepping together (not drifting)
     assert saved["optimizer_states"][0]["param_groups"][0]["lr"] == pytest.approx(1e-3 * math.sqrt(2))
     fit_rows = read_metrics(fit_dir / "metrics.csv")
+    assert last_value(fit_rows, "lr-Adam") == pytest.approx(1e-3 * math.sqrt(2))  # logged: the sqrt rule at N = 2
     assert last_value(fit_rows, "val/samples") == 41  # 21 + 20, reduced over ranks at epoch end
 
     results = {}

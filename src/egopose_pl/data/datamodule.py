@@ -7,9 +7,11 @@ sample exactly once over ranks and workers (streams.OrderedSamples). The dataset
 (batching.py), so the DataLoaders run with batch_size=None. The heatmap side follows from the model
 input side (heatmaps.HeatmapCodec).
 
-Under DDP `batches_per_epoch` counts global steps' worth of one device's batches: each of the N ranks draws
-ceil(batches_per_epoch / N) batches per epoch, so an epoch covers the same number of samples at any world size
-(the stages scale the learning rate for the N-times larger global batch, stages/base.py).
+Under DDP with `split_epoch_over_ranks` (the default) `batches_per_epoch` counts one device's batches: each of the
+N ranks draws ceil(batches_per_epoch / N) batches per epoch, so an epoch covers the same number of samples at any
+world size, in N times fewer steps; without it each rank draws batches_per_epoch, so epochs, validation and
+checkpoints fall on the same global steps at any N (N times the samples). The stages scale the learning rate for
+the N-times larger global batch by their optim.lr_scaling rule (stages/base.py).
 """
 
 from __future__ import annotations
@@ -53,7 +55,10 @@ class EgoPoseDataModule(L.LightningDataModule):
             heatmap side follows from it (heatmaps.heatmap_size_for: 368 -> 47).
         sigma: heatmap Gaussian sigma in heatmap pixels.
         batches_per_epoch: training batches per epoch on one device; under DDP each of N ranks draws
-            ceil(batches_per_epoch / N) (rank_batches_per_epoch).
+            ceil(batches_per_epoch / N) (rank_batches_per_epoch), or batches_per_epoch without
+            split_epoch_over_ranks.
+        split_epoch_over_ranks: True (default): an epoch holds the same samples at any world size; False: the
+            same steps (the schedule in global steps does not shrink with N).
         pose_only: no images; `input_heatmaps` rendered from 2D with `corruption`, or the stored
             heatmaps.npy of a source with lifter_input "stored".
         augment / corruption: probabilities and ranges of each part.
@@ -75,7 +80,7 @@ class EgoPoseDataModule(L.LightningDataModule):
                  augment: AugmentConfig = AugmentConfig(), corruption: CorruptionConfig = CorruptionConfig(),
                  shuffle_buffer: int = 1000, seed: int = 0, eval_batch_size: int | None = None,
                  pin_memory: bool | None = None, open_shards: int = 16,
-                 augment_on: Literal["host", "device"] = "host"):
+                 augment_on: Literal["host", "device"] = "host", split_epoch_over_ranks: bool = True):
         super().__init__()
         if augment_on not in ("host", "device"):
             raise InputError(f"data.augment_on must be 'host' or 'device', got {augment_on!r}")
@@ -90,6 +95,7 @@ class EgoPoseDataModule(L.LightningDataModule):
         self.eval_batch_size = eval_batch_size or batch_size
         self.codec = HeatmapCodec(image_size, sigma)
         self.batches_per_epoch, self.pose_only = batches_per_epoch, pose_only
+        self.split_epoch_over_ranks = split_epoch_over_ranks
         self.augment, self.corruption = augment, corruption
         self.shuffle_buffer, self.seed, self.pin_memory = shuffle_buffer, seed, pin_memory
         self.open_shards = open_shards
@@ -148,8 +154,10 @@ class EgoPoseDataModule(L.LightningDataModule):
 
     @property
     def rank_batches_per_epoch(self) -> int:
-        """Training batches per epoch on this rank: ceil(batches_per_epoch / world size)."""
-        return math.ceil(self.batches_per_epoch / dist_info()[1])
+        """Training batches per epoch on this rank: ceil(batches_per_epoch / world size), or batches_per_epoch
+        without split_epoch_over_ranks."""
+        ranks = dist_info()[1] if self.split_epoch_over_ranks else 1
+        return math.ceil(self.batches_per_epoch / ranks)
 
     @property
     def skipped(self) -> dict[str, int]:

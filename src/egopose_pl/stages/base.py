@@ -28,6 +28,7 @@ from typing import Any, Literal
 
 import lightning as L
 import torch
+from lightning.pytorch.utilities import rank_zero_info
 
 from ..data.batch import normalise_images
 from ..data.device_augment import finish_batch
@@ -55,6 +56,15 @@ class OptimConfig:
     step_size: int = 1
     gamma: float = 0.1
     warmup_steps: int = 0
+    lr_scaling: Literal["none", "linear", "sqrt"] = "sqrt"
+
+
+def lr_scale(rule: str, world_size: int) -> float:
+    """The learning-rate multiplier of `world_size` ranks under OptimConfig.lr_scaling `rule`."""
+    scales = {"none": 1.0, "linear": float(world_size), "sqrt": math.sqrt(world_size)}
+    if rule not in scales:
+        raise ValueError(f"optim.lr_scaling must be 'none', 'linear' or 'sqrt', got {rule!r}")
+    return scales[rule]
 
 
 @dataclass
@@ -194,10 +204,12 @@ class EgoPoseStage(L.LightningModule):
         return [{"params": [p for p in self.parameters() if p.requires_grad]}]
 
     def configure_optimizers(self):
-        """Adam(lr x sqrt(world size) x each group's lr_scale, weight_decay) over parameter_groups(), with the
-        scheduler OptimConfig names."""
-        o = self.optim
-        lr = o.lr * math.sqrt(self.world_size)
+        """Adam(lr x lr_scale(lr_scaling, world size) x each group's lr_scale, weight_decay) over
+        parameter_groups(), with the scheduler OptimConfig names."""
+        o, n = self.optim, self.world_size
+        lr = o.lr * lr_scale(o.lr_scaling, n)
+        if n > 1:
+            rank_zero_info(f"egopose: lr {o.lr:g} x {lr / o.lr:.4g} ({o.lr_scaling} rule, {n} ranks) = {lr:.4g}")
         groups = [{"params": g["params"], "lr": lr * g.get("lr_scale", 1.0)} for g in self.parameter_groups()]
         opt = torch.optim.Adam(groups, lr=lr, weight_decay=o.weight_decay)
         if o.warmup_steps < 0:
