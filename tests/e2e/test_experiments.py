@@ -126,6 +126,34 @@ def test_same_size_refuses_to_resume_another_size(tmp_path):
         same_size(tmp_path / "x", {"steps": 1, "subjects": 3, "width": 4})
 
 
+def test_one_experiment_at_a_time_in_a_folder(tmp_path):
+    """A second experiment on a folder that another one holds stops at once with one line naming the holder (two
+    would train the same runs together, each overwriting the other's checkpoints); the lock goes with its process,
+    SIGKILL included."""
+    import subprocess
+    import sys
+
+    out = tmp_path / "mixing"
+    holder = subprocess.Popen([sys.executable, "-c", "import sys, time; from pathlib import Path; "
+                               "from egopose_pl.experiments.runner import claim_folder; "
+                               f"claim_folder(Path({str(out)!r})); print('held', flush=True); time.sleep(600)"],
+                              stdout=subprocess.PIPE, text=True)
+    try:
+        assert holder.stdout.readline().strip() == "held"
+        second = egopose("experiment", "mixing", "--quick", "--out", str(out), cwd=tmp_path)
+        assert second.returncode == 2
+        assert second.stderr.strip().splitlines()[-1] == (
+            f"egopose experiment mixing: {out} is in use by another experiment (pid {holder.pid}, {out / '.lock'}): "
+            "wait for it to end or pass another --out")
+    finally:
+        holder.kill()
+        holder.wait()
+    from egopose_pl.experiments.runner import claim_folder
+
+    claim_folder(out)  # free again once the holder is gone
+    assert (out / ".lock").read_text() == str(__import__("os").getpid())
+
+
 def test_run_log_keeps_each_runs_seconds_across_resumes(tmp_path, capsys):
     from egopose_pl.experiments.runner import RunLog
 

@@ -4,7 +4,9 @@ refuses to mix runs of two sizes (same_size), and generated data sets. See docs/
 
 from __future__ import annotations
 
+import fcntl
 import json
+import os
 import signal
 import subprocess
 import sys
@@ -134,10 +136,38 @@ class RunLog:
                 f"{invocation_seconds / 60:.1f} min with data generation")
 
 
+_HELD: dict[Path, object] = {}  # folder -> its open, locked .lock file: held until the process ends
+
+
+def claim_folder(out: Path) -> None:
+    """Hold `out`/.lock (flock, released by the kernel when this process ends, SIGKILL included), or InputError
+    naming the process that holds it: two experiments in one folder would train the same runs at once, each
+    writing over the other's checkpoints and logs."""
+    out = out.resolve()
+    if out in _HELD:
+        return
+    out.mkdir(parents=True, exist_ok=True)
+    lock = open(out / ".lock", "a+")  # kept open: the lock lives as long as the file
+    try:
+        fcntl.flock(lock, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except BlockingIOError:
+        lock.seek(0)
+        holder = lock.read().strip() or "?"
+        lock.close()
+        raise InputError(f"{out} is in use by another experiment (pid {holder}, {out / '.lock'}): wait for it to end "
+                         "or pass another --out") from None
+    lock.seek(0)
+    lock.truncate()
+    lock.write(str(os.getpid()))
+    lock.flush()
+    _HELD[out] = lock
+
+
 def same_size(out: Path, size: dict) -> None:
-    """Record the experiment's `size` (its options but the seeds: more seeds only add runs) in
-    `out`/experiment.json, or, resuming, refuse a different one: a rerun skips finished runs by folder, so runs of
-    two sizes would otherwise be reported together."""
+    """Claim `out` (claim_folder), then record the experiment's `size` (its options but the seeds: more seeds only
+    add runs) in `out`/experiment.json, or, resuming, refuse a different one: a rerun skips finished runs by
+    folder, so runs of two sizes would otherwise be reported together."""
+    claim_folder(out)
     path = out / "experiment.json"
     if path.exists():
         before = read_json(path, dict)
