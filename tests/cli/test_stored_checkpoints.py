@@ -44,4 +44,6 @@ def test_a_run_resumes_from_the_stored_lifter_checkpoint(shards, tmp_path):
     resumed, before = load_checkpoint(run / "checkpoints" / "last.ckpt"), load_checkpoint(stored)
     assert resumed["epoch"] == 1 and resumed["global_step"] == before["global_step"] + 1
     assert resumed["callbacks"].keys() == before["callbacks"].keys()  # the checkpoint callbacks' state carried on
-    assert resumed["hyper_parameters"] == before["hyper_parameters"]
+    # its init arguments carried on; fields added since take their defaults (the behaviour of the time: sqrt)
+    saved = before["hyper_parameters"]
+    assert resumed["hyper_parameters"] == {**saved, "optim": {**saved["optim"], "lr_scaling": "sqrt", "fused": None}}

@@ -108,7 +108,7 @@ def test_data_check_over_urls_equals_local(shards, scheme, capsys):
 @pytest.mark.parametrize("scheme", ["pipe", "http"])
 def test_a_failing_url_is_named(shards, scheme, capsys):
     missing = {"pipe": f"pipe:cat {shards['root']}/val/nope.tar", "http": f"{shards['http']}/val/nope.tar"}[scheme]
-    status = {"pipe": missing.removeprefix("pipe:"), "http": "curl"}[scheme]
+    status = {"pipe": missing.removeprefix("pipe:"), "http": "curl .*"}[scheme]
     failed = f"{missing}: sample '<start>': damaged tar: .*\\({status} exited with status"
     with pytest.raises(SampleError, match=failed):
         list(iter_raw_samples(missing))
@@ -216,6 +216,37 @@ class _StallingHandler(http.server.BaseHTTPRequestHandler):
 
     def log_message(self, *args):
         pass
+
+
+class _UnavailableHandler(http.server.BaseHTTPRequestHandler):
+    requests = 0
+
+    def do_GET(self):
+        type(self).requests += 1
+        self.send_error(503)
+
+    def log_message(self, *args):
+        pass
+
+
+def test_an_unavailable_http_server_is_named_after_a_few_retries(capsys):
+    """A 503 on every request: curl retries HTTP_RETRIES times, 2 s apart (webdataset's own command: 30 times, a
+    minute), then the shard is damaged, naming the URL and curl's status, and curl's reason is on stderr."""
+    from egopose_pl.data.shards import HTTP_RETRIES
+
+    server = http.server.ThreadingHTTPServer(("127.0.0.1", 0), _UnavailableHandler)
+    server.daemon_threads = True
+    threading.Thread(target=server.serve_forever, daemon=True).start()
+    url = f"http://127.0.0.1:{server.server_address[1]}/train/train-000000.tar"
+    try:
+        start = time.monotonic()
+        with pytest.raises(SampleError, match=f"{url}: sample '<start>': damaged tar: .*curl .* exited with status 22"):
+            list(iter_raw_samples(url))
+        assert time.monotonic() - start < 2 * HTTP_RETRIES + 10
+        assert _UnavailableHandler.requests == 1 + HTTP_RETRIES
+    finally:
+        server.shutdown()
+        server.server_close()
 
 
 def test_an_http_index_that_stalls_is_given_up(monkeypatch):

@@ -52,3 +52,21 @@ def test_the_lr_follows_the_rule(rule, monkeypatch):
 def test_an_unknown_rule_is_named():
     with pytest.raises(ValueError, match="optim.lr_scaling must be 'none', 'linear' or 'sqrt', got 'cubic'"):
         lr_scale("cubic", 2)
+
+
+@pytest.mark.parametrize("fused", [None, True, False])
+def test_fused_adam_is_an_option_and_steps(fused):
+    """optim.fused: None is on only on CUDA (off here); True runs torch's fused Adam, on the CPU too."""
+    import torch
+
+    from helpers.stage_batches import make_batch
+
+    stage = LiftingStage(image_size=64, lifter=LifterConfig(hidden=16), optim=OptimConfig(fused=fused))
+    optimiser = stage.configure_optimizers()
+    assert bool(optimiser.defaults["fused"]) is bool(fused)
+    before = [p.detach().clone() for p in stage.parameters()]
+    batch = make_batch(2)
+    loss, _ = stage.loss(batch, stage(batch))
+    loss.backward()
+    optimiser.step()
+    assert any(not torch.equal(a, b) for a, b in zip(before, stage.parameters()))

@@ -10,6 +10,7 @@ import json
 import os
 import re
 import select
+import shlex
 import signal
 import subprocess
 import sys
@@ -103,13 +104,21 @@ _MAX_INDEX_BYTES = 1 << 26
 INDEX_TIMEOUT = 30.0  # s: an index fetch that has not finished by then is given up (the samples are counted instead)
 
 
+HTTP_RETRIES = 3  # curl's retries of a transient http error (503, 429, ...), 2 s apart; webdataset's own curl
+# command retries 30 times, a minute of silence per URL
+
+
 def open_shard(shard: str) -> BinaryIO:
     """A binary stream of a shard: a local file opened directly, a URL through webdataset's gopen (a
-    `webdataset.gopen.Pipe` for pipe: and curl URLs). Raises OSError / ValueError when it cannot open."""
+    `webdataset.gopen.Pipe` for pipe: and http(s) URLs: curl with HTTP_RETRIES retries, its error on stderr).
+    Raises OSError / ValueError when it cannot open."""
     if not is_url(shard):
         return open(shard, "rb")
     from webdataset.gopen import gopen
 
+    if urlparse(shard).scheme in ("http", "https"):
+        shard = "pipe:" + shlex.join(["curl", "--connect-timeout", "30", "--retry", str(HTTP_RETRIES),
+                                      "--retry-delay", "2", "-f", "-s", "-S", "-L", shard])
     return gopen(shard, "rb", bufsize=1 << 20)
 
 

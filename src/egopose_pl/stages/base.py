@@ -57,6 +57,7 @@ class OptimConfig:
     gamma: float = 0.1
     warmup_steps: int = 0
     lr_scaling: Literal["none", "linear", "sqrt"] = "sqrt"
+    fused: bool | None = None
 
 
 def lr_scale(rule: str, world_size: int) -> float:
@@ -211,7 +212,8 @@ class EgoPoseStage(L.LightningModule):
         if n > 1:
             rank_zero_info(f"egopose: lr {o.lr:g} x {lr / o.lr:.4g} ({o.lr_scaling} rule, {n} ranks) = {lr:.4g}")
         groups = [{"params": g["params"], "lr": lr * g.get("lr_scale", 1.0)} for g in self.parameter_groups()]
-        opt = torch.optim.Adam(groups, lr=lr, weight_decay=o.weight_decay)
+        fused = self.device.type == "cuda" if o.fused is None else o.fused
+        opt = torch.optim.Adam(groups, lr=lr, weight_decay=o.weight_decay, fused=fused)
         if o.warmup_steps < 0:
             raise ValueError(f"warmup_steps must be >= 0, got {o.warmup_steps}")
         if o.scheduler == "none" and o.warmup_steps == 0:
