@@ -154,6 +154,23 @@ def test_one_experiment_at_a_time_in_a_folder(tmp_path):
     assert (out / ".lock").read_text() == str(__import__("os").getpid())
 
 
+@pytest.mark.parametrize("content", ["{\"mpjpe_mm\": 5.0, \"upper", "[1, 2]", "{\"loss\": 1.0}"],
+                         ids=["truncated", "a list", "no metric"])
+def test_a_cached_step_whose_results_are_damaged_runs_again(content, tmp_path, capsys):
+    """An arm's results.json that is cut short or of another shape is no finished step: it runs again, said in one
+    line naming the file (a resumed experiment must not stop on it with a traceback, nor report it)."""
+    from egopose_pl.experiments.runner import cached
+
+    root = tmp_path / "arm"
+    root.mkdir()
+    (root / "results.json").write_text(content)
+    fresh = {"mpjpe_mm": 1.0, "upper_mm": 1.0, "lower_mm": 1.0, "samples": 2}
+    assert cached(root, lambda: fresh) == fresh
+    assert f"{root / 'results.json'}: not a finished run's results (" in capsys.readouterr().out
+    (root / "results.json").write_text(json.dumps(fresh))
+    assert cached(root, lambda: pytest.fail("a finished step ran again"))["mpjpe_mm"] == 1.0
+
+
 def test_run_log_keeps_each_runs_seconds_across_resumes(tmp_path, capsys):
     from egopose_pl.experiments.runner import RunLog
 

@@ -82,9 +82,12 @@ def cached(root: Path, run, *args) -> dict:
     done = root / "results.json"
     if done.exists():
         try:
-            return json.loads(done.read_text())
-        except json.JSONDecodeError as e:  # a run killed while writing it: that step is not finished
-            print(f"{done}: unreadable ({e}), running the step again", flush=True)
+            results = json.loads(done.read_text())
+            if not isinstance(results, dict):
+                raise ValueError(f"a JSON {type(results).__name__}, not an object")
+            return normalize_results(results)
+        except ValueError as e:  # unparsable (a run killed while writing it) or not a run's results: not finished
+            print(f"{done}: not a finished run's results ({e}), running the step again", flush=True)
     return run(*args)
 
 
