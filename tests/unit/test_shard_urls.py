@@ -218,6 +218,20 @@ class _StallingHandler(http.server.BaseHTTPRequestHandler):
         pass
 
 
+def test_fewer_url_evaluation_shards_than_readers_is_refused_with_the_fix(shards):
+    """2 val shards over http read by 4 workers: each would download both; refused, naming the counts and the fix
+    (local shards only warn: reading a local file twice costs no download)."""
+    for scheme, workers in (("http", 4), ("pipe", 3)):
+        dm = _datamodule(shards, scheme, num_workers=workers)
+        with pytest.raises(InputError, match=f"2 evaluation shards \\(2 of them URLs\\) over 1 rank\\(s\\) x {workers} "
+                           f"worker\\(s\\) = {workers} readers: every reader would download every shard; write the "
+                           f"set as a multiple of {workers} shards, or give --data.num_workers 2 \\(or fewer\\)"):
+            dm.val_dataloader()
+    with pytest.warns(UserWarning, match="fewer shards than readers"):
+        _datamodule(shards, "local", num_workers=4).val_dataloader()
+    _datamodule(shards, "http", num_workers=2).val_dataloader()  # 2 readers, 2 shards: fine
+
+
 class _UnavailableHandler(http.server.BaseHTTPRequestHandler):
     requests = 0
 

@@ -35,6 +35,7 @@ from .augment import AugmentConfig
 from .batching import SampleTransform
 from .corruption import CorruptionConfig
 from .heatmaps import DEFAULT_SIGMA, HeatmapCodec
+from .shards import is_url
 from .sources import SourceConfig, run_views, source_urls
 from .streams import MixedTrainStream, OrderedSamples, TrainLoader, dist_info
 
@@ -193,9 +194,17 @@ class EgoPoseDataModule(L.LightningDataModule):
         return self._train_loader
 
     def _eval_loader(self, sources: list[SourceConfig]) -> DataLoader:
-        """A warning when the shards do not split evenly over the ranks x workers that read them."""
+        """A warning when the shards do not split evenly over the ranks x workers that read them; an InputError
+        when there are fewer URL shards than readers (every reader would download every shard, each epoch)."""
         dataset = self.eval_dataset(sources)
         shards, readers = len(dataset.shards), dataset.world_size * max(1, self.num_workers)
+        remote = sum(is_url(url) for _, _, url in dataset.shards)
+        if remote and shards < readers:
+            raise InputError(f"{shards} evaluation shards ({remote} of them URLs) over {dataset.world_size} rank(s) x "
+                             f"{max(1, self.num_workers)} worker(s) = {readers} readers: every reader would download "
+                             f"every shard; write the set as a multiple of {readers} shards" +
+                             (f", or give --data.num_workers {shards // dataset.world_size} (or fewer)"
+                              if shards >= dataset.world_size else ""))
         if shards % readers:
             why = ("fewer shards than readers: every reader reads every shard's bytes" if shards < readers
                    else "some readers get one shard more than others")
