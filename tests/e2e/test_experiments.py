@@ -202,14 +202,15 @@ def test_cached_reads_a_finished_step_and_reruns_an_unreadable_one(tmp_path, cap
     from egopose_pl.experiments.runner import cached
 
     def run(value):
-        (tmp_path / "results.json").write_text(json.dumps({"mpjpe_mm": value}))
-        return {"mpjpe_mm": value}
+        results = {"mpjpe_mm": value, "upper_mm": value, "lower_mm": value, "samples": 2}
+        (tmp_path / "results.json").write_text(json.dumps(results))
+        return results
 
-    assert cached(tmp_path, run, 1.0) == {"mpjpe_mm": 1.0}
-    assert cached(tmp_path, run, 2.0) == {"mpjpe_mm": 1.0}  # finished: not run again
+    assert cached(tmp_path, run, 1.0)["mpjpe_mm"] == 1.0
+    assert cached(tmp_path, run, 2.0)["mpjpe_mm"] == 1.0  # finished: not run again
     (tmp_path / "results.json").write_text('{"mpjpe_mm": 1')  # truncated by a kill
-    assert cached(tmp_path, run, 3.0) == {"mpjpe_mm": 3.0}
-    assert f"{tmp_path / 'results.json'}: unreadable" in capsys.readouterr().out
+    assert cached(tmp_path, run, 3.0)["mpjpe_mm"] == 3.0
+    assert f"{tmp_path / 'results.json'}: not a finished run's results" in capsys.readouterr().out
 
 
 def test_demo_command_defaults_are_the_demo_functions():
