@@ -371,6 +371,36 @@ def test_a_stopped_fit_exits_non_zero_with_its_checkpoint(pose_shards, tmp_path,
     one_line_error(err, f"egopose: stopped by {name}")
 
 
+@pytest.mark.slow
+@pytest.mark.parametrize("command", ["data check", "evaluate"])
+def test_sigterm_ends_a_command_stalled_on_a_stream_at_once(command, tmp_path):
+    """`data check` and `evaluate` waiting on a `pipe:` that sends nothing (STREAM_TIMEOUT is minutes away) end
+    within seconds of SIGTERM with 143 (as a shell reports a process ended by SIGTERM). (The `pipe:` command itself
+    outlives them, orphaned: the finally below ends it; not yet fixed.)"""
+    from helpers.stored import stored_checkpoint
+
+    args = {"data check": ["data", "check", "pipe:sleep 120"],
+            "evaluate": ["evaluate", str(stored_checkpoint("lifting", tmp_path)), "pipe:sleep 120", "--out",
+                         str(tmp_path / "out")]}[command]
+    env = {**os.environ, "PYTHONWARNINGS": "ignore", "OMP_NUM_THREADS": "1"}
+    proc = subprocess.Popen([sys.executable, "-m", "egopose_pl", *args], cwd=tmp_path, env=env,
+                            stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True, start_new_session=True)
+    try:
+        time.sleep(8)  # imports done, the read waiting on the stalled command
+        assert proc.poll() is None, proc.stderr.read()[-2000:]
+        start = time.monotonic()
+        proc.send_signal(signal.SIGTERM)
+        proc.wait(timeout=20)
+        assert time.monotonic() - start < 5
+    finally:
+        try:
+            os.killpg(proc.pid, signal.SIGKILL)  # the command and the pipe's shell and `sleep`
+        except ProcessLookupError:
+            pass
+        proc.wait()
+    assert proc.returncode in (-signal.SIGTERM, 128 + signal.SIGTERM)
+
+
 def evil_checkpoint(path: Path, marker: Path) -> Path:
     class Evil:
         def __reduce__(self):
