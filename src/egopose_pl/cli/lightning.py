@@ -158,7 +158,10 @@ class EgoPoseCLI(LightningCLI):
         config = self.config[subcommand]
         root = config.get("trainer", {}).get("default_root_dir") or DEFAULT_ROOT
         if subcommand == "fit" and config.get("ckpt_path") is None:
-            config["ckpt_path"] = resume_point(root) if under_slurm() else warn_if_overwriting(root)
+            if under_slurm():
+                config["ckpt_path"] = resume_point(root)
+            else:
+                warn_if_overwriting(root)
         path, model = config.get("ckpt_path"), config.get("model")
         if not (path and Path(path).is_file()):
             return
@@ -174,7 +177,7 @@ class EgoPoseCLI(LightningCLI):
 
 def warn_if_overwriting(root: str | Path) -> None:
     """A `fit` without --ckpt_path outside SLURM starts from the beginning: say so when `root` already holds a
-    checkpoint it will overwrite. Returns None (the --ckpt_path it leaves)."""
+    checkpoint it will overwrite."""
     found = newest_checkpoint(root)
     if found is not None and os.environ.get("LOCAL_RANK", "0") == "0" and os.environ.get("RANK", "0") == "0":
         print(f"egopose: {root} holds {found[0]} (step {found[1]}): this fit starts from the beginning and "
@@ -193,8 +196,7 @@ def run_lightning_cli(argv: list[str]) -> EgoPoseCLI:
         print(f"egopose: {e}", file=sys.stderr)
         sys.exit(e.exit_code)
     except SIGTERMException:  # Lightning stops at the next step and would exit 0: a scheduler must see it stopped
-        print("egopose: stopped by SIGTERM after saving checkpoints/last.ckpt (resume with --ckpt_path last)",
-              file=sys.stderr)
+        print("egopose: stopped by SIGTERM (resume with --ckpt_path last)", file=sys.stderr)
         sys.exit(128 + signal.SIGTERM)
     except SystemExit as e:  # Lightning ends a run stopped by Ctrl-C / SIGINT with exit(1): say so, exit 130
         if e.code == 1 and isinstance(e.__context__, KeyboardInterrupt):
