@@ -39,6 +39,7 @@ from egopose_pl.stages import HeatmapStage, LiftingStage
 from egopose_pl.training.checkpoints import load_checkpoint
 
 from helpers.cli import egopose, lifting_args
+from helpers.processes import live_members
 from helpers.stage_batches import loader, make_batch
 from helpers.tars import write_tar
 
@@ -372,33 +373,51 @@ def test_a_stopped_fit_exits_non_zero_with_its_checkpoint(pose_shards, tmp_path,
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("command", ["data check", "evaluate"])
+@pytest.mark.parametrize("command", ["data check", "evaluate", "heatmaps", "test"])
 def test_sigterm_ends_a_command_stalled_on_a_stream_at_once(command, tmp_path):
-    """`data check` and `evaluate` waiting on a `pipe:` that sends nothing (STREAM_TIMEOUT is minutes away) end
-    within seconds of SIGTERM with 143 (as a shell reports a process ended by SIGTERM). (The `pipe:` command itself
-    outlives them, orphaned: the finally below ends it; not yet fixed.)"""
+    """Commands that train nothing, waiting on a `pipe:` that sends nothing (STREAM_TIMEOUT is minutes away), end
+    within seconds of SIGTERM with one line and 143 (evaluate and test inside Lightning's test loop, whose own
+    handler only flags SIGTERM for the next step), and the `pipe:` command's shell and `sleep` end with them
+    (before, they lived on, orphaned)."""
     from helpers.stored import stored_checkpoint
 
-    args = {"data check": ["data", "check", "pipe:sleep 120"],
-            "evaluate": ["evaluate", str(stored_checkpoint("lifting", tmp_path)), "pipe:sleep 120", "--out",
-                         str(tmp_path / "out")]}[command]
+    group_file = tmp_path / "group"
+    stalled = f"pipe:echo $$ > {group_file}; sleep 120"
+    args = {"data check": ["data", "check", stalled],
+            "evaluate": ["evaluate", str(stored_checkpoint("lifting", tmp_path)), stalled, "--out",
+                         str(tmp_path / "out")],
+            "heatmaps": ["heatmaps", str(stored_checkpoint("heatmap", tmp_path)), stalled, "--out",
+                         str(tmp_path / "out")],
+            "test": ["test", *lifting_args(tmp_path, tmp_path / "run"), "--ckpt_path",
+                     str(stored_checkpoint("lifting", tmp_path)),
+                     "--data.test_sources", json.dumps([{"name": "stalled", "shards": [stalled]}])]}[command]
     env = {**os.environ, "PYTHONWARNINGS": "ignore", "OMP_NUM_THREADS": "1"}
     proc = subprocess.Popen([sys.executable, "-m", "egopose_pl", *args], cwd=tmp_path, env=env,
                             stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True, start_new_session=True)
     try:
-        time.sleep(8)  # imports done, the read waiting on the stalled command
+        deadline = time.monotonic() + 60
+        while not (group_file.exists() and group_file.read_text().strip()) and time.monotonic() < deadline:
+            time.sleep(0.1)  # imports done, the read waiting on the stalled command
         assert proc.poll() is None, proc.stderr.read()[-2000:]
+        group = int(group_file.read_text())
+        assert live_members(group=group)
         start = time.monotonic()
         proc.send_signal(signal.SIGTERM)
-        proc.wait(timeout=20)
-        assert time.monotonic() - start < 5
+        proc.wait(timeout=60)
+        assert time.monotonic() - start < 30  # seconds of teardown on a loaded machine; STREAM_TIMEOUT is 120
+        deadline = time.monotonic() + 10
+        while live_members(group=group) and time.monotonic() < deadline:
+            time.sleep(0.1)
+        assert live_members(group=group) == []
     finally:
         try:
-            os.killpg(proc.pid, signal.SIGKILL)  # the command and the pipe's shell and `sleep`
+            os.killpg(proc.pid, signal.SIGKILL)
         except ProcessLookupError:
             pass
         proc.wait()
-    assert proc.returncode in (-signal.SIGTERM, 128 + signal.SIGTERM)
+    err = proc.stderr.read()
+    assert proc.returncode == 128 + signal.SIGTERM and "Traceback" not in err
+    assert "egopose: stopped by SIGTERM\n" in err  # (data check's progress bar closes after it)
 
 
 def evil_checkpoint(path: Path, marker: Path) -> Path:
@@ -477,19 +496,6 @@ def test_recipes_report_bad_input_in_one_line_naming_the_file(coco_files, tmp_pa
 
 
 # -- row 12: a recipe killed with SIGKILL: no orphaned workers, the rerun succeeds ------------------------------
-def session_alive(sid: int) -> list[int]:
-    """Live (not zombie) processes of session `sid`."""
-    alive = []
-    for stat in Path("/proc").glob("[0-9]*/stat"):
-        try:
-            fields = stat.read_text().rsplit(")", 1)[1].split()
-        except OSError:
-            continue
-        if int(fields[3]) == sid and fields[0] != "Z":
-            alive.append(int(stat.parent.name))
-    return alive
-
-
 @pytest.mark.serial  # signals, process groups
 @pytest.mark.skipif(not sys.platform.startswith("linux"), reason="workers follow their parent through prctl")
 @pytest.mark.parametrize("victim", ["recipe", "worker"])
@@ -502,7 +508,7 @@ def test_recipe_killed_leaves_no_worker_and_a_rerun_succeeds(tmp_path, capsys, v
     while time.time() < deadline and proc.poll() is None and not list(out.glob("*.tar*")):
         time.sleep(0.02)
     assert proc.poll() is None, "finished before it could be killed"
-    workers = [pid for pid in session_alive(proc.pid) if pid != proc.pid]
+    workers = [pid for pid in live_members(session=proc.pid) if pid != proc.pid]
     assert len(workers) >= 2  # the recipe's two workers
     os.kill(proc.pid if victim == "recipe" else workers[0], signal.SIGKILL)
     err = proc.communicate(timeout=60)[1]
@@ -510,9 +516,9 @@ def test_recipe_killed_leaves_no_worker_and_a_rerun_succeeds(tmp_path, capsys, v
         assert proc.returncode == 2
         one_line_error(err, "synthetic.py: error: ", rf"{out}: a recipe worker died")
     deadline = time.time() + 10
-    while session_alive(proc.pid) and time.time() < deadline:
+    while live_members(session=proc.pid) and time.time() < deadline:
         time.sleep(0.05)
-    assert session_alive(proc.pid) == []
+    assert live_members(session=proc.pid) == []
     rerun = subprocess.run(cmd, capture_output=True, text=True, timeout=300)
     assert rerun.returncode == 0, rerun.stderr[-3000:]
     assert sum(json.loads((out / "index.json").read_text())["shards"].values()) == 240
@@ -538,14 +544,14 @@ def test_loader_workers_die_with_a_killed_trainer(shards, tmp_path):
     cmd = [sys.executable, "-c", LOADER_SCRIPT, str(shards / "synthetic" / "train-*.tar")]
     proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True, start_new_session=True)
     assert proc.stdout.readline() == "batch\n"  # the workers are up and loading
-    workers = [pid for pid in session_alive(proc.pid) if pid != proc.pid]
+    workers = [pid for pid in live_members(session=proc.pid) if pid != proc.pid]
     assert len(workers) >= 2
     os.kill(proc.pid, signal.SIGKILL)
     proc.wait(timeout=30)
     deadline = time.time() + 2  # the kernel ends them at once; torch's own watchdog only polls every 5 s, when idle
-    while session_alive(proc.pid) and time.time() < deadline:
+    while live_members(session=proc.pid) and time.time() < deadline:
         time.sleep(0.05)
-    assert session_alive(proc.pid) == []
+    assert live_members(session=proc.pid) == []
 
 
 # -- row 13: a malformed index.json, an empty checkpoint, a bad sample in an evaluate worker -----------------

@@ -8,6 +8,8 @@ import http.server
 import io
 import json
 import re
+import subprocess
+import sys
 import tarfile
 import threading
 import time
@@ -21,6 +23,8 @@ from egopose_pl.data.datamodule import EgoPoseDataModule, SourceConfig
 from egopose_pl.data.sample import SampleError
 from egopose_pl.data.shards import expand_paths, index_location, indexed_counts, iter_raw_samples
 from egopose_pl.errors import InputError
+
+from helpers.processes import live_members
 
 SMALL = dict(batch_size=3, num_workers=0, image_size=64, batches_per_epoch=4, shuffle_buffer=4)
 
@@ -279,3 +283,31 @@ def test_an_http_index_that_stalls_is_given_up(monkeypatch):
     finally:
         server.shutdown()
         server.server_close()
+
+
+@pytest.mark.parametrize("reader", ["plain", "ignores SIGTERM"])
+def test_a_shard_command_ends_with_the_process_reading_it(reader, tmp_path):
+    """A process reading a `pipe:` shard is SIGKILLed while the command (a shell pipeline whose parts wait) sends
+    nothing: the command's whole process group ends within seconds (the kernel's parent-death signal to its shell,
+    whose trap ends the group), also when the reader ignores SIGTERM as DataLoader workers do. Before, the shell and
+    its children lived on, orphaned."""
+    group_file = tmp_path / "group"
+    ignore = "signal.signal(signal.SIGTERM, signal.SIG_IGN)" if reader != "plain" else ""
+    script = (f"import signal\n{ignore}\nfrom egopose_pl.data.shards import iter_raw_samples\n"
+              f"list(iter_raw_samples('pipe:echo $$ > {group_file}; sleep 120 | cat'))\n")
+    proc = subprocess.Popen([sys.executable, "-c", script])
+    try:
+        deadline = time.monotonic() + 30
+        while not (group_file.exists() and group_file.read_text().strip()) and time.monotonic() < deadline:
+            time.sleep(0.1)
+        group = int(group_file.read_text())
+        assert len(live_members(group=group)) >= 3  # the shell, sleep, cat
+        proc.kill()
+        proc.wait()
+        deadline = time.monotonic() + 10
+        while live_members(group=group) and time.monotonic() < deadline:
+            time.sleep(0.1)
+        assert live_members(group=group) == []
+    finally:
+        proc.kill()
+        proc.wait()

@@ -10,6 +10,7 @@ import sys
 
 from ..configs import expand_config_names
 from ..errors import InputError
+from ..processes import stop_at_sigterm
 
 
 def _lazy(target: str):
@@ -81,6 +82,11 @@ def quiet_known_noise() -> None:
     logging.getLogger("lightning.pytorch.utilities.rank_zero").addFilter(lambda r: "litlogger" not in r.getMessage())
 
 
+# Commands that train keep SIGTERM for a clean stop at a step boundary (Lightning's handler, the experiments' own);
+# every other command holds nothing worth a wait and ends at once (processes.stop_at_sigterm).
+STOP_AT_STEP = ("fit", "demo", "experiment")
+
+
 def main(argv: list[str] | None = None) -> None:
     """egopose ARGV (default sys.argv[1:]): a tool command runs and exits with its status, any other command goes to
     LightningCLI; no command: the usage on stderr, exit status 2; -h / --help: the usage on stdout, 0."""
@@ -89,6 +95,8 @@ def main(argv: list[str] | None = None) -> None:
     if not argv or argv[0] in ("-h", "--help"):
         print(usage(), file=sys.stdout if argv else sys.stderr)
         sys.exit(0 if argv else 2)
+    if argv[0] not in STOP_AT_STEP:
+        stop_at_sigterm()
     if argv[0] in TOOL_COMMANDS:
         sys.exit(TOOL_COMMANDS[argv[0]][0](argv[1:]))
     from .lightning import run_lightning_cli

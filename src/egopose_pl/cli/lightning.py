@@ -8,8 +8,9 @@
 - A missing shard pattern or checkpoint file, a wrong config key or a bad value, or bad input
   (errors.InputError: a bad sample, a source with no samples, an unreadable checkpoint or one of another
   stage) ends the command with one line on stderr (a config error adds a hint) and exit code 2. SIGTERM
-  stops at the next step, saves checkpoints/last.ckpt there (one process) and exits with 143, SIGINT (Ctrl-C)
-  with 130. Under SLURM (srun, not torchrun), SIGUSR1 (`#SBATCH --signal=SIGUSR1@90`) or SIGTERM (preemption)
+  stops a `fit` at the next step, saves checkpoints/last.ckpt there (one process) and exits with 143, SIGINT
+  (Ctrl-C) with 130; validate / test / predict end at once with 143 (processes.stop_at_sigterm).
+  Under SLURM (srun, not torchrun), SIGUSR1 (`#SBATCH --signal=SIGUSR1@90`) or SIGTERM (preemption)
   stops every rank at the same training step after an hpc checkpoint (and `scontrol requeue` for SIGUSR1;
   SlurmRequeue), and a `fit` with no --ckpt_path resumes from the run directory's newest checkpoint (hpc or
   last), so a requeued job goes on by itself. `fit` ends by printing where its checkpoints and logs are.

@@ -29,8 +29,8 @@ import lightning as L
 from lightning.pytorch.utilities import rank_zero_warn
 from torch.utils.data import DataLoader
 
+from .. import processes
 from ..errors import InputError
-from ..processes import end_with_parent
 from .augment import AugmentConfig
 from .batching import SampleTransform
 from .corruption import CorruptionConfig
@@ -246,8 +246,9 @@ def loader_worker_init(num_workers: int) -> Callable[[int], None] | None:
 
 def init_loader_worker(worker_id: int, parent: int) -> None:
     """Every DataLoader worker dies with the process that started it (`parent`, processes.end_with_parent) and
-    ignores SIGUSR1 and SIGTERM: SLURM signals every process of the job (time limit, preemption), the rank stops
-    at an agreed step after saving (training/slurm.py SlurmRequeue) and still needs its workers until then."""
-    end_with_parent(parent)
+    ignores SIGUSR1 and, in a command that trains, SIGTERM: SLURM signals every process of the job (time limit,
+    preemption), the rank stops at an agreed step after saving (training/slurm.py SlurmRequeue) and still needs its
+    workers until then. In a command that stops at SIGTERM at once (processes.stop_at_sigterm) they end with it."""
+    processes.end_with_parent(parent)
     signal.signal(signal.SIGUSR1, signal.SIG_IGN)
-    signal.signal(signal.SIGTERM, signal.SIG_IGN)
+    signal.signal(signal.SIGTERM, signal.SIG_DFL if processes.sigterm_ends_workers else signal.SIG_IGN)

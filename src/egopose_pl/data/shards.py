@@ -13,9 +13,9 @@ import select
 import shlex
 import signal
 import subprocess
-import sys
 import tarfile
 import time
+from functools import partial
 from pathlib import Path
 from typing import Any, BinaryIO, Iterable, Iterator, Sequence
 from urllib.parse import urlparse
@@ -23,6 +23,7 @@ from urllib.parse import urlparse
 import braceexpand
 
 from ..errors import InputError
+from ..processes import end_with_parent
 from .sample import SampleError
 from .tar import check_tail, tar_files
 
@@ -107,81 +108,125 @@ INDEX_TIMEOUT = 30.0  # s: an index fetch that has not finished by then is given
 HTTP_RETRIES = 3  # curl's retries of a transient http error (503, 429, ...), 2 s apart; webdataset's own curl
 # command retries 30 times, a minute of silence per URL
 
+STREAM_TIMEOUT = 120.0  # s without a byte from a pipe: or http stream: the shard is damaged (a stalled source)
 
-def open_shard(shard: str) -> BinaryIO:
-    """A binary stream of a shard: a local file opened directly, a URL through webdataset's gopen (a
-    `webdataset.gopen.Pipe` for pipe: and http(s) URLs: curl with HTTP_RETRIES retries, its error on stderr).
-    Raises OSError / ValueError when it cannot open."""
+# The shell that runs a shard's command: the command in the background, in the shell's own process group; SIGTERM
+# to the shell (sent by the kernel when the opener dies, `end_with_parent`) ends the whole group, so neither the
+# shell nor a child of it (`curl`, `aws`, the parts of a `cat ... | tee ...`) outlives the process reading it.
+_GROUP_GUARD = 'trap "trap - TERM; kill 0" TERM; eval "$1" & wait $!'
+
+
+def _start_command_child(parent: int) -> None:
+    """preexec_fn of a shard command: TERM when `parent` dies, and the signals a DataLoader worker ignores
+    (SIGTERM, SIGUSR1: inherited through exec, and an ignored signal cannot be trapped) back to their default."""
+    end_with_parent(parent, signal.SIGTERM)
+    signal.signal(signal.SIGTERM, signal.SIG_DFL)
+    signal.signal(signal.SIGUSR1, signal.SIG_DFL)
+
+
+class ShardCommand:
+    """A shell command's standard output, the stream of a `pipe:CMD` or http(s) shard (curl). The command runs in
+    its own process group, ended with it when the stream is abandoned (`kill`) and when the process that opened it
+    dies, whatever ended that process. `fileno` / `read` / `close` as a binary stream; `failure` tells how the
+    command ended."""
+
+    def __init__(self, command: str, quiet: bool = False):
+        self.command = command
+        self.proc = subprocess.Popen(["sh", "-c", _GROUP_GUARD, "sh", command], stdout=subprocess.PIPE,
+                                     stderr=subprocess.DEVNULL if quiet else None, start_new_session=True,
+                                     preexec_fn=partial(_start_command_child, os.getpid()))
+        self.stream = self.proc.stdout
+
+    def fileno(self) -> int:
+        return self.stream.fileno()
+
+    def read(self, size: int = -1) -> bytes:
+        return self.stream.read(size)
+
+    def failure(self, wait: float) -> str | None:
+        """'CMD exited with status N' when the command ended with an error within `wait` s, else None (it
+        succeeded or still runs)."""
+        try:
+            status = self.proc.wait(wait)
+        except subprocess.TimeoutExpired:
+            return None
+        return None if status == 0 else f"{self.command} exited with status {status}"
+
+    def kill(self) -> None:
+        """End the command's process group (it may still be writing) and close the stream."""
+        if self.proc.poll() is None:
+            try:
+                os.killpg(self.proc.pid, signal.SIGKILL)
+            except ProcessLookupError:
+                pass
+        self.proc.wait()
+        self.stream.close()
+
+    def close(self) -> None:
+        """Close the stream and wait for the command to end (at most STREAM_TIMEOUT s, then it is killed);
+        OSError naming the command when it ended with an error or did not end."""
+        self.stream.close()
+        failure = self.failure(STREAM_TIMEOUT)
+        if self.proc.poll() is None:
+            self.kill()
+            failure = f"{self.command} still ran {STREAM_TIMEOUT:g} s after its output ended"
+        if failure:
+            raise OSError(failure)
+
+
+def open_shard(shard: str, quiet: bool = False) -> BinaryIO | ShardCommand:
+    """A binary stream of a shard: a local file opened directly, a `pipe:` command or an http(s) URL as a
+    ShardCommand (curl with HTTP_RETRIES retries; its error on stderr unless `quiet`), any other URL through
+    webdataset's gopen. Raises OSError / ValueError when it cannot open."""
     if not is_url(shard):
         return open(shard, "rb")
+    if shard.startswith("pipe:"):
+        return ShardCommand(shard[5:], quiet)
+    if urlparse(shard).scheme in ("http", "https"):
+        return ShardCommand(shlex.join(["curl", "--connect-timeout", "30", "--retry", str(HTTP_RETRIES),
+                                        "--retry-delay", "2", "-f", "-s", "-S", "-L", shard]), quiet)
     from webdataset.gopen import gopen
 
-    if urlparse(shard).scheme in ("http", "https"):
-        shard = "pipe:" + shlex.join(["curl", "--connect-timeout", "30", "--retry", str(HTTP_RETRIES),
-                                      "--retry-delay", "2", "-f", "-s", "-S", "-L", shard])
     return gopen(shard, "rb", bufsize=1 << 20)
-
-
-def _pipe(stream):
-    """`stream` when it is a webdataset Pipe (a pipe: or curl URL's command), else None."""
-    gopen = sys.modules.get("webdataset.gopen")  # not imported: no stream can be one
-    return stream if gopen is not None and isinstance(stream, gopen.Pipe) else None
-
-
-def _command_failure(stream, wait: float) -> str | None:
-    """For a webdataset Pipe whose command ended with an error within `wait` seconds: 'CMD exited with
-    status N'; else None (not a command, it succeeded, or it still runs)."""
-    if _pipe(stream) is None:
-        return None
-    try:
-        status = stream.proc.wait(wait)
-    except subprocess.TimeoutExpired:
-        return None
-    if status in stream.ignore_status:
-        return None
-    args = stream.args[0][0]
-    return f"{args if isinstance(args, str) else args[0]} exited with status {status}"
 
 
 def _finish(stream) -> None:
     """Close a stream read to its end of archive; a command's output is drained first, so that its exit
     status is checked (OSError naming the command when it failed)."""
-    try:
-        while _pipe(stream) is not None and stream.read(1 << 16):
+    if isinstance(stream, ShardCommand):
+        while stream.read(1 << 16):
             pass
-        stream.close()
-    except OSError as e:
-        raise OSError(_command_failure(stream, 30) or str(e)) from None
+    stream.close()
 
 
 def _abandon(stream) -> None:
     """Close a stream not read to its end (a reader that stopped early, an error): a command still
     writing is killed instead of waited for, and its exit status not checked."""
-    if _pipe(stream) is not None:
-        stream.ignore_errors = True
-        if stream.proc.poll() is None:
-            stream.proc.kill()
+    if isinstance(stream, ShardCommand):
+        stream.kill()
+        return
     try:
         stream.close()
     except OSError:
         pass
 
 
-STREAM_TIMEOUT = 120.0  # s without a byte from a pipe: or http stream: the shard is damaged (a stalled source)
-
-
 class _TimedStream:
     """A command's output read straight from its file descriptor, each read waiting at most `timeout` s for the
-    next bytes (TimeoutError then: a stalled pipe or server would otherwise hang every reader silently)."""
+    next bytes and, with `total`, the whole stream at most `total` s (TimeoutError then: a stalled pipe or server
+    would otherwise hang every reader silently)."""
 
-    def __init__(self, stream, timeout: float):
+    def __init__(self, stream, timeout: float, total: float | None = None):
         self.fd, self.timeout = stream.fileno(), timeout
+        self.deadline = None if total is None else time.monotonic() + total
 
     def read(self, size: int = -1) -> bytes:
         parts, left = [], size
         while left != 0:
-            if not select.select([self.fd], [], [], self.timeout)[0]:
-                raise TimeoutError(f"no data for {self.timeout:g} s: a stalled stream")
+            wait = self.timeout if self.deadline is None else min(self.timeout, self.deadline - time.monotonic())
+            if wait <= 0 or not select.select([self.fd], [], [], wait)[0]:
+                raise TimeoutError(f"no data for {self.timeout:g} s: a stalled stream" if wait == self.timeout
+                                   else "not finished in time: a stalled stream")
             piece = os.read(self.fd, left if left > 0 else 1 << 20)
             if not piece:
                 break
@@ -206,9 +251,7 @@ def iter_raw_samples(shard: str) -> Iterator[dict[str, Any]]:
     stream = None
     try:
         stream = open_shard(shard)
-        reader = getattr(stream, "stream", stream)  # a Pipe's own pipe: its status is checked once, at the end
-        if _pipe(stream) is not None:
-            reader = _TimedStream(reader, STREAM_TIMEOUT)
+        reader = _TimedStream(stream, STREAM_TIMEOUT) if isinstance(stream, ShardCommand) else stream
         for member, data in tar_files(reader, _known_size(reader)):
             key, _, ext = os.path.basename(member).partition(".")
             if current and current["__key__"] != key:
@@ -221,7 +264,8 @@ def iter_raw_samples(shard: str) -> Iterator[dict[str, Any]]:
         stream, finished = None, stream
         _finish(finished)
     except (tarfile.TarError, EOFError, OSError, ValueError) as e:
-        failure = None if stream is None else _command_failure(stream, 2)  # a stream that ended: its command too
+        # a stream that ended: its command too, and how
+        failure = stream.failure(2) if isinstance(stream, ShardCommand) else None
         reason = failure if failure and isinstance(e, OSError) else f"{e} ({failure})" if failure else str(e)
         raise SampleError(shard, current.get("__key__", "<start>"), f"damaged tar: {reason}") from None
     finally:
@@ -252,12 +296,10 @@ def _fetch(location: str) -> bytes | None:
     INDEX_TIMEOUT s or sends more than the bound."""
     if not is_url(location):  # an unreadable local file is an OSError
         return Path(location).read_bytes() if os.path.exists(location) else None
-    if location.startswith("pipe:"):
-        return _command_output(location[5:], _MAX_INDEX_BYTES, INDEX_TIMEOUT)
     stream = None
     try:
-        stream = open_shard(location)
-        reader = _TimedStream(stream.stream, INDEX_TIMEOUT) if _pipe(stream) is not None else stream
+        stream = open_shard(location, quiet=True)
+        reader = _TimedStream(stream, INDEX_TIMEOUT, INDEX_TIMEOUT) if isinstance(stream, ShardCommand) else stream
         data = reader.read(_MAX_INDEX_BYTES + 1)
         if len(data) > _MAX_INDEX_BYTES:
             return None  # larger than any index: abandoned (killed), not drained
@@ -269,32 +311,6 @@ def _fetch(location: str) -> bytes | None:
     finally:
         if stream is not None:
             _abandon(stream)
-
-
-def _command_output(command: str, limit: int, timeout: float) -> bytes | None:
-    """stdout of a shell command; None when it fails, writes nothing or more than `limit` bytes, or has not
-    finished after `timeout` s (then it is killed, with its process group)."""
-    proc = subprocess.Popen(command, shell=True, stdout=subprocess.PIPE, stderr=subprocess.DEVNULL,
-                            start_new_session=True)
-    out, deadline = bytearray(), time.monotonic() + timeout
-    try:
-        while len(out) <= limit:
-            left = deadline - time.monotonic()
-            if left <= 0 or not select.select([proc.stdout], [], [], left)[0]:
-                return None  # stalled
-            piece = os.read(proc.stdout.fileno(), 1 << 16)
-            if not piece:
-                code = proc.wait(timeout=max(deadline - time.monotonic(), 0.0))
-                return bytes(out) if code == 0 and out else None
-            out += piece
-        return None  # larger than any index
-    except subprocess.TimeoutExpired:
-        return None
-    finally:
-        if proc.poll() is None:
-            os.killpg(proc.pid, signal.SIGKILL)
-            proc.wait()
-        proc.stdout.close()
 
 
 def indexed_counts(shards: Sequence[str]) -> dict[str, int | None]:

@@ -19,6 +19,7 @@ OPTIONS = {
     "pose_subjects": (int, "pose-only lifter subjects"),
     "pose_frames": (int, "frames per pose-only subject"),
     "heatmap_epochs": (int, "heatmap-stage epochs (x 50 steps) of the base arm, doubled in the others"),
+    "e2e_epochs": (int, "end-to-end epochs (x 25 steps) of the base arm, doubled in the others"),
     "image_size": (int, "model input side (px) of every run"),
 }
 QUICK = dict(seeds=2, subjects=3, subjects_2d=3, frames=4, pose_subjects=3, pose_frames=16, heatmap_epochs=1,
@@ -34,7 +35,7 @@ MIXING_ARMS = {
 
 
 def run(out: Path, seeds: int = 3, subjects: int = 10, subjects_2d: int = 8, frames: int = 100,
-           pose_subjects: int = 20, pose_frames: int = 1000, heatmap_epochs: int = 3, e2e_epochs: int = 4,
+           pose_subjects: int = 20, pose_frames: int = 1000, heatmap_epochs: int = 2, e2e_epochs: int = 2,
            image_size: int = 160, workers: int = 2, quiet: bool = True, extra: Sequence[str] = (),
            command: str | None = None) -> Path:
     """2D-only samples through the images, the paper's egocentric protocol on synthetic data. The training
