@@ -14,6 +14,7 @@ import tarfile
 import threading
 import time
 
+import fsspec
 import pytest
 import torch
 
@@ -52,11 +53,28 @@ def shards(make_fisheye_shards, tmp_path):
         thread.join()
 
 
+MEMORY = "memory:///egopose-tests"  # fsspec's in-process file system: an fsspec protocol with no backend to install
+
+
+@pytest.fixture(autouse=True)
+def _empty_memory_fs():
+    yield
+    fs = fsspec.filesystem("memory")
+    if fs.exists(MEMORY):
+        fs.rm(MEMORY, recursive=True)
+
+
 def _patterns(shards, scheme: str, split: str, n: int) -> str:
-    """The brace pattern of a split's shards: a local path, a `pipe:cat` command or an http URL."""
+    """The brace pattern of a split's shards: a local path, a `pipe:cat` command, an http URL, or an fsspec URL
+    (memory://: the split's folder copied there as it is now)."""
     names = f"{split}/{split}-{{000000..{n - 1:06d}}}.tar"
     root = shards["root"]
-    return {"local": f"{root}/{names}", "pipe": f"pipe:cat {root}/{names}", "http": f"{shards['http']}/{names}"}[scheme]
+    if scheme == "memory":
+        fs = fsspec.filesystem("memory")
+        for file in (root / split).iterdir():
+            fs.pipe(f"{MEMORY}/{split}/{file.name}", file.read_bytes())
+    return {"local": f"{root}/{names}", "pipe": f"pipe:cat {root}/{names}", "http": f"{shards['http']}/{names}",
+            "memory": f"{MEMORY}/{names}"}[scheme]
 
 
 def _datamodule(shards, scheme: str, **kw) -> EgoPoseDataModule:
@@ -74,7 +92,7 @@ def _assert_batches_equal(got: list[dict], want: list[dict]) -> None:
                 assert torch.equal(a[name], value), name
 
 
-@pytest.mark.parametrize("scheme", ["pipe", "http"])
+@pytest.mark.parametrize("scheme", ["pipe", "http", "memory"])
 def test_training_and_validation_over_urls_equal_local_reads(shards, scheme):
     def train_batches(dm):
         stream = iter(dm.train_dataset(rank=0))
@@ -88,7 +106,7 @@ def test_training_and_validation_over_urls_equal_local_reads(shards, scheme):
                           list(local.val_dataloader()))
 
 
-@pytest.mark.parametrize("scheme", ["pipe", "http"])
+@pytest.mark.parametrize("scheme", ["pipe", "http", "memory"])
 def test_data_check_over_urls_equals_local(shards, scheme, capsys):
     (shards["root"] / "train" / "index.json").write_text(json.dumps(
         {"shards": {"train-000000.tar": 4, "train-000001.tar": 4, "train-000002.tar": 5}}))
@@ -311,3 +329,17 @@ def test_a_shard_command_ends_with_the_process_reading_it(reader, tmp_path):
     finally:
         proc.kill()
         proc.wait()
+
+
+def test_fsspec_urls_expand_by_glob_and_name_a_missing_backend(shards):
+    """An fsspec URL (s3://, az://, gcs://, ...; memory:// here) expands by glob as a local path does (fsspec lists
+    the folder); a glob matching nothing is an error naming it; a protocol whose backend package is not installed
+    (s3fs for s3://, not installed here) is a damaged shard naming the package, not a traceback."""
+    _patterns(shards, "memory", "train", 3)
+    assert expand_paths([f"{MEMORY}/train/train-*.tar"]) == [f"{MEMORY}/train/train-00000{i}.tar" for i in range(3)]
+    with pytest.raises(FileNotFoundError, match=f"no shards match '{MEMORY}/train/nope-\\*.tar'"):
+        expand_paths([f"{MEMORY}/train/nope-*.tar"])
+    s3 = "s3://bucket/xr/train-000000.tar"
+    assert expand_paths([s3]) == [s3] and index_location(s3) == "s3://bucket/xr/index.json"
+    with pytest.raises(SampleError, match=f"^{s3}: sample '<start>': damaged tar: .*s3fs"):
+        list(iter_raw_samples(s3))

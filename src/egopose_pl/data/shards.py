@@ -31,19 +31,59 @@ INDEX_FILE = "index.json"
 
 
 # -- reading and checking --------------------------------------------------------------------------
-# Shards are local paths or URLs. A URL (any scheme but a one-letter one) is read through webdataset's gopen
-# scheme table: `pipe:CMD` (the command's standard output, e.g. `pipe:aws s3 cp s3://b/x/train-000000.tar -`),
-# http(s):// (curl), gs://, sftp://, ... Local paths, directories and globs expand on the disk; a URL list
-# expands by brace pattern only (nothing can list a remote folder).
+# Shards are local paths or URLs. A URL (any scheme but a one-letter one) is read by scheme: `pipe:CMD` (the
+# command's standard output, e.g. `pipe:aws s3 cp s3://b/x/train-000000.tar -`) and http(s):// (curl) as a
+# ShardCommand; webdataset gopen's other schemes (gs:// through gsutil, sftp://, ...) through gopen; every other
+# protocol fsspec knows (s3://, az://, gcs://, hf://, memory://, ...) through fsspec, with its backend package
+# installed (s3fs for s3://). Local paths, directories and globs expand on the disk; a URL list expands by brace
+# pattern, and an fsspec URL by glob too (fsspec lists the remote folder); other URLs cannot be listed.
+OWN_SCHEMES = ("pipe", "http", "https")
+
+
 def is_url(shard: str) -> bool:
-    """Whether a shard name is a URL (read through webdataset's gopen) rather than a local path."""
+    """Whether a shard name is a URL rather than a local path."""
     return len(urlparse(shard).scheme) > 1
+
+
+def _fsspec_protocol(url: str) -> bool:
+    """Whether a URL is read through fsspec: a protocol fsspec knows that neither this module nor gopen reads."""
+    from fsspec.registry import known_implementations
+    from webdataset.gopen import gopen_schemes
+
+    scheme = urlparse(url).scheme
+    return scheme not in OWN_SCHEMES and scheme not in gopen_schemes and scheme in known_implementations
+
+
+def _expand_url(url: str) -> list[str]:
+    """A URL as itself, or the sorted matches of an fsspec URL holding a glob; FileNotFoundError for a scheme
+    nothing reads, an fsspec backend that is not installed, or a glob that matches nothing."""
+    from webdataset.gopen import gopen_schemes
+
+    scheme = urlparse(url).scheme
+    if _fsspec_protocol(url):
+        if not any(c in url for c in "*?["):
+            return [url]
+        import fsspec
+
+        try:
+            fs, path = fsspec.core.url_to_fs(url)
+            matches = sorted(fs.unstrip_protocol(m) for m in fs.glob(path))
+        except ImportError as e:
+            raise FileNotFoundError(f"shard URL {url!r}: {e}") from None
+        if not matches:
+            raise FileNotFoundError(f"no shards match {url!r}")
+        return matches
+    if scheme not in gopen_schemes and scheme not in OWN_SCHEMES and scheme != "file":
+        gopen_only = ", ".join(s for s in gopen_schemes if s not in OWN_SCHEMES and s != "__default__")
+        raise FileNotFoundError(f"shard URL {url!r}: no reader for the scheme '{scheme}:' (known: pipe, http, "
+                                f"https, file, webdataset's {gopen_only} and fsspec's protocols: s3, az, gcs, ...)")
+    return [url]
 
 
 def expand_paths(paths: Iterable[str], suffix: str = ".tar") -> list[str]:
     """Files, directories (all *.tar below, sorted), brace patterns ({000..009}), globs and '::' joins;
-    URLs by brace pattern only. FileNotFoundError naming a local path or glob that matches nothing, a pattern
-    with unbalanced braces, or a URL of a scheme nothing reads."""
+    URLs by brace pattern (fsspec URLs by glob too). FileNotFoundError naming a local path or glob that matches
+    nothing, a pattern with unbalanced braces, or a URL of a scheme nothing reads."""
     out: list[str] = []
     for path in paths:
         for part in str(path).split("::"):
@@ -53,13 +93,7 @@ def expand_paths(paths: Iterable[str], suffix: str = ".tar") -> list[str]:
                 raise FileNotFoundError(f"shard pattern {part!r}: unbalanced braces (it matches no file)") from None
             for p in expanded:
                 if is_url(p):
-                    from webdataset.gopen import gopen_schemes
-
-                    scheme = urlparse(p).scheme
-                    if scheme not in gopen_schemes and scheme != "file":
-                        raise FileNotFoundError(f"shard URL {p!r}: no reader for the scheme '{scheme}:' (known: "
-                                                f"{', '.join(s for s in gopen_schemes if s != '__default__')}, file)")
-                    out.append(p)
+                    out.extend(_expand_url(p))
                 elif os.path.isdir(p):
                     out.extend(sorted(str(f) for f in Path(p).rglob(f"*{suffix}")))
                 elif any(c in p for c in "*?["):
@@ -176,8 +210,8 @@ class ShardCommand:
 
 def open_shard(shard: str, quiet: bool = False) -> BinaryIO | ShardCommand:
     """A binary stream of a shard: a local file opened directly, a `pipe:` command or an http(s) URL as a
-    ShardCommand (curl with HTTP_RETRIES retries; its error on stderr unless `quiet`), any other URL through
-    webdataset's gopen. Raises OSError / ValueError when it cannot open."""
+    ShardCommand (curl with HTTP_RETRIES retries; its error on stderr unless `quiet`), an fsspec protocol's URL
+    through fsspec, any other through webdataset's gopen. Raises OSError / ValueError when it cannot open."""
     if not is_url(shard):
         return open(shard, "rb")
     if shard.startswith("pipe:"):
@@ -185,6 +219,13 @@ def open_shard(shard: str, quiet: bool = False) -> BinaryIO | ShardCommand:
     if urlparse(shard).scheme in ("http", "https"):
         return ShardCommand(shlex.join(["curl", "--connect-timeout", "30", "--retry", str(HTTP_RETRIES),
                                         "--retry-delay", "2", "-f", "-s", "-S", "-L", shard]), quiet)
+    if _fsspec_protocol(shard):
+        import fsspec
+
+        try:
+            return fsspec.open(shard, "rb").open()
+        except ImportError as e:  # the protocol's backend (s3fs, adlfs, gcsfs, ...) is not installed
+            raise OSError(str(e)) from None
     from webdataset.gopen import gopen
 
     return gopen(shard, "rb", bufsize=1 << 20)
