@@ -3,7 +3,7 @@ config.yaml of earlier runs write them); each is defined where its concern lives
 
 from .evaluation.callbacks import HeatmapReconstructionLogger, PoseFigureLogger, ResultsReport
 from .inference.writer import PosePredictionWriter
-from .training.callbacks import ChannelsLast, StepTimer, WarmupEMA
+from .training.callbacks import ChannelsLast, CompileNetworks, StepTimer, WarmupEMA
 
-__all__ = ["ChannelsLast", "HeatmapReconstructionLogger", "PoseFigureLogger", "PosePredictionWriter", "ResultsReport",
-           "StepTimer", "WarmupEMA"]
+__all__ = ["ChannelsLast", "CompileNetworks", "HeatmapReconstructionLogger", "PoseFigureLogger", "PosePredictionWriter",
+           "ResultsReport", "StepTimer", "WarmupEMA"]

@@ -356,3 +356,32 @@ def test_a_checkpoint_whose_hyper_parameters_are_wrong_is_refused_naming_file_an
     torch.save(ckpt, path)
     with pytest.raises(InputError, match=rf"{path}: .*{reason}"):
         load_stage(path)
+
+
+def test_compiled_networks_compute_what_the_eager_ones_do_and_keep_their_checkpoint(tmp_path):
+    """CompileNetworks (torch.compile of the lifter, in place; the tracing backend, which generates no code, keeps the
+    test quick) trains through the Trainer, keeps the state_dict keys, so its checkpoint loads as any other, and the
+    compiled lifter computes what the eager one with the same weights does; a mode or backend torch.compile does not
+    know is refused."""
+    from egopose_pl.errors import InputError
+    from egopose_pl.training.callbacks import CompileNetworks
+
+    data = [make_batch(8, S, seed=i) for i in range(3)]
+    for b in data:
+        del b["image"]  # pose-only, as the datamodule's lifting batches
+    torch.manual_seed(0)
+    model, compile_networks = small(LiftingStage), CompileNetworks(backend="aot_eager")
+    start = {k: v.clone() for k, v in model.state_dict().items()}
+    t = trainer(tmp_path, 3, callbacks=[compile_networks])
+    t.fit(model, loader(data))
+    assert compile_networks.compiled == ["lifter"] and model.state_dict().keys() == start.keys()
+    assert any(not torch.equal(v, start[k]) for k, v in model.state_dict().items())  # it trained
+    t.save_checkpoint(tmp_path / "compiled.ckpt", weights_only=True)
+    eager = load_stage(tmp_path / "compiled.ckpt").eval()
+    model.eval()
+    with torch.no_grad():
+        torch.testing.assert_close(model(data[0]).pose3d, eager(data[0]).pose3d)
+    with pytest.raises(InputError, match="CompileNetworks mode 'fast': one of default, reduce-overhead"):
+        CompileNetworks("fast")
+    with pytest.raises(InputError, match="CompileNetworks backend 'nosuch': one of .*inductor"):
+        CompileNetworks(backend="nosuch")

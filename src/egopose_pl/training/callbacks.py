@@ -1,5 +1,5 @@
 """Training-time callbacks a config can name: StepTimer (ms per step), WarmupEMA (weight averaging with a warm-up),
-ChannelsLast (memory format). See docs/training.md.
+ChannelsLast (memory format), CompileNetworks (torch.compile). See docs/training.md.
 """
 
 from __future__ import annotations
@@ -10,6 +10,8 @@ import time
 import lightning.pytorch as pl
 import torch
 from lightning.pytorch.callbacks import WeightAveraging
+
+from ..errors import InputError
 
 
 class StepTimer(pl.Callback):
@@ -66,3 +68,37 @@ class ChannelsLast(pl.Callback):
 
     def setup(self, trainer: pl.Trainer, pl_module: pl.LightningModule, stage: str) -> None:
         pl_module.to(memory_format=torch.channels_last)
+
+
+COMPILE_MODES = ("default", "reduce-overhead", "max-autotune", "max-autotune-no-cudagraphs")  # torch.compile's
+
+
+class CompileNetworks(pl.Callback):
+    """torch.compile for the stage's networks (`heatmap_net`, `lifter`, where the stage has them), at setup (before
+    the optimiser and DDP see them): nn.Module.compile in place, so parameter names, checkpoints and every hook stay
+    as they are; the losses, metrics and data path stay eager. `mode`, `dynamic` (None: recompile once when a shape
+    changes, e.g. the last, shorter evaluation batch) and `backend` are torch.compile's ("aot_eager" traces without
+    generating code: a quick check that a network compiles). The first steps pay the compilation (a minute on a
+    CPU); worth it on a GPU at paper size. Dropout masks come from the compiled kernels' own random stream, so a
+    compiled run is not the eager run's to the bit. Add it with
+    `--trainer.callbacks+=egopose_pl.callbacks.CompileNetworks`."""
+
+    NETWORKS = ("heatmap_net", "lifter")
+
+    def __init__(self, mode: str = "default", dynamic: bool | None = None, backend: str = "inductor"):
+        if mode not in COMPILE_MODES:
+            raise InputError(f"CompileNetworks mode {mode!r}: one of {', '.join(COMPILE_MODES)}")
+        if backend not in torch.compiler.list_backends(exclude_tags=()):
+            raise InputError(f"CompileNetworks backend {backend!r}: one of "
+                             f"{', '.join(torch.compiler.list_backends(exclude_tags=()))}")
+        self.mode, self.dynamic, self.backend = mode, dynamic, backend
+        self.compiled: list[str] = []
+
+    def setup(self, trainer: pl.Trainer, pl_module: pl.LightningModule, stage: str) -> None:
+        for name in self.NETWORKS:
+            network = getattr(pl_module, name, None)
+            if isinstance(network, torch.nn.Module) and name not in self.compiled:
+                # torch.compile accepts no mode with a backend other than inductor
+                options = dict(mode=self.mode) if self.backend == "inductor" else {}
+                network.compile(backend=self.backend, dynamic=self.dynamic, **options)
+                self.compiled.append(name)
