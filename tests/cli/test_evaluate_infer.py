@@ -168,6 +168,34 @@ def test_infer_images_end_to_end(work, tmp_path, capsys):
     np.testing.assert_allclose(npz["pose3d"][1], direct, atol=1e-5)
 
 
+def test_a_checkpoint_by_name_from_the_models_folder(work, tmp_path, capsys, monkeypatch):
+    """egopose_pl.from_pretrained and `egopose infer --checkpoint NAME` find a released checkpoint by name in
+    $EGOPOSE_MODELS (nothing downloaded) and predict what the stage does; a path still works; an unknown name is one
+    line naming the folder and the names it holds."""
+    import shutil
+
+    import egopose_pl
+
+    models = tmp_path / "models"
+    models.mkdir()
+    shutil.copy(work["ckpt"]["e2e"], models / "synthetic_e2e.ckpt")
+    monkeypatch.setenv("EGOPOSE_MODELS", str(models))
+    model = egopose_pl.from_pretrained("synthetic_e2e")
+    x = torch.randn(2, 3, S, S)
+    with torch.no_grad():
+        torch.testing.assert_close(model(x), load_stage(work["ckpt"]["e2e"])({"image": x}).pose3d)
+        torch.testing.assert_close(egopose_pl.from_pretrained(work["ckpt"]["e2e"])(x), model(x))
+    out = tmp_path / "inf"
+    assert infer.main([str(work["images"]), "--checkpoint", "synthetic_e2e", "--camera", str(work["camera"]),
+                       "--out", str(out)]) == 0
+    assert json.loads((out / "poses.json").read_text())["checkpoint"] == str(models / "synthetic_e2e.ckpt")
+    capsys.readouterr()
+    assert infer.main([str(work["images"]), "--checkpoint", "nosuch", "--out", str(out)]) == 2
+    err = capsys.readouterr().err
+    assert err.strip() == (f"egopose infer: checkpoint not found: nosuch (neither a file nor a name in {models}, "
+                           "$EGOPOSE_MODELS: synthetic_e2e)")
+
+
 def test_infer_writes_valid_json_when_a_prediction_is_not_finite(work, tmp_path, capsys, monkeypatch):
     """A frame whose pose comes out NaN (finite weights can still overflow): poses.json stays valid JSON (no
     bare NaN tokens), the frame's pose is null and named in `non_finite_frames` and on stderr."""

@@ -34,7 +34,7 @@ from ..camera import CAMERA_PRESETS, Camera, camera_from_dict, centered_crop_box
 from ..data.batch import normalise_images
 from ..images import crop_and_resize, read_image
 from ..skeleton import HEATMAP_JOINTS, JOINTS
-from .model import InferenceModel, inference_model
+from .model import InferenceModel, inference_model, resolve_checkpoint
 
 IMAGE_SUFFIXES = {".jpg", ".jpeg", ".png", ".bmp", ".tif", ".tiff", ".webp"}
 VIDEO_SUFFIXES = {".mp4", ".avi", ".mov", ".mkv", ".webm", ".m4v"}
@@ -177,16 +177,18 @@ def overlay_image(rgb: np.ndarray, kp2d: np.ndarray, pose3d: np.ndarray, height:
 
 def load_model(checkpoint: str | None, heatmap_checkpoint: str | None, lifter_checkpoint: str | None,
                device: str = "cpu") -> tuple[InferenceModel, dict[str, str]]:
-    """The inference model of `checkpoint`, or of `lifter_checkpoint` behind `heatmap_checkpoint`, on
-    `device`, with the checkpoint names to record in poses.json. A stereo model (a lifter of several views) is
-    an InferError: each frame here is one camera's."""
+    """The inference model of `checkpoint`, or of `lifter_checkpoint` behind `heatmap_checkpoint` (each a file or a
+    released checkpoint's name, model.resolve_checkpoint), on `device`, with the checkpoint names to record in
+    poses.json. A stereo model (a lifter of several views) is an InferError: each frame here is one camera's."""
     if checkpoint is not None:
         if heatmap_checkpoint or lifter_checkpoint:
             raise InferError("give --checkpoint, or --heatmap-checkpoint with --lifter-checkpoint, not both")
+        checkpoint = resolve_checkpoint(checkpoint)
         model, names = inference_model(checkpoint), {"checkpoint": str(checkpoint)}
     elif not (heatmap_checkpoint and lifter_checkpoint):
         raise InferError("give --checkpoint (EndToEnd), or both --heatmap-checkpoint and --lifter-checkpoint")
     else:
+        heatmap_checkpoint, lifter_checkpoint = map(resolve_checkpoint, (heatmap_checkpoint, lifter_checkpoint))
         model = inference_model(lifter_checkpoint, heatmap_checkpoint)
         names = {"heatmap_checkpoint": str(heatmap_checkpoint), "lifter_checkpoint": str(lifter_checkpoint)}
     if model.views != 1:
@@ -294,7 +296,8 @@ def main(argv: list[str]) -> int:
         "poses.json and poses.npz; --overlay adds figures / overlay videos."),
                                      epilog="camera presets: " + ", ".join(sorted(CAMERA_PRESETS)))
     parser.add_argument("inputs", nargs="+", help="image files, folders of images, or videos")
-    parser.add_argument("--checkpoint", help="EndToEnd (or stage1-input LiftingStage) checkpoint")
+    parser.add_argument("--checkpoint", help="EndToEnd (or stage1-input LiftingStage) checkpoint: a file, or the name "
+                        "of a released one in $EGOPOSE_MODELS (default ~/.cache/egopose_pl/models/NAME.ckpt)")
     parser.add_argument("--heatmap-checkpoint", help="HeatmapStage checkpoint (with --lifter-checkpoint)")
     parser.add_argument("--lifter-checkpoint", help="LiftingStage checkpoint (with --heatmap-checkpoint)")
     parser.add_argument("--camera", default="xr_egopose_raw",

@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import copy
 import dataclasses
+import os
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -128,3 +129,37 @@ def inference_model(checkpoint: str | Path, heatmap_checkpoint: str | Path | Non
         raise ValueError(f"{heatmap.path} makes {net_heatmaps}px heatmaps but {lifter.path} reads "
                          f"{lifter_heatmaps}px ones")
     return InferenceModel(heatmap.net, lifter.net, heatmap.image_size, lifter.config.views)
+
+
+MODELS_ENV = "EGOPOSE_MODELS"  # the folder of released checkpoints that from_pretrained names (NAME.ckpt)
+
+
+def models_dir() -> Path:
+    """Where released checkpoints are looked up by name: $EGOPOSE_MODELS, else ~/.cache/egopose_pl/models."""
+    return Path(os.environ.get(MODELS_ENV) or Path.home() / ".cache" / "egopose_pl" / "models")
+
+
+def resolve_checkpoint(name_or_path: str | Path) -> Path:
+    """A checkpoint file as given, or a released checkpoint's name: NAME.ckpt in models_dir() (nothing is
+    downloaded: a release is a file put there). FileNotFoundError naming the folder and the names it holds."""
+    path = Path(name_or_path)
+    if path.is_file():
+        return path
+    named = models_dir() / f"{name_or_path}.ckpt"
+    if path.suffix != ".ckpt" and path.name == str(name_or_path) and named.is_file():
+        return named
+    names = sorted(p.stem for p in models_dir().glob("*.ckpt"))
+    raise FileNotFoundError(f"checkpoint not found: {name_or_path} (neither a file nor a name in {models_dir()}, "
+                            f"${MODELS_ENV}: {', '.join(names) or 'none there'})")
+
+
+def from_pretrained(name_or_path: str | Path, heatmap: str | Path | None = None,
+                    device: str | torch.device = "cpu") -> InferenceModel:
+    """The inference model (image -> 3D pose, eval mode, on `device`) of a checkpoint given by path or by the name
+    of a released one (resolve_checkpoint): an EndToEnd or stage-1-input LiftingStage checkpoint alone, or a
+    lifter's behind the HeatmapStage `heatmap`. Weights only, never unpickled code.
+
+        model = egopose_pl.from_pretrained("xr_egopose_r101")  # ~/.cache/egopose_pl/models/xr_egopose_r101.ckpt
+        pose = model(images)  # (B, 3, S, S) normalised (data.batch.normalise_images) -> (B, 16, 3) m"""
+    heatmap = None if heatmap is None else resolve_checkpoint(heatmap)
+    return inference_model(resolve_checkpoint(name_or_path), heatmap).to(device)
