@@ -78,3 +78,23 @@ def test_the_wheel_fits_with_a_shipped_config_outside_a_checkout(shards, tmp_pat
                          cwd=elsewhere, env=env, capture_output=True, text=True, timeout=300)
     assert fit.returncode == 0, fit.stderr[-3000:]
     assert (run / "checkpoints/last.ckpt").is_file() and (run / "metrics.csv").is_file()
+
+
+def test_the_ci_lock_pins_every_dependency_inside_its_range():
+    """.ci/requirements.lock (the versions CI installs) names one version of every package pyproject.toml asks for
+    (the runtime, test, export and loggers lists), each inside its range."""
+    import tomllib
+    from packaging.requirements import Requirement
+    from packaging.utils import canonicalize_name
+
+    project = tomllib.loads((REPO / "pyproject.toml").read_text())["project"]
+    extras = project["optional-dependencies"]
+    asked = [Requirement(r) for r in [*project["dependencies"], *extras["test"], *extras["export"],
+                                      *extras["loggers"]]]
+    lines = [line for line in (REPO / ".ci/requirements.lock").read_text().splitlines() if line and line[0] != "#"]
+    pinned = {canonicalize_name(name): version for name, version in (line.split("==") for line in lines)}
+    assert len(pinned) == len(lines)
+    outside = {str(r): pinned.get(canonicalize_name(r.name)) for r in asked if r.name != project["name"]
+               and pinned.get(canonicalize_name(r.name)) not in r.specifier}
+    assert not outside, f"locked versions outside pyproject.toml's ranges: {outside}"
+

@@ -127,6 +127,30 @@ def test_figure_loggers_write_pngs_and_tensorboard(tmp_path):
     assert model.training
 
 
+def test_figures_reach_mlflow_and_wandb_loggers(tmp_path, monkeypatch):
+    """The same figures as PNG files under the first logger's folder and as images in the real MLflow (a file
+    store's run artifacts) and W&B (an offline run's media) loggers beside it."""
+    from lightning.pytorch.loggers import MLFlowLogger, WandbLogger
+
+    monkeypatch.setenv("MLFLOW_ALLOW_FILE_STORE", "true")  # mlflow 3 wants a database unless told
+    monkeypatch.setenv("WANDB_SILENT", "true")
+    torch.manual_seed(0)
+    hm_cb = HeatmapReconstructionLogger(every_n_steps=1, num_samples=2)
+    mlflow = MLFlowLogger(experiment_name="figures", tracking_uri=(tmp_path / "mlruns").as_uri())
+    wandb = WandbLogger(save_dir=tmp_path, offline=True, project="figures")
+    trainer = _trainer(tmp_path, [CSVLogger(tmp_path, name="csv"), mlflow, wandb], [hm_cb])
+    trainer.fit(TinyStage(), _loader(), _loader())
+    wandb.experiment.finish()
+    figures = tmp_path / "csv" / "version_0" / "figures"
+    local = sorted(p.relative_to(figures).as_posix() for p in hm_cb.written)
+    assert len(local) == 6 and all(p.is_file() for p in hm_cb.written)
+    artifacts = next((tmp_path / "mlruns").glob(f"*/{mlflow.run_id}/artifacts/figures"))
+    assert sorted(p.relative_to(artifacts).as_posix() for p in artifacts.rglob("*.png")) == local
+    np.testing.assert_array_equal(_read(artifacts / local[0]), _read(hm_cb.written[0]))  # the same pixels
+    media = sorted(tmp_path.glob("wandb/offline-run-*/files/media/images/heatmaps/*.png"))
+    assert len(media) == 6 and {p.name.split("_")[0] for p in media} == {"train", "val"}
+
+
 def test_results_report_after_test_with_csv_logger(tmp_path):
     torch.manual_seed(0)
     report = ResultsReport()

@@ -108,6 +108,33 @@ def test_training_seeds_per_rank_and_epoch_repeat_and_resume(make_fisheye_shards
     assert dm.state_dict() == {"batches_drawn": 6}
 
 
+def test_persistent_workers_live_across_passes_and_draw_the_same_batches(make_fisheye_shards):
+    """With persistent workers (the default) the training loader's two workers are started once and serve both
+    passes, each pass seeded by the batches drawn before it as with workers forked for every pass: the same
+    batches, a resume included."""
+    import multiprocessing
+
+    paths, _ = make_fisheye_shards("ego", n_shards=4, per_shard=8, size=48)
+
+    def run(persistent, state=None, passes=2):
+        dm = EgoPoseDataModule(train_sources=[SourceConfig("ego", paths)], seed=7, persistent_workers=persistent,
+                               **dict(SMALL, image_size=48, pose_only=True, num_workers=2))
+        if state:
+            dm.load_state_dict(state)
+        loader, out, workers = dm.train_dataloader(), [], []
+        for _ in range(passes):
+            out.append(keys_of(loader))
+            workers.append({p.pid for p in multiprocessing.active_children()})
+        return out, workers
+
+    (kept0, kept1), (after0, after1) = run(True)
+    (forked0, forked1), (gone0, gone1) = run(False)
+    assert (kept0, kept1) == (forked0, forked1) and kept0 != kept1
+    assert len(after0) >= 2 and after0 == after1  # the same worker processes after each pass
+    assert not gone0 - after0 and not gone1 - after0  # non-persistent: each pass's workers ended with it
+    assert run(True, {"batches_drawn": 3}, passes=1)[0] == [kept1]
+
+
 def test_open_shards_interleave_so_batches_mix_shards(make_fisheye_shards):
     """Each shard stands for one subject (the synthetic recipe) or one sequence: with one shard read at a time a
     batch holds one or two of them; with all six open, the iid expectation (8 of 48 frames drawn from 6

@@ -68,6 +68,8 @@ class EgoPoseDataModule(L.LightningDataModule):
             holds one subject or sequence: batches then mix up to this many; benchmarks/batch_mixing.py).
         seed: base seed of every training random choice.
         pin_memory: pinned host batches; None (default): on when the trainer's device is a CUDA GPU.
+        persistent_workers: loader workers started once per loader and kept across epochs and validations (True,
+            the default) instead of forked again for every pass; the batches are the same either way.
         augment_on: "host" (default): the workers augment the images and render the heatmap targets; "device":
             they only decode (and make every draw and the label, camera and 3D updates), the stages'
             on_after_batch_transfer warps, changes and renders on the device (data/device_augment.py; no JPEG
@@ -81,7 +83,8 @@ class EgoPoseDataModule(L.LightningDataModule):
                  augment: AugmentConfig = AugmentConfig(), corruption: CorruptionConfig = CorruptionConfig(),
                  shuffle_buffer: int = 1000, seed: int = 0, eval_batch_size: int | None = None,
                  pin_memory: bool | None = None, open_shards: int = 16,
-                 augment_on: Literal["host", "device"] = "host", split_epoch_over_ranks: bool = True):
+                 augment_on: Literal["host", "device"] = "host", split_epoch_over_ranks: bool = True,
+                 persistent_workers: bool = True):
         super().__init__()
         if augment_on not in ("host", "device"):
             raise InputError(f"data.augment_on must be 'host' or 'device', got {augment_on!r}")
@@ -92,7 +95,7 @@ class EgoPoseDataModule(L.LightningDataModule):
         self.train_sources = list(train_sources or [])
         self.val_sources = list(val_sources or [])
         self.test_sources = list(test_sources) if test_sources is not None else None
-        self.batch_size, self.num_workers = batch_size, num_workers
+        self.batch_size, self.num_workers, self.persistent_workers = batch_size, num_workers, persistent_workers
         self.eval_batch_size = eval_batch_size or batch_size
         self.codec = HeatmapCodec(image_size, sigma)
         self.batches_per_epoch, self.pose_only = batches_per_epoch, pose_only
@@ -150,7 +153,8 @@ class EgoPoseDataModule(L.LightningDataModule):
             # inside a forked worker waits for the parent's OpenCV pool threads, which fork does not copy (a hang
             # seen in a resumed DDP run); the main process does no OpenCV work of its own when workers load
             cv2.setNumThreads(1)
-        return dict(batch_size=None, num_workers=self.num_workers, pin_memory=pin, persistent_workers=False,
+        return dict(batch_size=None, num_workers=self.num_workers, pin_memory=pin,
+                    persistent_workers=self.persistent_workers and self.num_workers > 0,
                     worker_init_fn=loader_worker_init(self.num_workers))
 
     @property

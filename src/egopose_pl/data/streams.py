@@ -1,15 +1,14 @@
 """Shard sets -> iterable datasets of Batch dicts: a seeded weighted training mix and exact eval passes.
-
 Training (MixedTrainStream, TrainLoader): one infinite stream per source (several shards open at once and
-interleaved, drawn in shuffled cycles, then a shuffle buffer of raw samples: near-iid batches from shards
-of one subject or sequence each), sources drawn by weight, a fixed number of batches per pass
-(`WebLoader.with_epoch(n).with_length(n)`). Every random choice (shard, buffer slot, source,
-augmentation, corruption) comes from a numpy SeedSequence of (seed, rank, worker, batches drawn before
-this pass): ranks and workers differ, passes differ (each starts n batches later), a rerun repeats, and a
-run that restores the count continues from it, so a resumed epoch neither replays its start nor, with
-the length set, runs longer. Training workers must not be persistent (they must see the new pass's
-count). A bad training sample (decode, schema or geometry error, damaged tar) is skipped with a warning
-naming shard and key and counted (`skipped`); a source giving MAX_CONSECUTIVE_BAD bad samples in a row
+interleaved, drawn in shuffled cycles, then a shuffle buffer of raw samples: near-iid batches from shards of
+one subject or sequence each), sources drawn by weight, a fixed number of batches per pass
+(`WebLoader.with_epoch(n).with_length(n)`). Every random choice (shard, buffer slot, source, augmentation,
+corruption) comes from a numpy SeedSequence of (seed, rank, worker, batches drawn before this pass): ranks and
+workers differ, passes differ (each starts n batches later), a rerun repeats, and a run that restores the
+count continues from it, so a resumed epoch neither replays its start nor, with the length set, runs longer.
+The pass's count sits in shared memory, so persistent workers read it as each pass starts (TrainLoader keeps
+one DataLoader). A bad training sample (decode, schema or geometry error, damaged tar) is skipped with a
+warning naming shard and key and counted (`skipped`); a source giving MAX_CONSECUTIVE_BAD bad samples in a row
 raises. A source whose shards hold no sample at all is an error when its dataset is built (source_urls), in
 training and evaluation alike. A run's sources are all mono or all multi-view (stereo) with the same views
 (run_views): its batches hold one kind (batching.py).
@@ -24,6 +23,8 @@ batch counts. A bad sample raises SampleError (shard, key, reason).
 from __future__ import annotations
 
 import bisect
+import itertools
+import multiprocessing
 import os
 import warnings
 from collections.abc import Iterator
@@ -31,8 +32,7 @@ from typing import Any
 
 import numpy as np
 import torch
-import webdataset as wds
-from torch.utils.data import IterableDataset, get_worker_info
+from torch.utils.data import DataLoader, IterableDataset, get_worker_info
 
 from ..errors import InputError
 from .augment import Photometric
@@ -72,7 +72,8 @@ class MixedTrainStream(IterableDataset):
             raise InputError(f"open_shards must be >= 1, got {open_shards}")
         self.sources, self.transform, self.batch_size = sources, transform, batch_size
         self.seed, self.rank, self.open_shards = seed, rank, open_shards
-        self.shuffle_buffer, self.skipped, self.start = shuffle_buffer, skipped, 0
+        self.shuffle_buffer, self.skipped = shuffle_buffer, skipped
+        self._start = multiprocessing.RawValue("q", 0)  # shared with the workers, persistent ones included
         weights = np.array([s.weight for _, s, _ in sources], np.float64)
         if len(weights) == 0 or (weights < 0).any() or weights.sum() <= 0:  # each finite: SourceConfig
             named = ", ".join(f"{s.name!r}: {s.weight}" for _, s, _ in sources)
@@ -129,6 +130,15 @@ class MixedTrainStream(IterableDataset):
         warnings.warn(f"skipped bad training sample of source {name!r} (skipped so far: {total}): {error}",
                       RuntimeWarning, stacklevel=2)
 
+    @property
+    def start(self) -> int:
+        """Batches drawn before this pass (this rank), read by each worker when its pass begins."""
+        return self._start.value
+
+    @start.setter
+    def start(self, batches: int) -> None:
+        self._start.value = batches
+
     def __iter__(self) -> Iterator[dict[str, Any]]:
         worker, _ = loader_worker()
         root = np.random.SeedSequence([self.seed, self.rank, worker, self.start])
@@ -161,22 +171,22 @@ class MixedTrainStream(IterableDataset):
 
 
 class TrainLoader:
-    """A fixed number of batches per pass from a MixedTrainStream; counts batches drawn (the seed of
-    the next pass). Iterable with a length, as Lightning wants."""
+    """A fixed number of batches per pass from a MixedTrainStream, through one DataLoader (its workers persist
+    across passes when `loader_kwargs` ask for it); counts batches drawn (the seed of the next pass). Iterable
+    with a length, as Lightning wants."""
 
     def __init__(self, dataset: MixedTrainStream, batches: int, start: int = 0, **loader_kwargs):
-        self.dataset, self.batches, self.drawn, self.loader_kwargs = dataset, batches, start, loader_kwargs
+        self.dataset, self.batches, self.drawn = dataset, batches, start
+        self.loader = DataLoader(dataset, **loader_kwargs)
 
     def __len__(self) -> int:
         return self.batches
 
     def __iter__(self):
-        self.dataset.start = self.drawn  # pickled into this pass's (non-persistent) workers
-        loader = wds.WebLoader(self.dataset, **self.loader_kwargs).with_epoch(self.batches)
-        with warnings.catch_warnings():  # "with_length only sets __len__": that is what we want
-            warnings.simplefilter("ignore", UserWarning)
-            loader = loader.with_length(self.batches)
-        for batch in loader:
+        # set before the pass's iterator starts (or resumes) the workers: each reads it in MixedTrainStream.__iter__;
+        # the batches a worker had prepared beyond the last pass are dropped, as non-persistent workers drop them
+        self.dataset.start = self.drawn
+        for batch in itertools.islice(self.loader, self.batches):
             self.drawn += 1
             yield batch
 

@@ -1,7 +1,9 @@
 """Callbacks that own side effects: results files after testing, heatmap and 3D-pose figures.
 
 Figures are PNG files under `<log dir>/figures/...` (readable with any logger, the CSV logger
-included) and, when a logger is a TensorBoardLogger, TensorBoard images. Only global rank 0 draws.
+included) and images in every configured logger that takes them: TensorBoard, MLflow (run artifacts under
+figures/), Weights & Biases and any logger with W&B's `log_image(key, images, step)`, Comet. Only global rank 0
+draws.
 Stages (stages/base.py) return a StageOutput from `forward(batch)`, decode heatmaps with their `codec`
 and set `last_test_results` in `on_test_epoch_end`.
 """
@@ -14,7 +16,7 @@ from typing import Any
 import lightning.pytorch as pl
 import numpy as np
 import torch
-from lightning.pytorch.loggers import CSVLogger, TensorBoardLogger
+from lightning.pytorch.loggers import CometLogger, CSVLogger, Logger, MLFlowLogger, TensorBoardLogger
 from lightning.pytorch.utilities import rank_zero_warn
 
 from ..data.batch import PER_VIEW_FIELDS
@@ -37,14 +39,34 @@ def log_dir(trainer: pl.Trainer) -> Path:
 
 
 def log_image(trainer: pl.Trainer, tag: str, image: np.ndarray, step: int) -> Path:
-    """Write `image` (H, W, 3) uint8 RGB to <log dir>/figures/<tag>_step<step>.png and to every
-    TensorBoard logger. Returns the PNG path."""
-    path = log_dir(trainer) / "figures" / f"{tag}_step{step:07d}.png"
+    """Write `image` (H, W, 3) uint8 RGB to <log dir>/figures/<tag>_step<step>.png and send it to every logger
+    that takes images (send_image). Returns the PNG path."""
+    path = log_dir(trainer) / "figures" / figure_name(tag, step)
     viz.save_png(path, image)
     for logger in trainer.loggers:
-        if isinstance(logger, TensorBoardLogger):
-            logger.experiment.add_image(tag, image, step, dataformats="HWC")
+        send_image(logger, tag, image, step)
     return path
+
+
+def figure_name(tag: str, step: int) -> str:
+    """The file name (a path below figures/) of the figure `tag` at `step`."""
+    return f"{tag}_step{step:07d}.png"
+
+
+def send_image(logger: Logger, tag: str, image: np.ndarray, step: int) -> bool:
+    """`image` (H, W, 3) uint8 RGB to `logger` by its own image API, named by `tag` (MLflow: the run artifact
+    figures/<figure_name>); False for a logger without one (CSV: the PNG file is its copy)."""
+    if isinstance(logger, TensorBoardLogger):
+        logger.experiment.add_image(tag, image, step, dataformats="HWC")
+    elif isinstance(logger, MLFlowLogger):
+        logger.experiment.log_image(logger.run_id, image, artifact_file=f"figures/{figure_name(tag, step)}")
+    elif isinstance(logger, CometLogger):
+        logger.experiment.log_image(image, name=figure_name(tag, step), step=step)
+    elif callable(getattr(logger, "log_image", None)):  # WandbLogger's signature
+        logger.log_image(key=tag, images=[image], step=step)
+    else:
+        return False
+    return True
 
 
 def _first(batch: dict, n: int) -> dict:
