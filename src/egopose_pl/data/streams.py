@@ -1,8 +1,9 @@
 """Shard sets -> iterable datasets of Batch dicts: a seeded weighted training mix and exact eval passes.
+
 Training (MixedTrainStream, TrainLoader): one infinite stream per source (several shards open at once and
 interleaved, drawn in shuffled cycles, then a shuffle buffer of raw samples: near-iid batches from shards of
 one subject or sequence each), sources drawn by weight, a fixed number of batches per pass
-(`WebLoader.with_epoch(n).with_length(n)`). Every random choice (shard, buffer slot, source, augmentation,
+(TrainLoader: n batches of one DataLoader). Every random choice (shard, buffer slot, source, augmentation,
 corruption) comes from a numpy SeedSequence of (seed, rank, worker, batches drawn before this pass): ranks and
 workers differ, passes differ (each starts n batches later), a rerun repeats, and a run that restores the
 count continues from it, so a resumed epoch neither replays its start nor, with the length set, runs longer.
