@@ -314,6 +314,29 @@ def test_error_wrong_or_missing_stage_checkpoint(tmp_path):
 SBATCH = REPO / "launch/slurm/train.sbatch"
 
 
+def test_the_experiment_sbatch_runs_its_line_of_the_jobs_file(tmp_path):
+    """launch/slurm/experiment.sbatch runs line LINE (else the array task id) of a `--jobs` file in the submit
+    folder, with the checkout's .venv/bin first on PATH; a missing line is one error line, exit 2."""
+    import subprocess
+
+    script = REPO / "launch/slurm/experiment.sbatch"
+    (tmp_path / ".venv/bin").mkdir(parents=True)
+    (tmp_path / ".venv/bin/egopose").write_text('#!/bin/bash\necho "$@" > "ran-$1"\n')
+    (tmp_path / ".venv/bin/egopose").chmod(0o755)
+    (tmp_path / "jobs.txt").write_text("egopose first --prepare\negopose second --seed 0\negopose third\n")
+
+    def submit(**env):
+        return subprocess.run(["bash", str(script), "jobs.txt"], capture_output=True, text=True,
+                              env={"PATH": os.environ["PATH"], "SLURM_SUBMIT_DIR": str(tmp_path), **env})
+
+    assert submit(SLURM_ARRAY_TASK_ID="2").returncode == 0
+    assert submit(LINE="3", SLURM_ARRAY_TASK_ID="2").returncode == 0
+    assert sorted(p.name for p in tmp_path.glob("ran-*")) == ["ran-second", "ran-third"]
+    assert (tmp_path / "ran-second").read_text() == "second --seed 0\n"
+    missing = submit(LINE="4")
+    assert missing.returncode == 2 and missing.stderr == "experiment.sbatch: jobs.txt has no line 4\n"
+
+
 @pytest.mark.slow
 @pytest.mark.serial  # signals, process groups
 def test_slurm_signal_saves_hpc_checkpoint_requeues_and_resumes(shards, tmp_path):

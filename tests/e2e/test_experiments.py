@@ -65,16 +65,36 @@ def test_table2_quick_writes_every_arm_and_seed_and_resumes(tmp_path):
 
 
 @pytest.mark.slow
-def test_mixing_quick_writes_every_arm_and_seed(tmp_path):
+def test_mixing_quick_as_a_job_array_writes_every_arm_and_seed(tmp_path):
+    """`--jobs` prints the prepare job, one job per seed and the report job; a seed's job refuses to start before the
+    prepare job, the two seed jobs run side by side in one folder, and the report job finds every run finished."""
+    import shlex
+    from concurrent.futures import ThreadPoolExecutor
+
     out = tmp_path / "mixing"
-    proc = ok(egopose("experiment", "mixing", "--quick", "--seeds", "1", "--out", str(out), cwd=tmp_path,
-                      timeout=1200))
-    runs = 1 + 2 * len(MIXING_ARMS)
-    assert f"[mixing] {runs}/{runs} " in proc.stdout
+    lines = ok(egopose("experiment", "mixing", "--quick", "--seeds", "2", "--out", str(out), "--jobs",
+                       cwd=tmp_path)).stdout.strip().splitlines()
+    base = f"egopose experiment mixing --quick --seeds 2 --out {out}"
+    assert lines == [f"{base} --prepare", f"{base} --seed 0", f"{base} --seed 1", base]
+    jobs = [shlex.split(line)[1:] for line in lines]
+    early = egopose(*jobs[1], cwd=tmp_path)
+    assert early.returncode == 2 and early.stderr.strip().splitlines()[-1] == (
+        f"egopose experiment mixing: {out} is not prepared (no experiment.json): run the experiment's --prepare job "
+        "first")
+    ok(egopose(*jobs[0], cwd=tmp_path, timeout=600))
+    with ThreadPoolExecutor(2) as pool:
+        seeds = list(pool.map(lambda job: ok(egopose(*job, cwd=tmp_path, timeout=1200)), jobs[1:3]))
+    per_seed = 1 + 2 * len(MIXING_ARMS)
+    for seed, proc in enumerate(seeds):
+        assert f"[mixing] {per_seed}/{per_seed} " in proc.stdout and f"seed {seed} done" in proc.stdout
+        assert "generating synthetic data" not in proc.stdout and not (out / "report.md").exists()
+    proc = ok(egopose(*jobs[3], cwd=tmp_path, timeout=600))
+    assert f"[mixing] {2 * per_seed}/{2 * per_seed} " in proc.stdout and "$ egopose fit" not in proc.stdout
+    assert len(json.loads((out / "run_seconds.json").read_text())) == 2 * per_seed  # both jobs' runs in the ledger
     results = json.loads((out / "results.json").read_text())
-    assert set(results["arms"]) == set(MIXING_ARMS) and results["seeds"] == 1
+    assert set(results["arms"]) == set(MIXING_ARMS) and results["seeds"] == 2
     for arm, per_seed in results["arms"].items():
-        assert sorted(per_seed) == ["0"], arm
+        assert sorted(per_seed) == ["0", "1"], arm
         for seed in per_seed.values():
             assert 0 <= seed["heatmap stage"]["pck"] <= 1 and math.isfinite(seed["end to end"]["mpjpe_mm"])
     # the doubled budget of the mixed arm and of its control: twice the heatmap-stage steps of the base arm
@@ -114,6 +134,17 @@ def test_stereo_quick_writes_every_arm_seed_and_body_part(tmp_path):
     assert ("MPJPE change", "stereo, both views, halving lambda_hm", "mono, left view, halving lambda_hm") in claims
     report = (out / "report.md").read_text()
     assert "## Paired differences" in report and (out / "figures" / "stereo.png").is_file()
+
+
+def test_job_lines_keep_the_options_and_the_run_arguments_quoted():
+    from egopose_pl.experiments.runner import Part, job_lines
+
+    lines = job_lines(["table2", "--jobs", "--out", "runs/a b", "--", "--trainer.callbacks+={a: 1}"], 2)
+    assert lines == ["egopose experiment table2 --out 'runs/a b' --prepare -- '--trainer.callbacks+={a: 1}'",
+                     "egopose experiment table2 --out 'runs/a b' --seed 0 -- '--trainer.callbacks+={a: 1}'",
+                     "egopose experiment table2 --out 'runs/a b' --seed 1 -- '--trainer.callbacks+={a: 1}'",
+                     "egopose experiment table2 --out 'runs/a b' -- '--trainer.callbacks+={a: 1}'"]
+    assert (Part().seeds(3), Part(prepare=True).seeds(3), Part(seed=2).seeds(3)) == ([0, 1, 2], [], [2])
 
 
 def test_same_size_refuses_to_resume_another_size(tmp_path):

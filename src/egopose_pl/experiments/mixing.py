@@ -8,7 +8,7 @@ from pathlib import Path
 from typing import Sequence
 
 from ..evaluation.report import markdown_table
-from .runner import RunLog, fit_and_test, generate_sets, no_progress_bar, same_size, split_sources
+from .runner import WHOLE, Part, RunLog, fit_and_test, generate_sets, no_progress_bar, same_size, split_sources
 from .stats import VERDICT_RULE, bar_figure, fmt_mean_std, fmt_per_seed, paired
 
 HELP = "3D alone vs 3D + 2D-only samples through the images, with a steps control"
@@ -37,7 +37,7 @@ MIXING_ARMS = {
 def run(out: Path, seeds: int = 3, subjects: int = 10, subjects_2d: int = 8, frames: int = 100,
            pose_subjects: int = 20, pose_frames: int = 1000, heatmap_epochs: int = 2, e2e_epochs: int = 2,
            image_size: int = 160, workers: int = 2, quiet: bool = True, extra: Sequence[str] = (),
-           command: str | None = None) -> Path:
+           command: str | None = None, part: Part = WHOLE) -> Path | None:
     """2D-only samples through the images, the paper's egocentric protocol on synthetic data. The training
     subjects with 3D (`subjects` rendered, ~70% of them train) and as many other rendered training subjects
     with their 2D labels only (`subjects_2d`, their train split; use_3d false, so lambda_p is 0 for them).
@@ -50,23 +50,24 @@ def run(out: Path, seeds: int = 3, subjects: int = 10, subjects_2d: int = 8, fra
       separates more steps from more 2D labels.
     Every run at `image_size` px (the CPU configs' 256 costs ~2.5x the time). Tested on the 3D subjects' test
     split: end-to-end MPJPE, the heatmap stage's and the end-to-end PCK.
-    Writes report.md, results.json (every arm, every seed) and figures/; rerunning skips finished runs."""
+    Writes report.md, results.json (every arm, every seed) and figures/; rerunning skips finished runs. `part`:
+    the data alone, one seed's runs (no report: runner.Part), or all of it."""
     start = time.time()
     same_size(out, dict(experiment="mixing", subjects=subjects, subjects_2d=subjects_2d, frames=frames,
                         pose_subjects=pose_subjects, pose_frames=pose_frames, heatmap_epochs=heatmap_epochs,
-                        e2e_epochs=e2e_epochs, image_size=image_size, extra=list(extra)))
-    shards = generate_sets("mixing", out / "data", workers, synthetic=(subjects, frames, 30),
+                        e2e_epochs=e2e_epochs, image_size=image_size, extra=list(extra)), part, seeds)
+    shards = generate_sets("mixing", out / "data", workers, part, synthetic=(subjects, frames, 30),
                        only_2d=(subjects_2d, frames, 31), synthetic_pose=(pose_subjects, pose_frames, 32))
     extra = ["--data.image_size", str(image_size), *no_progress_bar(quiet), *extra]
     with_3d = split_sources("synthetic", shards / "synthetic", "train", augmentation="fisheye", use_3d=True)
     only_2d = split_sources("only_2d", shards / "only_2d", "train", augmentation="fisheye", use_3d=False)
     train = {"3d_half": with_3d, "3d_half_long": with_3d,
              "mixed": [dict(with_3d[0], weight=0.5), dict(only_2d[0], weight=0.5)]}
-    log = RunLog("mixing", seeds * (1 + 2 * len(MIXING_ARMS)), out / "run_seconds.json")
+    log = RunLog("mixing", len(part.seeds(seeds)) * (1 + 2 * len(MIXING_ARMS)), out / "run_seconds.json")
     mpjpe: dict[str, dict[int, float]] = {}
     pck: dict[str, dict[int, float]] = {}
     results: dict[str, dict[str, dict]] = {}
-    for seed in range(seeds):
+    for seed in part.seeds(seeds):
         seeded = ["--seed_everything", str(seed), "--data.seed", str(seed), *extra]
         lifter = out / f"seed{seed}" / "lifter"
         log(f"seed {seed} pose-only lifter", fit_and_test, "lifting_cpu.yaml", "data/synthetic_pose.yaml", lifter,
@@ -85,6 +86,8 @@ def run(out: Path, seeds: int = 3, subjects: int = 10, subjects_2d: int = 8, fra
             pck.setdefault(f"{arm}: heatmap stage", {})[seed] = stage1["pck"]
             pck.setdefault(f"{arm}: end to end", {})[seed] = e2e["pck"]
             results.setdefault(arm, {})[str(seed)] = {"heatmap stage": stage1, "end to end": e2e}
+    if not part.whole:
+        return None
     return _mixing_report(out, mpjpe, pck, results, seeds, log, time.time() - start,
                           command or f"egopose experiment mixing --out {out} --seeds {seeds}")
 

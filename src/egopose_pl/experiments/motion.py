@@ -15,7 +15,7 @@ import numpy as np
 from ..errors import InputError
 from ..evaluation.report import markdown_table, normalize_results
 from ..recipes.synthetic import generate
-from .runner import RunLog, egopose, job_args, no_progress_bar, same_size
+from .runner import WHOLE, Part, RunLog, egopose, job_args, made_by_prepare, no_progress_bar, same_size
 from .stats import VERDICT_RULE, fmt_mean_std, fmt_per_seed, mean_std, paired
 
 HELP = "procedural vs real (Bandai-Namco) motion vs both vs the wide families, tested on CMU clips too"
@@ -34,6 +34,7 @@ MOTION_ARMS = {  # arm -> training datasets (equal weights)
     "procedural": ("procedural",), "bandai": ("bandai",), "procedural + bandai": ("procedural", "bandai"),
     "wide procedural": ("wide",),
 }
+MOTION_DATA = ("procedural", "wide", "bandai", "cmu")  # the generated pose-only sets (_motion_data)
 MOTION_TESTS = {  # test set -> (dataset, shard pattern)
     "procedural subjects": ("procedural", "test-*.tar"), "Bandai-Namco clips": ("bandai", "test-*.tar"),
     "CMU clips": ("cmu", "*.tar"),
@@ -77,12 +78,14 @@ def _motion_figure(path: Path, table: dict[str, dict[str, list[float]]]) -> None
 
 def run(out: Path, subjects: int = 40, frames: int = 160, epochs: int = 2, batches: int = 100, seeds: int = 3,
            batch_size: int = 32, image_size: int = 256, workers: int = 2, mocap: str | None = None,
-           quiet: bool = True, extra: Sequence[str] = (), command: str | None = None) -> Path:
+           quiet: bool = True, extra: Sequence[str] = (), command: str | None = None,
+           part: Part = WHOLE) -> Path | None:
     """The lifter (lifting_cpu.yaml, pose-only) trained on each MOTION_ARMS arm with `seeds` seeds and the same
     budget (epochs x batches x batch_size), each tested on every MOTION_TESTS set (`egopose evaluate --set`).
     Seeds vary initialisation and data order. Resumable: a run whose three results exist is kept. Writes
     report.md (headed by `command`), results.json and figures/motion.png into `out`; returns the report's path.
-    `mocap`: the folder of bandai1/ and cmu/, else $EGOPOSE_MOCAP; `extra`: appended to every `egopose fit`."""
+    `mocap`: the folder of bandai1/ and cmu/, else $EGOPOSE_MOCAP; `extra`: appended to every `egopose fit`;
+    `part`: the data alone, one seed's runs (no report: runner.Part), or all of it."""
     start = time.time()
     mocap = mocap or os.environ.get("EGOPOSE_MOCAP")
     if not mocap:
@@ -90,13 +93,14 @@ def run(out: Path, subjects: int = 40, frames: int = 160, epochs: int = 2, batch
                          "../shared/data/mocap beside a checkout) or set EGOPOSE_MOCAP")
     mocap = Path(mocap).resolve()
     same_size(out, dict(experiment="motion", subjects=subjects, frames=frames, epochs=epochs, batches=batches,
-                        batch_size=batch_size, image_size=image_size, mocap=str(mocap)))
+                        batch_size=batch_size, image_size=image_size, mocap=str(mocap)), part, seeds)
     shards = out / "data"
-    data = _motion_data(shards, Path(mocap), subjects, frames, workers)
+    made = made_by_prepare(part, *(shards / name for name in MOTION_DATA))
+    data = _motion_data(shards, Path(mocap), subjects, frames, workers) if made else {}
     common = ["--trainer.max_epochs", str(epochs), "--data.batches_per_epoch", str(batches),
               "--data.batch_size", str(batch_size), "--data.image_size", str(image_size), "--data.num_workers", "1",
               *no_progress_bar(quiet), *extra]
-    runs = [(arm, seed) for seed in range(seeds) for arm in MOTION_ARMS]
+    runs = [(arm, seed) for seed in part.seeds(seeds) for arm in MOTION_ARMS]
     log = RunLog("motion", len(runs), out / "run_seconds.json")  # its ledger and timing (motion prints its own lines)
     table: dict[str, dict[str, list[float]]] = {arm: {t: [] for t in MOTION_TESTS} for arm in MOTION_ARMS}
     for done, (arm, seed) in enumerate(runs, 1):
@@ -125,6 +129,8 @@ def run(out: Path, subjects: int = 40, frames: int = 160, epochs: int = 2, batch
         print(f"[motion] {done}/{len(runs)} {arm}, seed {seed}: "
               + ", ".join(f"{t} {table[arm][t][-1]:.1f} mm" for t in MOTION_TESTS)
               + f"; {elapsed:.1f} min, ~{elapsed / done * (len(runs) - done):.1f} min left", flush=True)
+    if not part.whole:
+        return None
     per_seed = {t: {arm: dict(enumerate(table[arm][t])) for arm in MOTION_ARMS} for t in MOTION_TESTS}
     claims = {t: [paired(arm, "procedural", per_seed[t]) for arm in MOTION_ARMS if arm != "procedural"]
               for t in MOTION_TESTS}

@@ -1,16 +1,19 @@
 """What every experiment runs on: `egopose` runs in a subprocess or in this interpreter, a run's results cached by
 its folder (a rerun skips it), the run ledger with per-run seconds and progress lines (RunLog), the size record that
-refuses to mix runs of two sizes (same_size), and generated data sets. See docs/extending.md."""
+refuses to mix runs of two sizes (same_size), generated data sets, and the parts an experiment splits into for a
+job array (Part, job_lines). See docs/extending.md."""
 
 from __future__ import annotations
 
 import fcntl
 import json
 import os
+import shlex
 import signal
 import subprocess
 import sys
 import time
+from dataclasses import dataclass
 from pathlib import Path
 
 from ..configs import conf_path
@@ -25,6 +28,46 @@ QUICK_EXTRA = ["--data.image_size", "64", "--data.batch_size", "4", "--data.batc
 
 
 STOPPED = {128 + signal.SIGTERM: "SIGTERM", 128 + signal.SIGINT: "SIGINT"}  # exit status -> the signal behind it
+
+
+@dataclass(frozen=True)
+class Part:
+    """The part of an experiment one invocation runs: all of it and its report (the default); `prepare`: what its
+    seeds share (the data, a run common to every seed); `seed`: that seed's runs alone, beside other seeds' jobs.
+    The report comes from a whole run after the parts, which finds every run finished (job_lines)."""
+
+    prepare: bool = False
+    seed: int | None = None
+
+    @property
+    def whole(self) -> bool:
+        return not self.prepare and self.seed is None
+
+    def seeds(self, seeds: int) -> list[int]:
+        """The seeds (of 0..seeds-1) whose runs this part runs; InputError for a seed outside them."""
+        if self.seed is not None and not 0 <= self.seed < seeds:
+            raise InputError(f"--seed {self.seed} is outside the experiment's seeds 0..{seeds - 1} (--seeds {seeds})")
+        return [] if self.prepare else list(range(seeds)) if self.seed is None else [self.seed]
+
+    @property
+    def shared(self) -> bool:
+        """Whether this part makes what the seeds share (the data, common runs): every part but a seed's."""
+        return self.seed is None
+
+
+WHOLE = Part()
+
+
+def job_lines(argv: list[str], seeds: int) -> list[str]:
+    """The shell lines that run `egopose experiment ARGV` (its options, then `-- FIT/TEST ARGS`) as a job array: the
+    prepare job, one job per seed (at once or in any order, after it), and the report job (after all of them)."""
+    cut = argv.index("--") if "--" in argv else len(argv)
+    options, extra = [a for a in argv[:cut] if a != "--jobs"], argv[cut:]
+
+    def line(*part: str) -> str:
+        return shlex.join(["egopose", "experiment", *options, *part, *extra])
+
+    return [line("--prepare"), *(line("--seed", str(seed)) for seed in range(seeds)), line()]
 
 
 def egopose(*args: str, in_process: bool = False) -> None:
@@ -126,11 +169,14 @@ class RunLog:
         return results
 
     def record(self, root: Path, seconds: float) -> None:
-        """A run in folder `root` finished in `seconds`: into the ledger; its resume checkpoint dropped."""
+        """A run in folder `root` finished in `seconds`: into the ledger (read again and written under a lock: the
+        seed jobs of one experiment share it); its resume checkpoint dropped."""
         drop_resume_checkpoint(root)
-        self.seconds[str(root)] = seconds
         self.ledger.parent.mkdir(parents=True, exist_ok=True)
-        write_json(self.ledger, self.seconds, indent=1)
+        with open(self.ledger.with_name(self.ledger.name + ".lock"), "a") as lock:
+            fcntl.flock(lock, fcntl.LOCK_EX)
+            self.seconds = {**(read_json(self.ledger, dict) if self.ledger.exists() else {}), str(root): seconds}
+            write_json(self.ledger, self.seconds, indent=1)
 
     def timing(self, invocation_seconds: float) -> str:
         """A sentence for the report: the runs' minutes summed over every invocation, and this invocation's."""
@@ -139,39 +185,45 @@ class RunLog:
                 f"{invocation_seconds / 60:.1f} min with data generation")
 
 
-_HELD: dict[Path, object] = {}  # folder -> its open, locked .lock file: held until the process ends
+_HELD: dict[Path, object] = {}  # lock file -> its open, locked file object: held until the process ends
 
 
-def claim_folder(out: Path) -> None:
-    """Hold `out`/.lock (flock, released by the kernel when this process ends, SIGKILL included), or InputError
+def claim_folder(out: Path, name: str = ".lock") -> None:
+    """Hold `out`/`name` (flock, released by the kernel when this process ends, SIGKILL included), or InputError
     naming the process that holds it: two experiments in one folder would train the same runs at once, each
     writing over the other's checkpoints and logs."""
-    out = out.resolve()
-    if out in _HELD:
+    path = out.resolve() / name
+    if path in _HELD:
         return
-    out.mkdir(parents=True, exist_ok=True)
-    lock = open(out / ".lock", "a+")  # kept open: the lock lives as long as the file
+    path.parent.mkdir(parents=True, exist_ok=True)
+    lock = open(path, "a+")  # kept open: the lock lives as long as the file
     try:
         fcntl.flock(lock, fcntl.LOCK_EX | fcntl.LOCK_NB)
     except BlockingIOError:
         lock.seek(0)
         holder = lock.read().strip() or "?"
         lock.close()
-        raise InputError(f"{out} is in use by another experiment (pid {holder}, {out / '.lock'}): wait for it to end "
+        raise InputError(f"{out} is in use by another experiment (pid {holder}, {path}): wait for it to end "
                          "or pass another --out") from None
     lock.seek(0)
     lock.truncate()
     lock.write(str(os.getpid()))
     lock.flush()
-    _HELD[out] = lock
+    _HELD[path] = lock
 
 
-def same_size(out: Path, size: dict) -> None:
-    """Claim `out` (claim_folder), then record the experiment's `size` (its options but the seeds: more seeds only
-    add runs) in `out`/experiment.json, or, resuming, refuse a different one: a rerun skips finished runs by
-    folder, so runs of two sizes would otherwise be reported together."""
-    claim_folder(out)
+def same_size(out: Path, size: dict, part: Part = WHOLE, seeds: int = 0) -> None:
+    """Claim `out` for `part` of an experiment of `seeds` seeds (claim_folder: `.lock` for what the seeds share,
+    `.lock-seedS` for each seed's runs, so seed jobs run side by side and nothing else beside them), then record
+    the experiment's `size` (its options but the seeds: more seeds only add runs) in `out`/experiment.json, or,
+    resuming, refuse a different one: a rerun skips finished runs by folder, so runs of two sizes would otherwise
+    be reported together. A seed's job finds the size its prepare job recorded."""
+    shared = [".lock"] if part.shared else []
+    for name in shared + [f".lock-seed{seed}" for seed in part.seeds(seeds)]:
+        claim_folder(out, name)
     path = out / "experiment.json"
+    if not path.exists() and not part.shared:
+        raise InputError(f"{out} is not prepared (no {path.name}): run the experiment's --prepare job first")
     if path.exists():
         before = read_json(path, dict)
         if before != size:
@@ -195,14 +247,30 @@ def read_json(path: Path, kind: type):
     return value
 
 
-def generate_sets(experiment: str, shards: Path, workers: int, **sets: tuple[int, int, int]) -> Path:
+def generate_sets(experiment: str, shards: Path, workers: int, part: Part = WHOLE,
+                  **sets: tuple[int, int, int]) -> Path:
     """Generate each named set {folder: (subjects, frames per subject, seed)} under `shards` (resumable); a
-    folder named synthetic_pose is pose-only, the others are rendered with images. Returns `shards`."""
+    folder named synthetic_pose is pose-only, the others are rendered with images. A seed's job only checks that
+    they are there (made_by_prepare). Returns `shards`."""
+    if not made_by_prepare(part, *(shards / folder for folder in sets)):
+        return shards
     print(f"[{experiment}] generating synthetic data under {shards}", flush=True)
     for folder, (subjects, frames, seed) in sets.items():
         generate(shards / folder, subjects, frames, seed=seed, pose_only=folder == "synthetic_pose",
                  workers=workers)
     return shards
+
+
+def made_by_prepare(part: Part, *folders: Path) -> bool:
+    """Whether `part` makes these shared folders (data, stored heatmaps; each finished with a summary.json): the
+    parts but a seed's job, which reads what its prepare job made and writes nothing there (InputError naming the
+    first missing one)."""
+    if part.shared:
+        return True
+    missing = [f for f in folders if not (f / "summary.json").is_file()]
+    if missing:
+        raise InputError(f"{missing[0]} is missing (no summary.json): run the experiment's --prepare job first")
+    return False
 
 
 def split_sources(name: str, root: Path, split: str, **kw) -> list[dict]:

@@ -14,7 +14,7 @@ from ..evaluation.report import markdown_table
 from ..models.losses import LossWeights
 from ..recipes.synthetic import generate
 from ..skeleton import JOINTS
-from .runner import RunLog, fit_and_test, no_progress_bar, same_size, split_sources
+from .runner import WHOLE, Part, RunLog, fit_and_test, made_by_prepare, no_progress_bar, same_size, split_sources
 from .stats import VERDICT_RULE, bar_figure, fmt_mean_std, fmt_per_seed, paired
 
 HELP = "a lifter on one fisheye (left or right) vs on both views of the glasses"
@@ -46,7 +46,8 @@ BODY_PARTS = {  # body part -> its joints (skeleton.JOINTS)
 
 
 def run(out: Path, seeds: int = 3, subjects: int = 20, frames: int = 1000, epochs: int = 4, workers: int = 2,
-           quiet: bool = True, extra: Sequence[str] = (), command: str | None = None) -> Path:
+           quiet: bool = True, extra: Sequence[str] = (), command: str | None = None,
+           part: Part = WHOLE) -> Path | None:
     """One fisheye against the glasses' two (the synthetic stereo rig, pose-only): on the same generated stereo
     subjects (`--rig stereo --pose-only`), the dual-branch lifter (conf/lifting_cpu.yaml) reading one view as a
     mono sample (left, or right: its 2D, the 3D in its camera frame) against the two-view lifter
@@ -56,19 +57,22 @@ def run(out: Path, seeds: int = 3, subjects: int = 20, frames: int = 1000, epoch
     prediction and the truth share, so the frames compare. Same frames, steps (`epochs` x 100 of batch 32),
     corruption and augmentation profile for every arm; seeds 0..seeds-1 vary initialisation and data order.
     Tested on the held-apart test subjects, per body part (BODY_PARTS). Writes report.md, results.json (every arm,
-    every seed) and figures/ under `out`; rerunning skips finished runs."""
+    every seed) and figures/ under `out`; rerunning skips finished runs. `part`: the data alone, one seed's runs (no
+    report: runner.Part), or all of it."""
     start = time.time()
-    same_size(out, dict(experiment="stereo", subjects=subjects, frames=frames, epochs=epochs, extra=list(extra)))
+    same_size(out, dict(experiment="stereo", subjects=subjects, frames=frames, epochs=epochs, extra=list(extra)),
+              part, seeds)
     shards = out / "data"
-    print(f"[stereo] generating synthetic data under {shards}", flush=True)
-    generate(shards / "synthetic_stereo_pose", subjects, frames, seed=40, pose_only=True, workers=workers,
-             rig="stereo")
+    if made_by_prepare(part, shards / "synthetic_stereo_pose"):
+        print(f"[stereo] generating synthetic data under {shards}", flush=True)
+        generate(shards / "synthetic_stereo_pose", subjects, frames, seed=40, pose_only=True, workers=workers,
+                 rig="stereo")
     extra = [*no_progress_bar(quiet), "--trainer.max_epochs", str(epochs), *extra]
     root = shards / "synthetic_stereo_pose"
-    log = RunLog("stereo", seeds * len(STEREO_ARMS), out / "run_seconds.json")
+    log = RunLog("stereo", len(part.seeds(seeds)) * len(STEREO_ARMS), out / "run_seconds.json")
     mpjpe: dict[str, dict[int, float]] = {}
     results: dict[str, dict[str, dict]] = {}
-    for seed in range(seeds):
+    for seed in part.seeds(seeds):
         for arm, (folder, view, lambda_hm) in STEREO_ARMS.items():
             runs = out / f"seed{seed}" / folder
             if view is None:  # the two-view config layered over the mono one, its default_root_dir set back
@@ -84,6 +88,8 @@ def run(out: Path, seeds: int = 3, subjects: int = 20, frames: int = 1000, epoch
                       "--seed_everything", str(seed), "--data.seed", str(seed), *extra)
             mpjpe.setdefault(arm, {})[seed] = res["mpjpe_mm"]
             results.setdefault(arm, {})[str(seed)] = res
+    if not part.whole:
+        return None
     return _stereo_report(out, mpjpe, results, seeds, log, time.time() - start,
                           command or f"egopose experiment stereo --out {out} --seeds {seeds}")
 

@@ -9,7 +9,19 @@ from typing import Sequence
 
 from ..evaluation.report import PAPER_TABLE2, format_table2, markdown_table
 from ..models.losses import LossWeights
-from .runner import RunLog, egopose, fit_and_test, generate_sets, no_progress_bar, same_size, split_sources, test_only
+from .runner import (
+    WHOLE,
+    Part,
+    RunLog,
+    egopose,
+    fit_and_test,
+    generate_sets,
+    made_by_prepare,
+    no_progress_bar,
+    same_size,
+    split_sources,
+    test_only,
+)
 from .stats import VERDICT_RULE, bar_figure, fmt_mean_std, fmt_per_seed, paired
 
 HELP = ("coordinate / single / dual lifter on stage-1 heatmaps, a lambda_hm sweep, depth-leak controls")
@@ -33,7 +45,8 @@ LAMBDA_HM_SWEEP = (0.0, 1e-4, 1e-2)  # besides the default LossWeights.lambda_hm
 
 def run(out: Path, seeds: int = 3, detector_subjects: int = 8, subjects: int = 10, frames: int = 100,
            pose_subjects: int = 20, pose_frames: int = 1000, lifting_epochs: int = 3, finetune_epochs: int = 1,
-           workers: int = 2, quiet: bool = True, extra: Sequence[str] = (), command: str | None = None) -> Path:
+           workers: int = 2, quiet: bool = True, extra: Sequence[str] = (), command: str | None = None,
+           part: Part = WHOLE) -> Path | None:
     """The paper's Table 2 on stage-1 heatmaps. A heatmap stage (conf/heatmap_cpu.yaml, seed 0, the arms'
     common detector) trained on `detector_subjects` rendered subjects; its heatmaps written over `subjects`
     other rendered subjects; per seed and lifter kind (coordinate / single / dual): pose-only pre-training
@@ -44,16 +57,18 @@ def run(out: Path, seeds: int = 3, detector_subjects: int = 8, subjects: int = 1
     depth-driven sigma (density_prob 1) against the new corruption, on pose-only test frames, so the depth
     leak's size is measured; and each pose-only lifter on stage-1 test maps without fine-tuning. Same data,
     steps and batch for every arm; seeds 0..seeds-1 vary initialisation and data order. Writes report.md,
-    results.json (every arm, every seed) and figures/ under `out`; rerunning skips finished runs."""
+    results.json (every arm, every seed) and figures/ under `out`; rerunning skips finished runs. `part`: the data,
+    the detector and its maps alone, one seed's runs (no report: runner.Part), or all of it."""
     start = time.time()
     same_size(out, dict(experiment="table2", detector_subjects=detector_subjects, subjects=subjects,
                         frames=frames, pose_subjects=pose_subjects, pose_frames=pose_frames,
-                        lifting_epochs=lifting_epochs, finetune_epochs=finetune_epochs, extra=list(extra)))
-    shards = generate_sets("table2", out / "data", workers, detector=(detector_subjects, frames, 20),
+                        lifting_epochs=lifting_epochs, finetune_epochs=finetune_epochs, extra=list(extra)), part, seeds)
+    shards = generate_sets("table2", out / "data", workers, part, detector=(detector_subjects, frames, 20),
                        synthetic=(subjects, frames, 21), synthetic_pose=(pose_subjects, pose_frames, 22))
     extra = [*no_progress_bar(quiet), *extra]
     kinds = list(LIFTER_NAMES)
-    log = RunLog("table2", 1 + seeds * (4 * len(kinds) + len(LAMBDA_HM_SWEEP)), out / "run_seconds.json")
+    log = RunLog("table2", 1 + len(part.seeds(seeds)) * (4 * len(kinds) + len(LAMBDA_HM_SWEEP)),
+                 out / "run_seconds.json")
     detector = out / "detector"
     detector_ckpt = detector / "checkpoints" / "best.ckpt"
     pck = log("heatmap stage (test PCK on the lifters' test subjects)", fit_and_test,
@@ -63,8 +78,9 @@ def run(out: Path, seeds: int = 3, detector_subjects: int = 8, subjects: int = 1
               "--data.val_sources", json.dumps(split_sources("detector", shards / "detector", "val",
                                                              augmentation="none")),
               *extra)["pck"]
-    egopose("heatmaps", str(detector_ckpt), str(shards / "synthetic"), "--out", str(shards / "synthetic_stage1"),
-            in_process=True)
+    if made_by_prepare(part, shards / "synthetic_stage1"):
+        egopose("heatmaps", str(detector_ckpt), str(shards / "synthetic"), "--out", str(shards / "synthetic_stage1"),
+                in_process=True)
     arms: dict[str, dict[int, float]] = {}
     results: dict[str, dict[str, dict]] = {}
 
@@ -72,7 +88,7 @@ def run(out: Path, seeds: int = 3, detector_subjects: int = 8, subjects: int = 1
         arms.setdefault(arm, {})[seed] = res["mpjpe_mm"]
         results.setdefault(arm, {})[str(seed)] = res
 
-    for seed in range(seeds):
+    for seed in part.seeds(seeds):
         seeded = ["--seed_everything", str(seed), "--data.seed", str(seed), *extra]
         for kind in kinds:
             name, runs = LIFTER_NAMES[kind], out / f"seed{seed}" / kind
@@ -94,6 +110,8 @@ def run(out: Path, seeds: int = 3, detector_subjects: int = 8, subjects: int = 1
                     "data/synthetic_stage1.yaml", runs / f"finetuned{suffix.replace(', lambda_hm ', '_lambda_hm')}",
                     shards, *lifter, *weight, "--model.init_args.lifter_checkpoint", str(pretrained),
                     "--trainer.max_epochs", str(finetune_epochs)))
+    if not part.whole:
+        return None
     return _table2_report(out, arms, results, pck, seeds, log, time.time() - start,
                           command or f"egopose experiment table2 --out {out} --seeds {seeds}")
 
