@@ -115,3 +115,13 @@ def test_motion_distribution_benchmark_on_a_written_corpus(tmp_path, capsys):
     assert walking["matched"]["pose_mm"] < 40 < crawling["corpus"]["pose_mm"]
     assert walking["matched"]["angle_deg"] < crawling["corpus"]["angle_deg"]
     assert len(walking["matched"]["per_joint"]) == 15 and "knee_L" in walking["matched"]["per_angle"]
+
+
+def test_checkpoint_benchmark_reports_size_save_time_and_cadence_shares(capsys):
+    bench = load("checkpoint")
+    assert bench.cadence_share(1.0, 100, 10.0) == pytest.approx(1 / 11)
+    assert bench.main(["--depth", "18", "--saves", "1", "--size", "32", "--every", "10", "1000"]) == 0
+    out = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    assert out["size_mb"] > 50  # ResNet-18's weights and Adam's two moments: 3 x 4 bytes x ~12 M parameters
+    assert set(out["share_of_run"]) == {"10", "1000"} and out["share_of_run"]["10"] > out["share_of_run"]["1000"]
+
