@@ -5,9 +5,11 @@ checkpoint holds the Adam moments, as `last.ckpt` does), then saved `--saves` ti
 (what PeriodicCheckpoint calls) into `--dir` (default: a temporary folder on this machine's disk; point it at the
 cluster's run file system to measure that). The input is tiny (`--size`, default 64 px): the checkpoint's size and
 save time do not depend on it. From the median save and a step rate (`--steps-per-s`, given: not measured here),
-the share of a run each checkpoint cadence costs: save_s / (every / steps_per_s + save_s).
+the share of a run each checkpoint cadence costs: save_s / (every / steps_per_s + save_s). `--devices 2` runs it
+under CPU DDP (gloo): every rank calls the save, rank 0 writes, the others wait at its barrier, as in a DDP run.
 
     python benchmarks/checkpoint.py                                  # ResNet-101, this disk
+    python benchmarks/checkpoint.py --devices 2                      # the same under 2-rank CPU DDP
     python benchmarks/checkpoint.py --dir /nfs/runs/tmp --steps-per-s 25 --every 500 5000
 Last line: one JSON object.
 """
@@ -26,6 +28,7 @@ import warnings
 from pathlib import Path
 
 import lightning as L
+from lightning.pytorch.strategies import DDPStrategy
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "src"))
 
@@ -49,6 +52,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--steps-per-s", type=float, default=25.0,
                     help="training steps/s the cadence shares assume (default 25: an H100 estimate, not measured)")
     ap.add_argument("--every", type=int, nargs="+", default=[500, 5000], help="checkpoint cadences, steps")
+    ap.add_argument("--devices", type=int, default=1, help="CPU processes; > 1: DDP over gloo")
     args = ap.parse_args(argv)
     logging.getLogger("lightning.pytorch").setLevel(logging.WARNING)
     warnings.filterwarnings("ignore", module=r"lightning\.")
@@ -60,7 +64,9 @@ def main(argv: list[str] | None = None) -> int:
         data = EgoPoseDataModule(train_sources=[SourceConfig("synthetic", [str(work / "synthetic/train-*.tar")])],
                                  batch_size=2, num_workers=0, image_size=args.size, batches_per_epoch=1,
                                  shuffle_buffer=4)
-        trainer = L.Trainer(accelerator="cpu", devices=1, max_steps=1, limit_val_batches=0, logger=False,
+        strategy = DDPStrategy(process_group_backend="gloo") if args.devices > 1 else "auto"
+        trainer = L.Trainer(accelerator="cpu", devices=args.devices, strategy=strategy, max_steps=1,
+                            limit_val_batches=0, logger=False,
                             enable_checkpointing=False, enable_progress_bar=False, enable_model_summary=False)
         trainer.fit(HeatmapStage(image_size=args.size, heatmap_net=HeatmapNetConfig(args.depth)),
                     train_dataloaders=data.train_dataloader())
@@ -69,14 +75,18 @@ def main(argv: list[str] | None = None) -> int:
             start = time.perf_counter()
             trainer.save_checkpoint(path)
             seconds.append(time.perf_counter() - start)
+        trainer.strategy.barrier()
+        if not trainer.is_global_zero:
+            return 0
         size_mb = path.stat().st_size / 2**20
         path.unlink()
     finally:
         shutil.rmtree(work, ignore_errors=True)
     median = statistics.median(seconds)
     shares = {str(every): round(cadence_share(median, every, args.steps_per_s), 5) for every in args.every}
-    out = {"depth": args.depth, "size_mb": round(size_mb, 1), "save_s": {"min": round(min(seconds), 3),
-           "median": round(median, 3), "max": round(max(seconds), 3)}, "saves": args.saves,
+    save_s = {"min": round(min(seconds), 3), "median": round(median, 3), "max": round(max(seconds), 3)}
+    out = {"depth": args.depth, "devices": args.devices, "size_mb": round(size_mb, 1), "save_s": save_s,
+           "saves": args.saves,
            "dir": str(args.dir or "temp"), "steps_per_s_assumed": args.steps_per_s, "share_of_run": shares}
     print(f"ResNet-{args.depth} checkpoint: {size_mb:.0f} MB, save {median:.2f} s (median of {args.saves}); at "
           f"{args.steps_per_s:g} steps/s: " + ", ".join(f"every {k} steps {v:.2%}" for k, v in shares.items()))

@@ -5,10 +5,11 @@
 #     --model.init_args.lifter_checkpoint runs/lifting/checkpoints/best.ckpt
 seed_everything: 0
 # Checkpoints: last.ckpt (weights + Adam moments: 542 MB for the ResNet-101 heatmap stage) every 5000 steps. Every
-# rank waits while rank 0 writes it: one save took 2.1 s (median of 5, 0.8-2.6 s) on a CPU machine's local disk
-# (`python benchmarks/checkpoint.py`, docs/benchmarks.md); at an assumed 25 steps/s on an H100 (batch 16, bf16; not
-# measured here) every 500 steps would cost ~10% of the run, every 5000 steps ~1%; a crash then loses at most ~4
-# minutes, and a preemption nothing (the SLURM requeue saves an hpc checkpoint at the signal).
+# rank waits while rank 0 writes it: one save took 1.2-2.1 s (medians of 5; one process and 2-rank CPU DDP) on a
+# CPU machine's local disk (`python benchmarks/checkpoint.py [--devices 2]`, docs/benchmarks.md); at an assumed 25
+# steps/s on an H100 (batch 16, bf16; not measured here) every 500 steps would cost 6-10% of the run, every 5000
+# steps 0.6-1%; a crash then loses at most ~4 minutes, and a preemption nothing (the SLURM requeue saves an hpc
+# checkpoint at the signal).
 checkpoint_every_n_steps: 5000
 trainer:
   default_root_dir: runs/end_to_end
