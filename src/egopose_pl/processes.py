@@ -1,11 +1,14 @@
 """Child processes that end with their parent: recipe workers, DataLoader workers and the commands that stream
 `pipe:` / http shards are ended by the kernel when the process that started them dies, whatever ended it (SIGKILL
-included), so none lives on holding memory or a connection. And SIGTERM for the commands that train nothing."""
+included), so none lives on holding memory or a connection; at the interpreter's exit the daemonic ones still alive
+are killed rather than joined (end_children_at_exit). And SIGTERM for the commands that train nothing."""
 
 from __future__ import annotations
 
+import atexit
 import ctypes
 import multiprocessing
+import multiprocessing.util
 import os
 import signal
 import sys
@@ -49,3 +52,19 @@ def stop_at_sigterm() -> None:
 
     sigterm_ends_workers = True
     signal.signal(signal.SIGTERM, stop)
+
+
+def end_children_at_exit() -> None:
+    """SIGKILL the daemonic child processes still alive (DataLoader workers) as the interpreter exits. multiprocessing's
+    own exit handler sends them SIGTERM and then joins them, and a training command's loader workers ignore SIGTERM
+    (datamodule.init_loader_worker): persistent workers are still there when a fit ends by an exception, and the join
+    would wait forever. Registered after multiprocessing.util's handler, so it runs before it (atexit: last in, first
+    out)."""
+    signal.signal(signal.SIGCHLD, signal.SIG_DFL)  # torch's handler would report each as a worker failure
+    for child in multiprocessing.active_children():
+        if child.daemon:
+            child.kill()
+
+
+atexit.register(end_children_at_exit)
+

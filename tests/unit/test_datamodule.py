@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import io
+import multiprocessing
 import tarfile
 from collections import Counter
 
@@ -112,8 +113,6 @@ def test_persistent_workers_live_across_passes_and_draw_the_same_batches(make_fi
     """With persistent workers (the default) the training loader's two workers are started once and serve both
     passes, each pass seeded by the batches drawn before it as with workers forked for every pass: the same
     batches, a resume included."""
-    import multiprocessing
-
     paths, _ = make_fisheye_shards("ego", n_shards=4, per_shard=8, size=48)
 
     def run(persistent, state=None, passes=2):
@@ -341,14 +340,34 @@ def test_lightning_fit_uses_fixed_epochs_and_checkpoints_the_stream_position(mak
             return torch.optim.SGD(self.parameters(), lr=0.01)
 
     dm = EgoPoseDataModule(train_sources=[SourceConfig("ego", paths)], val_sources=[SourceConfig("ego", paths)],
-                           **dict(SMALL, image_size=32, pose_only=True))
+                           **dict(SMALL, image_size=32, pose_only=True, num_workers=2))
     model = Tiny()
     trainer = L.Trainer(max_epochs=2, accelerator="cpu", devices=1, logger=False, enable_progress_bar=False,
                         enable_model_summary=False, num_sanity_val_steps=0, default_root_dir=tmp_path)
+    before = set(multiprocessing.active_children())
     trainer.fit(model, dm)
-    assert trainer.global_step == 6 and len(model.val_keys) == 2 * 8
+    assert trainer.global_step == 6 and sorted(model.val_keys) == sorted(2 * model.val_keys[:8])
     ckpt = torch.load(next((tmp_path / "checkpoints").glob("*.ckpt")), weights_only=True)
     assert ckpt["EgoPoseDataModule"] == {"batches_drawn": 6}
+    # the persistent train and validation workers end with the fit (datamodule.teardown, Lightning's loop teardown)
+    assert set(multiprocessing.active_children()) <= before
+
+
+def test_a_fit_that_fails_with_persistent_workers_still_exits(make_fisheye_shards, tmp_path):
+    """A training command's loader workers ignore SIGTERM; when an exception ends it with its persistent workers
+    alive, the interpreter's exit kills them (processes.end_children_at_exit) instead of joining them forever."""
+    import subprocess
+    import sys
+
+    paths, _ = make_fisheye_shards("ego", n_shards=2, per_shard=4, size=32)
+    script = (
+        "from egopose_pl.data.datamodule import EgoPoseDataModule, SourceConfig\n"
+        f"dm = EgoPoseDataModule(train_sources=[SourceConfig('ego', {paths!r})], batch_size=4, num_workers=2,"
+        " image_size=32, pose_only=True, batches_per_epoch=3, shuffle_buffer=4)\n"
+        "next(iter(dm.train_dataloader()))\n"
+        "raise RuntimeError('planted')\n")
+    proc = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 1 and proc.stderr.strip().endswith("RuntimeError: planted"), proc.stderr[-2000:]
 
 
 def test_augmented_batch_images_move_with_their_labels():

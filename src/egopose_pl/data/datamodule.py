@@ -231,6 +231,12 @@ class EgoPoseDataModule(L.LightningDataModule):
     def predict_dataloader(self) -> DataLoader:
         return self.test_dataloader()
 
+    def teardown(self, stage: str) -> None:
+        """The training loader's persistent workers end with the fit (Lightning shuts down the evaluation loaders'
+        own): an experiment runs many fits in one process."""
+        if self._train_loader is not None:
+            self._train_loader.close()
+
     def state_dict(self) -> dict[str, Any]:
         """Training batches drawn so far on this rank: the next pass's seed (resume continues there)."""
         drawn = self._train_loader.drawn if self._train_loader is not None else self._batches_drawn

@@ -177,19 +177,26 @@ class TrainLoader:
     with a length, as Lightning wants."""
 
     def __init__(self, dataset: MixedTrainStream, batches: int, start: int = 0, **loader_kwargs):
-        self.dataset, self.batches, self.drawn = dataset, batches, start
-        self.loader = DataLoader(dataset, **loader_kwargs)
+        self.dataset, self.batches, self.drawn, self.loader_kwargs = dataset, batches, start, loader_kwargs
+        self.loader: DataLoader | None = None
 
     def __len__(self) -> int:
         return self.batches
 
     def __iter__(self):
+        if self.loader is None:
+            self.loader = DataLoader(self.dataset, **self.loader_kwargs)
         # set before the pass's iterator starts (or resumes) the workers: each reads it in MixedTrainStream.__iter__;
         # the batches a worker had prepared beyond the last pass are dropped, as non-persistent workers drop them
         self.dataset.start = self.drawn
         for batch in itertools.islice(self.loader, self.batches):
             self.drawn += 1
             yield batch
+
+    def close(self) -> None:
+        """End the workers now (a later pass starts new ones): the DataLoader is dropped, and its iterator's
+        finaliser stops the workers through their queues, as torch does after a pass of non-persistent workers."""
+        self.loader = None
 
 
 class OrderedSamples(IterableDataset):
