@@ -34,7 +34,7 @@ MIXING_ARMS = {
 }  # arm -> (run folder, step multiple of the base budget)
 
 
-def run(out: Path, seeds: int = 3, subjects: int = 10, subjects_2d: int = 8, frames: int = 100,
+def run(out: Path, seeds: int = 5, subjects: int = 10, subjects_2d: int = 8, frames: int = 100,
            pose_subjects: int = 20, pose_frames: int = 1000, heatmap_epochs: int = 2, e2e_epochs: int = 2,
            image_size: int = 160, workers: int = 2, quiet: bool = True, extra: Sequence[str] = (),
            command: str | None = None, part: Part = WHOLE) -> Path | None:
