@@ -147,6 +147,21 @@ def test_job_lines_keep_the_options_and_the_run_arguments_quoted():
     assert (Part().seeds(3), Part(prepare=True).seeds(3), Part(seed=2).seeds(3)) == ([0, 1, 2], [], [2])
 
 
+def test_a_seed_job_reads_only_what_the_prepare_job_made(tmp_path):
+    from egopose_pl.errors import InputError
+    from egopose_pl.experiments.runner import Part, made_by_prepare
+
+    detector = tmp_path / "detector"
+    assert made_by_prepare(Part(prepare=True), detector) and made_by_prepare(Part(), detector)
+    with pytest.raises(InputError, match=r"detector is missing \(no results.json\): run the experiment's --prepare"):
+        made_by_prepare(Part(seed=0), detector, marker="results.json")
+    detector.mkdir()
+    (detector / "results.json").write_text("{}")
+    assert not made_by_prepare(Part(seed=0), detector, marker="results.json")  # there: the seed job makes nothing
+    with pytest.raises(InputError, match="seeds 0..1"):
+        Part(seed=2).seeds(2)
+
+
 def test_same_size_refuses_to_resume_another_size(tmp_path):
     from egopose_pl.errors import InputError
     from egopose_pl.experiments.runner import same_size

@@ -261,15 +261,15 @@ def generate_sets(experiment: str, shards: Path, workers: int, part: Part = WHOL
     return shards
 
 
-def made_by_prepare(part: Part, *folders: Path) -> bool:
-    """Whether `part` makes these shared folders (data, stored heatmaps; each finished with a summary.json): the
-    parts but a seed's job, which reads what its prepare job made and writes nothing there (InputError naming the
-    first missing one)."""
+def made_by_prepare(part: Part, *folders: Path, marker: str = "summary.json") -> bool:
+    """Whether `part` makes these shared folders (data and stored heatmaps, finished with a summary.json; a shared
+    run, with its results.json): the parts but a seed's job, which reads what its prepare job made and writes
+    nothing there (InputError naming the first one without its `marker`)."""
     if part.shared:
         return True
-    missing = [f for f in folders if not (f / "summary.json").is_file()]
+    missing = [f for f in folders if not (f / marker).is_file()]
     if missing:
-        raise InputError(f"{missing[0]} is missing (no summary.json): run the experiment's --prepare job first")
+        raise InputError(f"{missing[0]} is missing (no {marker}): run the experiment's --prepare job first")
     return False
 
 

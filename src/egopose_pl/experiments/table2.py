@@ -71,6 +71,7 @@ def run(out: Path, seeds: int = 3, detector_subjects: int = 8, subjects: int = 1
                  out / "run_seconds.json")
     detector = out / "detector"
     detector_ckpt = detector / "checkpoints" / "best.ckpt"
+    made_by_prepare(part, detector, marker="results.json")  # seed jobs must not train the common detector at once
     pck = log("heatmap stage (test PCK on the lifters' test subjects)", fit_and_test,
               "heatmap_cpu.yaml", "data/synthetic.yaml", detector, shards,
               "--data.train_sources", json.dumps(split_sources("detector", shards / "detector", "train", weight=1.0,
