@@ -225,6 +225,28 @@ def test_a_stream_that_stalls_is_a_damaged_shard_naming_the_url(shards, monkeypa
     assert len(list(iter_raw_samples(f"pipe:cat {shard}"))) == 3  # a stream that keeps coming is read whole
 
 
+def test_webdataset_command_schemes_are_read_timed_and_checked_like_pipes(shards, tmp_path, monkeypatch):
+    """A scheme webdataset's gopen reads by a command (gs: through gsutil here, a fake one on PATH) is adopted as a
+    shard command: read whole, a stall after STREAM_TIMEOUT s a damaged shard, a failing command named with its
+    exit status."""
+    from egopose_pl.data import shards as shard_io
+
+    shard = shards["root"] / "val" / "val-000000.tar"
+    fake = tmp_path / "bin" / "gsutil"
+    fake.parent.mkdir()
+    fake.write_text(f'#!/bin/sh\ncase "$2" in\n  gs://b/good.tar) exec cat {shard} ;;\n'
+                    f'  gs://b/stall.tar) head -c {shard.stat().st_size // 2} {shard}; exec sleep 60 ;;\n'
+                    '  *) exit 3 ;;\nesac\n')
+    fake.chmod(0o755)
+    monkeypatch.setenv("PATH", f"{fake.parent}:{__import__('os').environ['PATH']}")
+    monkeypatch.setattr(shard_io, "STREAM_TIMEOUT", 1.0)
+    assert len(list(iter_raw_samples("gs://b/good.tar"))) == 3
+    with pytest.raises(SampleError, match=r"gs://b/stall.tar: sample '.*': damaged tar: no data for 1 s"):
+        list(iter_raw_samples("gs://b/stall.tar"))
+    with pytest.raises(SampleError, match=r"damaged tar: .*\(gsutil cat gs://b/gone.tar exited with status 3\)$"):
+        list(iter_raw_samples("gs://b/gone.tar"))
+
+
 class _StallingHandler(http.server.BaseHTTPRequestHandler):
     """Answers every GET with the start of a body, then sends nothing more for 30 s."""
 

@@ -162,13 +162,18 @@ class ShardCommand:
     """A shell command's standard output, the stream of a `pipe:CMD` or http(s) shard (curl). The command runs in
     its own process group, ended with it when the stream is abandoned (`kill`) and when the process that opened it
     dies, whatever ended that process. `fileno` / `read` / `close` as a binary stream; `failure` tells how the
-    command ended."""
+    command ended. `pipe`: a command webdataset's gopen already started (gs:, sftp:, ais:, ...; a
+    webdataset.gopen.Pipe), adopted as it is: read, timed, checked and killed the same way, but without a process
+    group or a parent-death signal."""
 
-    def __init__(self, command: str, quiet: bool = False):
-        self.command = command
-        self.proc = subprocess.Popen(["sh", "-c", _GROUP_GUARD, "sh", command], stdout=subprocess.PIPE,
-                                     stderr=subprocess.DEVNULL if quiet else None, start_new_session=True,
-                                     preexec_fn=partial(_start_command_child, os.getpid()))
+    def __init__(self, command: str, quiet: bool = False, pipe=None):
+        self.command, self.group = command, pipe is None
+        if pipe is None:
+            self.proc = subprocess.Popen(["sh", "-c", _GROUP_GUARD, "sh", command], stdout=subprocess.PIPE,
+                                         stderr=subprocess.DEVNULL if quiet else None, start_new_session=True,
+                                         preexec_fn=partial(_start_command_child, os.getpid()))
+        else:  # kept: its finaliser closes the stream; its own status check left to ours
+            self.pipe, pipe.ignore_errors, self.proc = pipe, True, pipe.proc
         self.stream = self.proc.stdout
 
     def fileno(self) -> int:
@@ -190,7 +195,7 @@ class ShardCommand:
         """End the command's process group (it may still be writing) and close the stream."""
         if self.proc.poll() is None:
             try:
-                os.killpg(self.proc.pid, signal.SIGKILL)
+                os.killpg(self.proc.pid, signal.SIGKILL) if self.group else self.proc.kill()
             except ProcessLookupError:
                 pass
         self.proc.wait()
@@ -211,7 +216,8 @@ class ShardCommand:
 def open_shard(shard: str, quiet: bool = False) -> BinaryIO | ShardCommand:
     """A binary stream of a shard: a local file opened directly, a `pipe:` command or an http(s) URL as a
     ShardCommand (curl with HTTP_RETRIES retries; its error on stderr unless `quiet`), an fsspec protocol's URL
-    through fsspec, any other through webdataset's gopen. Raises OSError / ValueError when it cannot open."""
+    through fsspec, any other through webdataset's gopen (its commands adopted as ShardCommands). Raises OSError /
+    ValueError when it cannot open."""
     if not is_url(shard):
         return open(shard, "rb")
     if shard.startswith("pipe:"):
@@ -226,9 +232,13 @@ def open_shard(shard: str, quiet: bool = False) -> BinaryIO | ShardCommand:
             return fsspec.open(shard, "rb").open()
         except ImportError as e:  # the protocol's backend (s3fs, adlfs, gcsfs, ...) is not installed
             raise OSError(str(e)) from None
-    from webdataset.gopen import gopen
+    from webdataset.gopen import Pipe, gopen
 
-    return gopen(shard, "rb", bufsize=1 << 20)
+    stream = gopen(shard, "rb", bufsize=1 << 20)
+    if isinstance(stream, Pipe):  # a command (gsutil, curl, ais, ...) of webdataset's, already running
+        args = stream.args[0][0]
+        return ShardCommand(args if isinstance(args, str) else shlex.join(args), pipe=stream)
+    return stream
 
 
 def _finish(stream) -> None:
