@@ -34,11 +34,12 @@ MOTION_ARMS = {  # arm -> training datasets (equal weights)
     "procedural": ("procedural",), "bandai": ("bandai",), "procedural + bandai": ("procedural", "bandai"),
     "wide procedural": ("wide",),
 }
-MOTION_DATA = ("procedural", "wide", "bandai", "cmu")  # the generated pose-only sets (_motion_data)
 MOTION_TESTS = {  # test set -> (dataset, shard pattern)
     "procedural subjects": ("procedural", "test-*.tar"), "Bandai-Namco clips": ("bandai", "test-*.tar"),
     "CMU clips": ("cmu", "*.tar"),
 }
+# the generated pose-only sets the runs read (_motion_data makes them)
+MOTION_DATA = sorted({d for sets in MOTION_ARMS.values() for d in sets} | {d for d, _ in MOTION_TESTS.values()})
 def _motion_data(shards: Path, mocap: Path, subjects: int, frames: int, workers: int) -> dict[str, dict]:
     """Generate the four pose-only datasets (resumable); their summaries."""
     for corpus in ("bandai1", "cmu"):
