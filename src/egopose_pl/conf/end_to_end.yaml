@@ -4,11 +4,10 @@
 #     --model.init_args.heatmap_checkpoint runs/heatmap/checkpoints/best.ckpt \
 #     --model.init_args.lifter_checkpoint runs/lifting/checkpoints/best.ckpt
 seed_everything: 0
-# Checkpoints: last.ckpt (weights + Adam moments: 542 MB for the ResNet-101 heatmap stage) every 5000 steps. Every
-# rank waits while rank 0 writes it: one save took 1.2-2.1 s (medians of 5; one process and 2-rank CPU DDP) on a
-# CPU machine's local disk (`python benchmarks/checkpoint.py [--devices 2]`, docs/benchmarks.md); at an assumed 25
-# steps/s on an H100 (batch 16, bf16; not measured here) every 500 steps would cost 6-10% of the run, every 5000
-# steps 0.6-1%; a crash then loses at most ~4 minutes, and a preemption nothing (the SLURM requeue saves an hpc
+# Checkpoints: last.ckpt (weights + Adam moments) every 5000 steps. Every rank waits while rank 0 writes it: its
+# size and save time are measured by `python benchmarks/checkpoint.py [--devices 2]` (docs/benchmarks.md), which
+# gives the share of a run each cadence costs; every 500 steps is several percent at an H100's step rate, 5000
+# about 1%. A crash then loses at most a few minutes, and a preemption nothing (the SLURM requeue saves an hpc
 # checkpoint at the signal).
 checkpoint_every_n_steps: 5000
 trainer:
