@@ -413,9 +413,8 @@ def test_slurm_requeue_and_preemption_under_ddp_with_workers(shards, tmp_path):
        SIGTERM (preemption): hpc_ckpt_2.ckpt at step 8 (newer than the epoch end's last.ckpt at step 6), exit
        143 on both ranks, no requeue call (SLURM requeues a preempted job itself).
     3. Requeued again: resumes from hpc_ckpt_2 (the newest), not last.ckpt, and ends at the uninterrupted run's
-       step (2 epochs x 12 / 2 batches per rank) with one epoch's batches per epoch. (Its weights are not the
-       uninterrupted run's: a stream resumed mid-epoch goes on with fresh draws, data/streams.py; the SIGKILL test
-       below checks the weights of a resume from an epoch end.)"""
+       step (2 epochs x 12 / 2 batches per rank) and weights, to the bit: both resumes were inside an epoch, and
+       each rank's workers finished it with the batches the uninterrupted run drew (data/streams.py)."""
     bin_dir, calls = tmp_path / "bin", tmp_path / "scontrol.calls"
     bin_dir.mkdir()
     (bin_dir / "scontrol").write_text(f'#!/bin/bash\necho "$@" >> {calls}\n')
@@ -460,20 +459,27 @@ def test_slurm_requeue_and_preemption_under_ddp_with_workers(shards, tmp_path):
     final = ckpt(run / "checkpoints/last.ckpt")
     assert final["global_step"] == 12 and final["EgoPoseDataModule"]["batches_drawn"] == 12
 
+    all_exit(srun_like(args(tmp_path / "straight"), tmp_path, env, timeout=2 * DDP_TIMEOUT), 0)
+    reference = ckpt(tmp_path / "straight/checkpoints/last.ckpt")
+    assert reference["global_step"] == 12 and weights_equal(final["state_dict"], reference["state_dict"])
+
 
 @pytest.mark.slow
 @pytest.mark.serial  # signals
 def test_slurm_job_killed_mid_step_resumes_from_the_last_complete_checkpoint(shards, tmp_path):
-    """SIGKILL inside step 11 (a node failure: nothing can be saved); last.ckpt was saved at the end of the first
-    epoch (step 8). The requeued job, with no --ckpt_path, resumes from it, says so, and ends with the uninterrupted
-    run's step and weights, to the bit."""
+    """SIGKILL inside step 11 (a node failure: nothing can be saved); last.ckpt was saved every 3 steps and at the
+    end of the first epoch, last at step 9, one batch into the second epoch. The requeued job, with no --ckpt_path,
+    resumes from it, says so, and ends with the uninterrupted run's step and weights, to the bit: the data stream
+    finishes the interrupted epoch with the uninterrupted run's batches and the lifter's dropout masks come from the
+    saved random state (the coordinate lifter: dropout 0.5)."""
     slurm = {"SLURM_JOB_ID": "4245", "SLURM_JOB_NAME": "egopose", "SLURM_NTASKS": "1", "SLURM_NTASKS_PER_NODE": "1",
              "SLURM_PROCID": "0", "SLURM_LOCALID": "0", "SLURM_NODEID": "0", "SLURM_NODELIST": "127.0.0.1",
              "SLURM_RESTART_COUNT": "1", **with_test_helpers()}
 
     def args(root: Path) -> list[str]:
         return lifting_args(shards, root, "--data.batches_per_epoch", "8", "--trainer.max_epochs", "2",
-                            "--checkpoint_every_n_steps", "100", "--trainer.deterministic", "true")
+                            "--checkpoint_every_n_steps", "3", "--trainer.deterministic", "true",
+                            "--model.lifter.kind", "coordinate")
 
     run = tmp_path / "run"
     killed = egopose("fit", *args(run), "--trainer.callbacks+=helpers.cluster_signal.SignalAtStep",
@@ -481,9 +487,9 @@ def test_slurm_job_killed_mid_step_resumes_from_the_last_complete_checkpoint(sha
                      "--trainer.callbacks.mid_step", "true", cwd=tmp_path, env=slurm)
     assert killed.returncode == -signal.SIGKILL, killed.stderr[-3000:]
     last = run / "checkpoints/last.ckpt"
-    assert ckpt(last)["global_step"] == 8
+    assert ckpt(last)["global_step"] == 9 and ckpt(last)["EgoPoseDataModule"] == {"batches_drawn": 9, "pass_start": 8}
     resumed = ok(egopose("fit", *args(run), cwd=tmp_path, env=slurm))
-    assert f"SLURM job 4245 (restart 1): resuming from {last} (step 8)" in resumed.stderr
+    assert f"SLURM job 4245 (restart 1): resuming from {last} (step 9)" in resumed.stderr
     straight = tmp_path / "straight"
     ok(egopose("fit", *args(straight), cwd=tmp_path, env=slurm))
     final, reference = ckpt(last), ckpt(straight / "checkpoints/last.ckpt")

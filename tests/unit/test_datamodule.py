@@ -85,7 +85,7 @@ def test_train_batches_follow_the_batch_contract(make_fisheye_shards):
         pose = (b["pose3d"][i] + b["root3d"][i]).double().numpy()
         uv = cam.project(pose[HEATMAP_TO_POSE])
         assert np.abs(uv - b["kp2d"][i, :, :2].numpy()).max() < 0.5
-    assert dm.state_dict() == {"batches_drawn": 3}
+    assert dm.state_dict() == {"batches_drawn": 3, "pass_start": 0}
 
 
 def test_training_seeds_per_rank_and_epoch_repeat_and_resume(make_fisheye_shards):
@@ -104,9 +104,35 @@ def test_training_seeds_per_rank_and_epoch_repeat_and_resume(make_fisheye_shards
     _, (again0, again1) = run()
     assert epoch0 == again0 and epoch1 == again1  # reruns repeat
     assert epoch0 != epoch1  # epochs differ
-    _, (resumed,) = run(passes=1, state={"batches_drawn": 3})
+    dm, (resumed,) = run(passes=1, state={"batches_drawn": 3})  # a checkpoint of an older version: no pass_start
     assert resumed == epoch1  # a resumed run continues the stream where the checkpoint left it
-    assert dm.state_dict() == {"batches_drawn": 6}
+    assert dm.state_dict() == {"batches_drawn": 6, "pass_start": 3}
+
+
+@pytest.mark.parametrize("workers, persistent", [(0, False), (2, True), (3, False)])
+def test_a_run_resumed_inside_a_pass_finishes_it_with_the_uninterrupted_batches(make_fisheye_shards, workers,
+                                                                                persistent):
+    """A checkpoint after 4 of an epoch's 5 batches (or 2, or 1): the resumed loader's first pass gives the
+    uninterrupted pass's remaining batches, in order, whichever worker made each (batch j of a pass comes from
+    worker j % workers), and its next pass the uninterrupted run's next epoch."""
+    paths, _ = make_fisheye_shards("ego", n_shards=4, per_shard=8, size=48)
+    kw = dict(SMALL, image_size=48, pose_only=True, batches_per_epoch=5, num_workers=workers,
+              persistent_workers=persistent)
+
+    def batches(state=None, passes=2):
+        dm = EgoPoseDataModule(train_sources=[SourceConfig("ego", paths)], seed=7, **kw)
+        if state:
+            dm.load_state_dict(state)
+        loader = dm.train_dataloader()
+        return [[batch["key"] for batch in loader] for _ in range(passes)], dm
+
+    (epoch0, epoch1), _ = batches()
+    for done in (1, 2, 4):
+        (rest, after), dm = batches({"batches_drawn": 5 + done, "pass_start": 5})
+        assert rest == epoch1[done:] and len(after) == 5 and after != epoch1
+        assert dm.state_dict() == {"batches_drawn": 15, "pass_start": 10}
+    (again,), _ = batches({"batches_drawn": 10, "pass_start": 5}, passes=1)  # a pass's end: the next one
+    assert again == after
 
 
 def test_persistent_workers_live_across_passes_and_draw_the_same_batches(make_fisheye_shards):
@@ -131,7 +157,7 @@ def test_persistent_workers_live_across_passes_and_draw_the_same_batches(make_fi
     assert (kept0, kept1) == (forked0, forked1) and kept0 != kept1
     assert len(after0) >= 2 and after0 == after1  # the same worker processes after each pass
     assert not gone0 - after0 and not gone1 - after0  # non-persistent: each pass's workers ended with it
-    assert run(True, {"batches_drawn": 3}, passes=1)[0] == [kept1]
+    assert run(True, {"batches_drawn": 3, "pass_start": 0}, passes=1)[0] == [kept1]
 
 
 def test_open_shards_interleave_so_batches_mix_shards(make_fisheye_shards):
@@ -348,7 +374,7 @@ def test_lightning_fit_uses_fixed_epochs_and_checkpoints_the_stream_position(mak
     trainer.fit(model, dm)
     assert trainer.global_step == 6 and sorted(model.val_keys) == sorted(2 * model.val_keys[:8])
     ckpt = torch.load(next((tmp_path / "checkpoints").glob("*.ckpt")), weights_only=True)
-    assert ckpt["EgoPoseDataModule"] == {"batches_drawn": 6}
+    assert ckpt["EgoPoseDataModule"] == {"batches_drawn": 6, "pass_start": 3}
     # the persistent train and validation workers end with the fit (datamodule.teardown, Lightning's loop teardown)
     assert set(multiprocessing.active_children()) <= before
 

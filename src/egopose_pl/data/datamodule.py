@@ -108,7 +108,7 @@ class EgoPoseDataModule(L.LightningDataModule):
             if cfg.name not in names:
                 names.append(cfg.name)
         self.source_names = names  # `source` ids in batches index this list
-        self._batches_drawn = 0
+        self._batches_drawn = self._pass_start = 0
         self._train_loader: TrainLoader | None = None
         self._skipped = None
 
@@ -193,8 +193,9 @@ class EgoPoseDataModule(L.LightningDataModule):
 
     # -- Lightning hooks -------------------------------------------------------------------------
     def train_dataloader(self) -> TrainLoader:
-        self._train_loader = TrainLoader(self.train_dataset(), self.rank_batches_per_epoch,
-                                         self.state_dict()["batches_drawn"], **self._loader_kwargs())
+        state = self.state_dict()
+        self._train_loader = TrainLoader(self.train_dataset(), self.rank_batches_per_epoch, state["batches_drawn"],
+                                         state["pass_start"], **self._loader_kwargs())
         return self._train_loader
 
     def _eval_loader(self, sources: list[SourceConfig]) -> DataLoader:
@@ -238,14 +239,18 @@ class EgoPoseDataModule(L.LightningDataModule):
             self._train_loader.close()
 
     def state_dict(self) -> dict[str, Any]:
-        """Training batches drawn so far on this rank: the next pass's seed (resume continues there)."""
-        drawn = self._train_loader.drawn if self._train_loader is not None else self._batches_drawn
-        return {"batches_drawn": int(drawn)}
+        """Training batches drawn so far on this rank and where the current pass began: a resume finishes that pass
+        with the batches an uninterrupted run would draw, then starts the next at the count (streams.py)."""
+        loader = self._train_loader
+        drawn, start = (loader.drawn, loader.pass_start) if loader else (self._batches_drawn, self._pass_start)
+        return {"batches_drawn": int(drawn), "pass_start": int(start)}
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
+        """A checkpoint from before `pass_start` was saved resumes at a new pass."""
         self._batches_drawn = int(state.get("batches_drawn", 0))
+        self._pass_start = int(state.get("pass_start", self._batches_drawn))
         if self._train_loader is not None:
-            self._train_loader.drawn = self._batches_drawn
+            self._train_loader.drawn, self._train_loader.pass_start = self._batches_drawn, self._pass_start
 
 
 def loader_worker_init(num_workers: int) -> Callable[[int], None] | None:

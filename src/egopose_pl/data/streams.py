@@ -5,10 +5,12 @@ interleaved, drawn in shuffled cycles, then a shuffle buffer of raw samples: nea
 one subject or sequence each), sources drawn by weight, a fixed number of batches per pass
 (TrainLoader: n batches of one DataLoader). Every random choice (shard, buffer slot, source, augmentation,
 corruption) comes from a numpy SeedSequence of (seed, rank, worker, batches drawn before this pass): ranks and
-workers differ, passes differ (each starts n batches later), a rerun repeats, and a run that restores the
-count continues from it, so a resumed epoch neither replays its start nor, with the length set, runs longer.
-The pass's count sits in shared memory, so persistent workers read it as each pass starts (TrainLoader keeps
-one DataLoader). A bad training sample (decode, schema or geometry error, damaged tar) is skipped with a
+workers differ, passes differ (each starts n batches later), a rerun repeats. A run that restores the count at
+a pass's end starts the next pass there; one restored inside a pass (a checkpoint between epoch ends) seeds that
+pass again and its workers discard the batches already trained on (their loading is repeated, no training), so
+the resumed run trains on the uninterrupted run's batches. The pass's start and skip sit in shared memory, so
+persistent workers read them as each pass starts (TrainLoader keeps one DataLoader).
+A bad training sample (decode, schema or geometry error, damaged tar) is skipped with a
 warning naming shard and key and counted (`skipped`); a source giving MAX_CONSECUTIVE_BAD bad samples in a row
 raises. A source whose shards hold no sample at all is an error when its dataset is built (source_urls), in
 training and evaluation alike. A run's sources are all mono or all multi-view (stereo) with the same views
@@ -75,6 +77,7 @@ class MixedTrainStream(IterableDataset):
         self.seed, self.rank, self.open_shards = seed, rank, open_shards
         self.shuffle_buffer, self.skipped = shuffle_buffer, skipped
         self._start = multiprocessing.RawValue("q", 0)  # shared with the workers, persistent ones included
+        self._skip = multiprocessing.RawValue("q", 0)
         weights = np.array([s.weight for _, s, _ in sources], np.float64)
         if len(weights) == 0 or (weights < 0).any() or weights.sum() <= 0:  # each finite: SourceConfig
             named = ", ".join(f"{s.name!r}: {s.weight}" for _, s, _ in sources)
@@ -140,9 +143,27 @@ class MixedTrainStream(IterableDataset):
     def start(self, batches: int) -> None:
         self._start.value = batches
 
+    @property
+    def skip(self) -> int:
+        """Batches at the start of this pass that a resumed run already trained on: made and discarded."""
+        return self._skip.value
+
+    @skip.setter
+    def skip(self, batches: int) -> None:
+        self._skip.value = batches
+
     def __iter__(self) -> Iterator[dict[str, Any]]:
-        worker, _ = loader_worker()
-        root = np.random.SeedSequence([self.seed, self.rank, worker, self.start])
+        """This worker's batches of the pass. The DataLoader takes batch j of a pass from worker j % workers, so a
+        pass resumed after `skip` batches has worker w play worker (w + skip) % workers of the whole pass (its seed
+        and its batches), less the ones among the first `skip`."""
+        worker, workers = loader_worker()
+        skip = self.skip
+        role = (worker + skip) % workers
+        batches = self._batches(np.random.SeedSequence([self.seed, self.rank, role, self.start]))
+        yield from itertools.islice(batches, len(range(role, skip, workers)), None)
+
+    def _batches(self, root: np.random.SeedSequence) -> Iterator[dict[str, Any]]:
+        """One worker's infinite stream of built batches, every draw from `root`."""
         mix_seq, aug_seq, photo_seq, *source_seqs = root.spawn(3 + len(self.sources))
         mix_rng, aug_rng = np.random.default_rng(mix_seq), np.random.default_rng(aug_seq)
         photometric = None if self.transform.pose_only else \
@@ -173,11 +194,15 @@ class MixedTrainStream(IterableDataset):
 
 class TrainLoader:
     """A fixed number of batches per pass from a MixedTrainStream, through one DataLoader (its workers persist
-    across passes when `loader_kwargs` ask for it); counts batches drawn (the seed of the next pass). Iterable
-    with a length, as Lightning wants."""
+    across passes when `loader_kwargs` ask for it); counts batches drawn (the seed of the next pass). `start`:
+    batches drawn before; `pass_start` (default `start`): where the pass they end in began, so a pass left after
+    `start - pass_start` batches (fewer than `batches`) is finished first, from its own seed, with that many
+    fewer batches (Lightning resumes the epoch at that batch). Iterable with a length, as Lightning wants."""
 
-    def __init__(self, dataset: MixedTrainStream, batches: int, start: int = 0, **loader_kwargs):
+    def __init__(self, dataset: MixedTrainStream, batches: int, start: int = 0, pass_start: int | None = None,
+                 **loader_kwargs):
         self.dataset, self.batches, self.drawn, self.loader_kwargs = dataset, batches, start, loader_kwargs
+        self.pass_start = start if pass_start is None else pass_start  # `drawn` when the current pass began
         self.loader: DataLoader | None = None
 
     def __len__(self) -> int:
@@ -186,10 +211,13 @@ class TrainLoader:
     def __iter__(self):
         if self.loader is None:
             self.loader = DataLoader(self.dataset, **self.loader_kwargs)
-        # set before the pass's iterator starts (or resumes) the workers: each reads it in MixedTrainStream.__iter__;
+        done = self.drawn - self.pass_start
+        if not 0 < done < self.batches:  # the last pass ended (or none began): a new one
+            self.pass_start, done = self.drawn, 0
+        # set before the pass's iterator starts (or resumes) the workers: each reads them in MixedTrainStream.__iter__;
         # the batches a worker had prepared beyond the last pass are dropped, as non-persistent workers drop them
-        self.dataset.start = self.drawn
-        for batch in itertools.islice(self.loader, self.batches):
+        self.dataset.start, self.dataset.skip = self.pass_start, done
+        for batch in itertools.islice(self.loader, self.batches - done):
             self.drawn += 1
             yield batch
 

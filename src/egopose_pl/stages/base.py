@@ -39,6 +39,8 @@ from ..models import check_view_count, check_views
 from ..models.losses import LOSS_NAMES
 from ..training.checkpoints import STAGE_KEY, check_stage
 
+RANDOM_STATE_KEY = "torch_random_state"
+
 
 @dataclass(frozen=True)
 class OptimConfig:
@@ -153,6 +155,7 @@ class EgoPoseStage(L.LightningModule):
         self.optim = optim
         self.last_test_results: dict[str, Any] = {}
         self.val_losses, self.test_losses = LossMeans(LOSS_NAMES), LossMeans(LOSS_NAMES)
+        self._resumed_random_state: dict | None = None  # on_load_checkpoint -> on_train_batch_start
 
     def save_init_arguments(self) -> None:
         """save_hyperparameters of the calling subclass __init__'s arguments, argument groups as plain dicts
@@ -191,6 +194,13 @@ class EgoPoseStage(L.LightningModule):
         for module in self.frozen_modules():
             module.eval()
         return self
+
+    def on_train_batch_start(self, batch: Any, batch_idx: int) -> None:
+        state, self._resumed_random_state = self._resumed_random_state, None
+        if state is not None:
+            torch.set_rng_state(state["cpu"])
+            if state["cuda"] and torch.cuda.is_available():
+                torch.cuda.set_rng_state_all(state["cuda"])
 
     def on_train_start(self) -> None:
         """Apply the frozen_modules() rule once training starts: Lightning does not call train() at fit start
@@ -253,13 +263,21 @@ class EgoPoseStage(L.LightningModule):
         broadcast_buffers(self)
 
     def on_save_checkpoint(self, checkpoint: dict) -> None:
+        """The stage's class and torch's random state (dropout masks; rank 0's, which every rank shares after
+        seed_everything), which Lightning does not save."""
         checkpoint[STAGE_KEY] = type(self).__name__
+        checkpoint[RANDOM_STATE_KEY] = {"cpu": torch.get_rng_state(),
+                                        "cuda": torch.cuda.get_rng_state_all() if torch.cuda.is_initialized() else []}
 
     def on_load_checkpoint(self, checkpoint: dict) -> None:
         """A checkpoint of another stage (`--ckpt_path last` in a folder another stage wrote, say) is an
-        InputError naming the file and both classes."""
+        InputError naming the file and both classes. A fit resumed from it gets the saved random state back at
+        its first training batch (after the loaders' iterators, which draw from it, are made), so its dropout
+        masks are the uninterrupted run's."""
         path = self._trainer.ckpt_path if self._trainer is not None else "checkpoint"
         check_stage(path, checkpoint.get(STAGE_KEY), [type(self).__name__])
+        if self._trainer is not None and self._trainer.state.fn == "fit":
+            self._resumed_random_state = checkpoint.get(RANDOM_STATE_KEY)
         saved = (checkpoint.get("hyper_parameters") or {}).get("lifter")
         if isinstance(saved, dict) and saved.get("views", 1) != self.views:
             raise InputError(f"{path}: its lifter reads {saved.get('views', 1)} view(s), this "
