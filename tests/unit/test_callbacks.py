@@ -127,20 +127,26 @@ def test_figure_loggers_write_pngs_and_tensorboard(tmp_path):
     assert model.training
 
 
-def test_figures_reach_mlflow_and_wandb_loggers(tmp_path, monkeypatch):
+def test_figures_reach_mlflow_wandb_and_comet_loggers(tmp_path, monkeypatch):
     """The same figures as PNG files under the first logger's folder and as images in the real MLflow (a file
-    store's run artifacts) and W&B (an offline run's media) loggers beside it."""
-    from lightning.pytorch.loggers import MLFlowLogger, WandbLogger
+    store's run artifacts), W&B (an offline run's media) and Comet (an offline experiment's archive) loggers
+    beside it."""
+    import zipfile
+
+    from lightning.pytorch.loggers import CometLogger, MLFlowLogger, WandbLogger
 
     monkeypatch.setenv("MLFLOW_ALLOW_FILE_STORE", "true")  # mlflow 3 wants a database unless told
     monkeypatch.setenv("WANDB_SILENT", "true")
+    monkeypatch.setenv("COMET_START_ONLINE", "false")  # CometLogger(online=False) would disable the experiment
     torch.manual_seed(0)
     hm_cb = HeatmapReconstructionLogger(every_n_steps=1, num_samples=2)
     mlflow = MLFlowLogger(experiment_name="figures", tracking_uri=(tmp_path / "mlruns").as_uri())
     wandb = WandbLogger(save_dir=tmp_path, offline=True, project="figures")
-    trainer = _trainer(tmp_path, [CSVLogger(tmp_path, name="csv"), mlflow, wandb], [hm_cb])
+    comet = CometLogger(project="figures", offline_directory=str(tmp_path / "comet"))
+    trainer = _trainer(tmp_path, [CSVLogger(tmp_path, name="csv"), mlflow, wandb, comet], [hm_cb])
     trainer.fit(TinyStage(), _loader(), _loader())
     wandb.experiment.finish()
+    comet.experiment.end()
     figures = tmp_path / "csv" / "version_0" / "figures"
     local = sorted(p.relative_to(figures).as_posix() for p in hm_cb.written)
     assert len(local) == 6 and all(p.is_file() for p in hm_cb.written)
@@ -149,6 +155,13 @@ def test_figures_reach_mlflow_and_wandb_loggers(tmp_path, monkeypatch):
     np.testing.assert_array_equal(_read(artifacts / local[0]), _read(hm_cb.written[0]))  # the same pixels
     media = sorted(tmp_path.glob("wandb/offline-run-*/files/media/images/heatmaps/*.png"))
     assert len(media) == 6 and {p.name.split("_")[0] for p in media} == {"train", "val"}
+    with zipfile.ZipFile(next((tmp_path / "comet").glob("*.zip"))) as archive:
+        uploads = [m["payload"] for m in map(json.loads, archive.read("messages.json").splitlines())
+                   if m.get("type") == "file_upload" and m["payload"]["upload_type"] == "visualization"]
+        names = {u["additional_params"]["figName"]: u["file_path"] for u in uploads}
+        assert sorted(names) == local
+        first = cv2.imdecode(np.frombuffer(archive.read(names[local[0]]), np.uint8), cv2.IMREAD_COLOR)
+        np.testing.assert_array_equal(first, cv2.imread(str(hm_cb.written[0])))
 
 
 def test_results_report_after_test_with_csv_logger(tmp_path):
