@@ -8,10 +8,7 @@ from __future__ import annotations
 import hashlib
 import json
 import math
-import os
 import shutil
-import subprocess
-import sys
 from pathlib import Path
 
 import lightning.pytorch as pl
@@ -38,6 +35,7 @@ from egopose_pl.skeleton import HEATMAP_FLIP_PERM, HEATMAP_TO_POSE
 from egopose_pl.stages import HeatmapStage
 from egopose_pl.training.checkpoints import load_checkpoint
 
+from helpers.cli import egopose
 from helpers.stage_batches import loader, make_batch
 
 REPO = Path(__file__).resolve().parents[2]
@@ -245,14 +243,13 @@ def test_lifter_fits_and_evaluates_on_the_stored_heatmaps(work, tmp_path, capsys
     run_dir = tmp_path / "run"
     if not (work["root"] / "synthetic_pose").exists():  # the config's pose-only half of each batch
         generate(work["root"] / "synthetic_pose", subjects=3, frames_per_subject=3, seed=1, pose_only=True, workers=1)
-    cmd = [sys.executable, "-m", "egopose_pl", "fit", "--config", str(REPO / "conf/lifting_cpu.yaml"),
+    cmd = ["fit", "--config", str(REPO / "conf/lifting_cpu.yaml"),
            "--config", str(REPO / "conf/data/synthetic_stage1.yaml"), "--shards_root", str(work["root"]),
            "--trainer.default_root_dir", str(run_dir), "--data.image_size", str(S), "--data.batch_size", "2",
            "--data.num_workers", "0", "--data.shuffle_buffer", "4", "--data.batches_per_epoch", "3",
            "--trainer.max_epochs", "1", "--trainer.enable_progress_bar", "false",
            "--trainer.enable_model_summary", "false"]
-    env = {**os.environ, "PYTHONWARNINGS": "ignore", "OMP_NUM_THREADS": "1"}
-    proc = subprocess.run(cmd, cwd=tmp_path, env=env, capture_output=True, text=True, timeout=300)
+    proc = egopose(*cmd, cwd=tmp_path, timeout=300)
     assert proc.returncode == 0, proc.stderr[-4000:]
     assert load_checkpoint(run_dir / "checkpoints/last.ckpt")["global_step"] == 3
     config = (run_dir / "config.yaml").read_text()

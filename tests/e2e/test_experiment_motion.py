@@ -5,16 +5,15 @@ from __future__ import annotations
 
 import json
 import subprocess
-import sys
 
 import pytest
 
 from helpers.bvh_rigs import write_corpus
+from helpers.cli import egopose
 
 
 def _experiment(*args: str, cwd) -> subprocess.CompletedProcess:
-    return subprocess.run([sys.executable, "-m", "egopose_pl", "experiment", "motion", *args], cwd=cwd,
-                          capture_output=True, text=True, timeout=900)
+    return egopose("experiment", "motion", *args, cwd=cwd, timeout=900)
 
 
 @pytest.mark.slow

@@ -1,4 +1,5 @@
-"""Running `egopose` as a user does, in a subprocess with a hang limit, and the CPU lifting config's arguments."""
+"""Running `egopose` as a user does, in a process of its own with a hang limit; the CPU lifting config's
+arguments."""
 
 from __future__ import annotations
 
@@ -8,16 +9,23 @@ import subprocess
 import sys
 from pathlib import Path
 
+from helpers.launcher import launcher
+
 REPO = Path(__file__).resolve().parents[2]
 
 
 CONF = REPO / "conf"
 
 
-def egopose(*args: str, cwd: Path, timeout: float = 180, env: dict | None = None) -> subprocess.CompletedProcess:
+def egopose(*args: str, cwd: Path, timeout: float = 180, env: dict | None = None,
+            fresh: bool = False) -> subprocess.CompletedProcess:
     """`python -m egopose_pl ARGS` in `cwd`, in its own process group: after `timeout` s the whole group
-    (DDP ranks included) is killed with SIGKILL and the returned returncode is -9 (a hang fails the test)."""
+    (DDP ranks included) is killed with SIGKILL and the returned returncode is -9 (a hang fails the test).
+    Run by this test process's launcher (helpers.launcher: the imports paid once), or with `fresh`, or where
+    PYTHONWARNINGS is not "ignore", as a new interpreter."""
     full_env = {**os.environ, "PYTHONWARNINGS": "ignore", "OMP_NUM_THREADS": "1", **(env or {})}
+    if not fresh and full_env["PYTHONWARNINGS"] == "ignore":
+        return launcher(full_env).run(list(args), cwd, full_env, timeout)
     cmd = [sys.executable, "-m", "egopose_pl", *args]
     proc = subprocess.Popen(cmd, cwd=cwd, env=full_env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
                             start_new_session=True)

@@ -30,6 +30,7 @@ from egopose_pl.data.augment import (
 from egopose_pl.data.batch import normalise_images
 from egopose_pl.skeleton import HEATMAP_FLIP_PERM, HEATMAP_JOINTS, HEATMAP_TO_POSE, JOINTS
 
+from helpers.cli import egopose
 from helpers.ocam_calibrations import MPI, ocam
 
 ALWAYS = FisheyeAugment(rotate_prob=1.0, max_rotate_deg=45.0, flip_prob=0.5, zoom_prob=1.0, zoom_range=(0.9, 1.1))
@@ -378,15 +379,13 @@ def test_albumentations_transforms_that_change_dtype_are_refused_at_configuratio
 
 
 def test_egopose_fit_refuses_a_geometric_albumentations_transform_in_one_line(tmp_path):
-    import subprocess
-    import sys
     from pathlib import Path
 
     conf = Path(__file__).resolve().parents[2] / "conf"
-    proc = subprocess.run([sys.executable, "-m", "egopose_pl", "fit", "--config", str(conf / "lifting_cpu.yaml"),
-                           "--config", str(conf / "data" / "synthetic_pose.yaml"), "--shards_root", str(tmp_path),
-                           "--data.augment.albumentations", "[{class_path: albumentations.HorizontalFlip}]"],
-                          cwd=tmp_path, capture_output=True, text=True, timeout=300)
+    proc = egopose("fit", "--config", str(conf / "lifting_cpu.yaml"), "--config",
+                   str(conf / "data" / "synthetic_pose.yaml"), "--shards_root", str(tmp_path),
+                   "--data.augment.albumentations", "[{class_path: albumentations.HorizontalFlip}]", cwd=tmp_path,
+                   timeout=300)
     assert proc.returncode == 2 and "Traceback" not in proc.stderr, proc.stderr[-3000:]
     assert proc.stderr.rstrip().splitlines()[-1].startswith(
         "egopose: error: data.augment.albumentations[0]: HorizontalFlip is a geometric (DualTransform) transform")

@@ -2,8 +2,6 @@
 
 from __future__ import annotations
 
-import subprocess
-import sys
 from pathlib import Path
 
 import pytest
@@ -11,6 +9,8 @@ import yaml
 
 from egopose_pl.data.sources import SourceConfig
 from egopose_pl.recipes import egopw, mo2cap2, sceneego
+
+from helpers.cli import egopose
 
 CONF = Path(__file__).resolve().parents[2] / "conf"
 # source -> the splits its recipe writes
@@ -52,9 +52,9 @@ def test_configs_point_to_their_recipes_splits(name, want):
 
 
 def test_mix_config_resolves_through_the_cli(tmp_path):
-    cmd = [sys.executable, "-m", "egopose_pl", "fit", "--config", str(CONF / "end_to_end_cpu.yaml"), "--config",
-           str(CONF / "data" / "egocentric_mix.yaml"), "--shards_root", str(tmp_path), "--print_config"]
-    proc = subprocess.run(cmd, capture_output=True, text=True, timeout=180, cwd=tmp_path)
+    proc = egopose("fit", "--config", str(CONF / "end_to_end_cpu.yaml"), "--config",
+                   str(CONF / "data" / "egocentric_mix.yaml"), "--shards_root", str(tmp_path), "--print_config",
+                   cwd=tmp_path)
     assert proc.returncode == 0, proc.stderr[-3000:]
     data = yaml.safe_load(proc.stdout)["data"]
     assert [s["shards"] for s in data["test_sources"]] == [[f"{tmp_path}/mo2cap2/test-*.tar"],

@@ -31,6 +31,7 @@ from egopose_pl.models import HeatmapNetConfig, LifterConfig
 from egopose_pl.skeleton import HEATMAP_TO_POSE
 from egopose_pl.stages import EndToEnd, HeatmapStage, LiftingStage
 
+from helpers.cli import egopose
 from helpers.stereo import VIEWS, stereo_sample
 
 SIZE = 64
@@ -187,14 +188,12 @@ def test_bad_augment_on_settings_are_one_line_errors():
 
 
 def test_egopose_fit_refuses_an_unknown_augment_on_in_one_line(tmp_path):
-    import subprocess
-    import sys
     from pathlib import Path
 
     conf = Path(__file__).resolve().parents[2] / "conf"
-    proc = subprocess.run([sys.executable, "-m", "egopose_pl", "fit", "--config", str(conf / "lifting_cpu.yaml"),
-                           "--config", str(conf / "data" / "synthetic_pose.yaml"), "--shards_root", str(tmp_path),
-                           "--data.augment_on", "gpu"], cwd=tmp_path, capture_output=True, text=True, timeout=300)
+    proc = egopose("fit", "--config", str(conf / "lifting_cpu.yaml"), "--config",
+                   str(conf / "data" / "synthetic_pose.yaml"), "--shards_root", str(tmp_path),
+                   "--data.augment_on", "gpu", cwd=tmp_path, timeout=300)
     assert proc.returncode == 2 and "Traceback" not in proc.stderr, proc.stderr[-3000:]
     assert "egopose fit: error: Parser key \"data.augment_on\": Expected a typing.Literal['host', 'device']. Got " \
            "value: gpu" in proc.stderr.splitlines()

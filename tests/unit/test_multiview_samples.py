@@ -6,8 +6,6 @@ from __future__ import annotations
 
 import json
 import re
-import subprocess
-import sys
 import tarfile
 
 import cv2
@@ -22,6 +20,8 @@ from egopose_pl.data.shards import iter_raw_samples
 from egopose_pl.data.tar import TarWriter
 from egopose_pl.errors import InputError
 from egopose_pl.skeleton import HEATMAP_TO_POSE
+
+from helpers.cli import egopose
 
 CAMERA = synthetic_equidistant_camera(64, 190.0)
 BASELINE = 0.12  # m between the two cameras
@@ -156,8 +156,7 @@ def test_data_check_names_shard_key_and_member_of_bad_stereo_samples(tmp_path):
     for key, (_, why) in cases.items():
         if why:
             assert re.search(why, reasons[key]), (key, reasons[key])
-    done = subprocess.run([sys.executable, "-m", "egopose_pl", "data", "check", str(tmp_path / "stereo.tar")],
-                          capture_output=True, text=True)
+    done = egopose("data", "check", str(tmp_path / "stereo.tar"), cwd=tmp_path)
     assert done.returncode == 1 and "stereo.tar noright: missing right.kp2d.npy" in done.stdout, done.stdout
 
 

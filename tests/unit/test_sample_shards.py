@@ -1,8 +1,6 @@
 import io
 import json
 import os
-import subprocess
-import sys
 import tarfile
 
 import numpy as np
@@ -15,6 +13,8 @@ from egopose_pl.data.recipe_runner import Chunk, ShardWriter, Skip, run_recipe
 from egopose_pl.data.shards import expand_paths, iter_raw_samples
 from egopose_pl.errors import InputError
 from egopose_pl.recipes.common import sample_key
+
+from helpers.cli import egopose
 
 
 def make_sample(key="s0", seed=0, with_3d=True, with_image=True, split="train", source="unit", heatmaps=None):
@@ -242,15 +242,14 @@ def test_check_reports_each_damage(damaged_shards):
 
 
 def test_data_check_cli_json_and_exit_status(damaged_shards):
-    exe = [sys.executable, "-m", "egopose_pl", "data", "check"]
-    ok = subprocess.run(exe + [str(damaged_shards / "good-000000.tar"), "--json"], capture_output=True, text=True)
+    ok = egopose("data", "check", str(damaged_shards / "good-000000.tar"), "--json", cwd=damaged_shards)
     assert ok.returncode == 0, ok.stderr
     out = json.loads(ok.stdout.strip().splitlines()[-1])
     assert out["samples"] == 3 and out["by_source"] == {"unit": 3} and out["errors"] == []
-    bad = subprocess.run(exe + [str(damaged_shards / "bad.tar")], capture_output=True, text=True)
+    bad = egopose("data", "check", str(damaged_shards / "bad.tar"), cwd=damaged_shards)
     assert bad.returncode == 1 and "BAD" in bad.stdout and "nanpose" in bad.stdout
     assert "bad.tar mapinf: heatmaps.npy has non-finite values" in bad.stdout
-    missing = subprocess.run(exe + [str(damaged_shards / "nope.tar")], capture_output=True, text=True)
+    missing = egopose("data", "check", str(damaged_shards / "nope.tar"), cwd=damaged_shards)
     assert missing.returncode == 2 and "nope.tar" in missing.stderr
 
 

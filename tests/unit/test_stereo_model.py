@@ -17,6 +17,7 @@ from egopose_pl.models import HeatmapNet, LifterConfig
 from egopose_pl.stages import EndToEnd, HeatmapStage, LiftingStage, StageOutput, load_stage
 from egopose_pl.training.checkpoints import load_checkpoint
 
+from helpers.cli import egopose
 from helpers.stage_batches import loader, losses_before_after, make_batch
 from helpers.stereo import S, V, fit_and_save, make_stereo_batch, small
 
@@ -300,17 +301,14 @@ def test_infer_refuses_a_stereo_model(stereo_e2e):
 
 
 def test_stereo_cpu_config_layers_two_views_over_the_mono_one(tmp_path):
-    import subprocess
-    import sys
     from pathlib import Path
 
     import yaml
 
     conf = Path(__file__).resolve().parents[2] / "conf"
-    cmd = [sys.executable, "-m", "egopose_pl", "fit", "--config", str(conf / "lifting_cpu.yaml"), "--config",
-           str(conf / "lifting_stereo_cpu.yaml"), "--config", str(conf / "data" / "synthetic_pose.yaml"),
-           "--shards_root", str(tmp_path), "--print_config"]
-    proc = subprocess.run(cmd, cwd=tmp_path, capture_output=True, text=True, timeout=300)
+    proc = egopose("fit", "--config", str(conf / "lifting_cpu.yaml"), "--config", str(conf / "lifting_stereo_cpu.yaml"),
+                   "--config", str(conf / "data" / "synthetic_pose.yaml"), "--shards_root", str(tmp_path),
+                   "--print_config", cwd=tmp_path, timeout=300)
     assert proc.returncode == 0, proc.stderr[-3000:]
     cfg = yaml.safe_load(proc.stdout)
     model = cfg["model"]

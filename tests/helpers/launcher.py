@@ -1,0 +1,90 @@
+"""`python -m egopose_pl ARGS` without paying its imports each time: a launcher process per test process imports
+the command line once (torch, Lightning: ~5 s of CPU a run on 2 cores) and forks a child for each run, which sets
+the run's working directory, environment, argv and `__main__` as a fresh `python -m egopose_pl` has them and then
+exits through the interpreter's normal exit (atexit handlers, flushes). The import-time state is the only thing
+a run shares with the others; what needs more than that (another PYTHONWARNINGS) runs in a fresh interpreter
+(helpers.cli.egopose).
+
+Protocol, one JSON line per run on the launcher's stdin: {"args", "cwd", "env", "stdout", "stderr"} (the last two
+file paths); it answers the child's pid, then its exit code (negative: killed by that signal), a line each."""
+
+from __future__ import annotations
+
+import json
+import os
+import selectors
+import signal
+import subprocess
+import sys
+import tempfile
+from pathlib import Path
+
+SERVE = r"""
+import importlib.util, json, os, sys
+import egopose_pl.cli.lightning  # the imports every run would repeat
+from egopose_pl.cli import main
+
+for line in sys.stdin:
+    run = json.loads(line)
+    pid = os.fork()
+    if pid == 0:  # the run: its own session (a timeout kills its group), files for fds 0-2, then main
+        os.setsid()
+        for fd, path, flags in ((0, os.devnull, os.O_RDONLY), (1, run["stdout"], os.O_WRONLY),
+                                (2, run["stderr"], os.O_WRONLY)):
+            os.dup2(os.open(path, flags), fd)
+        os.chdir(run["cwd"])
+        os.environ.clear()
+        os.environ.update(run["env"])
+        sys.path[:0] = [p for p in run["env"].get("PYTHONPATH", "").split(os.pathsep) if p]
+        spec = importlib.util.find_spec("egopose_pl.__main__")  # Lightning's DDP relaunch reads it: python -m
+        sys.modules["__main__"].__spec__, sys.modules["__main__"].__file__ = spec, spec.origin
+        sys.argv = [spec.origin, *run["args"]]
+        main(run["args"])
+        sys.exit(0)
+    print(pid, flush=True)
+    print(os.waitstatus_to_exitcode(os.waitpid(pid, 0)[1]), flush=True)
+"""
+
+
+class Launcher:
+    """The launcher process of this test process (started on the first run; it ends when this process does: its
+    stdin closes)."""
+
+    def __init__(self, env: dict[str, str]):
+        self.env = env
+        self.proc = subprocess.Popen([sys.executable, "-c", SERVE], stdin=subprocess.PIPE, stdout=subprocess.PIPE,
+                                     text=True, env=env, cwd=tempfile.gettempdir())
+
+    def run(self, args: list[str], cwd: Path, env: dict[str, str], timeout: float) -> subprocess.CompletedProcess:
+        """One run as subprocess.run would give it: returncode, stdout, stderr (after `timeout` s its process group
+        is killed with SIGKILL, returncode -9, a note appended to stderr)."""
+        with tempfile.TemporaryDirectory() as tmp:
+            out, err = Path(tmp, "stdout"), Path(tmp, "stderr")
+            out.touch(), err.touch()
+            request = {"args": list(args), "cwd": str(cwd), "env": env, "stdout": str(out), "stderr": str(err)}
+            self.proc.stdin.write(json.dumps(request) + "\n")
+            self.proc.stdin.flush()
+            pid = int(self.proc.stdout.readline())
+            with selectors.DefaultSelector() as sel:
+                sel.register(self.proc.stdout, selectors.EVENT_READ)
+                hung = not sel.select(timeout)
+            if hung:
+                os.killpg(pid, signal.SIGKILL)
+            code = int(self.proc.stdout.readline())
+            stderr = err.read_text() + (f"\n[killed after {timeout} s: hung]" if hung else "")
+            return subprocess.CompletedProcess([sys.executable, "-m", "egopose_pl", *args], code, out.read_text(),
+                                               stderr)
+
+
+_launcher: Launcher | None = None
+
+
+def launcher(env: dict[str, str]) -> Launcher:
+    """This process's launcher, (re)started when there is none, it has ended, or `env`'s import-time variables
+    (PYTHONWARNINGS, OMP_NUM_THREADS) differ from its own."""
+    global _launcher
+    keys = ("PYTHONWARNINGS", "OMP_NUM_THREADS")
+    if _launcher is None or _launcher.proc.poll() is not None or \
+            any(_launcher.env.get(k) != env.get(k) for k in keys):
+        _launcher = Launcher(env)
+    return _launcher
