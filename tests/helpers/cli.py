@@ -25,7 +25,8 @@ def egopose(*args: str, cwd: Path, timeout: float = 180, env: dict | None = None
     PYTHONWARNINGS is not "ignore", as a new interpreter."""
     full_env = {**os.environ, "PYTHONWARNINGS": "ignore", "OMP_NUM_THREADS": "1", **(env or {})}
     if not fresh and full_env["PYTHONWARNINGS"] == "ignore":
-        return launcher(full_env).run(list(args), cwd, full_env, timeout)
+        with launcher(full_env) as runner:
+            return runner.run(list(args), cwd, full_env, timeout)
     cmd = [sys.executable, "-m", "egopose_pl", *args]
     proc = subprocess.Popen(cmd, cwd=cwd, env=full_env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
                             start_new_session=True)

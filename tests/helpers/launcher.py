@@ -10,6 +10,7 @@ file paths); it answers the child's pid, then its exit code (negative: killed by
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import selectors
@@ -17,6 +18,8 @@ import signal
 import subprocess
 import sys
 import tempfile
+import threading
+from collections.abc import Iterator
 from pathlib import Path
 
 SERVE = r"""
@@ -47,8 +50,8 @@ for line in sys.stdin:
 
 
 class Launcher:
-    """The launcher process of this test process (started on the first run; it ends when this process does: its
-    stdin closes)."""
+    """A launcher process of this test process (it ends when this process does: its stdin closes); one run at a
+    time."""
 
     def __init__(self, env: dict[str, str]):
         self.env = env
@@ -76,15 +79,22 @@ class Launcher:
                                                stderr)
 
 
-_launcher: Launcher | None = None
+_idle: list[Launcher] = []  # launchers not running a run now (runs from threads at once each take their own)
+_idle_lock = threading.Lock()
 
 
-def launcher(env: dict[str, str]) -> Launcher:
-    """This process's launcher, (re)started when there is none, it has ended, or `env`'s import-time variables
-    (PYTHONWARNINGS, OMP_NUM_THREADS) differ from its own."""
-    global _launcher
+@contextlib.contextmanager
+def launcher(env: dict[str, str]) -> Iterator[Launcher]:
+    """A launcher of this process for one run: an idle one whose import-time variables (PYTHONWARNINGS,
+    OMP_NUM_THREADS) match `env`'s and that has not ended, else a new one; idle again afterwards."""
     keys = ("PYTHONWARNINGS", "OMP_NUM_THREADS")
-    if _launcher is None or _launcher.proc.poll() is not None or \
-            any(_launcher.env.get(k) != env.get(k) for k in keys):
-        _launcher = Launcher(env)
-    return _launcher
+    with _idle_lock:
+        fits = [run for run in _idle if run.proc.poll() is None and all(run.env.get(k) == env.get(k) for k in keys)]
+        if fits:
+            _idle.remove(fits[0])
+    chosen = fits[0] if fits else Launcher(env)
+    try:
+        yield chosen
+    finally:
+        with _idle_lock:
+            _idle.append(chosen)
