@@ -88,11 +88,12 @@ def test_data_tour_runs(tmp_path):  # ~7 s on 2 cores
 def test_results_trains_then_evaluates_a_given_checkpoint(tmp_path, monkeypatch):
     monkeypatch.delenv("EGOPOSE_CHECKPOINT", raising=False)
     monkeypatch.delenv("EGOPOSE_SHARDS", raising=False)
-    nb, text = _execute("02_results.ipynb", f"WORK_DIR = {str(tmp_path)!r}")
+    small = "FRAMES_PER_SUBJECT = 60\nTRAIN_BATCHES = 8"  # the notebook's own sizes, smaller
+    nb, text = _execute("02_results.ipynb", f"WORK_DIR = {str(tmp_path)!r}\n{small}")
     mpjpe = _number(text, r"MPJPE: ([\d.]+) mm")
     samples = _number(text, r"samples: (\d+)")
-    assert math.isfinite(mpjpe) and mpjpe > 0
-    assert samples == 270  # the test subject's frames, each once
+    assert math.isfinite(mpjpe) and mpjpe > 0 and "trained 8 steps" in text
+    assert samples == 60  # the test subject's frames, each once
     assert re.search(r"per-joint MPJPE \(mm\): \{.*\"RightToeBase\": [\d.]+\}", text)
     assert _images(nb) == 1
     ckpt = tmp_path / "run" / "checkpoints" / "best.ckpt"
@@ -102,7 +103,7 @@ def test_results_trains_then_evaluates_a_given_checkpoint(tmp_path, monkeypatch)
     monkeypatch.setenv("EGOPOSE_CHECKPOINT", str(ckpt))
     monkeypatch.setenv("EGOPOSE_SHARDS", str(tmp_path / "shards" / "synthetic_pose" / "test-*.tar"))
     other = tmp_path / "again"
-    _, again = _execute("02_results.ipynb", f"WORK_DIR = {str(other)!r}")
+    _, again = _execute("02_results.ipynb", f"WORK_DIR = {str(other)!r}\n{small}")
     assert "trained" not in again
     assert _number(again, r"MPJPE: ([\d.]+) mm") == mpjpe
     assert (other / "eval" / "results.json").is_file()
