@@ -141,8 +141,10 @@ def test_sigterm_then_resume_reaches_same_step(shards, tmp_path):
     resumed = ckpt(last)
     straight = tmp_path / "straight"
     ok(egopose("fit", *lifting_args(shards, straight, *common), cwd=tmp_path))
-    assert resumed["global_step"] == ckpt(straight / "checkpoints/last.ckpt")["global_step"] == steps_per_epoch * epochs
+    reference = ckpt(straight / "checkpoints/last.ckpt")
+    assert resumed["global_step"] == reference["global_step"] == steps_per_epoch * epochs
     assert resumed["epoch"] == epochs - 1
+    assert weights_equal(resumed["state_dict"], reference["state_dict"])  # stopped inside an epoch, resumed exactly
     # the resumed epoch did not run longer: the datamodule drew exactly one epoch's batches per epoch
     dm_state = resumed["EgoPoseDataModule"]
     assert dm_state["batches_drawn"] == steps_per_epoch * epochs

@@ -199,8 +199,8 @@ class EgoPoseStage(L.LightningModule):
         state, self._resumed_random_state = self._resumed_random_state, None
         if state is not None:
             torch.set_rng_state(state["cpu"])
-            if state["cuda"] and torch.cuda.is_available():
-                torch.cuda.set_rng_state_all(state["cuda"])
+            if state["cuda"] and torch.cuda.is_available() and len(state["cuda"]) == torch.cuda.device_count():
+                torch.cuda.set_rng_state_all(state["cuda"])  # (another GPU count: dropout draws afresh there)
 
     def on_train_start(self) -> None:
         """Apply the frozen_modules() rule once training starts: Lightning does not call train() at fit start
