@@ -222,7 +222,7 @@ def test_run_log_keeps_each_runs_seconds_across_resumes(tmp_path, capsys):
 
     RESULTS = {"mpjpe_mm": 5.0, "upper_mm": 4.0, "lower_mm": 6.0, "pa_mpjpe_mm": 3.0}  # a test run's results.json
 
-    def run(job, data, root, in_process):
+    def run(job, data, root):
         (root / "checkpoints").mkdir(parents=True, exist_ok=True)
         for name in ("best.ckpt", "last.ckpt"):
             (root / "checkpoints" / name).write_bytes(b"weights")

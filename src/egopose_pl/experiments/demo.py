@@ -4,7 +4,6 @@ through the CLI's entry point, exactly as a user runs it (results/demo.md)."""
 from __future__ import annotations
 
 import argparse
-import functools
 import json
 import shutil
 import time
@@ -27,11 +26,8 @@ def demo(out: Path, subjects: int = 10, frames: int = 100, pose_subjects: int = 
     end to end) and PCK before / after end-to-end training. `seed`: the data's subjects (every set) and every
     run's initialisation and order (--seed_everything, --data.seed). Returns the paths of the report and the
     checkpoints. `extra`: CLI arguments appended to every `egopose fit` / `test`. Rerunning into the same `out`
-    skips the steps that finished (their results.json; delete `out` to start over). Every run is in this
-    interpreter (runner.egopose in_process: the imports paid once)."""
+    skips the steps that finished (their results.json; delete `out` to start over)."""
     start = time.time()
-    fit_and_test_here = functools.partial(fit_and_test, in_process=True)
-    test_only_here = functools.partial(test_only, in_process=True)
     shards = generate_sets("demo", out / "data", workers, synthetic=(subjects, frames, 3 * seed),
                            synthetic_pose=(pose_subjects, pose_frames, 3 * seed + 1),
                            synthetic_heldout=(subjects, frames, 3 * seed + 2))
@@ -39,22 +35,21 @@ def demo(out: Path, subjects: int = 10, frames: int = 100, pose_subjects: int = 
     lifting_ckpt = out / "lifting" / "checkpoints" / "best.ckpt"
     heatmap_ckpt = out / "heatmap" / "checkpoints" / "best.ckpt"
     finetuned_ckpt = out / "lifting_finetuned" / "checkpoints" / "best.ckpt"
-    cached(out / "lifting", fit_and_test_here, "lifting_cpu.yaml", "data/synthetic_pose.yaml", out / "lifting", shards,
+    cached(out / "lifting", fit_and_test, "lifting_cpu.yaml", "data/synthetic_pose.yaml", out / "lifting", shards,
            "--trainer.max_epochs", str(lifting_epochs), *extra)
-    heatmap = cached(out / "heatmap", fit_and_test_here, "heatmap_cpu.yaml", "data/synthetic.yaml", out / "heatmap",
+    heatmap = cached(out / "heatmap", fit_and_test, "heatmap_cpu.yaml", "data/synthetic.yaml", out / "heatmap",
                      shards, "--trainer.max_epochs", str(heatmap_epochs), *extra)
     for folder in ("synthetic", "synthetic_heldout"):
-        egopose("heatmaps", str(heatmap_ckpt), str(shards / folder), "--out", str(shards / f"{folder}_stage1"),
-                in_process=True)
-    on_labels = cached(out / "lifting_on_labels", test_only_here, "lifting_cpu.yaml", "data/synthetic.yaml",
+        egopose("heatmaps", str(heatmap_ckpt), str(shards / folder), "--out", str(shards / f"{folder}_stage1"))
+    on_labels = cached(out / "lifting_on_labels", test_only, "lifting_cpu.yaml", "data/synthetic.yaml",
                        out / "lifting_on_labels", shards, lifting_ckpt, *extra)
-    on_stage1 = cached(out / "lifting_on_stage1", test_only_here, "lifting_cpu.yaml", "data/synthetic_stage1.yaml",
+    on_stage1 = cached(out / "lifting_on_stage1", test_only, "lifting_cpu.yaml", "data/synthetic_stage1.yaml",
                        out / "lifting_on_stage1", shards, lifting_ckpt, *extra)
-    finetuned = cached(out / "lifting_finetuned", fit_and_test_here, "lifting_cpu.yaml",
+    finetuned = cached(out / "lifting_finetuned", fit_and_test, "lifting_cpu.yaml",
                        "data/synthetic_stage1_heldout.yaml",
                        out / "lifting_finetuned", shards, "--model.init_args.lifter_checkpoint", str(lifting_ckpt),
                        "--trainer.max_epochs", str(finetune_epochs), *extra)
-    e2e = cached(out / "end_to_end", fit_and_test_here, "end_to_end_cpu.yaml", "data/synthetic_heldout.yaml",
+    e2e = cached(out / "end_to_end", fit_and_test, "end_to_end_cpu.yaml", "data/synthetic_heldout.yaml",
                  out / "end_to_end",
                  shards, "--trainer.max_epochs", str(e2e_epochs), "--model.init_args.heatmap_checkpoint",
                  str(heatmap_ckpt), "--model.init_args.lifter_checkpoint", str(finetuned_ckpt), *extra)

@@ -1,4 +1,4 @@
-"""What every experiment runs on: `egopose` runs in a subprocess or in this interpreter, a run's results cached by
+"""What every experiment runs on: `egopose` runs in this interpreter, a run's results cached by
 its folder (a rerun skips it), the run ledger with per-run seconds and progress lines (RunLog), the size record that
 refuses to mix runs of two sizes (same_size), generated data sets, and the parts an experiment splits into for a
 job array (Part, job_lines). See docs/extending.md."""
@@ -10,7 +10,6 @@ import json
 import os
 import shlex
 import signal
-import subprocess
 import sys
 import time
 from dataclasses import dataclass
@@ -70,21 +69,17 @@ def job_lines(argv: list[str], seeds: int) -> list[str]:
     return [line("--prepare"), *(line("--seed", str(seed)) for seed in range(seeds)), line()]
 
 
-def egopose(*args: str, in_process: bool = False) -> None:
-    """Run one `egopose` command, in a subprocess (as a user types it) or, with in_process, through the same
-    entry point (egopose_pl.cli.main) in this interpreter, which saves each run the ~10 s of imports (the
-    experiments' many short runs); raise with the command line when it fails."""
+def egopose(*args: str) -> None:
+    """Run one `egopose` command through its entry point (egopose_pl.cli.main) in this interpreter, which saves each
+    run the ~5-10 s of imports a new interpreter pays (the experiments' many short runs give the same numbers either
+    way); raise with the command line when it fails."""
     print("\n$ egopose " + " ".join(map(str, args)), flush=True)
-    if in_process:
-        from ..cli import main
-        try:
-            main(list(map(str, args)))
-            code = 0
-        except SystemExit as e:  # tool commands exit with their status, LightningCLI on a bad argument
-            code = e.code or 0
-    else:
-        code = subprocess.run([sys.executable, "-m", "egopose_pl", *map(str, args)]).returncode
-        code = 128 - code if code < 0 else code  # killed by signal N: the shell's 128 + N
+    from ..cli import main
+    try:
+        main(list(map(str, args)))
+        code = 0
+    except SystemExit as e:  # tool commands exit with their status, LightningCLI on a bad argument
+        code = e.code or 0
     if code in STOPPED:  # the command was stopped, not failed: the experiment stops with the same status
         print(f"[experiment] stopped by {STOPPED[code]}: rerun the same command to resume (finished runs are kept)",
               file=sys.stderr, flush=True)
@@ -93,18 +88,15 @@ def egopose(*args: str, in_process: bool = False) -> None:
         raise RuntimeError(f"command failed (exit {code}): egopose {' '.join(map(str, args))}")
 
 
-def fit_and_test(job: str, data: str, root: Path, shards_root: Path, *overrides: str, in_process: bool = False) -> dict:
+def fit_and_test(job: str, data: str, root: Path, shards_root: Path, *overrides: str) -> dict:
     """`egopose fit` then `egopose test` on the best checkpoint; returns the run's results.json."""
-    egopose("fit", *job_args(job, data, root, shards_root, *overrides), in_process=in_process)
-    return test_only(job, data, root, shards_root, root / "checkpoints" / "best.ckpt", *overrides,
-                     in_process=in_process)
+    egopose("fit", *job_args(job, data, root, shards_root, *overrides))
+    return test_only(job, data, root, shards_root, root / "checkpoints" / "best.ckpt", *overrides)
 
 
-def test_only(job: str, data: str, root: Path, shards_root: Path, checkpoint: Path, *overrides: str,
-              in_process: bool = False) -> dict:
+def test_only(job: str, data: str, root: Path, shards_root: Path, checkpoint: Path, *overrides: str) -> dict:
     """`egopose test` of `checkpoint` on the test sources of `data`, writing into `root`; its results.json."""
-    egopose("test", *job_args(job, data, root, shards_root, *overrides), "--ckpt_path", str(checkpoint),
-            in_process=in_process)
+    egopose("test", *job_args(job, data, root, shards_root, *overrides), "--ckpt_path", str(checkpoint))
     return json.loads((root / "results.json").read_text())
 
 
@@ -151,13 +143,12 @@ class RunLog:
         self.seconds: dict[str, float] = read_json(ledger, dict) if ledger.exists() else {}
 
     def __call__(self, what: str, run, *args) -> dict:
-        """run(*args, in_process=True) (fit_and_test or test_only, their third argument the run folder) unless
-        cached."""
+        """run(*args) (fit_and_test or test_only, their third argument the run folder) unless cached."""
         start, ran = time.time(), []
 
         def timed(*a):
             ran.append(True)
-            return run(*a, in_process=True)
+            return run(*a)
 
         results = normalize_results(cached(args[2], timed, *args))
         elapsed = time.time() - start

@@ -80,8 +80,7 @@ def run(out: Path, seeds: int = 3, detector_subjects: int = 8, subjects: int = 1
                                                              augmentation="none")),
               *extra)["pck"]
     if made_by_prepare(part, shards / "synthetic_stage1"):
-        egopose("heatmaps", str(detector_ckpt), str(shards / "synthetic"), "--out", str(shards / "synthetic_stage1"),
-                in_process=True)
+        egopose("heatmaps", str(detector_ckpt), str(shards / "synthetic"), "--out", str(shards / "synthetic_stage1"))
     arms: dict[str, dict[int, float]] = {}
     results: dict[str, dict[str, dict]] = {}
 
