@@ -34,7 +34,9 @@ for line in sys.stdin:
         os.setsid()
         for fd, path, flags in ((0, os.devnull, os.O_RDONLY), (1, run["stdout"], os.O_WRONLY),
                                 (2, run["stderr"], os.O_WRONLY)):
-            os.dup2(os.open(path, flags), fd)
+            opened = os.open(path, flags)
+            os.dup2(opened, fd)
+            os.close(opened)
         os.chdir(run["cwd"])
         os.environ.clear()
         os.environ.update(run["env"])
@@ -55,8 +57,9 @@ class Launcher:
 
     def __init__(self, env: dict[str, str]):
         self.env = env
+        # unbuffered: readline then stops at the pid's newline, so the exit code is left in the pipe for select
         self.proc = subprocess.Popen([sys.executable, "-c", SERVE], stdin=subprocess.PIPE, stdout=subprocess.PIPE,
-                                     text=True, env=env, cwd=tempfile.gettempdir())
+                                     bufsize=0, env=env, cwd=tempfile.gettempdir())
 
     def run(self, args: list[str], cwd: Path, env: dict[str, str], timeout: float) -> subprocess.CompletedProcess:
         """One run as subprocess.run would give it: returncode, stdout, stderr (after `timeout` s its process group
@@ -65,14 +68,14 @@ class Launcher:
             out, err = Path(tmp, "stdout"), Path(tmp, "stderr")
             out.touch(), err.touch()
             request = {"args": list(args), "cwd": str(cwd), "env": env, "stdout": str(out), "stderr": str(err)}
-            self.proc.stdin.write(json.dumps(request) + "\n")
-            self.proc.stdin.flush()
+            self.proc.stdin.write(json.dumps(request).encode() + b"\n")
             pid = int(self.proc.stdout.readline())
             with selectors.DefaultSelector() as sel:
                 sel.register(self.proc.stdout, selectors.EVENT_READ)
                 hung = not sel.select(timeout)
             if hung:
-                os.killpg(pid, signal.SIGKILL)
+                with contextlib.suppress(ProcessLookupError):  # it may end on its own meanwhile
+                    os.killpg(pid, signal.SIGKILL)
             code = int(self.proc.stdout.readline())
             stderr = err.read_text() + (f"\n[killed after {timeout} s: hung]" if hung else "")
             return subprocess.CompletedProcess([sys.executable, "-m", "egopose_pl", *args], code, out.read_text(),
