@@ -8,8 +8,8 @@ corruption) comes from a numpy SeedSequence of (seed, rank, worker, batches draw
 workers differ, passes differ (each starts n batches later), a rerun repeats. A run that restores the count at
 a pass's end starts the next pass there; one restored inside a pass (a checkpoint between epoch ends) seeds that
 pass again and its workers discard the batches already trained on (their loading is repeated, no training), so
-the resumed run trains on the uninterrupted run's batches. The pass's start and skip sit in shared memory, so
-persistent workers read them as each pass starts (TrainLoader keeps one DataLoader).
+the resumed run trains on the uninterrupted run's batches. The pass's start and skip sit in shared memory
+(pass_position), so persistent workers read them as each pass starts (TrainLoader keeps one DataLoader).
 A bad training sample (decode, schema or geometry error, damaged tar) is skipped with a
 warning naming shard and key and counted (`skipped`); a source giving MAX_CONSECUTIVE_BAD bad samples in a row
 raises. A source whose shards hold no sample at all is an error when its dataset is built (source_urls), in
@@ -63,8 +63,8 @@ def loader_worker() -> tuple[int, int]:
 class MixedTrainStream(IterableDataset):
     """Infinite stream of batches of `batch_size` transformed samples drawn from `sources` by weight.
 
-    `sources`: (source id, config, shard urls) each. `start` (batches drawn before this pass) enters the
-    seed with (seed, rank, worker); `skipped` is a shared counter per source (multiprocessing Array) or None;
+    `sources`: (source id, config, shard urls) each. `pass_position`'s start (batches drawn before this pass) enters
+    the seed with (seed, rank, worker); `skipped` is a shared counter per source (multiprocessing Array) or None;
     `open_shards`: shards read at once per source and worker, interleaved (_raw_stream).
     """
 
@@ -76,8 +76,7 @@ class MixedTrainStream(IterableDataset):
         self.sources, self.transform, self.batch_size = sources, transform, batch_size
         self.seed, self.rank, self.open_shards = seed, rank, open_shards
         self.shuffle_buffer, self.skipped = shuffle_buffer, skipped
-        self._start = multiprocessing.RawValue("q", 0)  # shared with the workers, persistent ones included
-        self._skip = multiprocessing.RawValue("q", 0)
+        self._pass = multiprocessing.RawArray("q", 2)  # (start, skip), shared with the workers, persistent ones too
         weights = np.array([s.weight for _, s, _ in sources], np.float64)
         if len(weights) == 0 or (weights < 0).any() or weights.sum() <= 0:  # each finite: SourceConfig
             named = ", ".join(f"{s.name!r}: {s.weight}" for _, s, _ in sources)
@@ -135,31 +134,23 @@ class MixedTrainStream(IterableDataset):
                       RuntimeWarning, stacklevel=2)
 
     @property
-    def start(self) -> int:
-        """Batches drawn before this pass (this rank), read by each worker when its pass begins."""
-        return self._start.value
+    def pass_position(self) -> tuple[int, int]:
+        """(start, skip) of this pass, read by each worker when its pass begins: the batches drawn before the pass
+        (this rank), and those at its start that a resumed run already trained on (made and discarded)."""
+        return self._pass[0], self._pass[1]
 
-    @start.setter
-    def start(self, batches: int) -> None:
-        self._start.value = batches
-
-    @property
-    def skip(self) -> int:
-        """Batches at the start of this pass that a resumed run already trained on: made and discarded."""
-        return self._skip.value
-
-    @skip.setter
-    def skip(self, batches: int) -> None:
-        self._skip.value = batches
+    @pass_position.setter
+    def pass_position(self, position: tuple[int, int]) -> None:
+        self._pass[0], self._pass[1] = position
 
     def __iter__(self) -> Iterator[dict[str, Any]]:
         """This worker's batches of the pass. The DataLoader takes batch j of a pass from worker j % workers, so a
         pass resumed after `skip` batches has worker w play worker (w + skip) % workers of the whole pass (its seed
         and its batches), less the ones among the first `skip`."""
         worker, workers = loader_worker()
-        skip = self.skip
+        start, skip = self.pass_position
         role = (worker + skip) % workers
-        batches = self._batches(np.random.SeedSequence([self.seed, self.rank, role, self.start]))
+        batches = self._batches(np.random.SeedSequence([self.seed, self.rank, role, start]))
         yield from itertools.islice(batches, len(range(role, skip, workers)), None)
 
     def _batches(self, root: np.random.SeedSequence) -> Iterator[dict[str, Any]]:
@@ -216,7 +207,7 @@ class TrainLoader:
             self.pass_start, done = self.drawn, 0
         # set before the pass's iterator starts (or resumes) the workers: each reads them in MixedTrainStream.__iter__;
         # the batches a worker had prepared beyond the last pass are dropped, as non-persistent workers drop them
-        self.dataset.start, self.dataset.skip = self.pass_start, done
+        self.dataset.pass_position = self.pass_start, done
         for batch in itertools.islice(self.loader, self.batches - done):
             self.drawn += 1
             yield batch
