@@ -8,7 +8,8 @@ then measures in ONE process (what one DataLoader worker does, 1 thread):
                         loaders deliver them (image (B, 3, H, W) uint8 channels-last; the
                         IMAGENET normalisation runs on the device in the stages'
                         on_after_batch_transfer, data/batch.py, and is not timed here)
-  decode_samples_per_s  bare JPEG decode (cv2.imdecode + BGR->RGB) of the same shards' images
+  decode_samples_per_s  bare JPEG decode (data/sample.py decode_image: cv2.imdecode straight to RGB) of the same
+                        shards' images
   ratio                 samples_per_s / decode_samples_per_s (target >= 0.5); also without photometric
   device_samples_per_s  the same stream with augment_on: device (the workers decode, draw and move the labels;
                         warp, photometric and targets are left to the device), and its ratio to decode

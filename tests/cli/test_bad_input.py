@@ -345,7 +345,6 @@ def test_ckpt_path_of_another_stage_is_an_error_naming_file_and_classes(pose_sha
 
 # -- rows 8 and 9: SIGTERM / SIGINT; weights-only whatever the environment says -----------------------------
 @pytest.mark.slow
-@pytest.mark.serial  # signals, process groups
 @pytest.mark.parametrize("name, code", [("SIGTERM", 143), ("SIGINT", 130)])
 def test_a_stopped_fit_exits_non_zero_with_its_checkpoint(pose_shards, tmp_path, name, code):
     run = tmp_path / "run"
@@ -496,7 +495,6 @@ def test_recipes_report_bad_input_in_one_line_naming_the_file(coco_files, tmp_pa
 
 
 # -- row 12: a recipe killed with SIGKILL: no orphaned workers, the rerun succeeds ------------------------------
-@pytest.mark.serial  # signals, process groups
 @pytest.mark.skipif(not sys.platform.startswith("linux"), reason="workers follow their parent through prctl")
 @pytest.mark.parametrize("victim", ["recipe", "worker"])
 def test_recipe_killed_leaves_no_worker_and_a_rerun_succeeds(tmp_path, capsys, victim):
@@ -536,7 +534,6 @@ for batch in dm.train_dataloader():
 """
 
 
-@pytest.mark.serial  # signals, process groups
 @pytest.mark.skipif(not sys.platform.startswith("linux"), reason="workers follow their parent through prctl")
 def test_loader_workers_die_with_a_killed_trainer(shards, tmp_path):
     """A training process killed with SIGKILL (a node's OOM killer, `kill -9`) leaves no DataLoader worker

@@ -105,38 +105,18 @@ def test_no_arguments_prints_usage(tmp_path):
 
 # -- 2. resume -----------------------------------------------------------------------------------------
 @pytest.mark.slow
-@pytest.mark.serial  # signals, process groups
 def test_sigterm_then_resume_reaches_same_step(shards, tmp_path):
-    steps_per_epoch, epochs = 60, 2
+    """SIGTERM inside the first epoch (after step 3 of 2 x 8): the fit stops with 143 and a checkpoint inside the
+    epoch; resumed from it, it ends at a straight run's step, weights and batch count. (SIGTERM and SIGINT from
+    another process: tests/cli/test_bad_input.py.)"""
+    steps_per_epoch, epochs = 8, 2
     common = ["--data.batches_per_epoch", str(steps_per_epoch), "--trainer.max_epochs", str(epochs),
               "--checkpoint_every_n_steps", "2"]
-    run = tmp_path / "stopped"
-    full_env = {**os.environ, "PYTHONWARNINGS": "ignore", "OMP_NUM_THREADS": "1"}
-    proc = subprocess.Popen([sys.executable, "-m", "egopose_pl", "fit", *lifting_args(shards, run, *common)],
-                            cwd=tmp_path, env=full_env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
-    last = run / "checkpoints/last.ckpt"
-    try:
-        deadline = time.time() + 150
-        step = 0
-        while time.time() < deadline and proc.poll() is None:
-            if last.is_file():
-                try:
-                    step = ckpt(last)["global_step"]
-                except (ValueError, RuntimeError, EOFError):  # caught mid-write (atomic save makes this rare)
-                    step = 0
-                if step >= 3:
-                    break
-            time.sleep(0.05)
-        assert proc.poll() is None, f"finished before it could be stopped: {proc.stderr.read()[-3000:]}"
-        assert 3 <= step < steps_per_epoch * epochs, step
-        proc.send_signal(signal.SIGTERM)
-        proc.wait(timeout=60)
-    finally:
-        if proc.poll() is None:
-            proc.kill()
-            proc.wait()
-    stopped_at = ckpt(last)["global_step"]
-    assert stopped_at < steps_per_epoch * epochs
+    run, last = tmp_path / "stopped", tmp_path / "stopped/checkpoints/last.ckpt"
+    stopped = egopose("fit", *lifting_args(shards, run, *common), *SIGNAL_AT_STEP_1[:1], "--trainer.callbacks.step",
+                      "3", "--trainer.callbacks.signal_name", "SIGTERM", cwd=tmp_path, env=with_test_helpers())
+    assert stopped.returncode == 143, stopped.stderr[-3000:]
+    assert 2 <= ckpt(last)["global_step"] < steps_per_epoch
     ok(egopose("fit", *lifting_args(shards, run, *common), "--ckpt_path", "last", cwd=tmp_path))
     resumed = ckpt(last)
     straight = tmp_path / "straight"
@@ -146,8 +126,7 @@ def test_sigterm_then_resume_reaches_same_step(shards, tmp_path):
     assert resumed["epoch"] == epochs - 1
     assert weights_equal(resumed["state_dict"], reference["state_dict"])  # stopped inside an epoch, resumed exactly
     # the resumed epoch did not run longer: the datamodule drew exactly one epoch's batches per epoch
-    dm_state = resumed["EgoPoseDataModule"]
-    assert dm_state["batches_drawn"] == steps_per_epoch * epochs
+    assert resumed["EgoPoseDataModule"]["batches_drawn"] == steps_per_epoch * epochs
 
 
 def with_test_helpers() -> dict:
@@ -159,7 +138,6 @@ SIGNAL_AT_STEP_1 = ["--trainer.callbacks+=helpers.cluster_signal.SignalAtStep", 
 
 
 @pytest.mark.slow
-@pytest.mark.serial  # signals
 def test_sigterm_stops_an_experiment_with_143_and_one_line(tmp_path):
     """SIGTERM inside one of an experiment's runs (in process): the run stops, so does the experiment, with 143
     (it exited 1 with a traceback), saying how to resume."""
@@ -340,7 +318,6 @@ def test_the_experiment_sbatch_runs_its_line_of_the_jobs_file(tmp_path):
 
 
 @pytest.mark.slow
-@pytest.mark.serial  # signals, process groups
 def test_slurm_signal_saves_hpc_checkpoint_requeues_and_resumes(shards, tmp_path):
     """Under SLURM variables, SIGUSR1 after step 5 (what `--signal=SIGUSR1@90` sends), the flag read every step:
     SlurmRequeue saves hpc_ckpt_1.ckpt at step 5 and calls `scontrol requeue <job id>`; a fake scontrol records
@@ -467,7 +444,6 @@ def test_slurm_requeue_and_preemption_under_ddp_with_workers(shards, tmp_path):
 
 
 @pytest.mark.slow
-@pytest.mark.serial  # signals
 def test_slurm_job_killed_mid_step_resumes_from_the_last_complete_checkpoint(shards, tmp_path):
     """SIGKILL inside step 11 (a node failure: nothing can be saved); last.ckpt was saved every 3 steps and at the
     end of the first epoch, last at step 9, one batch into the second epoch. The requeued job, with no --ckpt_path,

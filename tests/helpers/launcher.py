@@ -1,9 +1,12 @@
 """`python -m egopose_pl ARGS` without paying its imports each time: a launcher process per test process imports
 the command line once (torch, Lightning: ~5 s of CPU a run on 2 cores) and forks a child for each run, which sets
-the run's working directory, environment, argv and `__main__` as a fresh `python -m egopose_pl` has them and then
-exits through the interpreter's normal exit (atexit handlers, flushes). The import-time state is the only thing
-a run shares with the others; what needs more than that (another PYTHONWARNINGS) runs in a fresh interpreter
-(helpers.cli.egopose).
+the run's working directory, environment, argv and `__main__` as a fresh `python -m egopose_pl` has them. It ends
+as the interpreter's exit would end it, in the same order: an uncaught exception printed (exit 1), SystemExit's
+code, the non-daemon threads joined, the atexit handlers run (multiprocessing's, processes.end_children_at_exit,
+logging's), the standard streams flushed; then os._exit, leaving out the teardown of every module and object,
+which in a fork writes to (and so copies) most of the launcher's inherited heap: about 1.5 s a run. The import-time
+state is the only thing a run shares with the others; what needs more than that (another PYTHONWARNINGS) or
+tests the interpreter's own teardown runs in a fresh interpreter (helpers.cli.egopose).
 
 Protocol, one JSON line per run on the launcher's stdin: {"args", "cwd", "env", "stdout", "stderr"} (the last two
 file paths); it answers the child's pid, then its exit code (negative: killed by that signal), a line each."""
@@ -23,9 +26,34 @@ from collections.abc import Iterator
 from pathlib import Path
 
 SERVE = r"""
-import importlib.util, json, os, sys
+import atexit, importlib.util, json, os, signal, sys, threading
 import egopose_pl.cli.lightning  # the imports every run would repeat
 from egopose_pl.cli import main
+
+
+def run_main(args):
+    # the interpreter's end of `python -m egopose_pl ARGS` without its teardown (module docstring)
+    code, interrupted = 0, False
+    try:
+        main(args)
+    except SystemExit as e:
+        code = e.code if isinstance(e.code, int) else 0 if e.code is None else 1
+        if not isinstance(e.code, (int, type(None))):
+            print(e.code, file=sys.stderr)
+    except BaseException as e:
+        sys.excepthook(type(e), e, e.__traceback__)
+        code, interrupted = 1, isinstance(e, KeyboardInterrupt)
+    for thread in threading.enumerate():
+        if thread is not threading.current_thread() and not thread.daemon:
+            thread.join()
+    atexit._run_exitfuncs()  # the stdlib's own call at exit (no public one runs the handlers)
+    for stream in (sys.stdout, sys.stderr):
+        stream.flush()
+    if interrupted:  # as Python ends on an uncaught KeyboardInterrupt: killed by SIGINT
+        signal.signal(signal.SIGINT, signal.SIG_DFL)
+        os.kill(os.getpid(), signal.SIGINT)
+    os._exit(code)
+
 
 for line in sys.stdin:
     run = json.loads(line)
@@ -44,8 +72,7 @@ for line in sys.stdin:
         spec = importlib.util.find_spec("egopose_pl.__main__")  # Lightning's DDP relaunch reads it: python -m
         sys.modules["__main__"].__spec__, sys.modules["__main__"].__file__ = spec, spec.origin
         sys.argv = [spec.origin, *run["args"]]
-        main(run["args"])
-        sys.exit(0)
+        run_main(run["args"])
     print(pid, flush=True)
     print(os.waitstatus_to_exitcode(os.waitpid(pid, 0)[1]), flush=True)
 """

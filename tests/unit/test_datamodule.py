@@ -301,10 +301,14 @@ def test_bad_samples_are_skipped_in_training_and_raise_in_validation(make_fishey
     before = dm.skipped["ego"]
     dm.num_workers = 2  # worker processes add to the same counter
     keys_of(dm.train_dataloader())
+    dm.teardown("fit")  # the persistent workers end, as after a fit
     assert dm.skipped["ego"] > before
     with pytest.raises(SampleError, match=r"bad-000000\.tar: sample 'bad'") as raised:
         keys_of(dm.val_dataloader())  # re-raised from a worker: the same class, shard, key and reason, one line
     assert (raised.value.shard, raised.value.key) == (str(bad), "bad") and "kp2d.npy must be" in raised.value.reason
+    # its workers ended with the raise (streams.WorkerLoader), not at a later garbage collection that would stall 10 s
+    # a worker: the traceback held here keeps the loader's iterator alive
+    assert multiprocessing.active_children() == []
     assert "\n" not in str(raised.value) and "Traceback" not in str(raised.value)
 
 

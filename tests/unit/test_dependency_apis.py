@@ -1,6 +1,7 @@
 """The dependency internals the package still relies on, checked directly so that a torch or Lightning release
 that changes them fails here, by name, rather than in a resume or a DataLoader worker: torch's shared-memory
-storage call (data/batching.py shared_empty), the loop state PeriodicCheckpoint edits in the checkpoints it
+storage call (data/batching.py shared_empty), a DataLoader iterator's `_shutdown_workers` and the persistent one's
+`_iterator` (data/streams.py WorkerLoader), the loop state PeriodicCheckpoint edits in the checkpoints it
 saves and LightningCLI's _instantiate_trainer and _parse_ckpt_path hooks (cli/lightning.py). The rest goes through
 public APIs: RunCSVLogger (Logger), BestCheckpoint / PeriodicCheckpoint (ModelCheckpoint arguments,
 format_checkpoint_name, trainer.save_checkpoint)."""
@@ -25,6 +26,25 @@ def test_torch_typed_storage_new_shared_allocates_in_shared_memory():
     assert tensor.shape == (2, 3, 4) and tensor.dtype == torch.float32 and tensor.is_shared()
     tensor.fill_(1.5)
     assert float(tensor.sum()) == 36.0
+
+
+class _Endless(torch.utils.data.IterableDataset):
+    def __iter__(self):
+        n = 0
+        while True:
+            yield torch.tensor(n)
+            n += 1
+
+
+def test_dataloader_shutdown_workers_ends_them_and_persistent_ones_sit_in_iterator():
+    loader = torch.utils.data.DataLoader(_Endless(), batch_size=None, num_workers=1, persistent_workers=True)
+    iterator = iter(loader)
+    next(iterator)
+    assert loader._iterator is iterator
+    (worker,) = iterator._workers
+    assert worker.is_alive()
+    iterator._shutdown_workers()
+    assert not worker.is_alive()
 
 
 class _Tiny(pl.LightningModule):

@@ -37,7 +37,7 @@ from .corruption import CorruptionConfig
 from .heatmaps import DEFAULT_SIGMA, HeatmapCodec
 from .shards import is_url
 from .sources import SourceConfig, run_views, source_urls
-from .streams import MixedTrainStream, OrderedSamples, TrainLoader, dist_info
+from .streams import MixedTrainStream, OrderedSamples, TrainLoader, WorkerLoader, dist_info
 
 
 class EgoPoseDataModule(L.LightningDataModule):
@@ -216,7 +216,7 @@ class EgoPoseDataModule(L.LightningDataModule):
             rank_zero_warn(f"{shards} evaluation shards over {dataset.world_size} rank(s) x {max(1, self.num_workers)}"
                            f" worker(s) = {readers} readers: {why}; a multiple of {readers} shards (or fewer "
                            "workers) splits evenly")
-        return DataLoader(dataset, **self._loader_kwargs())
+        return WorkerLoader(dataset, **self._loader_kwargs())
 
     def val_dataloader(self) -> DataLoader:
         if not self.val_sources:

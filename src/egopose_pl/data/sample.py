@@ -440,8 +440,7 @@ def encode(sample: Sample) -> dict[str, Any]:
 
 def decode_image(data: bytes) -> np.ndarray | None:
     """JPEG/PNG bytes -> (H, W, 3) uint8 RGB, or None when undecodable."""
-    img = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR)
-    return None if img is None else cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
+    return cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR_RGB)  # the decoder writes RGB: no conversion
 
 
 def _view_member(member: str) -> str | None:

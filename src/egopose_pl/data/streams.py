@@ -183,6 +183,45 @@ class MixedTrainStream(IterableDataset):
             yield batch.build()
 
 
+class WorkerLoader(DataLoader):
+    """A DataLoader whose worker processes end as soon as a pass raises or is left early (persistent workers: on
+    `close` or a raise), not when the garbage collector reaches its iterator. torch ends them in the iterator's
+    finaliser; an iterator collected in a reference cycle (an exception's traceback makes one) is finalised after its
+    queues, whose own finalisers closed them first: the workers never get the message to stop and each costs
+    torch's two 5 s joins, a 10-40 s stall of some later, unrelated collection (a notebook, an experiment)."""
+
+    def __iter__(self):
+        iterator = super().__iter__()
+        try:
+            yield from iterator
+        except GeneratorExit:  # left early: persistent workers stay for the next pass
+            if not self.persistent_workers:
+                end_workers(iterator)
+            raise
+        except BaseException:
+            end_workers(iterator)
+            if self.persistent_workers:
+                self._iterator = None  # the next pass starts new workers
+            raise
+
+    def close(self) -> None:
+        """End persistent workers now (the next pass starts new ones)."""
+        # torch keeps a persistent-workers iterator in the private `_iterator` (no public handle; checked by
+        # tests/unit/test_dependency_apis.py)
+        if self._iterator is not None:
+            end_workers(self._iterator)
+            self._iterator = None
+
+
+def end_workers(iterator) -> None:
+    """End a DataLoader iterator's worker processes now (none in the main process's iterator).
+    torch has no public call for it; `_shutdown_workers` is what its finaliser and the end of a pass call (checked by
+    tests/unit/test_dependency_apis.py)."""
+    shutdown = getattr(iterator, "_shutdown_workers", None)
+    if shutdown is not None:
+        shutdown()
+
+
 class TrainLoader:
     """A fixed number of batches per pass from a MixedTrainStream, through one DataLoader (its workers persist
     across passes when `loader_kwargs` ask for it); counts batches drawn (the seed of the next pass). `start`:
@@ -201,7 +240,7 @@ class TrainLoader:
 
     def __iter__(self):
         if self.loader is None:
-            self.loader = DataLoader(self.dataset, **self.loader_kwargs)
+            self.loader = WorkerLoader(self.dataset, **self.loader_kwargs)
         done = self.drawn - self.pass_start
         if not 0 < done < self.batches:  # the last pass ended (or none began): a new one
             self.pass_start, done = self.drawn, 0
@@ -213,8 +252,9 @@ class TrainLoader:
             yield batch
 
     def close(self) -> None:
-        """End the workers now (a later pass starts new ones): the DataLoader is dropped, and its iterator's
-        finaliser stops the workers through their queues, as torch does after a pass of non-persistent workers."""
+        """End the workers now (a later pass starts new ones)."""
+        if self.loader is not None:
+            self.loader.close()
         self.loader = None
 
 
