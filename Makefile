@@ -28,16 +28,16 @@ $(VENV)/.notebooks: $(STAMP)
 lint: setup
 	$(BIN)/ruff check .
 
-# the suite in parallel (one process per core, pytest-xdist), then the tests that must run alone (marker serial:
-# process groups and signals, several DDP processes); --durations keeps the slowest in view (docs/development.md)
-PYTEST_WORKERS ?= auto
+# the suite in parallel (pytest-xdist: one process per core and one more, as many tests wait on a child process, a
+# poll or a retry; idle workers take queued tests from busy ones; the `slow` tests are queued first,
+# tests/conftest.py); --durations keeps the slowest in view (docs/development.md)
+PYTEST_WORKERS ?= $(shell echo $$(( $$(nproc) + 1 )))
 test: setup lint
-	$(BIN)/python -m pytest -q -n $(PYTEST_WORKERS) -m "not serial" --durations=25
-	$(BIN)/python -m pytest -q -m serial --durations=10
+	$(BIN)/python -m pytest -q -n $(PYTEST_WORKERS) --dist worksteal --durations=25
 
 # the edit loop: unit and recipe tests
 test-fast: setup
-	$(BIN)/python -m pytest -q -n $(PYTEST_WORKERS) tests/unit tests/recipes
+	$(BIN)/python -m pytest -q -n $(PYTEST_WORKERS) --dist worksteal tests/unit tests/recipes
 
 benchmarks: setup
 	$(BIN)/python benchmarks/data_pipeline.py

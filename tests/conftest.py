@@ -1,5 +1,5 @@
-"""Shared pytest fixtures, and the folder markers: tests/unit, recipes, cli and e2e mark their tests with the
-folder's name (`-m unit`, `make test-fast` runs unit and recipes)."""
+"""Shared pytest fixtures, the folder markers (tests/unit, recipes, cli and e2e mark their tests with the folder's
+name: `-m unit`; `make test-fast` runs unit and recipes) and the order the parallel workers take the tests in."""
 
 from __future__ import annotations
 
@@ -13,11 +13,15 @@ from helpers.shards import write_fisheye_shards
 FOLDER_MARKERS = ("unit", "recipes", "cli", "e2e")
 
 
+@pytest.hookimpl(trylast=True)  # after a plugin that shuffles (pytest-randomly): its order kept within each group
 def pytest_collection_modifyitems(config, items):
+    """The folder markers; then the `slow` tests first, the other cli and e2e tests next: the parallel workers start
+    on the long tests and end on short ones, rather than one of them finishing a minute-long test alone."""
     for item in items:
         folder = item.path.parent.name
         if folder in FOLDER_MARKERS:
             item.add_marker(getattr(pytest.mark, folder))
+    items.sort(key=lambda item: (item.get_closest_marker("slow") is None, item.path.parent.name not in ("cli", "e2e")))
 
 
 @pytest.fixture(autouse=True, scope="module")

@@ -382,7 +382,6 @@ def signal_group_at(step: int, name: str) -> list[str]:
 
 
 @pytest.mark.slow
-@pytest.mark.serial  # signals, process groups
 def test_slurm_requeue_and_preemption_under_ddp_with_workers(shards, tmp_path):
     """2 ranks started as srun starts them (gloo), 2 DataLoader workers each, the flag read every 2 steps.
     1. After step 3 rank 0 sends SIGUSR1 to the job's whole process group, ranks and workers (what
