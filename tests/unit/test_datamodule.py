@@ -135,6 +135,17 @@ def test_a_run_resumed_inside_a_pass_finishes_it_with_the_uninterrupted_batches(
     assert again == after
 
 
+@pytest.mark.parametrize("state, key", [({"batches_drawn": -1}, "'batches_drawn'"),
+                                        ({"batches_drawn": 3, "pass_start": 2.5}, "'pass_start'"),
+                                        ({"batches_drawn": "7"}, "'batches_drawn'"),
+                                        ({"batches_drawn": 3, "pass_start": 5}, "pass_start 5 after batches_drawn 3")])
+def test_a_damaged_stream_position_in_a_checkpoint_is_an_error_naming_the_key(state, key):
+    dm = EgoPoseDataModule(train_sources=[SourceConfig("ego", ["unused-*.tar"])], **SMALL)
+    with pytest.raises(InputError, match=key):
+        dm.load_state_dict(state)
+    assert dm.state_dict() == {"batches_drawn": 0, "pass_start": 0}  # nothing half-restored
+
+
 def test_persistent_workers_live_across_passes_and_draw_the_same_batches(make_fisheye_shards):
     """With persistent workers (the default) the training loader's two workers are started once and serve both
     passes, each pass seeded by the batches drawn before it as with workers forked for every pass: the same

@@ -246,9 +246,21 @@ class EgoPoseDataModule(L.LightningDataModule):
         return {"batches_drawn": int(drawn), "pass_start": int(start)}
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
-        """A checkpoint from before `pass_start` was saved resumes at a new pass."""
-        self._batches_drawn = int(state.get("batches_drawn", 0))
-        self._pass_start = int(state.get("pass_start", self._batches_drawn))
+        """A checkpoint from before `pass_start` was saved resumes at a new pass. InputError naming the key for a
+        count that is not a non-negative integer, or a pass that would begin after the batches drawn."""
+        def count(key: str, default: int) -> int:
+            value = state.get(key, default)
+            if isinstance(value, bool) or not isinstance(value, int) or value < 0:
+                raise InputError(f"the checkpoint's EgoPoseDataModule state {key!r} must be a non-negative integer "
+                                 f"(batches), got {value!r}")
+            return value
+
+        drawn = count("batches_drawn", 0)
+        start = count("pass_start", drawn)
+        if start > drawn:
+            raise InputError(f"the checkpoint's EgoPoseDataModule state has pass_start {start} after batches_drawn "
+                             f"{drawn}: a pass begins at or before the batches drawn")
+        self._batches_drawn, self._pass_start = drawn, start
         if self._train_loader is not None:
             self._train_loader.drawn, self._train_loader.pass_start = self._batches_drawn, self._pass_start
 
