@@ -29,15 +29,16 @@ lint: setup
 	$(BIN)/ruff check .
 
 # the suite in parallel (pytest-xdist: one process per core and one more, as many tests wait on a child process, a
-# poll or a retry; idle workers take queued tests from busy ones; the `slow` tests are queued first,
-# tests/conftest.py); --durations keeps the slowest in view (docs/development.md)
+# poll or a retry); the `slow` tests are queued first (tests/conftest.py) and handed out one at a time to whichever
+# worker is free, longest first; --durations keeps the slowest in view (docs/development.md)
 PYTEST_WORKERS ?= $(shell echo $$(( $$(nproc) + 1 )))
+PYTEST_PARALLEL = -n $(PYTEST_WORKERS) --dist load --maxschedchunk 1
 test: setup lint
-	$(BIN)/python -m pytest -q -n $(PYTEST_WORKERS) --dist worksteal --durations=25
+	$(BIN)/python -m pytest -q $(PYTEST_PARALLEL) --durations=25
 
 # the edit loop: unit and recipe tests
 test-fast: setup
-	$(BIN)/python -m pytest -q -n $(PYTEST_WORKERS) --dist worksteal tests/unit tests/recipes
+	$(BIN)/python -m pytest -q $(PYTEST_PARALLEL) tests/unit tests/recipes
 
 benchmarks: setup
 	$(BIN)/python benchmarks/data_pipeline.py
