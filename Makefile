@@ -29,8 +29,8 @@ lint: setup
 	$(BIN)/ruff check .
 
 # the suite in parallel (pytest-xdist: one process per core and one more, as many tests wait on a child process, a
-# poll or a retry); the `slow` tests are queued first (tests/conftest.py) and handed out one at a time to whichever
-# worker is free, longest first; --durations keeps the slowest in view (docs/development.md)
+# poll or a retry); the `slow` tests are queued first (tests/conftest.py), and every test is handed out on its own
+# to whichever worker is free; --durations keeps the slowest in view (docs/development.md)
 PYTEST_WORKERS ?= $(shell echo $$(( $$(nproc) + 1 )))
 PYTEST_PARALLEL = -n $(PYTEST_WORKERS) --dist load --maxschedchunk 1
 test: setup lint
