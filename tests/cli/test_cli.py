@@ -113,8 +113,8 @@ def test_sigterm_then_resume_reaches_same_step(shards, tmp_path):
     common = ["--data.batches_per_epoch", str(steps_per_epoch), "--trainer.max_epochs", str(epochs),
               "--checkpoint_every_n_steps", "2"]
     run, last = tmp_path / "stopped", tmp_path / "stopped/checkpoints/last.ckpt"
-    stopped = egopose("fit", *lifting_args(shards, run, *common), *SIGNAL_AT_STEP_1[:1], "--trainer.callbacks.step",
-                      "3", "--trainer.callbacks.signal_name", "SIGTERM", cwd=tmp_path, env=with_test_helpers())
+    stopped = egopose("fit", *lifting_args(shards, run, *common), *signal_at(3, "SIGTERM"), cwd=tmp_path,
+                      env=with_test_helpers())
     assert stopped.returncode == 143, stopped.stderr[-3000:]
     assert 2 <= ckpt(last)["global_step"] < steps_per_epoch
     ok(egopose("fit", *lifting_args(shards, run, *common), "--ckpt_path", "last", cwd=tmp_path))
@@ -134,15 +134,22 @@ def with_test_helpers() -> dict:
     return {"PYTHONPATH": os.pathsep.join([str(Path(__file__).resolve().parents[1]), os.environ.get("PYTHONPATH", "")])}
 
 
-SIGNAL_AT_STEP_1 = ["--trainer.callbacks+=helpers.cluster_signal.SignalAtStep", "--trainer.callbacks.step", "1"]
+def signal_at(step: int, name: str, **options: str) -> list[str]:
+    """The options adding a helpers.cluster_signal.SignalAtStep that sends signal `name` after step `step`;
+    `options`: its other arguments (group, mid_step) as option values."""
+    args = ["--trainer.callbacks+=helpers.cluster_signal.SignalAtStep", "--trainer.callbacks.step", str(step),
+            "--trainer.callbacks.signal_name", name]
+    for option, value in options.items():
+        args += [f"--trainer.callbacks.{option}", value]
+    return args
 
 
 @pytest.mark.slow
 def test_sigterm_stops_an_experiment_with_143_and_one_line(tmp_path):
     """SIGTERM inside one of an experiment's runs (in process): the run stops, so does the experiment, with 143
     (it exited 1 with a traceback), saying how to resume."""
-    proc = egopose("experiment", "mixing", "--quick", "--out", str(tmp_path / "m"), "--", *SIGNAL_AT_STEP_1,
-                   "--trainer.callbacks.signal_name", "SIGTERM", cwd=tmp_path, env=with_test_helpers(), timeout=300)
+    proc = egopose("experiment", "mixing", "--quick", "--out", str(tmp_path / "m"), "--", *signal_at(1, "SIGTERM"),
+                   cwd=tmp_path, env=with_test_helpers(), timeout=300)
     assert proc.returncode == 143, proc.stderr[-3000:]
     assert "[experiment] stopped by SIGTERM: rerun the same command to resume" in proc.stderr
     assert "Traceback" not in proc.stderr
@@ -333,8 +340,7 @@ def test_slurm_signal_saves_hpc_checkpoint_requeues_and_resumes(shards, tmp_path
     run = tmp_path / "run"
     args = lifting_args(shards, run, "--data.batches_per_epoch", "8", "--trainer.max_epochs", "2",
                         "--checkpoint_every_n_steps", "100", "--requeue_check_every_n_steps", "1")
-    first = egopose("fit", *args, "--trainer.callbacks+=helpers.cluster_signal.SignalAtStep",
-                    "--trainer.callbacks.step", "5", cwd=tmp_path, env={**slurm, **with_test_helpers()})
+    first = egopose("fit", *args, *signal_at(5, "SIGUSR1"), cwd=tmp_path, env={**slurm, **with_test_helpers()})
     assert first.returncode == -signal.SIGKILL, first.stderr[-3000:]
     assert calls.read_text().split() == ["requeue", "4242"]
     hpc = run / "hpc_ckpt_1.ckpt"
@@ -376,11 +382,6 @@ def weights_equal(a: dict, b: dict) -> bool:
     return a.keys() == b.keys() and all(torch.equal(a[k], b[k]) for k in a)
 
 
-def signal_group_at(step: int, name: str) -> list[str]:
-    return ["--trainer.callbacks+=helpers.cluster_signal.SignalAtStep", "--trainer.callbacks.step", str(step),
-            "--trainer.callbacks.signal_name", name, "--trainer.callbacks.group", "true"]
-
-
 @pytest.mark.slow
 def test_slurm_requeue_and_preemption_under_ddp_with_workers(shards, tmp_path):
     """2 ranks started as srun starts them (gloo), 2 DataLoader workers each, the flag read every 2 steps.
@@ -411,7 +412,7 @@ def test_slurm_requeue_and_preemption_under_ddp_with_workers(shards, tmp_path):
         for rank, proc in enumerate(procs):
             assert proc.returncode == code, f"rank {rank}: rc={proc.returncode}\n{proc.stderr[-4000:]}"
 
-    first = srun_like([*args(run), *signal_group_at(3, "SIGUSR1")], tmp_path, env, timeout=2 * DDP_TIMEOUT)
+    first = srun_like([*args(run), *signal_at(3, "SIGUSR1", group="true")], tmp_path, env, timeout=2 * DDP_TIMEOUT)
     all_exit(first, 0)
     hpc1 = run / "hpc_ckpt_1.ckpt"
     for proc in first:
@@ -421,7 +422,7 @@ def test_slurm_requeue_and_preemption_under_ddp_with_workers(shards, tmp_path):
     assert saved["global_step"] == 4 and saved["EgoPoseDataModule"]["batches_drawn"] == 4
     assert not (run / "checkpoints/last.ckpt").exists()  # stopped before any epoch end or validation
 
-    second = srun_like([*args(run), *signal_group_at(7, "SIGTERM")], tmp_path, env, timeout=2 * DDP_TIMEOUT)
+    second = srun_like([*args(run), *signal_at(7, "SIGTERM", group="true")], tmp_path, env, timeout=2 * DDP_TIMEOUT)
     all_exit(second, 143)
     assert f"resuming from {hpc1} (step 4)" in second[0].stderr
     hpc2 = run / "hpc_ckpt_2.ckpt"
@@ -459,9 +460,7 @@ def test_slurm_job_killed_mid_step_resumes_from_the_last_complete_checkpoint(sha
                             "--model.lifter.kind", "coordinate")
 
     run = tmp_path / "run"
-    killed = egopose("fit", *args(run), "--trainer.callbacks+=helpers.cluster_signal.SignalAtStep",
-                     "--trainer.callbacks.step", "10", "--trainer.callbacks.signal_name", "SIGKILL",
-                     "--trainer.callbacks.mid_step", "true", cwd=tmp_path, env=slurm)
+    killed = egopose("fit", *args(run), *signal_at(10, "SIGKILL", mid_step="true"), cwd=tmp_path, env=slurm)
     assert killed.returncode == -signal.SIGKILL, killed.stderr[-3000:]
     last = run / "checkpoints/last.ckpt"
     assert ckpt(last)["global_step"] == 9 and ckpt(last)["EgoPoseDataModule"] == {"batches_drawn": 9, "pass_start": 8}

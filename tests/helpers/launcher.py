@@ -36,10 +36,12 @@ def run_main(args):
     code, interrupted = 0, False
     try:
         main(args)
-    except SystemExit as e:
-        code = e.code if isinstance(e.code, int) else 0 if e.code is None else 1
-        if not isinstance(e.code, (int, type(None))):
+    except SystemExit as e:  # a code that is not a number is printed, exit 1
+        if e.code is None or isinstance(e.code, int):
+            code = e.code or 0
+        else:
             print(e.code, file=sys.stderr)
+            code = 1
     except BaseException as e:
         sys.excepthook(type(e), e, e.__traceback__)
         code, interrupted = 1, isinstance(e, KeyboardInterrupt)
