@@ -14,6 +14,10 @@ then measures in ONE process (what one DataLoader worker does, 1 thread):
   device_samples_per_s  the same stream with augment_on: device (the workers decode, draw and move the labels;
                         warp, photometric and targets are left to the device), and its ratio to decode
                         (target >= 0.9)
+  floor_samples_per_s   the least any worker of this format does, unchecked: one read per shard, the tar headers
+                        split (name, size), json.loads, the two arrays viewed, the image decoded and copied into a
+                        batch buffer; no checksum, schema check, draw or label move. Its ratio to decode is the
+                        most a Python worker reaching 0.9 could spend on nothing else (ratio_floor)
   device_step_ms        what the device half adds to each training step (data/device_augment.py finish_batch
                         on a batch of 16 of that stream, on --device: cpu, or cuda where there is a GPU)
   photometric_part_ms   with --parts: what each photometric part adds at its default probability
@@ -51,6 +55,7 @@ import yaml
 
 from egopose_pl.camera import xr_egopose_camera
 from egopose_pl.data.augment import AugmentConfig, PhotometricAugment, pixel_transforms
+from egopose_pl.data.batching import shared_empty
 from egopose_pl.data.datamodule import EgoPoseDataModule, SourceConfig
 from egopose_pl.data.device_augment import finish_batch
 from egopose_pl.data.heatmaps import HeatmapCodec
@@ -141,6 +146,30 @@ def decode_rate(shards: list[str], samples: int) -> float:
     return samples / (time.perf_counter() - t)
 
 
+def floor_rate(shards: list[str], samples: int, batch_size: int = 16) -> float:
+    """Samples/s of the unchecked minimum of a worker (module docstring, floor_samples_per_s)."""
+    done, row, t = 0, 0, time.perf_counter()
+    image = shared_empty((batch_size, SIZE, SIZE, 3), torch.uint8).numpy()
+    kp2d, pose3d = np.zeros((batch_size, 15, 3), np.float32), np.zeros((batch_size, 16, 3), np.float32)
+    while done < samples:
+        for shard in shards:
+            data, pos, members = Path(shard).read_bytes(), 0, {}
+            while data[pos] and done < samples:  # a header; a zero block ends the archive
+                size = int(data[pos + 124:pos + 135], 8)
+                member = data[pos:pos + 100].split(b"\0", 1)[0].decode()
+                members[member.partition(".")[2]] = data[pos + 512:pos + 512 + size]
+                pos += 512 + size + -size % 512
+                if len(members) == 4:  # jpg, json, kp2d.npy, pose3d.npy: the sample is complete
+                    json.loads(members["json"])
+                    kp2d[row] = np.frombuffer(members["kp2d.npy"], np.float32, 45, 128).reshape(15, 3)
+                    pose3d[row] = np.frombuffer(members["pose3d.npy"], np.float32, 48, 128).reshape(16, 3)
+                    image[row] = decode_image(members["jpg"])
+                    members, done, row = {}, done + 1, row + 1
+                    if row == batch_size:
+                        image, row = shared_empty((batch_size, SIZE, SIZE, 3), torch.uint8).numpy(), 0
+    return done / (time.perf_counter() - t)
+
+
 def device_step_ms(shards: list[str], batches: int, device: str, batch_size: int = 16) -> float:
     """Milliseconds per batch of the device half (finish_batch) of augment_on: device, the batch already on
     `device`; the fastest of `batches` timed calls after one warm-up."""
@@ -209,21 +238,25 @@ def main(argv: list[str] | None = None) -> int:
         if args.parts:
             without.update({name: AugmentConfig(albumentations=albu[:i] + albu[i + 1:])
                             for i, name in enumerate(names)})
-        rates, decs, plains, devs = [], [], [], []
+        rates, decs, plains, devs, floors = [], [], [], [], []
         part_rates: dict[str, list[float]] = {part: [] for part in without}
         for _ in range(args.repeats):  # interleaved, best of each: robust to other load on the machine
             rates.append(pipeline_rate(small, args.samples, augment=base))
             decs.append(decode_rate(small, args.samples))
             plains.append(pipeline_rate(small, args.samples, augment=NO_PHOTOMETRIC))
             devs.append(pipeline_rate(small, args.samples, augment_on="device"))
+            floors.append(floor_rate(small, args.samples))
             for part, augment in without.items():
                 part_rates[part].append(pipeline_rate(small, args.samples, augment=augment))
-        rate, dec, plain, dev = max(rates), max(decs), max(plains), max(devs)
+        rate, dec, plain, dev, floor = max(rates), max(decs), max(plains), max(devs), max(floors)
         print(f"training path: {rate:.1f} samples/s ({plain:.1f} without photometric); "
               f"bare JPEG decode: {dec:.1f} samples/s; ratio {rate / dec:.2f} ({plain / dec:.2f})")
         step_ms = device_step_ms(small, args.device_batches, args.device)
         print(f"augment_on device: host side {dev:.1f} samples/s, ratio {dev / dec:.2f} to decode; the device half "
               f"adds {step_ms:.1f} ms per batch of 16 on {args.device} ({torch.get_num_threads()} thread(s))")
+        print(f"the unchecked floor of a worker: {floor:.1f} samples/s, ratio {floor / dec:.2f} to decode; 0.9 leaves "
+              f"{1e6 / (0.9 * dec) - 1e6 / floor:.0f} us a sample beyond it, the device path spends "
+              f"{1e6 / dev - 1e6 / floor:.0f}")
         part_ms = {part: round(1e3 / rate - 1e3 / max(r), 3) for part, r in part_rates.items()}
         for part, ms in part_ms.items():
             what = f"albumentations[{part}] at its configured" if part in names else f"{part} at its default"
@@ -242,7 +275,8 @@ def main(argv: list[str] | None = None) -> int:
     print(json.dumps({"samples_per_s": round(rate, 1), "decode_samples_per_s": round(dec, 1),
                       "ratio": round(rate / dec, 3), "samples_per_s_no_photometric": round(plain, 1),
                       "ratio_no_photometric": round(plain / dec, 3), "device_samples_per_s": round(dev, 1),
-                      "ratio_device": round(dev / dec, 3), "device_step_ms": round(step_ms, 2),
+                      "ratio_device": round(dev / dec, 3), "floor_samples_per_s": round(floor, 1),
+                      "ratio_floor": round(floor / dec, 3), "device_step_ms": round(step_ms, 2),
                       "step_device": args.device, "peak_rss_mb": memory, "image_size": SIZE,
                       "samples": args.samples, "repeats": args.repeats, "threads": 1,
                       **({"photometric_part_ms": {p: part_ms[p] for p in PARTS}} if part_ms else {}),

@@ -111,9 +111,11 @@ def test_mixing_quick_as_a_job_array_writes_every_arm_and_seed(tmp_path):
 @pytest.mark.slow
 def test_stereo_quick_writes_every_arm_seed_and_body_part(tmp_path):
     out = tmp_path / "stereo"
-    proc = ok(egopose("experiment", "stereo", "--quick", "--out", str(out), cwd=tmp_path, timeout=900))
+    proc = ok(egopose("experiment", "stereo", "--quick", "--out", str(out), cwd=tmp_path, timeout=900,
+                      env={"PYTHONWARNINGS": ""}))  # Python's default filters: the project's own hide the known noise
     runs = 2 * len(STEREO_ARMS)
     assert f"[stereo] {runs}/{runs} " in proc.stdout
+    assert "LightningCLI's args parameter" not in proc.stderr, proc.stderr[-3000:]  # in-process fits, on purpose
     results = json.loads((out / "results.json").read_text())
     assert set(results["arms"]) == set(STEREO_ARMS) and set(results["body_parts_mm"]) == set(BODY_PARTS)
     for arm, per_seed in results["arms"].items():

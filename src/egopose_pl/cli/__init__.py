@@ -78,6 +78,9 @@ def quiet_known_noise() -> None:
     warnings.filterwarnings("ignore", message=r"`isinstance\(treespec, LeafSpec\)` is deprecated")
     # PosePredictionWriter keys each prediction by its sample key and never reads the batch indices this is about.
     warnings.filterwarnings("ignore", message=r"Couldn't infer the batch indices fetched from your dataloader")
+    # The experiments run each fit in their own process with its own arguments (cli/lightning.py _make_cli passes them
+    # when they are not the command line's): the mix-up of the two this warns of is the intent.
+    warnings.filterwarnings("ignore", message=r"LightningCLI's args parameter is intended to run from within Python")
     # An advertisement for a cloud logger on every run.
     logging.getLogger("lightning.pytorch.utilities.rank_zero").addFilter(lambda r: "litlogger" not in r.getMessage())
 

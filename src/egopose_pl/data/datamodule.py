@@ -37,7 +37,7 @@ from .corruption import CorruptionConfig
 from .heatmaps import DEFAULT_SIGMA, HeatmapCodec
 from .shards import is_url
 from .sources import SourceConfig, run_views, source_urls
-from .streams import MixedTrainStream, OrderedSamples, TrainLoader, WorkerLoader, dist_info
+from .streams import MixedTrainStream, OrderedSamples, StreamPosition, TrainLoader, WorkerLoader, dist_info
 
 
 class EgoPoseDataModule(L.LightningDataModule):
@@ -108,7 +108,7 @@ class EgoPoseDataModule(L.LightningDataModule):
             if cfg.name not in names:
                 names.append(cfg.name)
         self.source_names = names  # `source` ids in batches index this list
-        self._batches_drawn = self._pass_start = 0
+        self.position = StreamPosition()  # the checkpoint state, advanced by the training loader
         self._train_loader: TrainLoader | None = None
         self._skipped = None
 
@@ -193,9 +193,8 @@ class EgoPoseDataModule(L.LightningDataModule):
 
     # -- Lightning hooks -------------------------------------------------------------------------
     def train_dataloader(self) -> TrainLoader:
-        state = self.state_dict()
-        self._train_loader = TrainLoader(self.train_dataset(), self.rank_batches_per_epoch, state["batches_drawn"],
-                                         state["pass_start"], **self._loader_kwargs())
+        self._train_loader = TrainLoader(self.train_dataset(), self.rank_batches_per_epoch, self.position,
+                                         **self._loader_kwargs())
         return self._train_loader
 
     def _eval_loader(self, sources: list[SourceConfig]) -> DataLoader:
@@ -241,9 +240,7 @@ class EgoPoseDataModule(L.LightningDataModule):
     def state_dict(self) -> dict[str, Any]:
         """Training batches drawn so far on this rank and where the current pass began: a resume finishes that pass
         with the batches an uninterrupted run would draw, then starts the next at the count (streams.py)."""
-        loader = self._train_loader
-        drawn, start = (loader.drawn, loader.pass_start) if loader else (self._batches_drawn, self._pass_start)
-        return {"batches_drawn": int(drawn), "pass_start": int(start)}
+        return {"batches_drawn": self.position.drawn, "pass_start": self.position.pass_start}
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
         """A checkpoint from before `pass_start` was saved resumes at a new pass. InputError naming the key for a
@@ -260,9 +257,7 @@ class EgoPoseDataModule(L.LightningDataModule):
         if start > drawn:
             raise InputError(f"the checkpoint's EgoPoseDataModule state has pass_start {start} after batches_drawn "
                              f"{drawn}: a pass begins at or before the batches drawn")
-        self._batches_drawn, self._pass_start = drawn, start
-        if self._train_loader is not None:
-            self._train_loader.drawn, self._train_loader.pass_start = self._batches_drawn, self._pass_start
+        self.position.drawn, self.position.pass_start = drawn, start
 
 
 def loader_worker_init(num_workers: int) -> Callable[[int], None] | None:

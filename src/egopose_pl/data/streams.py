@@ -31,6 +31,7 @@ import multiprocessing
 import os
 import warnings
 from collections.abc import Iterator
+from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
@@ -222,17 +223,25 @@ def end_workers(iterator) -> None:
         shutdown()
 
 
+@dataclass
+class StreamPosition:
+    """Where a rank's training stream stands: `drawn` batches drawn so far (the seed of the next pass) and `pass_start`,
+    `drawn` when the current pass began. The datamodule's checkpoint state; its TrainLoader advances it."""
+
+    drawn: int = 0
+    pass_start: int = 0
+
+
 class TrainLoader:
     """A fixed number of batches per pass from a MixedTrainStream, through one DataLoader (its workers persist
-    across passes when `loader_kwargs` ask for it); counts batches drawn (the seed of the next pass). `start`:
-    batches drawn before; `pass_start` (default `start`): where the pass they end in began, so a pass left after
-    `start - pass_start` batches (fewer than `batches`) is finished first, from its own seed, with that many
+    across passes when `loader_kwargs` ask for it), advancing `position` (StreamPosition) by each batch drawn. A pass
+    left after `drawn - pass_start` batches (fewer than `batches`) is finished first, from its own seed, with that many
     fewer batches (Lightning resumes the epoch at that batch). Iterable with a length, as Lightning wants."""
 
-    def __init__(self, dataset: MixedTrainStream, batches: int, start: int = 0, pass_start: int | None = None,
+    def __init__(self, dataset: MixedTrainStream, batches: int, position: StreamPosition | None = None,
                  **loader_kwargs):
-        self.dataset, self.batches, self.drawn, self.loader_kwargs = dataset, batches, start, loader_kwargs
-        self.pass_start = start if pass_start is None else pass_start  # `drawn` when the current pass began
+        self.dataset, self.batches, self.loader_kwargs = dataset, batches, loader_kwargs
+        self.position = position or StreamPosition()
         self.loader: DataLoader | None = None
 
     def __len__(self) -> int:
@@ -241,14 +250,15 @@ class TrainLoader:
     def __iter__(self):
         if self.loader is None:
             self.loader = WorkerLoader(self.dataset, **self.loader_kwargs)
-        done = self.drawn - self.pass_start
+        position = self.position
+        done = position.drawn - position.pass_start
         if not 0 < done < self.batches:  # the last pass ended (or none began): a new one
-            self.pass_start, done = self.drawn, 0
+            position.pass_start, done = position.drawn, 0
         # set before the pass's iterator starts (or resumes) the workers: each reads them in MixedTrainStream.__iter__;
         # the batches a worker had prepared beyond the last pass are dropped, as non-persistent workers drop them
-        self.dataset.pass_position = self.pass_start, done
+        self.dataset.pass_position = position.pass_start, done
         for batch in itertools.islice(self.loader, self.batches - done):
-            self.drawn += 1
+            position.drawn += 1
             yield batch
 
     def close(self) -> None:
