@@ -18,8 +18,12 @@ then measures in ONE process (what one DataLoader worker does, 1 thread):
                         split (name, size), json.loads, the two arrays viewed, the image decoded and copied into a
                         batch buffer; no checksum, schema check, draw or label move. Its ratio to decode is the
                         most a Python worker reaching 0.9 could spend on nothing else (ratio_floor)
+  device_decode_samples_per_s  the device path with decode_on: device (the workers read the JPEG bytes and decode
+                        none), and its ratio to decode: not the 0.9 target's setting on a CPU, where the decode
+                        then runs in the training process (device_decode_step_ms); on a GPU it is nvjpeg's
   device_step_ms        what the device half adds to each training step (data/device_augment.py finish_batch
-                        on a batch of 16 of that stream, on --device: cpu, or cuda where there is a GPU)
+                        on a batch of 16 of that stream, on --device: cpu, or cuda where there is a GPU), and
+                        device_decode_step_ms the same with the JPEG decode in it (decode_on: device)
   photometric_part_ms   with --parts: what each photometric part adds at its default probability
                         (the path with all parts minus the path without that one), ms/sample
   albumentations_ms     with --parts and --albumentations: the same for each configured albumentations
@@ -115,16 +119,16 @@ def load_albumentations(text: str) -> list[dict]:
 
 
 def make_datamodule(shards: list[str], batch_size: int = 16, augment: AugmentConfig | None = None,
-                    augment_on: str = "host") -> EgoPoseDataModule:
+                    augment_on: str = "host", decode_on: str = "worker") -> EgoPoseDataModule:
     return EgoPoseDataModule(train_sources=[SourceConfig("bench", shards)], batch_size=batch_size, num_workers=0,
                              image_size=SIZE, batches_per_epoch=10**9, shuffle_buffer=200,
-                             augment=augment or AugmentConfig(), augment_on=augment_on)
+                             augment=augment or AugmentConfig(), augment_on=augment_on, decode_on=decode_on)
 
 
 def pipeline_rate(shards: list[str], samples: int, warmup: int = 48, augment: AugmentConfig | None = None,
-                  batch_size: int = 16, augment_on: str = "host") -> float:
+                  batch_size: int = 16, augment_on: str = "host", decode_on: str = "worker") -> float:
     """Samples/s of what one DataLoader worker does: the training stream's batches."""
-    stream = iter(make_datamodule(shards, batch_size, augment, augment_on).train_dataset(rank=0))
+    stream = iter(make_datamodule(shards, batch_size, augment, augment_on, decode_on).train_dataset(rank=0))
     batches = -(-samples // batch_size)
     for _ in range(warmup // batch_size):
         next(stream)
@@ -170,10 +174,11 @@ def floor_rate(shards: list[str], samples: int, batch_size: int = 16) -> float:
     return done / (time.perf_counter() - t)
 
 
-def device_step_ms(shards: list[str], batches: int, device: str, batch_size: int = 16) -> float:
+def device_step_ms(shards: list[str], batches: int, device: str, batch_size: int = 16,
+                   decode_on: str = "worker") -> float:
     """Milliseconds per batch of the device half (finish_batch) of augment_on: device, the batch already on
     `device`; the fastest of `batches` timed calls after one warm-up."""
-    stream = iter(make_datamodule(shards, batch_size, augment_on="device").train_dataset(rank=0))
+    stream = iter(make_datamodule(shards, batch_size, augment_on="device", decode_on=decode_on).train_dataset(rank=0))
     codec, times = HeatmapCodec(SIZE), []
     for _ in range(batches + 1):
         batch = {k: v.to(device) if torch.is_tensor(v) else v for k, v in next(stream).items()}
@@ -238,7 +243,7 @@ def main(argv: list[str] | None = None) -> int:
         if args.parts:
             without.update({name: AugmentConfig(albumentations=albu[:i] + albu[i + 1:])
                             for i, name in enumerate(names)})
-        rates, decs, plains, devs, floors = [], [], [], [], []
+        rates, decs, plains, devs, floors, dev_decodes = [], [], [], [], [], []
         part_rates: dict[str, list[float]] = {part: [] for part in without}
         for _ in range(args.repeats):  # interleaved, best of each: robust to other load on the machine
             rates.append(pipeline_rate(small, args.samples, augment=base))
@@ -246,17 +251,21 @@ def main(argv: list[str] | None = None) -> int:
             plains.append(pipeline_rate(small, args.samples, augment=NO_PHOTOMETRIC))
             devs.append(pipeline_rate(small, args.samples, augment_on="device"))
             floors.append(floor_rate(small, args.samples))
+            dev_decodes.append(pipeline_rate(small, args.samples, augment_on="device", decode_on="device"))
             for part, augment in without.items():
                 part_rates[part].append(pipeline_rate(small, args.samples, augment=augment))
-        rate, dec, plain, dev, floor = max(rates), max(decs), max(plains), max(devs), max(floors)
+        rate, dec, plain, dev, floor, dev_decode = (max(r) for r in (rates, decs, plains, devs, floors, dev_decodes))
         print(f"training path: {rate:.1f} samples/s ({plain:.1f} without photometric); "
               f"bare JPEG decode: {dec:.1f} samples/s; ratio {rate / dec:.2f} ({plain / dec:.2f})")
         step_ms = device_step_ms(small, args.device_batches, args.device)
+        decode_step_ms = device_step_ms(small, args.device_batches, args.device, decode_on="device")
         print(f"augment_on device: host side {dev:.1f} samples/s, ratio {dev / dec:.2f} to decode; the device half "
               f"adds {step_ms:.1f} ms per batch of 16 on {args.device} ({torch.get_num_threads()} thread(s))")
         print(f"the unchecked floor of a worker: {floor:.1f} samples/s, ratio {floor / dec:.2f} to decode; 0.9 leaves "
               f"{1e6 / (0.9 * dec) - 1e6 / floor:.0f} us a sample beyond it, the device path spends "
               f"{1e6 / dev - 1e6 / floor:.0f}")
+        print(f"decode_on device: host side {dev_decode:.1f} samples/s ({dev_decode / dec:.2f} of decode, which now "
+              f"runs on {args.device}); the device half with the decode adds {decode_step_ms:.1f} ms per batch")
         part_ms = {part: round(1e3 / rate - 1e3 / max(r), 3) for part, r in part_rates.items()}
         for part, ms in part_ms.items():
             what = f"albumentations[{part}] at its configured" if part in names else f"{part} at its default"
@@ -276,7 +285,9 @@ def main(argv: list[str] | None = None) -> int:
                       "ratio": round(rate / dec, 3), "samples_per_s_no_photometric": round(plain, 1),
                       "ratio_no_photometric": round(plain / dec, 3), "device_samples_per_s": round(dev, 1),
                       "ratio_device": round(dev / dec, 3), "floor_samples_per_s": round(floor, 1),
-                      "ratio_floor": round(floor / dec, 3), "device_step_ms": round(step_ms, 2),
+                      "ratio_floor": round(floor / dec, 3), "device_decode_samples_per_s": round(dev_decode, 1),
+                      "ratio_device_decode": round(dev_decode / dec, 3),
+                      "device_decode_step_ms": round(decode_step_ms, 2), "device_step_ms": round(step_ms, 2),
                       "step_device": args.device, "peak_rss_mb": memory, "image_size": SIZE,
                       "samples": args.samples, "repeats": args.repeats, "threads": 1,
                       **({"photometric_part_ms": {p: part_ms[p] for p in PARTS}} if part_ms else {}),

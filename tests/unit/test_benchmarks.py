@@ -28,7 +28,9 @@ def test_data_pipeline_benchmark_reports_ratio_and_memory(capsys):
     assert out["ratio"] == pytest.approx(out["samples_per_s"] / out["decode_samples_per_s"], abs=2e-3)  # JSON rounds
     assert out["ratio_device"] == pytest.approx(out["device_samples_per_s"] / out["decode_samples_per_s"], abs=2e-3)
     assert out["ratio_floor"] == pytest.approx(out["floor_samples_per_s"] / out["decode_samples_per_s"], abs=2e-3)
-    assert out["device_step_ms"] > 0 and out["step_device"] == "cpu"
+    assert out["ratio_device_decode"] == pytest.approx(out["device_decode_samples_per_s"] / out["decode_samples_per_s"],
+                                                       abs=2e-3)
+    assert out["device_step_ms"] > 0 and out["device_decode_step_ms"] > 0 and out["step_device"] == "cpu"
     assert set(out["peak_rss_mb"]) == {"2", "20"} and set(out["photometric_part_ms"]) == set(bench.PARTS)
     assert set(out["albumentations_ms"]) == {"0:CLAHE", "1:GaussNoise"} and len(out["albumentations"]) == 2
 

@@ -5,6 +5,7 @@ the black area stays black; pose-only batches; a few training steps of each stag
 from __future__ import annotations
 
 import dataclasses
+import itertools
 import math
 
 import cv2
@@ -25,7 +26,7 @@ from egopose_pl.data.batching import SampleTransform
 from egopose_pl.data.datamodule import EgoPoseDataModule, SourceConfig
 from egopose_pl.data.device_augment import DEVICE_FIELDS, finish_batch
 from egopose_pl.data.heatmaps import HeatmapCodec
-from egopose_pl.data.sample import Sample, make_meta
+from egopose_pl.data.sample import Sample, SampleError, decode, encode, make_meta
 from egopose_pl.errors import InputError
 from egopose_pl.models import HeatmapNetConfig, LifterConfig
 from egopose_pl.skeleton import HEATMAP_TO_POSE
@@ -75,10 +76,10 @@ def smooth_stereo(key: str, seed: int) -> Sample:
 
 
 def build(samples, augment_on: str, augment: AugmentConfig = AUGMENT, views=(), pose_only: bool = False,
-          seed: int = 0) -> dict:
+          seed: int = 0, decode_on: str = "worker", size: int = SIZE) -> dict:
     """One training batch of `samples` through the BatchBuilder (fisheye profile, seeded rng and photometric)."""
-    transform = SampleTransform(HeatmapCodec(SIZE, sigma=1.2), pose_only, augment, train=True, views=views,
-                                augment_on=augment_on)
+    transform = SampleTransform(HeatmapCodec(size, sigma=1.2), pose_only, augment, train=True, views=views,
+                                augment_on=augment_on, decode_on=decode_on)
     builder, rng = transform.batch(len(samples)), np.random.default_rng(seed)
     photometric = None if pose_only else Photometric(augment.photometric, seed + 1)
     for sample in samples:
@@ -149,6 +150,69 @@ def test_the_black_area_stays_black_and_the_noise_has_the_drawn_strength():
     assert 0.5 * 0.05 * 255 < deviation.std() < 1.05 * 0.05 * 255 and abs(deviation.mean()) < 0.5
 
 
+def stored(sample: Sample, image_format: str = "jpg", decode_images: bool = True) -> Sample:
+    """`sample` with its images (each view's) in `image_format`, written as shard members and read back as the
+    workers read them: decoded, or (decode_images False) with only their bytes."""
+    for holder in [sample, *sample.views.values()]:
+        holder.image_format = image_format
+    return decode(encode(sample), "unit.tar", decode_images=decode_images)
+
+
+def test_decoding_on_the_device_gives_the_workers_batch_exactly():
+    """decode_on: device against the workers' decode, from the same seed, on the CPU device: every field equal (the
+    same libjpeg-turbo pixels). A JPEG at the model input's size goes to the device; a PNG and a JPEG at another
+    size in the same batch are decoded (and resized) in the worker."""
+    plan = [(SIZE, "jpg")] * 4 + [(SIZE, "png"), (96, "jpg")]
+    originals = [textured_sample(f"d{i}", side, i) for i, (side, _) in enumerate(plan)]
+    decoded = [stored(s, fmt) for s, (_, fmt) in zip(originals, plan)]
+    undecoded = [stored(s, fmt, decode_images=False) for s, (_, fmt) in zip(originals, plan)]
+    assert all(s.image is None and s.image_bytes for s in undecoded)
+    shipped = build(undecoded, "device", decode_on="device")
+    assert [entry is not None for entry in shipped["jpeg"]] == [True] * 4 + [False, False]
+    assert shipped["jpeg"][0] == ("unit.tar", encode(originals[0])["jpg"])
+    worker = finish_batch(build(decoded, "device"), HeatmapCodec(SIZE))
+    device = finish_batch(shipped, HeatmapCodec(SIZE))
+    assert set(device) == set(worker)
+    for name, value in worker.items():
+        assert torch.equal(device[name], value) if torch.is_tensor(value) else device[name] == value, name
+
+
+def test_decoding_on_the_device_gives_the_workers_stereo_batch_exactly():
+    originals = [smooth_stereo(f"sd{i}", i) for i in range(3)]  # views stored at 96 px: the model input here
+    worker = build([stored(s) for s in originals], "device", views=VIEWS, size=96)
+    shipped = build([stored(s, decode_images=False) for s in originals], "device", views=VIEWS, size=96,
+                    decode_on="device")
+    assert len(shipped["jpeg"]) == 6 and all(entry is not None for entry in shipped["jpeg"])
+    worker, device = finish_batch(worker, HeatmapCodec(96)), finish_batch(shipped, HeatmapCodec(96))
+    assert device["image"].shape == (3, 2, 3, 96, 96) and torch.equal(device["image"], worker["image"])
+    assert torch.equal(device["heatmaps"], worker["heatmaps"]) and torch.equal(device["kp2d"], worker["kp2d"])
+
+
+def test_a_jpeg_that_does_not_decode_on_the_device_names_its_shard_and_key():
+    samples = [stored(textured_sample(f"c{i}", SIZE, i), decode_images=False) for i in range(3)]
+    samples[1].image_bytes = samples[1].image_bytes[: len(samples[1].image_bytes) // 2]  # header intact, data cut
+    shipped = build(samples, "device", decode_on="device")
+    with pytest.raises(SampleError, match=r"^unit.tar: sample 'c1': jpg does not decode on the device"):
+        finish_batch(shipped, HeatmapCodec(SIZE))
+
+
+def test_a_sample_failing_in_a_row_leaves_no_bytes_for_the_device():
+    """A stereo sample whose left JPEG went to the device list and whose right PNG then fails to decode in the
+    worker is skipped (SampleError); the next sample in that row, decoded in the worker, leaves no stale bytes."""
+    transform = SampleTransform(HeatmapCodec(96, sigma=1.2), augment=AUGMENT, train=True, views=VIEWS,
+                                augment_on="device", decode_on="device")
+    builder, rng, source = transform.batch(2), np.random.default_rng(0), SourceConfig("unit", ["unused"])
+    bad = smooth_stereo("bad", 0)
+    bad.views["left"].image_format, bad.views["right"].image_format = "jpg", "png"
+    bad = decode(encode(bad), "unit.tar", decode_images=False)
+    bad.views["right"].image_bytes = bad.views["right"].image_bytes[:40]  # its header (size) intact, no data
+    with pytest.raises(SampleError, match=r"^unit.tar: sample 'bad': png does not decode$"):
+        builder.add(bad, source, 0, rng)
+    assert builder.jpeg == {0: bad.views["left"].image_bytes}  # taken before the right view failed
+    builder.add(stored(smooth_stereo("good", 1), "png", decode_images=False), source, 0, rng)
+    assert len(builder) == 1 and builder.build()["jpeg"] == [None, None]
+
+
 def tiny(cls):
     """A tiny stage at SIZE px: ResNet-18 with 32 head channels, lifter hidden width 64."""
     if cls is HeatmapStage:
@@ -158,18 +222,24 @@ def tiny(cls):
     return EndToEnd(image_size=SIZE, heatmap_net=HeatmapNetConfig(18, 32), lifter=LifterConfig("dual", hidden=64))
 
 
-@pytest.mark.parametrize("cls,workers", [(HeatmapStage, 1), (LiftingStage, 0), (EndToEnd, 0)])
-def test_each_stage_trains_a_few_steps_on_the_device_path(cls, workers, make_fisheye_shards, tmp_path):
+@pytest.mark.parametrize("cls,workers,decode_on", [(HeatmapStage, 1, "worker"), (HeatmapStage, 1, "device"),
+                                                   (LiftingStage, 0, "worker"), (EndToEnd, 0, "device")])
+def test_each_stage_trains_a_few_steps_on_the_device_path(cls, workers, decode_on, make_fisheye_shards, tmp_path):
     paths, _ = make_fisheye_shards(n_shards=2, per_shard=4, size=SIZE, image=cls is not LiftingStage)
     source = SourceConfig("ego", paths)
     dm = EgoPoseDataModule(train_sources=[source], val_sources=[source], batch_size=4, num_workers=workers,
                            image_size=SIZE, batches_per_epoch=2, shuffle_buffer=4, pose_only=cls is LiftingStage,
-                           augment_on="device")
+                           augment_on="device", decode_on=decode_on)
     seen = []
 
     class Batches(pl.Callback):
         def on_train_batch_start(self, trainer, module, batch, batch_idx):
             seen.append(sorted(batch))
+
+    if decode_on == "device":  # the loader's batches carry every JPEG undecoded (stored at the model input's size)
+        loader = dm.train_dataloader()
+        assert [entry is not None for batch in itertools.islice(loader, 2) for entry in batch["jpeg"]] == [True] * 8
+        loader.close()
 
     trainer = pl.Trainer(accelerator="cpu", max_steps=2, logger=False, enable_checkpointing=False,
                          enable_progress_bar=False, enable_model_summary=False, num_sanity_val_steps=0,
@@ -185,6 +255,10 @@ def test_bad_augment_on_settings_are_one_line_errors():
     with pytest.raises(InputError, match="data.augment.albumentations runs on the host only"):
         EgoPoseDataModule(augment_on="device", augment=AugmentConfig(
             albumentations=[{"class_path": "albumentations.CLAHE"}]))
+    with pytest.raises(InputError, match=r"^data.decode_on: device needs data.augment_on: device"):
+        EgoPoseDataModule(decode_on="device")
+    with pytest.raises(InputError, match=r"^data.decode_on must be 'worker' or 'device', got 'gpu'$"):
+        EgoPoseDataModule(augment_on="device", decode_on="gpu")
 
 
 def test_egopose_fit_refuses_an_unknown_augment_on_in_one_line(tmp_path):

@@ -21,7 +21,8 @@ inverse(extrinsics[:, v]) applied to root3d + pose3d, and its camera projects th
 
 A loader of `augment_on: device` (data/device_augment.py) delivers the image unwarped, with `warp` (B, [V,] 2, 3)
 and `photometric` (B, [V,] DEVICE_PARAMS) float32, `heatmap_sigma` (B,) float32 and `noise_seed` (int) in place of
-`heatmaps` and `joint_weight`; the stages' on_after_batch_transfer turns it into the batch described here.
+`heatmaps` and `joint_weight` (with `decode_on: device` also `jpeg`, the undecoded JPEGs whose image slots are still
+empty); the stages' on_after_batch_transfer turns it into the batch described here.
 """
 
 from __future__ import annotations

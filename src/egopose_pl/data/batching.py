@@ -13,7 +13,9 @@ a mono batch, or a sample with other views (names or order) is a SampleError.
 `augment_on: device` (data/device_augment.py): every draw and every label, camera and 3D update is made here
 as on the host path, but each image only goes into its slot as decoded (resized when stored at another size),
 with the affine of its geometric draw (`warp`) and its photometric draw (`photometric`); no heatmap targets.
-The stages' on_after_batch_transfer does the rest on the device.
+The stages' on_after_batch_transfer does the rest on the device. With `decode_on: device` the workers decode no
+JPEG stored at the model input's size either: its bytes go into the batch's `jpeg` list, its slot is left for the
+device to decode into (other images are decoded here as before).
 
 Pose-only mode decodes no images; `input_heatmaps` are detector-like maps from the 2D labels
 (corruption.py), drawn from the training random stream in training and seeded by the sample key
@@ -50,7 +52,7 @@ from .augment import (
 from .batch import CAMERA_MODEL_IDS, CAMERA_PARAMS
 from .corruption import CorruptionConfig, corrupt_heatmaps
 from .heatmaps import HeatmapCodec
-from .sample import Sample, SampleError
+from .sample import Sample, SampleError, View, decode_image
 from .sources import SourceConfig
 
 
@@ -82,18 +84,24 @@ def shared_empty(shape: tuple[int, ...], dtype: torch.dtype) -> torch.Tensor:
 class SampleTransform:
     """What happens to every sample: the heatmap codec (model input side, heatmap side, sigma), pose-only
     or images, augmentation (`train`: the profile of each sample's source) and corruption settings,
-    `views`: the view names of a multi-view (stereo) run, in batch order (() for mono samples), and
-    `augment_on`: "host" (images augmented and targets rendered here) or "device" (data/device_augment.py).
-    Picklable (it travels to the DataLoader workers); `batch(capacity)` starts a BatchBuilder that
-    applies it."""
+    `views`: the view names of a multi-view (stereo) run, in batch order (() for mono samples),
+    `augment_on`: "host" (images augmented and targets rendered here) or "device" (data/device_augment.py), and
+    `decode_on`: "worker" or, with augment_on "device", "device" (module docstring). Picklable (it travels to the
+    DataLoader workers); `batch(capacity)` starts a BatchBuilder that applies it."""
 
     def __init__(self, codec: HeatmapCodec, pose_only: bool = False, augment: AugmentConfig | None = None,
                  corruption: CorruptionConfig | None = None, train: bool = False, views: Sequence[str] = (),
-                 augment_on: str = "host"):
+                 augment_on: str = "host", decode_on: str = "worker"):
         self.codec, self.pose_only, self.train, self.augment_on = codec, pose_only, train, augment_on
+        self.decode_on = decode_on
         self.augment = augment or AugmentConfig()
         self.corruption = corruption or CorruptionConfig()
         self.views = tuple(views)
+
+    @property
+    def decodes_images(self) -> bool:
+        """Whether samples reach the batch with their images decoded (else with their bytes, or none: pose-only)."""
+        return not self.pose_only and self.decode_on == "worker"
 
     def batch(self, capacity: int) -> BatchBuilder:
         return BatchBuilder(self, capacity)
@@ -118,7 +126,7 @@ class BatchBuilder:
         s, h = transform.codec.image_size, transform.codec.heatmap_size
         v = len(transform.views)
         lead = (n, v) if v else (n,)  # the per-view fields' leading axes
-        self.transform, self.capacity, self.count, self.keys = transform, capacity, 0, []
+        self.transform, self.capacity, self.count, self.keys, self.shards = transform, capacity, 0, [], []
         self.on_device = transform.augment_on == "device"
         # the large buffers are tensors (shared memory in a worker), the small ones numpy until `build`
         self.tensors: dict[str, torch.Tensor] = {} if self.on_device else {
@@ -139,6 +147,9 @@ class BatchBuilder:
         if self.on_device and not transform.pose_only:
             self.arrays.update(warp=np.zeros((*lead, 2, 3), np.float32),
                                photometric=np.zeros((*lead, DEVICE_PARAMS), np.float32))
+        self.images_per_row = max(v, 1)
+        # decode_on "device": image slot (row * views + view) -> (shard, JPEG bytes) left to the device to decode
+        self.jpeg: dict[int, tuple[str, bytes]] | None = {} if transform.decode_on == "device" else None
 
     def __len__(self) -> int:
         return self.count
@@ -155,6 +166,9 @@ class BatchBuilder:
             raise SampleError(shard, sample.key, reason)
 
         sample, views = self._checked(sample, source, fail)
+        if self.jpeg is not None:  # a sample that failed in this row before left nothing for the device
+            for slot in range(row * self.images_per_row, (row + 1) * self.images_per_row):
+                self.jpeg.pop(slot, None)
         profile = PROFILES[source.augmentation if transform.train else "none"]
         geo, slots, pose3d, mask = self._geometry(sample, views, profile, rng, fail)
         corruption_rng = None
@@ -162,17 +176,18 @@ class BatchBuilder:
             corruption_rng = rng if transform.train else np.random.default_rng(zlib.crc32(sample.key.encode()))
         if views:
             for slot, (name, view_geo, extrinsics) in enumerate(slots):
-                self._fill_view((row, slot), view_geo, sample.views[name].image, None, sample.cameras[name], source,
+                self._fill_view((row, slot), view_geo, sample.views[name], None, sample.cameras[name], source,
                                 rng, corruption_rng, photometric, profile, fail)
                 arrays["extrinsics"][row, slot] = extrinsics
         else:
-            pose3d, mask = self._fill_view((row,), geo, sample.image, sample.heatmaps, sample.camera, source, rng,
+            pose3d, mask = self._fill_view((row,), geo, sample, sample.heatmaps, sample.camera, source, rng,
                                            corruption_rng, photometric, profile, fail)
         self._fill_pose(row, pose3d, mask, source)
         category = sample.meta.get("action_category")
         arrays["action"][row] = -1 if category is None else int(category)
         arrays["source"][row] = source_id
         self.keys.append(sample.key)
+        self.shards.append(shard)
         self.count += 1
 
     def _checked(self, sample: Sample, source: SourceConfig,
@@ -190,8 +205,8 @@ class BatchBuilder:
         if views != transform.views:
             fail(_kind_problem(views, transform.views))
         if not transform.pose_only:
-            images = [sample.views[v].image for v in views] if views else [sample.image]
-            if any(image is None for image in images):
+            holders = [sample.views[v] for v in views] if views else [sample]
+            if any(h.image is None and h.image_bytes is None for h in holders):
                 fail("no image (a pose-only sample; set pose_only=True)")
         if views and transform.pose_only and source.lifter_input == "stored":
             fail("a multi-view sample holds no heatmaps.npy: a stereo source's lifter_input is 'rendered'")
@@ -239,12 +254,12 @@ class BatchBuilder:
             arrays["root3d"][row], arrays["pose3d"][row], arrays["pose3d_mask"][row] = 0.0, 0.0, 0.0
         arrays["has_3d"][row] = has_3d
 
-    def _fill_view(self, at: tuple[int, ...], geo: Geometry, image: np.ndarray | None, stored: np.ndarray | None,
+    def _fill_view(self, at: tuple[int, ...], geo: Geometry, holder: Sample | View, stored: np.ndarray | None,
                    camera: Camera, source: SourceConfig, rng: np.random.Generator,
                    corruption_rng: np.random.Generator | None, photometric: Photometric | None, profile: Profile,
                    fail: Callable[[str], NoReturn]) -> tuple[np.ndarray | None, np.ndarray | None]:
         """One view into its slot `at` ((row,) mono, (row, view) multi-view) once its geometry is done: the model
-        input (the image warped, then the photometric parts; pose-only: the stored heatmaps (`stored`, on the
+        input (`holder`'s image warped, then the photometric parts; pose-only: the stored heatmaps (`stored`, on the
         grid of the stored image of `camera`) warped, or detector-like maps rendered with `corruption_rng`), its
         kp2d and camera. Returns the view's camera-frame pose3d (16, 3) and pose3d_mask (16,) (or None)."""
         transform, arrays = self.transform, self.arrays
@@ -260,30 +275,38 @@ class BatchBuilder:
             arrays["input_heatmaps"][at] = corrupt_heatmaps(kp2d, geo.camera, pose3d, transform.codec,
                                                             transform.corruption, corruption_rng)
         elif self.on_device:
-            self._device_view(at, geo, image, camera, rng, photometric, profile)
+            self._device_view(at, geo, holder, camera, rng, photometric, profile, fail)
         else:
             slot = arrays["image"][at]
-            geo.warp(image, out=slot)
+            geo.warp(holder.image, out=slot)
             if photometric is not None and profile.photometric:
                 photometric(slot, rng, keep_black=profile.keep_black)
         arrays["kp2d"][at] = kp2d
         arrays["camera_model"][at] = camera_vector(geo.camera, arrays["camera"][at])
         return pose3d, mask
 
-    def _device_view(self, at: tuple[int, ...], geo: Geometry, image: np.ndarray, camera: Camera,
-                     rng: np.random.Generator, photometric: Photometric | None, profile: Profile) -> None:
-        """The device path's image of slot `at`: the stored image (of `camera`) into it, resized to the model input
-        when of another size, its `warp` (the geometry's affine after that resize) and `photometric` draw (the
-        identity without one)."""
+    def _device_view(self, at: tuple[int, ...], geo: Geometry, holder: Sample | View, camera: Camera,
+                     rng: np.random.Generator, photometric: Photometric | None, profile: Profile,
+                     fail: Callable[[str], NoReturn]) -> None:
+        """The device path's image of slot `at`: `holder`'s stored image (of `camera`) into it, resized to the model
+        input when of another size, its `warp` (the geometry's affine after that resize) and `photometric` draw (the
+        identity without one). An undecoded image (decode_on "device") is decoded here, unless it is a JPEG at the
+        model input's size: then its bytes go to `jpeg` and the device decodes it into the slot."""
         size, arrays = self.transform.codec.image_size, self.arrays
-        slot = arrays["image"][at]
-        if image.shape[:2] == (size, size):
-            slot[...] = image
+        slot, image = arrays["image"][at], holder.image
+        if image is None and holder.image_format == "jpg" and (camera.width, camera.height) == (size, size):
+            self.jpeg[at[0] * self.images_per_row + (at[1] if len(at) > 1 else 0)] = holder.image_bytes
             arrays["warp"][at] = geo.affine[:2]
         else:
-            cv2.resize(image, (size, size), dst=slot, interpolation=cv2.INTER_LINEAR)
-            resize = np.concatenate([camera.resize_affine(size, size), [[0.0, 0.0, 1.0]]])
-            arrays["warp"][at] = (geo.affine @ np.linalg.inv(resize))[:2]
+            if image is None and (image := decode_image(holder.image_bytes)) is None:
+                fail(f"{holder.image_format} does not decode")
+            if image.shape[:2] == (size, size):
+                slot[...] = image
+                arrays["warp"][at] = geo.affine[:2]
+            else:
+                cv2.resize(image, (size, size), dst=slot, interpolation=cv2.INTER_LINEAR)
+                resize = np.concatenate([camera.resize_affine(size, size), [[0.0, 0.0, 1.0]]])
+                arrays["warp"][at] = (geo.affine @ np.linalg.inv(resize))[:2]
         arrays["photometric"][at] = DEVICE_IDENTITY if photometric is None or not profile.photometric else \
             photometric.device_params(rng, size, profile.keep_black)
 
@@ -296,6 +319,9 @@ class BatchBuilder:
             batch["heatmap_sigma"] = torch.full((n,), self.transform.codec.sigma, dtype=torch.float32)
             if "photometric" in arrays:
                 batch["noise_seed"] = zlib.crc32(arrays["photometric"][:n].tobytes())
+            if self.jpeg is not None and not self.transform.pose_only:  # per image slot: (shard, bytes) or None
+                batch["jpeg"] = [(self.shards[i // self.images_per_row], self.jpeg[i]) if i in self.jpeg else None
+                                 for i in range(n * self.images_per_row)]
         else:
             _, weight = self.transform.codec.encode(arrays["kp2d"][:n], out=arrays["heatmaps"][:n])
             batch["joint_weight"] = torch.from_numpy(weight)

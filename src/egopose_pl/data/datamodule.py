@@ -74,6 +74,9 @@ class EgoPoseDataModule(L.LightningDataModule):
             they only decode (and make every draw and the label, camera and 3D updates), the stages'
             on_after_batch_transfer warps, changes and renders on the device (data/device_augment.py; no JPEG
             re-compression, no albumentations transforms; docs/training.md says when to choose which).
+        decode_on: "worker" (default): the workers decode every image; "device" (with augment_on "device" only):
+            they leave each JPEG stored at the model input's size undecoded and the device decodes it
+            (torchvision.io.decode_jpeg: nvjpeg on a GPU); other images are still decoded in the workers.
     """
 
     def __init__(self, train_sources: list[SourceConfig] | None = None, val_sources: list[SourceConfig] | None = None,
@@ -84,14 +87,19 @@ class EgoPoseDataModule(L.LightningDataModule):
                  shuffle_buffer: int = 1000, seed: int = 0, eval_batch_size: int | None = None,
                  pin_memory: bool | None = None, open_shards: int = 16,
                  augment_on: Literal["host", "device"] = "host", split_epoch_over_ranks: bool = True,
-                 persistent_workers: bool = True):
+                 persistent_workers: bool = True, decode_on: Literal["worker", "device"] = "worker"):
         super().__init__()
         if augment_on not in ("host", "device"):
             raise InputError(f"data.augment_on must be 'host' or 'device', got {augment_on!r}")
         if augment_on == "device" and augment.albumentations:
             raise InputError("data.augment.albumentations runs on the host only: with data.augment_on: device, "
                              "leave it empty (or use augment_on: host)")
-        self.augment_on = augment_on
+        if decode_on not in ("worker", "device"):
+            raise InputError(f"data.decode_on must be 'worker' or 'device', got {decode_on!r}")
+        if decode_on == "device" and augment_on != "device":
+            raise InputError("data.decode_on: device needs data.augment_on: device (the host path augments decoded "
+                             "images in the workers)")
+        self.augment_on, self.decode_on = augment_on, decode_on
         self.train_sources = list(train_sources or [])
         self.val_sources = list(val_sources or [])
         self.test_sources = list(test_sources) if test_sources is not None else None
@@ -131,7 +139,7 @@ class EgoPoseDataModule(L.LightningDataModule):
     def transform(self, train: bool, views: Sequence[str] = ()) -> SampleTransform:
         """The SampleTransform of a training (`train`) or evaluation loader; `views`: a multi-view run's views."""
         return SampleTransform(self.codec, self.pose_only, self.augment, self.corruption, train, views,
-                               self.augment_on)
+                               self.augment_on, self.decode_on)
 
     def _views(self, sources: list[tuple[SourceConfig, list[str]]]) -> tuple[str, ...]:
         """The views of a loader's (config, shard urls) sources (streams.run_views); InputError naming the

@@ -10,6 +10,11 @@ each image as decoded (resized to the model input when stored at another size), 
   photometric    (B, [V,] DEVICE_PARAMS) float32: the photometric draw (augment.DEVICE_SLOTS)
   heatmap_sigma  (B,) float32 heatmap px; no `heatmaps` and `joint_weight`
   noise_seed     int: the seed of the batch's noise field (a function of its draws)
+  jpeg           with `decode_on: device` only: per image (the (B, V) slots flattened) (shard, JPEG bytes) of an
+                 image the workers left undecoded, or None for one they decoded; those slots hold no pixels yet
+`finish_batch` first decodes such JPEGs into their slots with torchvision.io.decode_jpeg on the batch's device
+(nvjpeg on a GPU, libjpeg-turbo on the CPU: OpenCV's pixels there); one that does not decode is a SampleError
+naming its shard and key (the workers skip a bad sample; here the batch is already made).
 `finish_batch` turns such a batch into the host path's: one bilinear grid_sample per image (zero outside, as
 cv2.warpAffine's constant border), the photometric parts on float tensors (tone, tint, noise, blur; JPEG
 re-compression is skipped), the black area re-applied, the image rounded back to uint8, and the heatmap
@@ -21,15 +26,17 @@ No host-device synchronisation.
 
 from __future__ import annotations
 
-from typing import Any
+from typing import Any, NoReturn
 
 import torch
 import torch.nn.functional as F
+from torchvision.io import ImageReadMode, decode_jpeg
 
 from .augment import DEVICE_SLOTS, KEEP_BLACK_SLOT
 from .heatmaps import HeatmapCodec
+from .sample import SampleError
 
-DEVICE_FIELDS = ("warp", "photometric", "heatmap_sigma", "noise_seed")  # dropped by finish_batch
+DEVICE_FIELDS = ("warp", "photometric", "heatmap_sigma", "noise_seed", "jpeg")  # dropped by finish_batch
 BLACK_LEVEL = 3.5  # a warped pixel whose every channel is below this is black (uint8 <= 3, as the host's mask)
 BLUR_RADIUS = 2  # taps each side: kernel 3 or 5 (augment.Photometric._draw_blur)
 
@@ -84,6 +91,36 @@ def photometric_images(image: torch.Tensor, params: torch.Tensor, noise_seed: in
     return image.masked_fill(black, 0.0)
 
 
+def decode_jpegs(image: torch.Tensor, jpeg: list[tuple[str, bytes] | None], keys: list[str]) -> torch.Tensor:
+    """image (B, [V,] 3, S, S) uint8 on its device, jpeg: per image slot (shard, bytes) or None (module docstring),
+    keys: the B sample keys -> `image` with those slots decoded on its device (written in place). SampleError
+    (shard, key) for a JPEG that does not decode or is not S x S."""
+    todo = [i for i, entry in enumerate(jpeg) if entry is not None]
+    if not todo:
+        return image
+    flat, size = image.flatten(0, -4), image.shape[-1]
+    data = [torch.frombuffer(bytearray(jpeg[i][1]), dtype=torch.uint8) for i in todo]  # writable copies
+    per_row = len(jpeg) // len(keys)
+
+    def fail(i: int, reason: str) -> NoReturn:
+        raise SampleError(jpeg[i][0], keys[i // per_row], f"jpg {reason}")
+
+    try:
+        decoded = decode_jpeg(data, mode=ImageReadMode.RGB, device=image.device)
+    except RuntimeError:  # which one: decoded one at a time
+        for i, one in zip(todo, data):
+            try:
+                decode_jpeg(one, mode=ImageReadMode.RGB, device=image.device)
+            except RuntimeError as e:
+                fail(i, f"does not decode on the device: {str(e).splitlines()[0]}")
+        raise
+    for i, picture in zip(todo, decoded):
+        if picture.shape != (3, size, size):
+            fail(i, f"decodes to {tuple(picture.shape)} on the device, not (3, {size}, {size})")
+    flat[todo] = torch.stack(decoded)
+    return image
+
+
 def finish_batch(batch: dict[str, Any], codec: HeatmapCodec) -> dict[str, Any]:
     """A batch of the device path (module docstring) -> the host path's batch, on the batch's device: `image`
     (B, [V,] 3, S, S) uint8 channels-last warped and changed by its photometric draw, `heatmaps` (B, [V,] K, h, h)
@@ -96,6 +133,8 @@ def finish_batch(batch: dict[str, Any], codec: HeatmapCodec) -> dict[str, Any]:
     out["heatmaps"], out["joint_weight"] = codec.encode(kp2d, sigma=sigma.reshape(-1, *[1] * (kp2d.ndim - 2)))
     if "warp" in batch:
         image = batch["image"]
+        if "jpeg" in batch:
+            image = decode_jpegs(image, batch["jpeg"], batch["key"])
         flat = image.flatten(0, -4).to(torch.float32)
         flat = warp_images(flat, batch["warp"].flatten(0, -3))
         flat = photometric_images(flat, batch["photometric"].flatten(0, -2), batch["noise_seed"])

@@ -104,11 +104,13 @@ _MESSAGE = re.compile(r"^(.*?): sample ('[^'\n]*'|\"[^\"\n]*\"): (.*)$")
 @dataclass
 class View:
     """One camera of a multi-view sample: kp2d (15, 3) in this view's stored-image px (as a mono sample's kp2d),
-    image (H, W, 3) uint8 RGB or None. Its camera and extrinsics are in the json's `views`."""
+    image (H, W, 3) uint8 RGB or None, image_bytes its member as stored when decoded without images (as Sample's).
+    Its camera and extrinsics are in the json's `views`."""
 
     kp2d: np.ndarray
     image: np.ndarray | None = None
     image_format: str = "jpg"
+    image_bytes: bytes | None = None
 
 
 @dataclass
@@ -116,7 +118,8 @@ class Sample:
     """One frame. Shapes: kp2d (15, 3) (None in a multi-view sample), pose3d (16, 3) metres or None, image
     (H, W, 3) uint8 RGB or None, heatmaps (15, h, h) float16 or None (a detector's maps on the stored image's
     grid), pose3d_h36m (17, 3) metres or None (Human3.6M's own joints), pelvis3d (3,) metres or None; views:
-    {name: View} of a multi-view sample (pose3d then in the device frame), {} for a mono one."""
+    {name: View} of a multi-view sample (pose3d then in the device frame), {} for a mono one; image_bytes: the image
+    member as stored (its header checked), kept by `decode(..., decode_images=False)` in place of the image."""
 
     key: str
     kp2d: np.ndarray | None
@@ -131,6 +134,7 @@ class Sample:
     origin: str = ""  # what a recipe made it from (input file and entry), named by errors; not stored
     pelvis3d: np.ndarray | None = None
     views: dict[str, View] = field(default_factory=dict)
+    image_bytes: bytes | None = None
 
     @functools.cached_property
     def camera(self) -> Camera:
@@ -165,7 +169,7 @@ class Sample:
         view = self.views[name]
         return Sample(key=self.key, kp2d=view.kp2d, meta=meta, image=view.image, pose3d=moved(self.pose3d),
                       pose3d_mask=self.pose3d_mask, image_format=view.image_format, extra=self.extra,
-                      origin=self.origin, pelvis3d=moved(self.pelvis3d))
+                      origin=self.origin, pelvis3d=moved(self.pelvis3d), image_bytes=view.image_bytes)
 
     @property
     def has_3d(self) -> bool:
@@ -454,7 +458,8 @@ def decode(raw: Mapping[str, Any], shard: str | None = None, decode_images: bool
 
     The json is checked first (meta_problem), then every declared size before it is allocated: array headers
     (_npy_load) and the image header's width and height against the camera's (a view's against its own).
-    decode_images=False skips image decoding (pose-only use); the image header is still checked. A sample with
+    decode_images=False skips image decoding (pose-only use, or decoding later: the member's bytes are kept in
+    `image_bytes`); the image header is still checked. A sample with
     view members (`<view>.kp2d.npy`, ...) is multi-view: its json lists the same views, each with its kp2d.
     """
     key = str(raw.get("__key__", "?"))
@@ -501,7 +506,8 @@ def decode(raw: Mapping[str, Any], shard: str | None = None, decode_images: bool
                     pose3d=arrays.get("pose3d.npy"), pose3d_mask=arrays.get("pose3d_mask.npy"),
                     heatmaps=arrays.get("heatmaps.npy"), pose3d_h36m=arrays.get("pose3d_h36m.npy"),
                     pelvis3d=arrays.get("pelvis3d.npy"), views=views,
-                    image_format=images[0] if images else "jpg", extra={"shard": shard, "has_image": has_image})
+                    image_format=images[0] if images else "jpg", extra={"shard": shard, "has_image": has_image},
+                    image_bytes=raw[images[0]] if images and image is None else None)
     sample.__dict__["cameras" if views else "camera"] = camera  # the cached property, from the check above
     _validate_members(sample, shard)
     return sample
@@ -546,7 +552,8 @@ def _decode_views(raw: Mapping[str, Any], members: set[str], view_members: set[s
             fail(str(e))
         ext = has_images[name][0] if has_images[name] else "jpg"
         image = _decode_image_member(raw, f"{name}.{ext}", camera, decode_images, fail) if has_images[name] else None
-        views[name] = View(kp2d=kp2d, image=image, image_format=ext)
+        views[name] = View(kp2d=kp2d, image=image, image_format=ext,
+                           image_bytes=raw[f"{name}.{ext}"] if has_images[name] and image is None else None)
     return views
 
 

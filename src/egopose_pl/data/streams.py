@@ -171,7 +171,7 @@ class MixedTrainStream(IterableDataset):
                 source_id, cfg, _ = self.sources[index]
                 raw = next(streams[index])
                 try:
-                    batch.add(decode(raw, decode_images=not self.transform.pose_only), cfg, source_id, aug_rng,
+                    batch.add(decode(raw, decode_images=self.transform.decodes_images), cfg, source_id, aug_rng,
                               photometric)
                 except SampleError as e:
                     self._count(index, cfg.name, e)
@@ -293,7 +293,7 @@ class OrderedSamples(IterableDataset):
                 mine = by_shard or index % slots == slot
                 index += 1
                 if mine:
-                    batch.add(decode(raw, url, decode_images=not self.transform.pose_only), cfg, source_id, rng)
+                    batch.add(decode(raw, url, decode_images=self.transform.decodes_images), cfg, source_id, rng)
                     if len(batch) == self.batch_size:
                         yield batch.build()
                         batch = self.transform.batch(self.batch_size)
