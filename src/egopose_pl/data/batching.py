@@ -148,8 +148,8 @@ class BatchBuilder:
             self.arrays.update(warp=np.zeros((*lead, 2, 3), np.float32),
                                photometric=np.zeros((*lead, DEVICE_PARAMS), np.float32))
         self.images_per_row = max(v, 1)
-        # decode_on "device": image slot (row * views + view) -> (shard, JPEG bytes) left to the device to decode
-        self.jpeg: dict[int, tuple[str, bytes]] | None = {} if transform.decode_on == "device" else None
+        # decode_on "device": image slot (row * images_per_row + view) -> the JPEG bytes left to the device to decode
+        self.jpeg: dict[int, bytes] | None = {} if transform.decode_on == "device" else None
 
     def __len__(self) -> int:
         return self.count
