@@ -205,8 +205,8 @@ class BatchBuilder:
         if views != transform.views:
             fail(_kind_problem(views, transform.views))
         if not transform.pose_only:
-            holders = [sample.views[v] for v in views] if views else [sample]
-            if any(h.image is None and h.image_bytes is None for h in holders):
+            holders = [sample.views[v] for v in views] if views else [sample]  # undecoded: decode_on "device" only
+            if any(h.image is None and (h.image_bytes is None or transform.decodes_images) for h in holders):
                 fail("no image (a pose-only sample; set pose_only=True)")
         if views and transform.pose_only and source.lifter_input == "stored":
             fail("a multi-view sample holds no heatmaps.npy: a stereo source's lifter_input is 'rendered'")
