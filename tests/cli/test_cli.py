@@ -242,6 +242,24 @@ def test_heatmap_then_end_to_end(shards, tmp_path):
     assert math.isfinite(json.loads((e2e / "results.json").read_text())["mpjpe_mm"])
 
 
+@pytest.mark.slow
+def test_heatmap_stage_decoding_on_the_device(shards, tmp_path):
+    """`fit` with the JPEGs decoded on the device (1 loader worker: the bytes cross to the training process), then
+    `test` of its checkpoint with the decode on the device and in the workers: the same results (the same pixels)."""
+    tiny = ["--config", str(CONF / "heatmap_cpu.yaml"), "--config", str(CONF / "data/synthetic.yaml"), "--shards_root",
+            str(shards), "--data.image_size", "64", "--data.batch_size", "2", "--data.num_workers", "1",
+            "--data.batches_per_epoch", "2", "--data.shuffle_buffer", "4", "--trainer.max_epochs", "1",
+            "--trainer.enable_progress_bar", "false", "--trainer.limit_val_batches", "2", "--data.augment_on", "device"]
+    run = tmp_path / "hm"
+    ok(egopose("fit", *tiny, "--data.decode_on", "device", "--trainer.default_root_dir", str(run), cwd=tmp_path))
+    results = {}
+    for decode_on in ("device", "worker"):
+        ok(egopose("test", *tiny, "--data.decode_on", decode_on, "--trainer.default_root_dir", str(run),
+                   "--ckpt_path", str(run / "checkpoints/best.ckpt"), cwd=tmp_path))
+        results[decode_on] = json.loads((run / "results.json").read_text())
+    assert math.isfinite(results["device"]["pck"]) and results["device"] == results["worker"]
+
+
 # -- 4. clear errors -----------------------------------------------------------------------------------
 def failed(proc: subprocess.CompletedProcess, *needles: str) -> str:
     assert proc.returncode != 0, proc.stdout[-2000:]
