@@ -149,7 +149,7 @@ class BatchBuilder:
                                photometric=np.zeros((*lead, DEVICE_PARAMS), np.float32))
         self.images_per_row = max(v, 1)
         # decode_on "device": image slot (row * images_per_row + view) -> the JPEG bytes left to the device to decode
-        self.jpeg: dict[int, bytes] | None = {} if transform.decode_on == "device" else None
+        self.jpeg: dict[int, bytes] | None = {} if transform.decode_on == "device" and not transform.pose_only else None
 
     def __len__(self) -> int:
         return self.count
@@ -319,7 +319,7 @@ class BatchBuilder:
             batch["heatmap_sigma"] = torch.full((n,), self.transform.codec.sigma, dtype=torch.float32)
             if "photometric" in arrays:
                 batch["noise_seed"] = zlib.crc32(arrays["photometric"][:n].tobytes())
-            if self.jpeg is not None and not self.transform.pose_only:  # per image slot: (shard, bytes) or None
+            if self.jpeg is not None:  # per image slot: (shard, bytes) or None
                 batch["jpeg"] = [(self.shards[i // self.images_per_row], self.jpeg[i]) if i in self.jpeg else None
                                  for i in range(n * self.images_per_row)]
         else:
