@@ -24,7 +24,7 @@ from egopose_pl.data.augment import (
 )
 from egopose_pl.data.batching import SampleTransform
 from egopose_pl.data.datamodule import EgoPoseDataModule, SourceConfig
-from egopose_pl.data.device_augment import DEVICE_FIELDS, finish_batch
+from egopose_pl.data.device_augment import DEVICE_FIELDS, decode_jpegs, finish_batch
 from egopose_pl.data.heatmaps import HeatmapCodec
 from egopose_pl.data.sample import Sample, SampleError, decode, encode, make_meta
 from egopose_pl.errors import InputError
@@ -194,6 +194,14 @@ def test_a_jpeg_that_does_not_decode_on_the_device_names_its_shard_and_key():
     shipped = build(samples, "device", decode_on="device")
     with pytest.raises(SampleError, match=r"^unit.tar: sample 'c1': jpg does not decode on the device"):
         finish_batch(shipped, HeatmapCodec(SIZE))
+
+
+def test_a_jpeg_of_another_size_than_its_slot_names_its_shard_and_key():
+    image = torch.zeros((2, 3, SIZE, SIZE), dtype=torch.uint8)
+    small = encode(textured_sample("s0", 32, 0))["jpg"]
+    with pytest.raises(SampleError, match=r"^unit.tar: sample 'k1': jpg decodes to \(3, 32, 32\) on the device, "
+                                          r"not \(3, 64, 64\)$"):
+        decode_jpegs(image, [None, ("unit.tar", small)], ["k0", "k1"])
 
 
 def test_a_sample_failing_in_a_row_leaves_no_bytes_for_the_device():
